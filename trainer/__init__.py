@@ -1,0 +1,1 @@
+"""CasMVSNet trained semi-supervised (SDA-MVS objective); depth prediction, fusion and evaluation."""
