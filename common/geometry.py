@@ -17,6 +17,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+BORDER_TOLERANCE_PX = 1e-2  # px; float32 round-off of an identity warp at DTU 1600x1200 measured 7e-4 px
+
 
 def pixel_grid(height: int, width: int, device: torch.device | None = None, dtype=torch.float32) -> torch.Tensor:
     """Homogeneous pixel centres (3, H*W): rows u (column index), v (row index), 1; row-major order."""
@@ -51,7 +53,7 @@ def backproject(depth: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.T
     rays = torch.matmul(torch.linalg.inv(intrinsic), pixel_grid(h, w, depth.device, depth.dtype))
     cam = rays * depth.reshape(b, 1, h * w)  # (B, 3, HW) camera frame
     rot, trans = extrinsic[:, :3, :3], extrinsic[:, :3, 3:4]
-    world = torch.matmul(rot.transpose(1, 2), cam - trans)
+    world = torch.linalg.solve(rot, cam - trans)  # exact inverse of project, R need not be orthonormal
     return world.reshape(b, 3, h, w)
 
 
@@ -76,20 +78,22 @@ def homography_warp(
     src_feature (B, C, H, W); src_proj, ref_proj (B, 4, 4) projections (see module doc) at the feature
     map's resolution; depth_values (B, D) fronto-parallel planes or (B, D, H, W) per-pixel hypotheses.
     Returns (B, C, D, H, W): the source feature seen at each reference pixel and depth, bilinear, zero
-    outside the source image. Differentiable in ``src_feature``; the sampling grid carries no gradient
-    (as in CasMVSNet). The arithmetic follows CasMVSNet's operation order so its weights reproduce.
+    outside the source image. Points behind the source camera are not masked (as in CasMVSNet).
+    Differentiable in ``src_feature``; the sampling grid carries no gradient (as in CasMVSNet). The
+    arithmetic follows CasMVSNet's operation order so its weights reproduce; the pixel grid takes the
+    projections' dtype (float32 as in CasMVSNet, float64 for checks).
     """
     b, c, h, w = src_feature.shape
     d = depth_values.shape[1]
     with torch.no_grad():
         proj = torch.matmul(src_proj, torch.inverse(ref_proj))
         rot, trans = proj[:, :3, :3], proj[:, :3, 3:4]
-        xyz = pixel_grid(h, w, src_feature.device).unsqueeze(0).expand(b, 3, h * w)
+        xyz = pixel_grid(h, w, src_feature.device, proj.dtype).unsqueeze(0).expand(b, 3, h * w)
         rot_xyz = torch.matmul(rot, xyz)  # (B, 3, HW)
         rot_depth_xyz = rot_xyz.unsqueeze(2) * depth_values.reshape(b, 1, d, -1)  # (B, 3, D, HW)
         proj_xyz = rot_depth_xyz + trans.reshape(b, 3, 1, 1)
         proj_xy = proj_xyz[:, :2] / proj_xyz[:, 2:3]  # (B, 2, D, HW)
-        grid = normalize_pixels(proj_xy.permute(0, 2, 3, 1), h, w)  # (B, D, HW, 2)
+        grid = normalize_pixels(proj_xy.permute(0, 2, 3, 1), h, w).to(src_feature.dtype)  # (B, D, HW, 2)
     warped = F.grid_sample(
         src_feature, grid.reshape(b, d * h, w, 2), mode="bilinear", padding_mode="zeros", align_corners=True
     )
@@ -109,15 +113,18 @@ def warp_by_depth(
     src_image (B, C, Hs, Ws); ref_depth (B, H, W); K (B, 3, 3) and world->camera E (B, 4, 4) of both views,
     each K at its own image's resolution. Returns the warped image (B, C, H, W) and the validity mask
     (B, H, W) bool: the reference pixel's 3D point lies in front of the source camera and projects inside
-    the source image (pixel centres 0..Ws-1, 0..Hs-1). Differentiable in ``ref_depth`` and ``src_image``.
+    the source image (pixel centres 0..Ws-1, 0..Hs-1, widened by ``BORDER_TOLERANCE_PX`` so that round-off
+    does not drop border pixels; their sampling position is clamped onto the border). Invalid pixels are 0.
+    Differentiable in ``ref_depth`` and ``src_image``.
     """
     b, h, w = ref_depth.shape
     hs, ws = src_image.shape[-2:]
     world = backproject(ref_depth, ref_intrinsic, ref_extrinsic).reshape(b, 3, h * w)
     uv, z = project(world, src_intrinsic, src_extrinsic)
     u, v = uv[:, 0], uv[:, 1]
-    valid = (z > 1e-6) & (u >= 0) & (u <= ws - 1) & (v >= 0) & (v <= hs - 1)
-    grid = normalize_pixels(uv.transpose(1, 2), hs, ws).reshape(b, h, w, 2)
+    tol = BORDER_TOLERANCE_PX
+    valid = (z > 1e-6) & (u >= -tol) & (u <= ws - 1 + tol) & (v >= -tol) & (v <= hs - 1 + tol)
+    grid = normalize_pixels(uv.transpose(1, 2), hs, ws).clamp(-1.0, 1.0).reshape(b, h, w, 2)
     grid = torch.where(valid.reshape(b, h, w, 1), grid, torch.full_like(grid, -2.0))  # keep NaN/inf out
     warped = F.grid_sample(src_image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     return warped, valid.reshape(b, h, w)

@@ -58,7 +58,7 @@ def write_text_atomic(path: str | Path, text: str) -> None:
 # ------------------------------------------------------------------------------------------------ cam
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Camera:
     """One view's camera as stored in an MVSNet cam.txt.
 
@@ -102,12 +102,17 @@ class Camera:
 
     @property
     def center(self) -> np.ndarray:
-        """Camera centre in world coordinates, (3,)."""
+        """Camera centre in world coordinates, (3,): the point E maps to the origin, ``-R^-1 t``.
+
+        Solved exactly rather than ``-R^T t``: cam files hold rotations orthonormal only to their printed
+        precision (DTU: 6 digits, a centre error of 1e-4 mm with R^T)."""
         r, t = self.extrinsic[:3, :3], self.extrinsic[:3, 3]
-        return -r.T @ t
+        return -np.linalg.solve(r, t)
 
 
-_NUMBER = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^[-+]?(inf|nan)$", re.IGNORECASE)
+_NUMBER = re.compile(r"^[-+]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$|^[-+]?(inf|nan)$", re.IGNORECASE)
+_INTEGER = re.compile(r"^[-+]?[0-9]+$")
+_COUNT = re.compile(r"^[0-9]+$")  # ASCII digits only: str.isdigit() also accepts '²', which int() rejects
 
 
 def _numbers(path: Path, lineno: int, line: str, count: int | None, what: str) -> list[float]:
@@ -118,12 +123,19 @@ def _numbers(path: Path, lineno: int, line: str, count: int | None, what: str) -
     return [float(t) for t in tokens]
 
 
-def _matrix_block(path: Path, lines: list[str], header: str, rows: int, cols: int) -> tuple[np.ndarray, int]:
-    """Find ``header`` and read the ``rows`` x ``cols`` numbers below it; returns (matrix, next index)."""
+def _matrix_block(
+    path: Path, lines: list[str], header: str, rows: int, cols: int, search_from: int = 0
+) -> tuple[np.ndarray, int, int]:
+    """Find the ``header`` line at or after index ``search_from`` and read the ``rows`` x ``cols`` numbers
+    below it. Returns (matrix, 1-based line number of its first row, index of the line after the block)."""
     try:
-        start = next(i for i, ln in enumerate(lines) if ln.strip().lower() == header)
+        start = next(i for i in range(search_from, len(lines)) if lines[i].strip().lower() == header)
     except StopIteration:
-        raise DataError(path, f"no {header!r} line; expected an MVSNet cam file") from None
+        raise DataError(
+            path,
+            f"no {header!r} line from here on; expected an MVSNet cam file (extrinsic 4x4, intrinsic 3x3, depth line)",
+            search_from + 1,
+        ) from None
     values: list[list[float]] = []
     i = start + 1
     while i < len(lines) and lines[i].strip() and len(values) < rows:
@@ -134,9 +146,11 @@ def _matrix_block(path: Path, lines: list[str], header: str, rows: int, cols: in
             path, f"expected {rows} rows of {cols} numbers in the {header} block, found {len(values)}", i + 1
         )
     m = np.array(values, dtype=np.float64)
-    if not np.isfinite(m).all():
-        raise DataError(path, f"the {header} matrix has non-finite entries", start + 2)
-    return m, i
+    first_row = start + 2
+    bad_rows = np.flatnonzero(~np.isfinite(m).all(axis=1))
+    if len(bad_rows):
+        raise DataError(path, f"the {header} matrix has non-finite entries", first_row + int(bad_rows[0]))
+    return m, first_row, i
 
 
 def read_cam(path: str | Path, depth_format: DepthFormat = "interval") -> Camera:
@@ -152,15 +166,15 @@ def read_cam(path: str | Path, depth_format: DepthFormat = "interval") -> Camera
         lines = path.read_text().splitlines()
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(path, f"cannot read cam file: {e}") from None
-    extrinsic, _ = _matrix_block(path, lines, "extrinsic", 4, 4)
-    intrinsic, i = _matrix_block(path, lines, "intrinsic", 3, 3)
+    extrinsic, e_line, after_e = _matrix_block(path, lines, "extrinsic", 4, 4)
+    intrinsic, k_line, i = _matrix_block(path, lines, "intrinsic", 3, 3, search_from=after_e)
     if not np.allclose(extrinsic[3], [0, 0, 0, 1], atol=1e-6):
-        raise DataError(path, f"extrinsic last row must be 0 0 0 1, found {extrinsic[3].tolist()}", 5)
+        raise DataError(path, f"extrinsic last row must be 0 0 0 1, found {extrinsic[3].tolist()}", e_line + 3)
     rot = extrinsic[:3, :3]
     if abs(np.linalg.det(rot)) < 1e-6 or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-2):
-        raise DataError(path, "extrinsic rotation is singular or not orthonormal", 2)
+        raise DataError(path, "extrinsic rotation (first 3 rows, 3 columns) is singular or not orthonormal", e_line)
     if abs(np.linalg.det(intrinsic)) < 1e-9:
-        raise DataError(path, "intrinsic matrix K is singular", 8)
+        raise DataError(path, "intrinsic matrix K is singular", k_line)
     depth_lines = [(j, ln) for j, ln in enumerate(lines[i:], start=i) if ln.strip()]
     if not depth_lines:
         raise DataError(path, "missing depth line 'DEPTH_MIN DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]]'", i + 1)
@@ -185,7 +199,11 @@ def read_cam(path: str | Path, depth_format: DepthFormat = "interval") -> Camera
 
 
 def write_cam(path: str | Path, cam: Camera) -> None:
-    """Write an MVSNet cam.txt (atomically). min/max cams are written as ``DEPTH_MIN DEPTH_MAX``."""
+    """Write an MVSNet cam.txt (atomically). min/max cams are written as ``DEPTH_MIN DEPTH_MAX``.
+
+    A ``depth_max`` without ``depth_num`` has no place in the interval line: ValueError, not a silent drop."""
+    if cam.depth_interval is not None and cam.depth_max is not None and cam.depth_num is None:
+        raise ValueError("cam.txt can hold DEPTH_MAX only after DEPTH_NUM; set depth_num or drop depth_max")
     rows = ["extrinsic"]
     rows += [" ".join(f"{v:.10g}" for v in r) for r in cam.extrinsic]
     rows += ["", "intrinsic"]
@@ -196,8 +214,8 @@ def write_cam(path: str | Path, cam: Camera) -> None:
         depth = [cam.depth_min, cam.depth_interval]
         if cam.depth_num is not None:
             depth.append(cam.depth_num)
-            if cam.depth_max is not None:
-                depth.append(cam.depth_max)
+        if cam.depth_max is not None:
+            depth.append(cam.depth_max)
     rows += ["", " ".join(f"{v:.10g}" for v in depth), ""]
     write_text_atomic(path, "\n".join(rows))
 
@@ -225,7 +243,7 @@ def read_pair(path: str | Path, num_views: int | None = None) -> list[PairEntry]
     if not lines:
         raise DataError(path, "empty pair file; expected TOTAL_VIEWS on the first line", 1)
     lineno, first = lines[0]
-    if not first.strip().isdigit():
+    if not _COUNT.match(first.strip()):
         raise DataError(path, f"expected the number of views, found {first.strip()!r}", lineno)
     total = int(first)
     limit = total if num_views is None else num_views
@@ -238,24 +256,23 @@ def read_pair(path: str | Path, num_views: int | None = None) -> list[PairEntry]
     entries = []
     for k in range(total):
         (ln_ref, ref_line), (ln_src, src_line) = lines[1 + 2 * k], lines[2 + 2 * k]
-        if not ref_line.strip().isdigit():
+        if not _COUNT.match(ref_line.strip()):
             raise DataError(path, f"expected a reference view id, found {ref_line.strip()!r}", ln_ref)
         ref = int(ref_line)
         if ref >= limit:
             raise DataError(path, f"view {ref} does not exist (there are {limit} views)", ln_ref)
         tokens = src_line.split()
-        if not tokens or not tokens[0].isdigit():
+        if not tokens or not _COUNT.match(tokens[0]):
             raise DataError(path, f"expected 'N id score ...', found {src_line.strip()!r}", ln_src)
         n = int(tokens[0])
         if len(tokens) != 1 + 2 * n:
             raise DataError(
                 path, f"says {n} source views, so {2 * n} numbers should follow; found {len(tokens) - 1}", ln_src
             )
-        try:
-            srcs = tuple(int(t) for t in tokens[1::2])
-            scores = tuple(float(t) for t in tokens[2::2])
-        except ValueError:
-            raise DataError(path, f"expected integer ids and numeric scores, found {src_line!r}", ln_src) from None
+        if not all(_INTEGER.match(t) for t in tokens[1::2]) or not all(_NUMBER.match(t) for t in tokens[2::2]):
+            raise DataError(path, f"expected integer ids and numeric scores, found {src_line.strip()!r}", ln_src)
+        srcs = tuple(int(t) for t in tokens[1::2])
+        scores = tuple(float(t) for t in tokens[2::2])
         bad = [s for s in srcs if not 0 <= s < limit]
         if bad:
             raise DataError(path, f"source view {bad[0]} does not exist (there are {limit} views)", ln_src)
@@ -339,6 +356,9 @@ _PLY_TYPES = {
 }  # fmt: skip
 
 
+_PLY_END_HEADER = re.compile(rb"^end_header[ \t\r]*\n", re.MULTILINE)
+
+
 @dataclass
 class PointCloud:
     """Points (N, 3) float32 in world units and optional colours (N, 3) uint8 RGB."""
@@ -378,11 +398,11 @@ def read_ply(path: str | Path) -> PointCloud:
         raw = path.read_bytes()
     except OSError as e:
         raise DataError(path, f"cannot read PLY file: {e}") from None
-    end = raw.find(b"end_header")
-    if not raw.startswith(b"ply") or end < 0:
-        raise DataError(path, "not a PLY file (expected 'ply' ... 'end_header')", 1)
-    body_start = raw.index(b"\n", end) + 1
-    header_lines = raw[:end].decode("ascii", errors="replace").splitlines()
+    end = _PLY_END_HEADER.search(raw)
+    if not raw.startswith(b"ply") or end is None:
+        raise DataError(path, "not a PLY file (expected 'ply' ... an 'end_header' line)", 1)
+    body_start = end.end()
+    header_lines = raw[: end.start()].decode("ascii", errors="replace").splitlines()
     fmt = None
     elements: list[tuple[str, int, list[tuple[str, str]]]] = []
     for lineno, line in enumerate(header_lines, start=1):
@@ -391,11 +411,11 @@ def read_ply(path: str | Path) -> PointCloud:
             continue
         if tok[0] == "format" and len(tok) >= 2:
             fmt = tok[1]
-        elif tok[0] == "element" and len(tok) == 3 and tok[2].isdigit():
+        elif tok[0] == "element" and len(tok) == 3 and _COUNT.match(tok[2]):
             elements.append((tok[1], int(tok[2]), []))
         elif tok[0] == "property" and elements and len(tok) == 3 and tok[1] in _PLY_TYPES:
             elements[-1][2].append((tok[2], _PLY_TYPES[tok[1]]))
-        elif tok[0] == "property" and elements and tok[1] == "list":
+        elif tok[0] == "property" and elements and len(tok) == 5 and tok[1] == "list":
             elements[-1][2].append((tok[-1], "list"))
         else:
             raise DataError(path, f"unsupported PLY header line {line!r}", lineno)
@@ -418,12 +438,13 @@ def read_ply(path: str | Path) -> PointCloud:
         raise DataError(path, f"vertex element needs scalar x, y, z properties, found {names}")
     if fmt == "ascii":
         text = raw[body_start:].decode("ascii", errors="replace").split("\n")
+        rows = [ln.split()[: len(props)] for ln in text[:count]]
+        if len(rows) != count or any(len(r) != len(props) for r in rows):
+            raise DataError(path, f"expected {count} ASCII vertex rows of {len(props)} numbers")
         try:
-            table = np.array([ln.split()[: len(props)] for ln in text[:count]], dtype=np.float64)
+            table = np.array(rows, dtype=np.float64).reshape(count, len(props))
         except ValueError:
             raise DataError(path, f"expected {count} ASCII vertex rows of {len(props)} numbers") from None
-        if table.shape != (count, len(props)):
-            raise DataError(path, f"expected {count} ASCII vertex rows of {len(props)} numbers")
         cols = {n: table[:, k] for k, n in enumerate(names)}
     else:
         order = "<" if fmt == "binary_little_endian" else ">"
@@ -470,6 +491,8 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
 def write_image(path: str | Path, image: np.ndarray) -> None:
     """Write an RGB (H, W, 3) or grey (H, W) image, float in [0, 1] or uint8, atomically."""
     img = to_uint8(image)
+    if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
+        raise ValueError(f"write_image takes (H, W, 3) RGB or (H, W) grey images, got shape {img.shape}")
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
     with atomic_path(path) as tmp:
