@@ -32,8 +32,9 @@ Conventions and choices
   a ``depths/`` folder, and then every scene must (``load_depth=False`` reads such a mix without GT).
 - A pixel's mask is 1 where the mask file says valid (DTU ``depth_visual > 10``, generic masks ``> 127``)
   and the depth is finite and > 0; without a mask file, where the depth is finite and > 0.
-- ``interval_scale=None`` takes the layout's default: 1.06 for ``dtu_train`` (CasMVSNet's DTU value), 1.0
-  (the cam's own interval) for ``generic`` and ``blendedmvs``. Pass 1.06 to read DTU test as CasMVSNet does.
+- ``interval_scale=None`` takes the layout's default: 1.06 for ``dtu_train`` and ``generic`` (CasMVSNet's
+  value for DTU training and testing; our synthetic data writes cams for it), 1.0 (the cam's own interval,
+  which BlendedMVS computes for its own hypothesis count) for ``blendedmvs``.
 - DTU GT (``depth_source``): ``"raw"`` reads ``Depths_raw`` (1600x1200), keeps every second pixel (what
   cv2.resize INTER_NEAREST at fx=fy=0.5 picks) and centre-crops to the image (offsets (80, 44) for 640x512),
   as CasMVSNet trains; ``"quarter"`` reads the 160x128 ``Depths`` maps: stage 1 GT directly, stages 2 and 3
@@ -87,7 +88,6 @@ DTU_SCANS = {
     "val": (3, 5, 17, 21, 28, 35, 37, 38, 40, 43, 56, 59, 66, 67, 82, 86, 106, 117),
     "test": (1, 4, 9, 10, 11, 12, 13, 15, 23, 24, 29, 32, 33, 34, 48, 49, 62, 75, 77, 110, 114, 118),
 }  # fmt: skip
-DTU_LIGHTS = tuple(range(7))
 BLENDEDMVS_LISTS = {"train": "training_list.txt", "val": "validation_list.txt", None: "BlendedMVS_list.txt"}
 
 
@@ -203,13 +203,14 @@ def _dtu_index_scene(root: Path, scene: str, depth_source: DepthSource) -> Scene
     depth_dir = root / "Depths_raw" / scene if raw else root / "Depths" / f"{scene}_train"
     image_dir = root / "Rectified" / f"{scene}_train"
     cam_dir = root / "Cameras" / "train"
+    images = _scan(image_dir, r"rect_(\d{3})_(\d+)_r5000\.png", lambda m: (int(m[1]) - 1, int(m[2])))
     return SceneFiles(
         pair=root / "Cameras" / "pair.txt",
         cam_dir=cam_dir,
         cams=_scan(cam_dir, r"(\d{8})_cam\.txt", _view),
         image_dir=image_dir,
-        images=_scan(image_dir, r"rect_(\d{3})_(\d+)_r5000\.png", lambda m: (int(m[1]) - 1, int(m[2]))),
-        lights=DTU_LIGHTS,
+        images=images,
+        lights=tuple(sorted({light for _, light in images})),
         depth_dir=depth_dir,
         depths=_scan(depth_dir, r"depth_map_(\d{4})\.pfm", _view),
         masks=_scan(depth_dir, r"depth_visual_(\d{4})\.png", _view),
@@ -335,7 +336,7 @@ LAYOUTS = {
             _generic_detect,
             _generic_list_scenes,
             _generic_index_scene,
-            interval_scale=1.0,
+            interval_scale=1.06,
             cam_scale=1.0,
             ships_depth=False,
             image_pattern="{view:08d}.{png,jpg} or {view:08d}_{light}.{png,jpg}",

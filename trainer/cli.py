@@ -31,8 +31,24 @@ def split(
     layout: str = typer.Option("auto", help="Dataset layout: auto, dtu_train, generic, blendedmvs."),
     list_name: str = typer.Option("train", "--list", help="Which scene list of the dataset to split."),
 ) -> None:
-    """Draw labeled/unlabeled samples and write one split file that stylegen and trainer both read."""
-    _not_yet("split")
+    """Draw labeled/unlabeled samples and write one split file that stylegen and trainer both read.
+
+    A sample unit is (scene, reference view); all its lights share the label. The file records every
+    parameter and the dataset's fingerprint, and both stages refuse it for another dataset.
+    """
+    from common.datasets import MVSDataset
+    from common.splits import make_split, write_split
+
+    dataset = MVSDataset(data, list_name=list_name, layout=layout, load_depth=False)
+    try:
+        result = make_split(dataset.units(), dataset.fingerprint(), ratio, mode, seed, dataset=str(data))
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
+    write_split(out, result)
+    typer.echo(
+        f"{out}: {len(result.labeled)} labeled and {len(result.unlabeled)} unlabeled units "
+        f"({mode}, ratio {ratio}, seed {seed}) of {len(dataset.scenes)} scenes in {data}"
+    )
 
 
 @app.command()
