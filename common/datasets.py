@@ -70,7 +70,17 @@ import torch
 from torch.utils.data import Dataset
 
 from common.errors import DataError
-from common.io import Camera, DepthFormat, PairEntry, read_cam, read_image, read_mask, read_pair, read_pfm
+from common.io import (
+    Camera,
+    DepthFormat,
+    PairEntry,
+    read_cam,
+    read_image,
+    read_mask,
+    read_pair,
+    read_pfm,
+    read_pfm_header,
+)
 
 DepthSource = Literal["auto", "raw", "quarter"]
 DepthGrid = Literal["image", "halve_crop", "quarter"]
@@ -380,18 +390,6 @@ def check_size(size: tuple[int, int]) -> tuple[int, int]:
     return width, height
 
 
-def read_pfm_size(path: Path) -> tuple[int, int]:
-    """(W, H) from a PFM header, reading its first two lines only."""
-    try:
-        with open(path, "rb") as f:
-            header, dims = f.readline().strip(), f.readline().split()
-    except OSError as e:
-        raise DataError(path, f"cannot read PFM file: {e}") from None
-    if header not in (b"PF", b"Pf") or len(dims) != 2 or not all(d.isdigit() for d in dims):
-        raise DataError(path, "not a PFM file (expected 'PF'/'Pf' then 'WIDTH HEIGHT')", 1)
-    return int(dims[0]), int(dims[1])
-
-
 def depth_hypotheses(cam: Camera, num_depths: int, interval_scale: float) -> np.ndarray:
     """float32 (num_depths,): ``min + interval*interval_scale*k`` (interval cams) or linspace(min, max) (min/max)."""
     if cam.depth_interval is None:
@@ -670,7 +668,7 @@ def _depth_header_problem(
     """Checks the PFM header of one reference view's GT against the image size."""
     path = files.depths[next(iter(pairs))]
     try:
-        why = _depth_size_problem(files.depth_grid, read_pfm_size(path), native)
+        why = _depth_size_problem(files.depth_grid, read_pfm_header(path)[1::-1], native)
     except DataError as e:
         return e
     return None if why is None else DataError(path, why)

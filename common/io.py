@@ -294,6 +294,21 @@ def write_pair(path: str | Path, entries: Sequence[PairEntry]) -> None:
 # ------------------------------------------------------------------------------------------------ PFM
 
 
+def read_pfm_header(path: str | Path) -> tuple[int, int, int]:
+    """(H, W, channels) from a PFM header, reading its first lines only (a cheap size check)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            header, dims = f.readline().strip(), f.readline().split()
+    except OSError as e:
+        raise DataError(path, f"cannot read PFM file: {e}") from None
+    if header not in (b"PF", b"Pf"):
+        raise DataError(path, f"expected 'PF' or 'Pf' header, found {header[:20]!r}", 1)
+    if len(dims) != 2 or not all(d.isdigit() for d in dims):
+        raise DataError(path, f"expected 'WIDTH HEIGHT' (positive integers), found {b' '.join(dims)!r}", 2)
+    return int(dims[1]), int(dims[0]), 3 if header == b"PF" else 1
+
+
 def read_pfm(path: str | Path, expected_shape: tuple[int, int] | None = None) -> np.ndarray:
     """Read a PFM file: (H, W) for ``Pf``, (H, W, 3) for ``PF``, float32, top row first.
 

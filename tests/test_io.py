@@ -20,6 +20,7 @@ from common.io import (
     read_mask,
     read_pair,
     read_pfm,
+    read_pfm_header,
     read_ply,
     to_uint8,
     write_cam,
@@ -599,3 +600,13 @@ def test_atomic_path_replaces_on_success(tmp_path: Path) -> None:
     dest.write_text("old")
     write_text_atomic(dest, "new")
     assert dest.read_text() == "new" and [p.name for p in tmp_path.iterdir()] == ["result.txt"]
+
+
+def test_pfm_header_reads_size_without_data(tmp_path):
+    write_pfm(tmp_path / "a.pfm", np.zeros((5, 7, 3), np.float32))
+    (tmp_path / "b.pfm").write_bytes(b"Pf\n7 5\n-1\n")  # header only: the data is not read
+    assert read_pfm_header(tmp_path / "a.pfm") == (5, 7, 3)
+    assert read_pfm_header(tmp_path / "b.pfm") == (5, 7, 1)
+    (tmp_path / "c.pfm").write_bytes(b"P6\n7 5\n")
+    with pytest.raises(DataError, match=r"c\.pfm:1: expected 'PF' or 'Pf'"):
+        read_pfm_header(tmp_path / "c.pfm")
