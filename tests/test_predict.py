@@ -1,0 +1,176 @@
+"""`trainer predict` on the synthetic data with random-weight checkpoints in both layouts: every file at the
+right size, cams with K at the predicted size, re-runs skip complete scenes, foreign checkpoints and
+settings are refused before any work, profiles and sizes resolve as documented."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from common.io import PairEntry, read_cam, read_image, read_pair, read_pfm, write_cam, write_image, write_pair
+from trainer.cli import app
+from trainer.model import CascadeMVSNet
+from trainer.predict import (
+    PROFILES,
+    PredictSettings,
+    parse_size,
+    predict_dataset,
+    resolve_views_and_size,
+    select_device,
+    view_outputs,
+)
+
+SCENE = "scene002"  # the synthetic data's test list
+VIEWS = (0,)  # the reference views left in the copy's pair.txt: one forward per run keeps the tests fast
+
+
+@pytest.fixture(scope="module")
+def data(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A copy of the synthetic data whose test scene keeps sources for the VIEWS only."""
+    root = tmp_path_factory.mktemp("predict") / "data"
+    shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns("gt"))
+    pair = read_pair(root / SCENE / "pair.txt")
+    write_pair(root / SCENE / "pair.txt", [e if e.ref in VIEWS else PairEntry(e.ref, (), ()) for e in pair])
+    return root
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """One random-weight CascadeMVSNet saved as ours ({"model", "epoch", "optimizer"}) and as a bare state dict."""
+    folder = tmp_path_factory.mktemp("ckpt")
+    torch.manual_seed(0)
+    state = CascadeMVSNet().state_dict()
+    paths = {"ours": folder / "model_000003.ckpt", "bare": folder / "bare.pth"}
+    torch.save({"model": state, "epoch": 3, "optimizer": {"state": {}, "param_groups": []}}, paths["ours"])
+    torch.save(state, paths["bare"])
+    return paths
+
+
+def _predict_cli(data: Path, checkpoint: Path, out: Path, *extra: str):
+    args = ["predict", "--data", str(data), "--checkpoint", str(checkpoint), "--out", str(out), "--views", "3"]
+    return CliRunner().invoke(app, [*args, *extra])
+
+
+@pytest.fixture(scope="module")
+def predicted(data: Path, checkpoints: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("pred") / "ours"
+    result = _predict_cli(data, checkpoints["ours"], out)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_every_file_at_the_input_size(predicted: Path, data: Path):
+    for view in VIEWS:
+        paths = view_outputs(predicted, SCENE, view)
+        depth, confidence = read_pfm(paths.depth), read_pfm(paths.confidence)
+        assert depth.shape == confidence.shape == (64, 64)
+        assert np.isfinite(depth).all() and (depth > 0).all()
+        assert ((confidence >= 0) & (confidence <= 1 + 1e-6)).all()
+        cam, source = read_cam(paths.cam), read_cam(data / SCENE / "cams" / f"{view:08d}_cam.txt")
+        np.testing.assert_allclose(cam.intrinsic, source.intrinsic, rtol=1e-9)  # native size: K unchanged
+        np.testing.assert_allclose(cam.extrinsic, source.extrinsic, rtol=1e-9)
+        assert (cam.depth_min, cam.depth_interval) == (source.depth_min, source.depth_interval)
+        # the reference image of light 0 (the lowest light), unresized
+        image = read_image(paths.image)
+        np.testing.assert_array_equal(image, read_image(data / SCENE / "images" / f"{view:08d}_0.png"))
+        for png in (paths.depth_png, paths.confidence_png):
+            assert read_image(png).shape == (64, 64, 3)
+    assert not view_outputs(predicted, SCENE, 2).depth.exists()  # no sources left: not a sample
+    assert (predicted / SCENE / "pair.txt").read_bytes() == (data / SCENE / "pair.txt").read_bytes()
+    assert sorted(p.name for p in predicted.iterdir()) == [SCENE]  # the test list only
+
+
+def test_both_checkpoint_layouts_predict_the_same(predicted: Path, data: Path, checkpoints, tmp_path: Path):
+    results = predict_dataset(data, checkpoints["bare"], tmp_path, PredictSettings(num_views=3), progress=False)
+    assert [(r.scene, r.views, r.skipped) for r in results] == [(SCENE, VIEWS, False)]
+    for view in VIEWS:
+        for name in ("depth", "confidence"):
+            ours = read_pfm(getattr(view_outputs(predicted, SCENE, view), name))
+            bare = read_pfm(getattr(view_outputs(tmp_path, SCENE, view), name))
+            np.testing.assert_array_equal(ours, bare)
+
+
+def test_rerun_skips_a_complete_scene(predicted: Path, data: Path, checkpoints):
+    files = sorted(p for p in predicted.rglob("*") if p.is_file())
+    before = {p: p.stat().st_mtime_ns for p in files}
+    result = _predict_cli(data, checkpoints["ours"], predicted)
+    assert result.exit_code == 0 and "complete, skipped" in result.stdout
+    assert {p: p.stat().st_mtime_ns for p in files} == before
+    assert sorted(p for p in predicted.rglob("*") if p.is_file()) == files  # no temporary file left
+
+
+def test_other_settings_are_refused(predicted: Path, data: Path, checkpoints):
+    result = _predict_cli(data, checkpoints["ours"], predicted, "--views", "2")
+    assert result.exit_code == 1
+    assert "predict.json" in result.stderr and "num_views" in result.stderr and "--force" in result.stderr
+
+
+def _resized_copy(data: Path, root: Path, size: tuple[int, int], scale_cams: bool) -> Path:
+    """A copy of ``data`` with the test scene's images resized to ``size`` (and K scaled to match)."""
+    shutil.copytree(data, root)
+    for path in (root / SCENE / "images").iterdir():
+        write_image(path, cv2.resize(read_image(path), size, interpolation=cv2.INTER_LINEAR))
+    if scale_cams:
+        for path in (root / SCENE / "cams").iterdir():
+            write_cam(path, read_cam(path).scaled(size[0] / 64, size[1] / 64))
+    return root
+
+
+def test_cams_hold_k_at_the_predicted_size_and_incomplete_scenes_are_redone(data: Path, checkpoints, tmp_path):
+    # images of 128x128 predicted at 64x64 (the shape the other tests use: no new-shape warm-up of oneDNN)
+    large = _resized_copy(data, tmp_path / "large", (128, 128), scale_cams=True)
+    out, settings = tmp_path / "out", PredictSettings(num_views=3, size=(64, 64))
+    predict_dataset(large, checkpoints["ours"], out, settings, progress=False)
+    for view in VIEWS:
+        paths = view_outputs(out, SCENE, view)
+        assert read_pfm(paths.depth).shape == (64, 64) and read_image(paths.image).shape == (64, 64, 3)
+        k = read_cam(large / SCENE / "cams" / f"{view:08d}_cam.txt").intrinsic  # K of the 128x128 images
+        expected = np.array([[k[0, 0] / 2, 0, k[0, 2] / 2], [0, k[1, 1] / 2, k[1, 2] / 2], [0, 0, 1]])
+        np.testing.assert_allclose(read_cam(paths.cam).intrinsic, expected, rtol=1e-9)
+    missing = view_outputs(out, SCENE, VIEWS[-1]).confidence_png
+    missing.unlink()
+    results = predict_dataset(large, checkpoints["ours"], out, settings, progress=False)
+    assert not results[0].skipped and missing.is_file()
+
+
+def test_a_foreign_checkpoint_is_refused_before_any_work(data: Path, tmp_path: Path):
+    foreign = tmp_path / "resnet.ckpt"
+    torch.save({"model": torch.nn.Conv2d(3, 8, 3).state_dict(), "epoch": 1}, foreign)
+    out = tmp_path / "out"
+    result = _predict_cli(data, foreign, out)
+    assert result.exit_code == 1 and str(foreign) in result.stderr and "not a CasMVSNet" in result.stderr
+    assert not out.exists()
+
+
+def test_native_size_must_be_a_multiple_of_32(data: Path, checkpoints, tmp_path: Path):
+    root = _resized_copy(data, tmp_path / "odd", (48, 40), scale_cams=False)
+    result = _predict_cli(root, checkpoints["ours"], tmp_path / "out")
+    assert result.exit_code == 1 and "48x40" in result.stderr and "--size" in result.stderr
+
+
+def test_profiles_sizes_and_devices():
+    assert resolve_views_and_size("dtu", None, None) == (5, (1152, 864))
+    assert resolve_views_and_size("blendedmvs", None, None) == (5, (768, 576))
+    assert resolve_views_and_size("tnt", None, None) == (7, (1920, 1056))
+    assert resolve_views_and_size("tnt", 3, (64, 32)) == (3, (64, 32))  # explicit options override
+    assert resolve_views_and_size(None, None, None) == (5, None)  # native size
+    assert set(PROFILES) == {"dtu", "blendedmvs", "tnt"}
+    assert parse_size("1152x864") == (1152, 864)
+    for bad in ("1152", "axb", "1152*864"):
+        with pytest.raises(ValueError):
+            parse_size(bad)
+    with pytest.raises(ValueError):
+        resolve_views_and_size("eth3d", None, None)
+    with pytest.raises(ValueError):
+        resolve_views_and_size(None, 1, None)
+    assert select_device("cpu") == torch.device("cpu")
+    if not torch.cuda.is_available():
+        assert select_device("auto") == torch.device("cpu")
+        with pytest.raises(ValueError, match="CUDA"):
+            select_device("cuda")

@@ -1,0 +1,630 @@
+"""The test-time pipeline over prediction folders: predict depth per view with CasMVSNet, fuse each scene's
+depth maps into a point cloud, evaluate both against the ground truth (``trainer predict``, ``fuse``,
+``evaluate``).
+
+Prediction folder (the MVSNet/CasMVSNet inference layout, which :mod:`trainer.fusion` reads)::
+
+    DIR/SCENE/depth_est/{id:08d}.pfm        stage-3 depth at the input size (W, H), scene units
+    DIR/SCENE/confidence/{id:08d}.pfm       stage-3 photometric confidence in [0, 1]
+    DIR/SCENE/cams/{id:08d}_cam.txt         the view's camera, K at the input size (pixel centres at integers)
+    DIR/SCENE/images/{id:08d}.png           the reference image at the input size (fusion's colours)
+    DIR/SCENE/depth_png/{id:08d}.png        depth in TURBO over the scene's hypothesis range; black: no depth
+    DIR/SCENE/confidence_png/{id:08d}.png   confidence in VIRIDIS over [0, 1]
+    DIR/SCENE/pair.txt                      the dataset's pair.txt, copied
+    DIR/SCENE/predict.json                  the settings; written last, after every view
+
+A scene is complete, and skipped by a re-run, when predict.json records the same settings (checkpoint
+sha256, views, size, light, AMP) and every file of every view exists; every file is written atomically, so
+a killed run leaves no half-written file. A complete scene with other settings is refused (``force``
+overwrites).
+
+Prediction: batch 1 under ``torch.inference_mode``, ``keep_prob_volumes=False``, nothing kept across views;
+AMP (``torch.autocast`` bf16 / fp16) on CUDA only. A sample is the reference plus the first ``V - 1`` sources
+of its pair.txt entry (fewer are padded by repeating the best one, as CasMVSNet does); depth hypotheses are
+the dataset's (``MVSDataset`` with its layout's interval_scale: 1.06 generic and DTU, 1.0 BlendedMVS). Scenes
+with several lights are predicted with one light: ``light``, or the scene's lowest light id (0 on DTU).
+Test-time defaults (the paper): :data:`PROFILES`; without a profile, 5 views at each scene's own image size,
+which must then be a multiple of 32.
+
+Evaluation: depth maps against the dataset's GT depth, which the dataset resizes to the prediction's size
+by nearest neighbour; thresholds 0.8 / 1.6 / 3.2 depth intervals (2 / 4 / 8 mm on DTU, whose interval is
+2.5 mm), a scene's interval being the median of its reference cams' DEPTH_INTERVAL. Clouds ``CLOUDS/{scene}.ply``
+against the scene's GT cloud: the official DTU data (``dtu_gt``, scan number from the scene name
+``scan{N}``) or the synthetic data's ``SCENE/gt/`` (``{scene}_gt/`` in its DTU layout), with the DTU protocol
+where an observation mask exists and the Tanks and Temples protocol at ``tau``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import re
+import shutil
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from common.datasets import LAYOUTS, SIZE_MULTIPLE, MVSDataset, depth_hypotheses, detect_layout
+from common.errors import DataError
+from common.io import (
+    Camera,
+    atomic_path,
+    read_image,
+    read_pair,
+    read_pfm_header,
+    write_cam,
+    write_image,
+    write_pfm,
+    write_text_atomic,
+)
+from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
+from trainer.metrics import (
+    GroundTruth,
+    evaluate_depth_scene,
+    evaluate_dtu,
+    evaluate_tnt,
+    load_dtu_ground_truth,
+    load_synthetic_ground_truth,
+    merge_depth_results,
+    read_points,
+)
+from trainer.model import CascadeMVSNet, load_checkpoint
+from trainer.pictures import CONFIDENCE_COLORMAP, DEPTH_COLORMAP, colorize
+
+Amp = Literal["none", "bf16", "fp16"]
+AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
+NUM_DEPTHS = 192
+DEFAULT_VIEWS = 5
+SETTINGS_FILE = "predict.json"
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A dataset's test-time defaults: views per sample (reference included) and input size (W, H)."""
+
+    num_views: int
+    size: tuple[int, int]
+
+
+PROFILES = {
+    "dtu": Profile(5, (1152, 864)),
+    "blendedmvs": Profile(5, (768, 576)),
+    "tnt": Profile(7, (1920, 1056)),
+}
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """A size "WxH" -> (W, H); ValueError for anything else."""
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m:
+        raise ValueError(f"expected a size WxH such as 1152x864, got {text!r}")
+    return int(m[1]), int(m[2])
+
+
+def resolve_views_and_size(
+    profile: str | None, views: int | None, size: tuple[int, int] | None
+) -> tuple[int, tuple[int, int] | None]:
+    """(num_views, size) from a profile name (or None) and explicit overrides; size None = native."""
+    if profile is not None and profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}; known: {sorted(PROFILES)}")
+    base = PROFILES.get(profile) if profile else None
+    num_views = views if views is not None else base.num_views if base else DEFAULT_VIEWS
+    if num_views < 2:
+        raise ValueError(f"need at least 2 views (reference + 1 source), got {num_views}")
+    return num_views, size if size is not None else base.size if base else None
+
+
+def select_device(name: str) -> torch.device:
+    """The device for a name: "auto" (CUDA when available, else CPU), "cpu" or "cuda" (refused when CUDA is
+    not available)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
+        raise ValueError(f"device must be auto, cpu or cuda, got {name!r}")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("device cuda asked for, but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def _autocast(device: torch.device, amp: Amp) -> contextlib.AbstractContextManager:
+    if amp == "none" or device.type != "cuda":
+        return contextlib.nullcontext()
+    return torch.autocast("cuda", dtype=AMP_DTYPES[amp])
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def open_dataset(data: str | Path, hint: str, **kwargs) -> MVSDataset:
+    """``MVSDataset(data, **kwargs)``; when a scene's image size is no multiple of 32, the DataError gets
+    ``hint`` (what option sets the size) appended."""
+    try:
+        return MVSDataset(data, **kwargs)
+    except DataError as e:
+        if kwargs.get("size") is None and f"not a multiple of {SIZE_MULTIPLE}" in e.reason:
+            raise DataError(e.path, f"{e.reason}\n{hint}", e.line) from None
+        raise
+
+
+def dataset_pair_path(data: str | Path, scene: str) -> Path:
+    """The pair.txt a dataset uses for ``scene`` (any layout); DataError when it does not exist."""
+    root = Path(data)
+    path = LAYOUTS[detect_layout(root)].index_scene(root, scene, "auto").pair
+    if not path.is_file():
+        raise DataError(path, f"missing: the pair.txt of scene {scene!r}")
+    return path
+
+
+# ----------------------------------------------------------------------------------- output layout
+
+
+@dataclass(frozen=True)
+class ViewOutputs:
+    """Every file ``trainer predict`` writes for one view (see the module doc)."""
+
+    depth: Path
+    confidence: Path
+    cam: Path
+    image: Path
+    depth_png: Path
+    confidence_png: Path
+
+    def all(self) -> tuple[Path, ...]:
+        return tuple(getattr(self, f.name) for f in fields(self))
+
+
+def view_outputs(out: str | Path, scene: str, view: int) -> ViewOutputs:
+    """The paths of one view's outputs under the prediction folder ``out``."""
+    core = prediction_paths(out, scene, view)
+    root, name = Path(out) / scene, f"{view:08d}.png"
+    return ViewOutputs(
+        core.depth,
+        core.confidence,
+        core.cam,
+        root / "images" / name,
+        root / "depth_png" / name,
+        root / "confidence_png" / name,
+    )
+
+
+def reference_image_path(out: str | Path, scene: str, view: int) -> Path:
+    """The reference image fusion colours a view with: ``images/{view:08d}.png``, else ``.jpg``."""
+    png = view_outputs(out, scene, view).image
+    return png if png.is_file() or not png.with_suffix(".jpg").is_file() else png.with_suffix(".jpg")
+
+
+def write_view_outputs(
+    out: str | Path,
+    scene: str,
+    view: int,
+    depth: np.ndarray,
+    confidence: np.ndarray,
+    camera: Camera,
+    image: np.ndarray,
+    depth_range: tuple[float, float],
+) -> None:
+    """Write one view's files: depth (H, W) and confidence (H, W) float maps, the camera with K at (W, H),
+    the (H, W, 3) reference image (float [0, 1] or uint8) and the coloured PNGs (depth over
+    ``depth_range``, non-positive depth black)."""
+    paths = view_outputs(out, scene, view)
+    write_image(paths.image, image)
+    write_cam(paths.cam, camera)
+    write_image(paths.depth_png, colorize(depth, *depth_range, DEPTH_COLORMAP, valid=depth > 0))
+    write_image(paths.confidence_png, colorize(confidence, 0.0, 1.0, CONFIDENCE_COLORMAP))
+    write_pfm(paths.confidence, confidence)
+    write_pfm(paths.depth, depth)
+
+
+def prediction_scenes(pred: str | Path) -> list[str]:
+    """Sorted names of the scene folders (with a ``depth_est`` folder) in a prediction folder."""
+    pred = Path(pred)
+    if not pred.is_dir():
+        raise DataError(pred, "prediction folder not found")
+    return sorted(d.name for d in pred.iterdir() if (d / "depth_est").is_dir())
+
+
+def _chosen(available: Sequence[str], wanted: Sequence[str] | None, where: Path, what: str) -> list[str]:
+    """``wanted`` (all of them must be available) or every available scene; DataError for none/unknown."""
+    if wanted is None:
+        if not available:
+            raise DataError(where, f"no scenes ({what})")
+        return list(available)
+    unknown = [s for s in wanted if s not in available]
+    if unknown:
+        raise DataError(where, f"no such scene(s) {unknown} ({what}: {list(available)[:20]})")
+    return list(wanted)
+
+
+# ------------------------------------------------------------------------------------------ predict
+
+
+@dataclass(frozen=True)
+class PredictSettings:
+    """What ``trainer predict`` runs with. size (W, H) None: each scene's own image size. list_name None: every
+    scene. light None: each scene's lowest light. scenes None: all of the list."""
+
+    num_views: int = DEFAULT_VIEWS
+    size: tuple[int, int] | None = None
+    list_name: str | None = "test"
+    light: int | None = None
+    amp: Amp = "none"
+    device: str = "auto"
+    scenes: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class SceneResult:
+    """One scene of a run: its views and whether it was skipped as already complete."""
+
+    scene: str
+    views: tuple[int, ...]
+    skipped: bool
+
+
+def load_model(checkpoint: str | Path, device: torch.device) -> CascadeMVSNet:
+    """CascadeMVSNet in eval mode on ``device`` with the checkpoint's weights (ours or official, strict)."""
+    model = CascadeMVSNet()
+    model.load_state_dict(load_checkpoint(checkpoint, map_location="cpu"), strict=True)
+    return model.to(device).eval()
+
+
+def _scene_record(settings: PredictSettings, checkpoint_sha: str, size: tuple[int, int], light: int, views) -> dict:
+    return {
+        "checkpoint_sha256": checkpoint_sha,
+        "num_views": settings.num_views,
+        "size": list(size),
+        "light": light,
+        "amp": settings.amp,
+        "views": [int(v) for v in views],
+    }
+
+
+def _scene_is_complete(out: Path, scene: str, record: dict) -> bool:
+    """True when the scene's settings file matches ``record`` and every file is there; DataError when the
+    folder holds a complete prediction made with other settings."""
+    settings_path = out / scene / SETTINGS_FILE
+    if not settings_path.is_file():
+        return False
+    try:
+        found = json.loads(settings_path.read_text())["record"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise DataError(settings_path, f"unreadable prediction settings ({e}); delete it or pass --force") from None
+    if found != record:
+        changed = sorted(k for k in record if found.get(k) != record[k])
+        raise DataError(
+            settings_path, f"holds a prediction made with other settings ({', '.join(changed)}); "
+            "pass --force to overwrite it or choose another --out"
+        )  # fmt: skip
+    files = [p for v in record["views"] for p in view_outputs(out, scene, v).all()] + [out / scene / "pair.txt"]
+    return all(p.is_file() for p in files)
+
+
+def _scene_depth_range(dataset: MVSDataset, scene: str, views: Sequence[int], interval_scale: float) -> tuple:
+    """(first, last) depth hypothesis over the scene's reference views: the colour range of depth PNGs."""
+    ends = [depth_hypotheses(dataset.camera(scene, v), NUM_DEPTHS, interval_scale)[[0, -1]] for v in views]
+    return float(min(e[0] for e in ends)), float(max(e[1] for e in ends))
+
+
+def predict_dataset(
+    data: str | Path,
+    checkpoint: str | Path,
+    out: str | Path,
+    settings: PredictSettings = PredictSettings(),
+    force: bool = False,
+    progress: bool = True,
+) -> list[SceneResult]:
+    """Predict depth and confidence for every reference view of the dataset's scenes into ``out`` (the
+    layout of the module doc). The checkpoint is checked first, then the dataset, before anything is
+    written. Returns one result per scene, in list order."""
+    out = Path(out)
+    device = select_device(settings.device)
+    if settings.amp != "none" and device.type != "cuda":
+        warnings.warn(f"AMP ({settings.amp}) applies on CUDA only; predicting in float32 on {device}", stacklevel=2)
+    model = load_model(checkpoint, device)
+    checkpoint_sha = _sha256(Path(checkpoint))
+    layout = detect_layout(data)
+    interval_scale = LAYOUTS[layout].interval_scale
+    dataset = open_dataset(
+        data,
+        "With no --size and no --profile, predict runs at each scene's own image size: pass --size WxH "
+        "(multiples of 32) or --profile dtu|blendedmvs|tnt.",
+        list_name=settings.list_name,
+        layout=layout,
+        num_views=settings.num_views,
+        size=settings.size,
+        num_depths=NUM_DEPTHS,
+        interval_scale=interval_scale,
+        lights="all" if settings.light is None else settings.light,
+        load_depth=False,
+    )
+    scenes = _chosen(dataset.scenes, settings.scenes, Path(data), f"dataset list {settings.list_name!r}")
+    results = []
+    for scene in scenes:
+        light = settings.light if settings.light is not None else min(k[3] for k in dataset.keys if k[0] == scene)
+        indices = [i for i, k in enumerate(dataset.keys) if k[0] == scene and k[3] == light]
+        views = tuple(dataset.keys[i][1] for i in indices)
+        record = _scene_record(settings, checkpoint_sha, dataset.input_size(scene), light, views)
+        if not force and _scene_is_complete(out, scene, record):
+            results.append(SceneResult(scene, views, skipped=True))
+            continue
+        (out / scene / SETTINGS_FILE).unlink(missing_ok=True)
+        depth_range = _scene_depth_range(dataset, scene, views, interval_scale)
+        for index in tqdm(indices, desc=scene, unit="view", disable=not progress):
+            _predict_view(model, dataset, index, device, settings.amp, out, depth_range)
+        with atomic_path(out / scene / "pair.txt") as tmp:
+            shutil.copyfile(dataset_pair_path(data, scene), tmp)
+        payload = {"record": record, "checkpoint": str(checkpoint), "data": str(data), "device": str(device)}
+        write_text_atomic(out / scene / SETTINGS_FILE, json.dumps(payload, indent=2) + "\n")
+        results.append(SceneResult(scene, views, skipped=False))
+    return results
+
+
+def _predict_view(
+    model: CascadeMVSNet,
+    dataset: MVSDataset,
+    index: int,
+    device: torch.device,
+    amp: Amp,
+    out: Path,
+    depth_range: tuple[float, float],
+) -> None:
+    """Predict one sample (batch 1) and write its view's files."""
+    sample = dataset[index]
+    imgs = sample["imgs"].unsqueeze(0).to(device)
+    proj = {stage: m.unsqueeze(0).to(device) for stage, m in sample["proj_matrices"].items()}
+    depth_values = sample["depth_values"].unsqueeze(0).to(device)
+    with torch.inference_mode(), _autocast(device, amp):
+        outputs = model(imgs, proj, depth_values, keep_prob_volumes=False)
+    depth = outputs["depth"][0].float().cpu().numpy()
+    confidence = outputs["photometric_confidence"][0].float().cpu().numpy()
+    del outputs
+    scene, view = sample["scene"], sample["ref_view"]
+    image = sample["imgs"][0].permute(1, 2, 0).numpy()
+    write_view_outputs(out, scene, view, depth, confidence, dataset.camera(scene, view), image, depth_range)
+
+
+# --------------------------------------------------------------------------------------------- fuse
+
+
+def fusion_pair_path(depths: Path, scene: str, data: str | Path | None) -> Path:
+    """The dataset's pair.txt of ``scene`` when ``data`` is given, else the prediction's copy."""
+    if data is not None:
+        return dataset_pair_path(data, scene)
+    path = depths / scene / "pair.txt"
+    if not path.is_file():
+        raise DataError(path, "missing; pass the dataset (--data) to take the pair.txt from there")
+    return path
+
+
+def fuse_predictions(
+    depths: str | Path,
+    out: str | Path,
+    config: FusionConfig = FusionConfig(),
+    data: str | Path | None = None,
+    scenes: Sequence[str] | None = None,
+    force: bool = False,
+    progress: bool = True,
+    device: str | torch.device = "cpu",
+) -> dict[str, int | None]:
+    """Fuse every scene of the prediction folder ``depths`` into ``out/{scene}.ply`` (trainer.fusion, its
+    one-thread default kept). Inputs of all scenes (pair.txt, depth, confidence, cams, reference images)
+    are checked before any fusion. A scene whose PLY exists is skipped unless ``force``. Returns the number
+    of points per scene (None: skipped)."""
+    depths, out = Path(depths), Path(out)
+    chosen = _chosen(prediction_scenes(depths), scenes, depths, "scene folders with depth_est/")
+    skipped = {s for s in chosen if (out / f"{s}.ply").is_file() and not force}
+    todo = {}
+    for scene in (s for s in chosen if s not in skipped):
+        entries = read_pair(fusion_pair_path(depths, scene, data))
+        check_inputs(depths, scene, entries, config)
+        refs = [e.ref for e in entries if e.sources[: config.num_src]]
+        for ref in refs:
+            image = reference_image_path(depths, scene, ref)
+            if not image.is_file():
+                raise DataError(image, f"missing: the reference image of view {ref} (colours of the fused points)")
+        todo[scene] = (entries, len(refs))
+    counts: dict[str, int | None] = dict.fromkeys(chosen)
+    for scene, (entries, num_refs) in todo.items():
+        ply = out / f"{scene}.ply"
+        with tqdm(total=num_refs, desc=scene, unit="view", disable=not progress) as bar:
+
+            def step(_: ViewFusion, bar=bar) -> None:
+                bar.update()
+
+            def image(view: int, scene=scene) -> np.ndarray:
+                return read_image(reference_image_path(depths, scene, view))
+
+            cloud = fuse_scene_to_ply(depths, scene, entries, image, ply, config, device=device, on_view=step)
+        counts[scene] = len(cloud)
+        if not len(cloud):
+            warnings.warn(f"{ply}: fusion kept no point (thresholds too strict for this prediction?)", stacklevel=2)
+    return counts
+
+
+# ----------------------------------------------------------------------------------------- evaluate
+
+Protocol = Literal["auto", "dtu", "tnt"]
+DEPTH_NOTE = "GT depth resized to the prediction's size by nearest neighbour (as CasMVSNet's per-stage GT)"
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """What ``trainer evaluate`` runs with (see the module doc). ``tau`` and ``spacing``/``cap`` are in world
+    units (mm on DTU). ``protocol`` "auto": DTU where the GT has an observation mask, T&T where ``tau`` is
+    given (both may apply). ``clouds`` None: the prediction folder; a missing PLY there only skips the
+    scene's cloud metrics, a missing PLY in an explicit ``clouds`` folder is an error."""
+
+    clouds: Path | None = None
+    protocol: Protocol = "auto"
+    tau: float | None = None
+    dtu_gt: Path | None = None
+    spacing: float = 0.2
+    cap: float = 20.0
+    scenes: tuple[str, ...] | None = None
+
+
+def evaluate_predictions(
+    pred: str | Path, data: str | Path, settings: EvalSettings = EvalSettings(), log: Callable[[str], None] = print
+) -> dict:
+    """Depth-map and point-cloud metrics of a prediction folder. Every input is checked before metrics are
+    computed. Returns ``{"depth": {"note", "scenes", "overall"} or None, "clouds": {"scenes", "mean"},
+    "settings": ...}``; ``log`` gets notes (skipped parts)."""
+    pred = Path(pred)
+    scenes = _chosen(prediction_scenes(pred), settings.scenes, pred, "scene folders with depth_est/")
+    depth_plan = _plan_depth(pred, Path(data), scenes, log)
+    cloud_plan = _plan_clouds(pred, Path(data), scenes, settings, log)
+    depth = None
+    if depth_plan:
+        depth_results = [evaluate_depth_scene(pred, *args) for args in depth_plan]
+        depth = {"note": DEPTH_NOTE, "scenes": depth_results, "overall": merge_depth_results(depth_results)}
+    cloud_results = [r for job in cloud_plan for r in job()]
+    return {
+        "depth": depth,
+        "clouds": {"scenes": cloud_results, "mean": _cloud_means(cloud_results)},
+        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(settings).items()},
+    }
+
+
+def _depth_size(pred: Path, scene: str) -> tuple[int, int]:
+    first = min((pred / scene / "depth_est").glob("*.pfm"), default=None)
+    if first is None:
+        raise DataError(pred / scene / "depth_est", "holds no depth map (.pfm)")
+    height, width, _ = read_pfm_header(first)
+    return width, height
+
+
+def _plan_depth(pred: Path, data: Path, scenes: Sequence[str], log: Callable[[str], None]) -> list[tuple]:
+    """Arguments of ``evaluate_depth_scene`` per scene (after the prediction's files are checked), with
+    the dataset opened at the prediction's size; empty when the dataset has no GT depth."""
+    by_size: dict[tuple[int, int], list[str]] = {}
+    for scene in scenes:
+        by_size.setdefault(_depth_size(pred, scene), []).append(scene)
+    plan = []
+    for size, group in by_size.items():
+        dataset = MVSDataset(data, list_name=None, num_views=2, size=size, load_depth=True)
+        if not dataset.has_depth:
+            log(f"{data}: no GT depth maps in this dataset; depth-map metrics skipped")
+            return []
+        absent = [s for s in group if s not in dataset.scenes]
+        if absent:
+            raise DataError(data, f"scene(s) {absent} of the prediction are not in this dataset (no GT depth)")
+        for scene in group:
+            first = {}
+            for i, key in enumerate(dataset.keys):
+                if key[0] == scene:
+                    first.setdefault(key[1], i)
+            views = sorted(first)
+            missing = [v for v in views if not prediction_paths(pred, scene, v).depth.is_file()]
+            if missing:
+                what = f"{len(missing)} of scene {scene}'s {len(views)} views have no depth map (views {missing[:10]})"
+                raise DataError(prediction_paths(pred, scene, missing[0]).depth, f"missing: {what}")
+            interval = float(np.median([dataset.camera(scene, v).depth_interval for v in views]))
+            plan.append((scene, views, _ground_truth_reader(dataset, first), interval))
+    return plan
+
+
+def _ground_truth_reader(dataset: MVSDataset, index_of: dict[int, int]) -> Callable:
+    def ground_truth(view: int) -> tuple[np.ndarray, np.ndarray]:
+        sample = dataset[index_of[view]]
+        return sample["depth"]["stage3"].numpy(), sample["mask"]["stage3"].numpy() > 0
+
+    return ground_truth
+
+
+def synthetic_gt_dir(data: Path, scene: str) -> Path | None:
+    """The synthetic data's GT folder of ``scene``: ``SCENE/gt`` (generic) or ``SCENE_gt`` (DTU layout)."""
+    for folder in (data / scene / "gt", data / f"{scene}_gt"):
+        if (folder / "points.ply").is_file():
+            return folder
+    return None
+
+
+def _load_ground_truth(data: Path, scene: str, dtu_gt: Path | None) -> GroundTruth:
+    """The scene's GT cloud (and observation mask when there is one); DataError when it has none."""
+    if dtu_gt is not None:
+        m = re.fullmatch(r"scan(\d+)", scene)
+        if not m:
+            raise DataError(dtu_gt, f"scene {scene!r} is not named scan{{N}}: no DTU scan to compare it with")
+        return load_dtu_ground_truth(dtu_gt, int(m[1]))
+    folder = synthetic_gt_dir(data, scene)
+    if folder is None:
+        raise DataError(data / scene / "gt", f"missing: scene {scene!r} has no GT cloud (gt/points.ply)")
+    if (folder / "obs_mask.npz").is_file():
+        return load_synthetic_ground_truth(folder)
+    return GroundTruth(read_points(folder / "points.ply"), None)
+
+
+def _plan_clouds(
+    pred: Path, data: Path, scenes: Sequence[str], settings: EvalSettings, log: Callable[[str], None]
+) -> list[Callable[[], list[dict]]]:
+    """One job per scene with a cloud. Every PLY (it has points) and GT is read once up front to check it,
+    and again by its job, so that only one scene's clouds are in memory at a time."""
+    clouds = settings.clouds or pred
+    if settings.protocol == "tnt" and settings.tau is None:
+        raise ValueError("the tnt protocol needs --tau")
+    jobs = []
+    for scene in scenes:
+        ply = clouds / f"{scene}.ply"
+        if not ply.is_file():
+            if settings.clouds is not None:
+                raise DataError(ply, f"missing: the fused cloud of scene {scene!r}")
+            log(f"{ply}: no fused cloud (run trainer fuse); point-cloud metrics of {scene} skipped")
+            continue
+        read_points(ply)  # checked now (it has points), loaded again by the job: one cloud in memory at a time
+        gt = _load_ground_truth(data, scene, settings.dtu_gt)
+        dtu = settings.protocol == "dtu" or (settings.protocol == "auto" and gt.obs is not None)
+        tnt = settings.protocol == "tnt" or (settings.protocol == "auto" and settings.tau is not None)
+        if dtu and gt.obs is None:
+            raise DataError(data / scene, f"scene {scene!r}: the DTU protocol needs an observation mask (obs_mask.npz)")
+        if not (dtu or tnt):
+            raise ValueError(f"scene {scene!r}: its GT has no observation mask (DTU protocol); pass --tau for T&T")
+        jobs.append(_cloud_job(ply, data, scene, dtu, tnt, settings))
+    return jobs
+
+
+def _cloud_job(
+    ply: Path, data: Path, scene: str, dtu: bool, tnt: bool, settings: EvalSettings
+) -> Callable[[], list[dict]]:
+    def job() -> list[dict]:
+        points, gt = read_points(ply), _load_ground_truth(data, scene, settings.dtu_gt)
+        results = []
+        if dtu:
+            results.append(evaluate_dtu(points, gt, scene, spacing=settings.spacing, outlier_cap=settings.cap))
+        if tnt:
+            results.append(evaluate_tnt(points, gt.points, settings.tau, scene))
+        return results
+
+    return job
+
+
+CLOUD_KEYS = {"dtu": ("accuracy", "completeness", "overall"), "tnt": ("precision", "recall", "fscore")}
+
+
+def _cloud_means(results: Sequence[dict]) -> dict[str, dict]:
+    """Per protocol, the mean over scenes of each metric (None when a scene's value is None)."""
+    means = {}
+    for protocol, keys in CLOUD_KEYS.items():
+        rows = [r for r in results if r["protocol"] == protocol]
+        if rows:
+            means[protocol] = {
+                k: None if any(r[k] is None for r in rows) else float(np.mean([r[k] for r in rows])) for k in keys
+            }
+    return means
+
+
+def table_rows(report: dict) -> list[dict]:
+    """The result dicts of an evaluation report in :func:`trainer.metrics.format_table` order."""
+    depth = report["depth"]["scenes"] if report["depth"] else []
+    return [*depth, *report["clouds"]["scenes"]]
