@@ -1,10 +1,11 @@
-"""Shared fixtures: the embedded synthetic dataset, generated once per test session."""
+"""Shared fixtures: the embedded synthetic dataset (generated once per session) and the CasMVSNet reference."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+import torch
 
 from common.synth import config_for, generate
 
@@ -15,3 +16,15 @@ def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("synth") / "generic"
     generate(root, config_for("test"), progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def reference_dir() -> Path:
+    """tests/data: copies of the official CasMVSNet reference (state-dict names, outputs fixture)."""
+    return Path(__file__).parent / "data"
+
+
+@pytest.fixture(scope="session")
+def casmvsnet_fixture(reference_dir: Path) -> dict:
+    """Official CasMVSNet weights, inputs and outputs (formats.md, "Fixture")."""
+    return torch.load(reference_dir / "casmvsnet-fixture.pt", weights_only=True)

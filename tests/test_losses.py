@@ -4,8 +4,6 @@ per-pixel loops in numpy, torch's kl_div), exact synthetic geometry, gradients, 
 from __future__ import annotations
 
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -108,18 +106,8 @@ def test_style_loss_is_the_supervised_loss_of_the_style_outputs():
         assert all(torch.equal(style_parts[s], sup_parts[s]) for s in STAGES)
 
 
-def reference_fixture() -> dict:
-    """The shared CasMVSNet fixture: $SDA_MVS_REFERENCE, tests/data or /work/shared/reference; else skip."""
-    dirs = [Path(os.environ["SDA_MVS_REFERENCE"])] if "SDA_MVS_REFERENCE" in os.environ else []
-    dirs += [Path(__file__).parent / "data", Path("/work/shared/reference")]
-    for folder in dirs:
-        if (folder / "casmvsnet-fixture.pt").is_file():
-            return torch.load(folder / "casmvsnet-fixture.pt", weights_only=True)
-    pytest.skip("casmvsnet-fixture.pt not found")
-
-
-def test_supervised_loss_reproduces_the_fixture_training_loss():
-    fixture = reference_fixture()
+def test_supervised_loss_reproduces_the_fixture_training_loss(casmvsnet_fixture):
+    fixture = casmvsnet_fixture
     model = CascadeMVSNet()
     model.load_state_dict(fixture["model"], strict=True)
     model.train()

@@ -1,0 +1,440 @@
+"""CasMVSNet (Gu et al., CVPR 2020), the SDA-MVS backbone, as published in alibaba/cascade-stereo:
+``CascadeMVSNet(ndepths=[48, 32, 8], depth_interals_ratio=[4, 2, 1], cr_base_chs=[8, 8, 8], arch_mode="fpn")``
+without refinement. Parameter names, shapes and order equal the official ones, so its checkpoints load with
+``strict=True`` and ours load into the official code.
+
+Input convention (fixed, the official one)
+- ``imgs`` (B, V, 3, H, W) float in [0, 1] (8-bit images divided by 255); view 0 is the reference. H and W
+  must be multiples of 32 (the 3D U-Net halves the 1/4-size volume three times).
+- ``proj_matrices`` {"stage1", "stage2", "stage3"}: (B, V, 2, 4, 4); ``[:, :, 0]`` the world->camera
+  extrinsic, ``[:, :, 1, :3, :3]`` K at that stage's size (1/4, 1/2, 1 of H, W), pixel centres at integer
+  coordinates. Sampling is bilinear with ``align_corners=True`` (see :mod:`common.geometry`).
+- ``depth_values`` (B, D_total): the dataset's hypotheses (DTU: 192 from 425 mm in steps of 2.65 mm); only
+  the first and last value and D_total are used. Base interval ``(last - first) / D_total`` (official code).
+- Hypotheses per stage: stage 1 spreads 48 planes evenly from first to last; stages 2 and 3 centre 32 and 8
+  per-pixel hypotheses on the previous stage's depth (detached, bilinearly upsampled to H x W with
+  ``align_corners=False``), from ``d - n/2 * r * interval`` to ``d + n/2 * r * interval`` (r = 2, 1) in n
+  steps, no clamping, then trilinearly resized to the stage size (``align_corners=False``), as the official
+  code does. One deviation: the base interval is taken per sample (official: sample 0's for the batch).
+
+Outputs: ``{"stage1": {"depth", "photometric_confidence", "depth_values", "prob_volume", "log_prob_volume"},
+"stage2": ..., "stage3": ..., "depth", "photometric_confidence"}`` (top level = stage 3); depth (B, H_s, W_s)
+in scene units, confidence in [0, 1], depth_values (B, D_s, H_s, W_s); prob_volume (B, D_s, H_s, W_s) the
+softmax over D_s of the logits (as the official code) and log_prob_volume their log-softmax (for the
+consistency KL), both left out with ``keep_prob_volumes=False``.
+
+Precision: under ``torch.autocast`` (bf16 / fp16) the convolutions run in low precision while the warping,
+the variance cost volume, softmax, soft-argmin and confidence are computed in float32.
+
+Speed (same arithmetic as the official model, other memory layouts)
+- The 3D U-Nets run on depth-last volumes (B, C, H, W, D) with their kernels permuted to match: the same
+  operation, since kernels, strides and paddings are equal along all three axes. PyTorch's CPU dispatch
+  sends a batch-1 3x3x3 conv3d to its slow native kernel when B*C*size(2)*size(3) <= 20480 and to oneDNN
+  otherwise; depth last makes that product B*C*H*W, so the high-resolution, few-channel layers take oneDNN.
+- The volumes are stored channels-last ((B, H, W, D, C) in memory), which spares oneDNN its reorders.
+- The variance cost volume is one autograd Function with a fused backward, computed in the warped volumes'
+  own (contiguous) layout and converted to depth-last once (:func:`to_depth_last`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from common.errors import DataError
+from common.geometry import homography_warp, intrinsic_projection
+
+STAGES = ("stage1", "stage2", "stage3")
+NUM_DEPTHS = (48, 32, 8)
+INTERVAL_RATIOS = (4.0, 2.0, 1.0)
+STAGE_SCALES = (4, 2, 1)  # image size / stage size
+
+
+# ----------------------------------------------------------------------------------------------- blocks
+
+
+class ConvBnReLU2d(nn.Module):
+    """Conv2d (no bias) + BatchNorm2d + ReLU; the official ``Conv2d`` block (attributes ``conv``, ``bn``)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding=kernel_size // 2, bias=False)
+        self.bn = nn.BatchNorm2d(out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.bn(self.conv(x)), inplace=True)
+
+
+def depth_last_kernel(weight: torch.Tensor) -> torch.Tensor:
+    """A 3D kernel (O, I, kD, kH, kW) as the kernel (O, I, kH, kW, kD) for depth-last volumes (a view)."""
+    return weight.permute(0, 1, 3, 4, 2)
+
+
+class ConvBnReLU3d(nn.Module):
+    """3x3x3 Conv3d (no bias, padding 1) + BatchNorm3d + ReLU on depth-last volumes (B, C, H, W, D)."""
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv = nn.Conv3d(in_channels, out_channels, 3, stride, padding=1, bias=False)
+        self.bn = nn.BatchNorm3d(out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.conv3d(x, depth_last_kernel(self.conv.weight), stride=self.conv.stride, padding=1)
+        return F.relu(self.bn(x), inplace=True)
+
+
+class DeconvBnReLU3d(nn.Module):
+    """3x3x3 ConvTranspose3d (stride 2, padding 1, output padding 1: doubles each size) + BN + ReLU on
+    depth-last volumes (B, C, H, W, D)."""
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.conv = nn.ConvTranspose3d(in_channels, out_channels, 3, 2, padding=1, output_padding=1, bias=False)
+        self.bn = nn.BatchNorm3d(out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.conv_transpose3d(x, depth_last_kernel(self.conv.weight), stride=2, padding=1, output_padding=1)
+        return F.relu(self.bn(x), inplace=True)
+
+
+# ------------------------------------------------------------------------------------------ feature net
+
+
+class FeaturePyramid(nn.Module):
+    """The official ``FeatureNet`` in "fpn" mode, base 8 channels: an image (B, 3, H, W) -> features
+    (32 ch at H/4, 16 ch at H/2, 8 ch at H), one per stage, coarse to fine."""
+
+    out_channels = (32, 16, 8)
+
+    def __init__(self, base: int = 8) -> None:
+        super().__init__()
+        self.conv0 = nn.Sequential(ConvBnReLU2d(3, base, 3), ConvBnReLU2d(base, base, 3))
+        self.conv1 = nn.Sequential(
+            ConvBnReLU2d(base, 2 * base, 5, stride=2),
+            ConvBnReLU2d(2 * base, 2 * base, 3),
+            ConvBnReLU2d(2 * base, 2 * base, 3),
+        )
+        self.conv2 = nn.Sequential(
+            ConvBnReLU2d(2 * base, 4 * base, 5, stride=2),
+            ConvBnReLU2d(4 * base, 4 * base, 3),
+            ConvBnReLU2d(4 * base, 4 * base, 3),
+        )
+        self.out1 = nn.Conv2d(4 * base, 4 * base, 1, bias=False)
+        self.inner1 = nn.Conv2d(2 * base, 4 * base, 1, bias=True)
+        self.inner2 = nn.Conv2d(base, 4 * base, 1, bias=True)
+        self.out2 = nn.Conv2d(4 * base, 2 * base, 3, padding=1, bias=False)
+        self.out3 = nn.Conv2d(4 * base, base, 3, padding=1, bias=False)
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        conv0 = self.conv0(image)
+        conv1 = self.conv1(conv0)
+        conv2 = self.conv2(conv1)
+        coarse = self.out1(conv2)
+        top = F.interpolate(conv2, scale_factor=2.0, mode="nearest") + self.inner1(conv1)
+        middle = self.out2(top)
+        top = F.interpolate(top, scale_factor=2.0, mode="nearest") + self.inner2(conv0)
+        fine = self.out3(top)
+        return coarse, middle, fine
+
+
+# --------------------------------------------------------------------------------------- regularisation
+
+
+class CostRegularization(nn.Module):
+    """The official ``CostRegNet``: a 3D U-Net (base, 2, 4, 8 x base channels, additive skips), depth-last
+    cost volume (B, C, H, W, D) -> probability logits (B, D, H, W). D, H, W must be multiples of 8."""
+
+    def __init__(self, in_channels: int, base: int = 8) -> None:
+        super().__init__()
+        self.conv0 = ConvBnReLU3d(in_channels, base)
+        self.conv1 = ConvBnReLU3d(base, 2 * base, stride=2)
+        self.conv2 = ConvBnReLU3d(2 * base, 2 * base)
+        self.conv3 = ConvBnReLU3d(2 * base, 4 * base, stride=2)
+        self.conv4 = ConvBnReLU3d(4 * base, 4 * base)
+        self.conv5 = ConvBnReLU3d(4 * base, 8 * base, stride=2)
+        self.conv6 = ConvBnReLU3d(8 * base, 8 * base)
+        self.conv7 = DeconvBnReLU3d(8 * base, 4 * base)
+        self.conv9 = DeconvBnReLU3d(4 * base, 2 * base)
+        self.conv11 = DeconvBnReLU3d(2 * base, base)
+        self.prob = nn.Conv3d(base, 1, 3, stride=1, padding=1, bias=False)
+
+    def forward(self, volume: torch.Tensor) -> torch.Tensor:
+        conv0 = self.conv0(volume)
+        conv2 = self.conv2(self.conv1(conv0))
+        conv4 = self.conv4(self.conv3(conv2))
+        x = self.conv6(self.conv5(conv4))
+        x = conv4 + self.conv7(x)
+        x = conv2 + self.conv9(x)
+        x = conv0 + self.conv11(x)
+        logits = F.conv3d(x, depth_last_kernel(self.prob.weight), padding=1)  # (B, 1, H, W, D)
+        return logits.squeeze(1).permute(0, 3, 1, 2).contiguous()
+
+
+# ------------------------------------------------------------------------------------------ cost volume
+
+
+def to_depth_last(volume: torch.Tensor) -> torch.Tensor:
+    """A contiguous volume (B, C, D, H, W) -> the depth-last volume (B, C, H, W, D) in channels_last_3d
+    memory, i.e. stored as (B, H, W, D, C), the layout oneDNN's 3D convolutions run fastest on. Two simple
+    transposes (C last, then D after W) cost less than one general permutation copy."""
+    channels_last = volume.permute(0, 2, 3, 4, 1).contiguous()  # (B, D, H, W, C)
+    return channels_last.permute(0, 2, 3, 1, 4).contiguous().permute(0, 4, 1, 2, 3)
+
+
+def from_depth_last(volume: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`to_depth_last` (any depth-last input): a new contiguous (B, C, D, H, W) tensor."""
+    channels_last = volume.permute(0, 4, 2, 3, 1).contiguous()  # (B, D, H, W, C)
+    return channels_last.permute(0, 4, 1, 2, 3).clone(memory_format=torch.contiguous_format)
+
+
+def volume_dtype(feature_dtype: torch.dtype) -> torch.dtype:
+    """Cost volumes are float32 at least (float64 stays float64), also under autocast."""
+    return torch.promote_types(feature_dtype, torch.float32)
+
+
+def accumulate_variance(ref_feature: torch.Tensor, warped_volumes: Iterable[torch.Tensor]) -> torch.Tensor:
+    """Variance over views of the reference feature (B, C, h, w), broadcast over D, and the warped source
+    volumes (B, C, D, h, w): (sum of squares - sum^2 / N) / N from a running sum and squared sum, as
+    CasMVSNet computes it. Returns a new contiguous (B, C, D, h, w) volume, float32 at least. The volumes are
+    consumed one at a time (a generator keeps a single warped volume alive) and not modified; no autograd."""
+    ref = ref_feature.to(volume_dtype(ref_feature.dtype)).unsqueeze(2)  # (B, C, 1, h, w)
+    vol_sum = vol_sq_sum = None
+    num_views = 1
+    for warped in warped_volumes:
+        if vol_sum is None:
+            vol_sum, vol_sq_sum = ref + warped, torch.addcmul(ref * ref, warped, warped)
+        else:
+            vol_sum.add_(warped)
+            vol_sq_sum.addcmul_(warped, warped)
+        num_views += 1
+        del warped
+    if vol_sum is None:
+        raise ValueError("the variance cost volume needs at least one source view")
+    return vol_sq_sum.addcmul_(vol_sum, vol_sum, value=-1.0 / num_views).div_(num_views)
+
+
+class VarianceVolume(torch.autograd.Function):
+    """``to_depth_last(accumulate_variance(ref_feature, warped_volumes))`` with a fused backward: with mean m
+    of N views, d var / d x_i = 2 (x_i - m) / N. Saves its inputs only (no intermediate volumes)."""
+
+    @staticmethod
+    def forward(ctx, ref_feature: torch.Tensor, *warped_volumes: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(ref_feature, *warped_volumes)
+        return to_depth_last(accumulate_variance(ref_feature, warped_volumes))
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        ref_feature, *warped_volumes = ctx.saved_tensors
+        num_views = 1 + len(warped_volumes)
+        scaled_grad = from_depth_last(grad).mul_(2.0 / num_views)
+        ref = ref_feature.to(scaled_grad.dtype).unsqueeze(2)
+        mean = ref + warped_volumes[0]
+        for warped in warped_volumes[1:]:
+            mean.add_(warped)
+        mean.div_(num_views)
+        grads = [
+            (warped - mean).mul_(scaled_grad) if ctx.needs_input_grad[i + 1] else None
+            for i, warped in enumerate(warped_volumes)
+        ]
+        grad_ref = mean.sub_(ref).mul_(scaled_grad).sum(2).neg_() if ctx.needs_input_grad[0] else None
+        return (None if grad_ref is None else grad_ref.to(ref_feature.dtype), *grads)
+
+
+def variance_volume(
+    ref_feature: torch.Tensor,
+    src_features: list[torch.Tensor],
+    ref_proj: torch.Tensor,
+    src_projs: list[torch.Tensor],
+    hypotheses: torch.Tensor,
+) -> torch.Tensor:
+    """Variance over all views (reference included) of the features warped onto the hypotheses.
+
+    ref_feature, src_features[i] (B, C, h, w); ref_proj, src_projs[i] (B, 4, 4) projections at (h, w);
+    hypotheses (B, D, h, w). Returns the depth-last volume (B, C, h, w, D) (see :func:`to_depth_last`),
+    float32 at least, accumulated view by view with a running sum and squared sum, never a stacked N-view
+    volume. Without autograd (inference) only one warped volume is alive at a time.
+    """
+    dtype = volume_dtype(ref_feature.dtype)
+    warps = (
+        homography_warp(src_feature.to(dtype), src_proj, ref_proj, hypotheses)
+        for src_feature, src_proj in zip(src_features, src_projs, strict=True)
+    )
+    if not torch.is_grad_enabled():
+        return to_depth_last(accumulate_variance(ref_feature, warps))
+    return VarianceVolume.apply(ref_feature, *warps)
+
+
+def depth_regression(prob_volume: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """Soft-argmin: sum over D of prob (B, D, H, W) x values ((B, D) or (B, D, H, W)) -> (B, H, W)."""
+    if values.dim() == 2:
+        values = values[:, :, None, None]
+    return torch.sum(prob_volume * values, dim=1)
+
+
+def photometric_confidence(prob_volume: torch.Tensor) -> torch.Tensor:
+    """Probability mass of bins i-1 .. i+2 around the expected bin index i (truncated to an integer and
+    clamped, as in the official code), (B, D, H, W) -> (B, H, W)."""
+    num_depth = prob_volume.shape[1]
+    padded = F.pad(prob_volume.unsqueeze(1), pad=(0, 0, 0, 0, 1, 2))
+    mass4 = 4 * F.avg_pool3d(padded, (4, 1, 1), stride=1, padding=0).squeeze(1)
+    bins = torch.arange(num_depth, device=prob_volume.device, dtype=prob_volume.dtype)
+    index = depth_regression(prob_volume, bins.unsqueeze(0)).long().clamp(0, num_depth - 1)
+    return torch.gather(mass4, 1, index.unsqueeze(1)).squeeze(1)
+
+
+# ----------------------------------------------------------------------------------------- hypotheses
+
+
+def base_interval(depth_values: torch.Tensor) -> torch.Tensor:
+    """Per-sample base interval (last - first) / D_total of depth_values (B, D_total), float64 (B,) as the
+    official code's Python floats."""
+    first, last = depth_values[:, 0].double(), depth_values[:, -1].double()
+    return (last - first) / depth_values.shape[1]
+
+
+def full_range_hypotheses(depth_values: torch.Tensor, num_depth: int, size: tuple[int, int]) -> torch.Tensor:
+    """Stage-1 hypotheses: ``num_depth`` planes evenly from first to last of depth_values (B, D_total),
+    expanded to (B, num_depth, h, w) (a broadcast view)."""
+    first, last = depth_values[:, :1], depth_values[:, -1:]
+    step = (last - first) / (num_depth - 1)
+    steps = torch.arange(num_depth, device=depth_values.device, dtype=depth_values.dtype).unsqueeze(0)
+    planes = first + steps * step  # (B, D)
+    return planes[:, :, None, None].expand(*planes.shape, *size)
+
+
+def local_hypotheses(
+    prev_depth: torch.Tensor,
+    interval: torch.Tensor,
+    num_depth: int,
+    image_size: tuple[int, int],
+    size: tuple[int, int],
+) -> torch.Tensor:
+    """Stages 2/3: ``num_depth`` per-pixel hypotheses centred on the previous stage's depth (B, h', w').
+
+    interval (B,) float64 is the stage's spacing ratio times the base interval. Computed as the official
+    code does: previous depth (detached) bilinearly upsampled to the image size, range
+    ``d +- num_depth/2 * interval`` split into ``num_depth - 1`` steps, trilinearly resized to ``size``
+    (align_corners=False both times). Returns (B, num_depth, h, w).
+    """
+    depth = F.interpolate(prev_depth.detach().unsqueeze(1), image_size, mode="bilinear", align_corners=False)
+    half_range = (num_depth / 2 * interval).to(depth.dtype)[:, None, None, None]
+    low, high = depth - half_range, depth + half_range  # (B, 1, H, W)
+    step = (high - low) / (num_depth - 1)
+    steps = torch.arange(num_depth, device=depth.device, dtype=depth.dtype)[None, :, None, None]
+    samples = low + steps * step  # (B, D, H, W)
+    if tuple(size) == tuple(image_size):
+        return samples  # the official trilinear resize to the same size is the identity
+    resized = F.interpolate(samples.unsqueeze(1), (num_depth, *size), mode="trilinear", align_corners=False)
+    return resized.squeeze(1)
+
+
+# ------------------------------------------------------------------------------------------------ model
+
+
+def stage_projections(proj: torch.Tensor) -> list[torch.Tensor]:
+    """(B, V, 2, 4, 4) extrinsic + K of one stage -> per view the (B, 4, 4) projection ``[K 0; 0 1] @ E``."""
+    return [intrinsic_projection(proj[:, v, 1, :3, :3], proj[:, v, 0]) for v in range(proj.shape[1])]
+
+
+class CascadeMVSNet(nn.Module):
+    """CasMVSNet, three stages of 48 / 32 / 8 hypotheses with interval ratios 4 / 2 / 1 (see module doc)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.feature = FeaturePyramid(base=8)
+        self.cost_regularization = nn.ModuleList(
+            CostRegularization(channels, base=8) for channels in FeaturePyramid.out_channels
+        )
+
+    def forward(
+        self,
+        imgs: torch.Tensor,
+        proj_matrices: dict[str, torch.Tensor],
+        depth_values: torch.Tensor,
+        keep_prob_volumes: bool = True,
+    ) -> dict:
+        """imgs (B, V, 3, H, W) in [0, 1]; proj_matrices {stage: (B, V, 2, 4, 4)}; depth_values (B, D_total).
+        ``keep_prob_volumes=False`` leaves the probability volumes out of the outputs (saves memory)."""
+        num_views, height, width = imgs.shape[1], imgs.shape[3], imgs.shape[4]
+        if height % 32 or width % 32:
+            raise ValueError(f"image size {width}x{height} is not a multiple of 32")
+        per_view = [self.feature(imgs[:, v]) for v in range(num_views)]
+        interval = base_interval(depth_values)
+        outputs: dict = {}
+        depth = None
+        for index, stage in enumerate(STAGES):
+            scale, num_depth = STAGE_SCALES[index], NUM_DEPTHS[index]
+            size = (height // scale, width // scale)
+            if depth is None:
+                hypotheses = full_range_hypotheses(depth_values, num_depth, size)
+            else:
+                stage_interval = INTERVAL_RATIOS[index] * interval
+                hypotheses = local_hypotheses(depth, stage_interval, num_depth, (height, width), size)
+            features = [view[index] for view in per_view]
+            projections = stage_projections(proj_matrices[stage])
+            volume = variance_volume(features[0], features[1:], projections[0], projections[1:], hypotheses)
+            logits = self.cost_regularization[index](volume)
+            del volume
+            logits = logits.float()
+            prob_volume = F.softmax(logits, dim=1)
+            depth = depth_regression(prob_volume, hypotheses)
+            with torch.no_grad():
+                confidence = photometric_confidence(prob_volume)
+            outputs[stage] = {"depth": depth, "photometric_confidence": confidence, "depth_values": hypotheses}
+            if keep_prob_volumes:
+                outputs[stage]["prob_volume"] = prob_volume
+                outputs[stage]["log_prob_volume"] = F.log_softmax(logits, dim=1)
+        outputs["depth"] = outputs[STAGES[-1]]["depth"]
+        outputs["photometric_confidence"] = outputs[STAGES[-1]]["photometric_confidence"]
+        return outputs
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of learnable parameters (934,304 for :class:`CascadeMVSNet`)."""
+    return sum(p.numel() for p in model.parameters())
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """Read a CasMVSNet checkpoint, ``{"model": state_dict, ...}`` (official and ours) or a bare state_dict,
+    ``module.`` prefixes (DDP) removed. Returns the state_dict, checked against :class:`CascadeMVSNet`
+    (keys and shapes) so that ``load_state_dict(..., strict=True)`` succeeds. Raises DataError otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "checkpoint file not found")
+    try:
+        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as error:  # unpickling failures come as several exception types
+        raise DataError(path, f"not a readable torch checkpoint ({error})") from error
+    state = checkpoint.get("model", checkpoint) if isinstance(checkpoint, dict) else None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise DataError(path, "expected a state_dict or a dict with a 'model' state_dict")
+    state = {key.removeprefix("module."): value for key, value in state.items()}
+    check_state_dict(path, state)
+    return state
+
+
+def check_state_dict(path: str | Path, state: dict[str, torch.Tensor]) -> None:
+    """Raise DataError listing missing / unexpected keys and shape mismatches against CascadeMVSNet."""
+    with torch.device("meta"):
+        expected = {key: tuple(value.shape) for key, value in CascadeMVSNet().state_dict().items()}
+    missing = [key for key in expected if key not in state]
+    unexpected = [key for key in state if key not in expected]
+    mismatched = [
+        f"{key} {tuple(state[key].shape)} (expected {shape})"
+        for key, shape in expected.items()
+        if key in state and tuple(state[key].shape) != shape
+    ]
+    problems = [
+        f"{what}: {', '.join(items)}"
+        for what, items in (("missing keys", missing), ("unexpected keys", unexpected), ("shape mismatch", mismatched))
+        if items
+    ]
+    if problems:
+        raise DataError(path, "not a CasMVSNet (fpn, 48/32/8) checkpoint; " + "; ".join(problems))
