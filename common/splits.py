@@ -12,6 +12,7 @@ the trainer and stylegen refuse a split made for another dataset (:func:`check_s
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -214,3 +215,12 @@ def _check_parameters(ratio: float, mode: str, seed: int, fingerprint: str, data
         raise ValueError(f"fingerprint must be a non-empty string, got {fingerprint!r}")
     if not isinstance(dataset, str):
         raise ValueError(f"dataset must be a string, got {dataset!r}")
+
+
+def split_fingerprint(split: Split) -> str:
+    """sha256 hex of a split's content (units, ratio, mode, seed, dataset fingerprint, version; not the
+    informational ``dataset`` path): what a shard manifest records as ``split_fingerprint``."""
+    record = asdict(split)
+    record.pop("dataset")
+    record["labeled"], record["unlabeled"] = sorted(split.labeled), sorted(split.unlabeled)
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()

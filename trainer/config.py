@@ -1,0 +1,287 @@
+"""Settings of `trainer fit`: one frozen dataclass holding every option, TOML profiles, and their precedence.
+
+Precedence: :class:`FitConfig`'s defaults < a packaged profile (``--profile NAME``, ``trainer/profiles/NAME.toml``)
+< a config file (``--config FILE``) < options given explicitly on the command line. A TOML file holds top-level
+keys named like the fields (``lr = 1e-3``, ``size = [640, 512]``, ``milestones = [10, 12, 14]``) and an optional
+``[augment]`` table of :class:`trainer.augment.AugmentConfig` fields; unknown keys and wrong types are refused.
+
+The defaults are the paper's and CasMVSNet's recipe: Adam lr 1e-3, 16 epochs, lr halved after epochs 10, 12
+and 14, a 500-step linear warm-up from lr/3 (stepped per iteration), 3 views at 640x512, batch 1, smooth-L1
+stage weights 0.5 / 1 / 2, Eq. 13's weights 1 / 1 / 0.1 / 1.
+"""
+
+from __future__ import annotations
+
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from common.errors import DataError
+
+if TYPE_CHECKING:
+    from trainer.augment import AugmentConfig
+
+PROFILE_DIR = Path(__file__).parent / "profiles"
+LABEL_MODES = ("split", "none", "all")
+DEVICES = ("auto", "cpu", "cuda")
+AMP_MODES = ("none", "bf16", "fp16")
+SUP_KINDS = ("smooth_l1", "l2")
+
+
+def option(default: Any, panel: str, text: str, flag: str | None = None, cli: bool = True) -> Any:
+    """A FitConfig field: its default, the --help panel and text, the CLI flag (default ``--field-name``);
+    ``cli=False`` for settings only a config file can hold."""
+    metadata = {"panel": panel, "help": text, "flag": flag, "cli": cli}
+    if isinstance(default, dict):
+        return field(default_factory=lambda: dict(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
+DATA, OBJECTIVE, OPTIM, RUN = "Data", "Objective", "Optimisation", "Run"
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Every setting of a training run (see the module doc for defaults and precedence)."""
+
+    data: str | None = option(None, DATA, "Dataset root (any layout) of the training samples; required.")
+    out: str | None = option(None, DATA, "Run directory: log.jsonl, checkpoints, config.json; required.")
+    split: str | None = option(None, DATA, "Split file of `trainer split` (needed by --labels split).")
+    shards: str | None = option(None, DATA, "Style-shard directory of `stylegen render` (needed by the style term).")
+    labels: str = option(
+        "split",
+        DATA,
+        "split: the split's labeled/unlabeled units; none: every sample unlabeled (0%, no split); "
+        "all: every sample labeled (100% supervised).",
+    )
+    layout: str = option("auto", DATA, "Layout of --data: auto, dtu_train, generic, blendedmvs.")
+    list_name: str = option("train", DATA, "Scene list of --data to train on.", flag="--list")
+    unlabeled_data: str | None = option(
+        None, DATA, "Root of a second dataset whose every sample forms the unlabeled stream (domain adaptation)."
+    )
+    unlabeled_layout: str = option("auto", DATA, "Layout of --unlabeled-data.")
+    unlabeled_list: str = option("train", DATA, "Scene list of --unlabeled-data.")
+    num_views: int = option(3, DATA, "Views per sample (reference + sources).")
+    size: tuple[int, int] = option((640, 512), DATA, "Input size WxH, multiples of 32 (DTU 640x512).")
+    num_depths: int = option(192, DATA, "Depth hypotheses of the dataset range (CasMVSNet: 192).")
+    interval_scale: float | None = option(None, DATA, "Depth interval scale; default the layout's (DTU 1.06).")
+    rescale_depth_min: float | None = option(
+        None, DATA, "Rescale each scene's units so its depth_min is this (BlendedMVS loaders use 100); off."
+    )
+
+    terms: str | None = option(
+        None,
+        OBJECTIVE,
+        "Loss terms, some of sup,photo,consis,style; default every term the label mode allows "
+        "(split: all four; none: photo,consis; all: sup, plus photo,consis with --unlabeled-data).",
+    )
+    sup_kind: str = option("smooth_l1", OBJECTIVE, "Supervised loss: smooth_l1 (CasMVSNet) or l2 (paper Eq. 2).")
+    stage_weights: tuple[float, ...] = option((0.5, 1.0, 2.0), OBJECTIVE, "Stage weights of sup and style.")
+    photo_stage_weights: tuple[float, ...] = option(
+        (0.5, 1.0, 2.0),
+        OBJECTIVE,
+        "Stage weights of the photometric loss (images resized to each stage); 0,0,1 = stage 3 only.",
+    )
+    sup_weight: float = option(1.0, OBJECTIVE, "Weight of L_sup in Eq. 13.")
+    photo_weight: float = option(1.0, OBJECTIVE, "Weight of L_photo in Eq. 13.")
+    consis_weight: float = option(0.1, OBJECTIVE, "lambda1, weight of L_consis in Eq. 13.")
+    style_weight: float = option(1.0, OBJECTIVE, "lambda2, weight of L_style in Eq. 13.")
+    consis_detach: bool = option(True, OBJECTIVE, "No gradient through the clean prediction in L_consis (VAT).")
+    ssim_weight: float = option(0.0, OBJECTIVE, "Weight of the optional SSIM part of L_photo (paper: 0).")
+    smooth_weight: float = option(0.0, OBJECTIVE, "Weight of the optional smoothness part of L_photo (paper: 0).")
+    augment: dict[str, Any] = option(
+        {}, OBJECTIVE, "AugmentConfig fields (config file [augment] table only).", cli=False
+    )
+
+    epochs: int = option(16, OPTIM, "Epochs; an epoch is one pass over the larger stream (see trainer.loop).")
+    lr: float = option(1e-3, OPTIM, "Adam learning rate.")
+    milestones: tuple[float, ...] = option((10, 12, 14), OPTIM, "Epochs after which the lr is multiplied by gamma.")
+    lr_gamma: float = option(0.5, OPTIM, "lr factor at each milestone.")
+    warmup_steps: int = option(500, OPTIM, "Linear warm-up steps (from lr * warmup_factor).")
+    warmup_factor: float = option(1.0 / 3.0, OPTIM, "lr factor at step 0 of the warm-up.")
+    weight_decay: float = option(0.0, OPTIM, "Adam weight decay.")
+    batch_size: int = option(1, OPTIM, "Samples per stream per micro-batch on each process.")
+    accumulate: int = option(1, OPTIM, "Micro-batches accumulated per optimizer step (emulates more GPUs).")
+    seed: int = option(0, OPTIM, "Seed of the model init, every shuffle, style choice and augmentation.")
+    init: str | None = option(None, OPTIM, "Initial weights: a CasMVSNet checkpoint (official or ours).")
+    max_nonfinite: int = option(10, OPTIM, "Stop after this many non-finite steps in a row.")
+
+    max_steps: int | None = option(None, RUN, "Stop after this many optimizer steps in all (smoke runs).")
+    checkpoint_every: int = option(1000, RUN, "Write last.ckpt every this many steps (0: epoch ends only).")
+    device: str = option("auto", RUN, "auto (cuda when available), cpu or cuda.")
+    amp: str = option("none", RUN, "Mixed precision on CUDA: none, bf16 or fp16 (with a GradScaler).")
+    workers: int | None = option(None, RUN, "DataLoader workers per stream; default 0 on CPU, 4 on CUDA.")
+    threads: int | None = option(None, RUN, "torch CPU threads of each process; default torch's.")
+    tensorboard: bool = option(True, RUN, "Write TensorBoard events too, when tensorboard is installed.")
+
+    def augment_config(self) -> AugmentConfig:
+        """The augmentation of L_consis: AugmentConfig defaults updated by the [augment] table."""
+        return augment_config(self.augment)
+
+
+CONFIG_FIELDS = {f.name: f for f in fields(FitConfig)}
+# Settings a resumed run may change: where things are (fingerprints are checked instead) and how it runs.
+RESUMABLE_CHANGES = frozenset(
+    {"data", "out", "split", "shards", "unlabeled_data", "init", "epochs", "max_steps", "checkpoint_every"}
+    | {"device", "workers", "threads", "tensorboard", "max_nonfinite", "accumulate"}
+)
+
+
+def augment_config(table: dict[str, Any]) -> AugmentConfig:
+    """AugmentConfig from a table of its fields (lists become tuples); TypeError/ValueError if bad."""
+    from trainer.augment import AugmentConfig  # imported late: torch is slow to import and --help is not
+
+    return AugmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in table.items()})
+
+
+def field_type(name: str) -> Any:
+    """The field's type without ``None`` (``int | None`` -> int)."""
+    hint = typing.get_type_hints(FitConfig)[name]
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        (hint,) = [arg for arg in typing.get_args(hint) if arg is not type(None)]
+    return hint
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"640x512"`` -> (640, 512)."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise ValueError(f"size must be WIDTHxHEIGHT, e.g. 640x512, not {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
+def coerce(name: str, value: Any) -> Any:
+    """A value from TOML or the command line as field ``name``'s type; ValueError saying what was expected.
+    Sizes read ``"WxH"`` or [W, H]; number tuples ``"a,b,c"`` or a list; ints are accepted for floats."""
+    kind = field_type(name)
+    if value is None:
+        return None
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+    elif kind is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif kind is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif kind is str:
+        if isinstance(value, str):
+            return value
+    elif typing.get_origin(kind) is dict:
+        if isinstance(value, dict):
+            return dict(value)
+    elif name == "size":
+        items = parse_size(value) if isinstance(value, str) else value
+        if isinstance(items, (list, tuple)) and len(items) == 2 and all(type(v) is int for v in items):
+            return tuple(items)
+    else:  # tuple[float, ...]
+        items = [v.strip() for v in value.split(",")] if isinstance(value, str) else value
+        try:
+            if isinstance(items, (list, tuple)) and items and all(not isinstance(v, bool) for v in items):
+                return tuple(float(v) for v in items)
+        except ValueError:
+            pass
+    want = {bool: "true/false", int: "an integer", float: "a number", str: "a string"}.get(kind)
+    if want is None:
+        want = "a table" if typing.get_origin(kind) is dict else "WxH or [W, H]" if name == "size" else "numbers"
+    raise ValueError(f"{name} must be {want}, got {value!r}")
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The settings of a TOML file, typed; DataError naming the file for bad TOML, unknown keys or types."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as error:
+        raise DataError(path, f"cannot read config file: {error}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise DataError(path, f"not valid TOML: {error}") from None
+    unknown = sorted(set(raw) - set(CONFIG_FIELDS))
+    if unknown:
+        raise DataError(path, f"unknown setting(s) {unknown}; known: {sorted(CONFIG_FIELDS)}")
+    try:
+        settings = {name: coerce(name, value) for name, value in raw.items()}
+        augment_config(settings.get("augment", {}))
+    except (TypeError, ValueError) as error:
+        raise DataError(path, str(error)) from None
+    return settings
+
+
+def profile_path(name: str) -> Path:
+    """The packaged profile ``trainer/profiles/NAME.toml``; ValueError listing the profiles otherwise."""
+    path = PROFILE_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise ValueError(f"no profile {name!r}; packaged: {sorted(p.stem for p in PROFILE_DIR.glob('*.toml'))}")
+    return path
+
+
+def build_config(
+    profile: str | None = None, config_file: str | Path | None = None, cli: dict[str, Any] | None = None
+) -> FitConfig:
+    """Defaults < profile < config file < ``cli`` (explicit options; None values count as not given).
+    The result is checked with :func:`validate`."""
+    settings: dict[str, Any] = {}
+    if profile is not None:
+        settings.update(read_config_file(profile_path(profile)))
+    if config_file is not None:
+        settings.update(read_config_file(config_file))
+    settings.update({name: coerce(name, value) for name, value in (cli or {}).items() if value is not None})
+    config = replace(FitConfig(), **settings)
+    validate(config)
+    return config
+
+
+def validate(config: FitConfig) -> None:
+    """ValueError for a setting out of range or inconsistent with the others (data-dependent checks are the
+    loop's)."""
+    from common.datasets import check_size
+    from trainer.losses import parse_terms
+
+    choices = {"labels": LABEL_MODES, "device": DEVICES, "amp": AMP_MODES, "sup_kind": SUP_KINDS}
+    for name, allowed in choices.items():
+        if getattr(config, name) not in allowed:
+            raise ValueError(f"{name} must be one of {', '.join(allowed)}, not {getattr(config, name)!r}")
+    for name in ("data", "out"):
+        if not getattr(config, name):
+            raise ValueError(f"--{name} is required (on the command line or in the config file)")
+    check_size(config.size)
+    if config.terms is not None:
+        parse_terms(config.terms)
+    positive = ("num_views", "num_depths", "epochs", "batch_size", "accumulate", "max_nonfinite")
+    for name in positive:
+        if getattr(config, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
+    if config.num_views < 2:
+        raise ValueError(f"num_views must be >= 2 (a reference and a source), got {config.num_views}")
+    for name in ("warmup_steps", "checkpoint_every"):
+        if getattr(config, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(config, name)}")
+    if config.max_steps is not None and config.max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {config.max_steps}")
+    for name in ("stage_weights", "photo_stage_weights"):
+        weights = getattr(config, name)
+        if len(weights) != 3 or min(weights) < 0:
+            raise ValueError(f"{name} needs 3 non-negative stage weights, got {weights}")
+    if config.amp != "none" and config.device == "cpu":
+        raise ValueError(f"amp {config.amp} runs on CUDA only; use --amp none on the CPU")
+    for name in ("workers", "threads"):
+        value = getattr(config, name)
+        if value is not None and value < (0 if name == "workers" else 1):
+            raise ValueError(f"{name} must be >= {0 if name == 'workers' else 1}, got {value}")
+    config.augment_config()
+
+
+def to_record(config: FitConfig) -> dict[str, Any]:
+    """The config as plain Python types (lists for tuples), for checkpoints and config.json."""
+    return {name: list(v) if isinstance(v, tuple) else v for name, v in vars(config).items()}
+
+
+def changed_settings(saved: dict[str, Any], config: FitConfig) -> list[str]:
+    """Settings that differ between a checkpoint's config record and ``config``, except
+    :data:`RESUMABLE_CHANGES`."""
+    now = to_record(config)
+    return sorted(name for name in now if name not in RESUMABLE_CHANGES and saved.get(name) != now[name])
