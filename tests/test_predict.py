@@ -13,14 +13,17 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from common.errors import DataError
 from common.io import PairEntry, read_cam, read_image, read_pair, read_pfm, write_cam, write_image, write_pair
 from trainer.cli import app
+from trainer.loop import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from trainer.model import CascadeMVSNet
 from trainer.predict import (
     PROFILES,
     PredictSettings,
     parse_size,
     predict_dataset,
+    resolve_checkpoint,
     resolve_views_and_size,
     select_device,
     view_outputs,
@@ -174,3 +177,14 @@ def test_profiles_sizes_and_devices():
         assert select_device("auto") == torch.device("cpu")
         with pytest.raises(ValueError, match="CUDA"):
             select_device("cuda")
+
+
+def test_a_run_directory_resolves_to_its_newest_checkpoint(tmp_path):
+    empty = tmp_path / "run"
+    empty.mkdir()
+    with pytest.raises(DataError, match="holds no checkpoint"):
+        resolve_checkpoint(empty)
+    for step, name in ((3, "model_000000.ckpt"), (5, "last.ckpt")):
+        torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "global_step": step}, empty / name)
+    assert resolve_checkpoint(empty) == empty / "last.ckpt"
+    assert resolve_checkpoint(empty / "model_000000.ckpt") == empty / "model_000000.ckpt"

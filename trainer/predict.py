@@ -273,6 +273,19 @@ class SceneResult:
     skipped: bool
 
 
+def resolve_checkpoint(checkpoint: str | Path) -> Path:
+    """A checkpoint file as given, or for a `trainer fit` run directory its newest checkpoint."""
+    from trainer.loop import newest_checkpoint
+
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_dir():
+        return checkpoint
+    newest = newest_checkpoint(checkpoint)
+    if newest is None:
+        raise DataError(checkpoint, "run directory holds no checkpoint (model_*.ckpt or last.ckpt)")
+    return newest
+
+
 def load_model(checkpoint: str | Path, device: torch.device) -> CascadeMVSNet:
     """CascadeMVSNet in eval mode on ``device`` with the checkpoint's weights (ours or official, strict)."""
     model = CascadeMVSNet()
@@ -329,6 +342,7 @@ def predict_dataset(
     layout of the module doc). The checkpoint is checked first, then the dataset, before anything is
     written. Returns one result per scene, in list order."""
     out = Path(out)
+    checkpoint = resolve_checkpoint(checkpoint)
     device = select_device(settings.device)
     if settings.amp != "none" and device.type != "cuda":
         warnings.warn(f"AMP ({settings.amp}) applies on CUDA only; predicting in float32 on {device}", stacklevel=2)
