@@ -1,0 +1,512 @@
+"""STM decoders (one per VGG level), their training (the core of ``stylegen fit-ae``) and AE.pt.
+
+A level-k decoder mirrors the encoder up to relu{k}_1: the same convolutions in reverse order with in/out
+channels swapped, nearest upsampling where the encoder pools, ReLU after every conv but the last (linear,
+RGB out, roughly [0, 1]: clamp at use). Zero padding, as in the encoder. It is built of *stages*: stage j
+(j >= 2) inverts encoder block j's entry, relu{j-1}_1 -> relu{j}_1 (mirror conv of conv{j}_1, upsample, the
+mirrors of conv{j-1}_n .. conv{j-1}_2); stage 1 is the output conv (64 -> 3). So decoder k = stage k +
+decoder k-1, with identical parameter names (``stages.{j}.*``), which is what warm starts use.
+
+Training (Eq. 8, encoder frozen): loss = ||Dec(F(I)) - I||^2 + lambda ||F(Dec(F(I))) - F(I)||^2, both as
+means, the feature term divided by the mean square of F(I) so that lambda means the same for any encoder
+(pretrained and random VGGs have features of different scales). lambda = ``FEATURE_WEIGHT`` = 0.1 by
+default: pixel fidelity first (the MVS geometry lives in the pixels); on the demo data 0.1 gave slightly
+higher PSNR than 1 or 0 after short training. Plain Adam on the whole deep decoder is badly conditioned
+(method.md: 15.6 dB for the one-conv relu1_1 decoder), so each level is trained as:
+
+1. level 1: the output conv in closed form (least squares on relu1_1 features, ``fit_output_conv``);
+2. level k >= 2, warm start: stages k-1 .. 1 copied from the trained decoder k-1; then
+   a. ``"stage"`` phase (the first ``STAGE_FRACTION`` = 80% of the steps): only stage k trains, to regress
+      relu{k-1}_1 from relu{k}_1 (relative feature MSE): shallow, cheap (low resolution, no full-size
+      decoder or feature pass), well conditioned;
+   b. ``"joint"`` phase: the whole decoder on the Eq. 8 loss, at ``JOINT_LR_FACTOR`` (0.1) times the lr:
+      it fine-tunes a warm-started decoder (at the full lr it disturbed the copied stages and lost
+      0.5-1.2 dB at levels 2-4 on the demo data);
+   without a decoder k-1 to start from, all steps are joint, at the full lr;
+3. the output conv refit in closed form to the pixel term given the rest (it is linear, so this is the
+   exact optimum of the pixel term for the trained features).
+
+Adam with a linear warm-up and cosine decay to lr / 100 in each phase, gradient norm clipped at 1.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from common.errors import DataError
+from common.io import atomic_path
+from stylegen.vgg import (
+    BLOCK_CONVS,
+    CHANNELS,
+    RGB_LEVEL,
+    VGG_LEVELS,
+    Encoder,
+    EncoderInfo,
+    feature_size,
+    hub_vgg19_weights,
+    load_encoder,
+    load_state,
+    random_encoder,
+    weights_sha256,
+)
+
+AE_FORMAT = "sda-mvs/stm-autoencoder"
+AE_VERSION = 1
+STAGE_FRACTION = 0.8
+FEATURE_WEIGHT = 0.1
+JOINT_LR_FACTOR = 0.1
+LSQ_BATCHES = 2
+LSQ_RIDGE = 1e-6  # relative to the mean diagonal of the normal equations
+
+ImageBatches = Callable[[], torch.Tensor] | Iterable[torch.Tensor]
+Log = Callable[[dict[str, Any]], None]
+
+
+# ------------------------------------------------------------------------------------------- modules
+
+
+class MirrorStage(nn.Module):
+    """Stage ``level`` of a decoder: relu{level}_1 features -> relu{level-1}_1 features (level >= 2),
+    or, for level 1, relu1_1 features -> RGB (one linear conv)."""
+
+    def __init__(self, level: int) -> None:
+        super().__init__()
+        self.level = level
+        c_in, c_out = CHANNELS[level], CHANNELS[level - 1]
+        self.first = nn.Conv2d(c_in, c_out, 3, padding=1)
+        rest: list[nn.Module] = []
+        if level > 1:
+            for _ in range(BLOCK_CONVS[level - 1] - 1):
+                rest += [nn.Conv2d(c_out, c_out, 3, padding=1), nn.ReLU(inplace=True)]
+        self.rest = nn.Sequential(*rest)
+
+    def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """``x`` at this level's resolution; ``size`` (h, w) of the output (the level below's features)."""
+        x = self.first(x)
+        if self.level == 1:
+            return x
+        x = F.interpolate(F.relu(x, inplace=True), size=size, mode="nearest")
+        return self.rest(x)
+
+
+class Decoder(nn.Module):
+    """relu{level}_1 features (B, C, h, w) -> RGB (B, 3, H, W), roughly [0, 1] (unclamped)."""
+
+    def __init__(self, level: int) -> None:
+        super().__init__()
+        if level not in VGG_LEVELS:
+            raise ValueError(f"decoders exist for levels 1..5, got {level}")
+        self.level = level
+        self.stages = nn.ModuleDict({str(j): MirrorStage(j) for j in range(level, 0, -1)})
+        self.to(memory_format=torch.channels_last)
+
+    def forward(self, features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """Decode to an image of ``size`` (H, W), the size of the image the features came from."""
+        return self.output_conv(self.penultimate(features, size))
+
+    def penultimate(self, features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """The input of the output conv (stage 1): relu1_1-like features (B, 64, H, W)."""
+        x = features.contiguous(memory_format=torch.channels_last)
+        for j in range(self.level, 1, -1):
+            x = self.stages[str(j)](x, feature_size(size, j - 1))
+        return x
+
+    @property
+    def output_conv(self) -> nn.Conv2d:
+        return self.stages["1"].first
+
+
+def _seed_for(seed: int, level: int) -> int:
+    return int(np.random.SeedSequence([seed, level]).generate_state(1)[0])
+
+
+def new_decoder(level: int, seed: int) -> Decoder:
+    """A decoder with He-normal weights (drawn contiguous, seeded by (seed, level)) and zero biases."""
+    decoder = Decoder(level)
+    gen = torch.Generator().manual_seed(_seed_for(seed, level))
+    with torch.no_grad():
+        for module in decoder.modules():
+            if isinstance(module, nn.Conv2d):
+                module.weight.copy_(nn.init.kaiming_normal_(torch.empty(module.weight.shape), generator=gen))
+                module.bias.zero_()
+    return decoder
+
+
+# ---------------------------------------------------------------------------------------------- data
+
+
+def batch_stream(images: ImageBatches) -> Iterator[torch.Tensor]:
+    """Endless batches from a callable (called each time) or an iterable (iterated again when exhausted)."""
+    if callable(images):
+        while True:
+            yield images()
+    while True:
+        empty = True
+        for batch in images:
+            empty = False
+            yield batch
+        if empty:
+            raise ValueError("the image iterable yielded no batch")
+
+
+def crop_sampler(
+    images: Sequence[np.ndarray], crop: tuple[int, int], batch: int, seed: int
+) -> Callable[[], torch.Tensor]:
+    """Random (batch, 3, h, w) crops, ``crop`` = (h, w), of float RGB images (H, W, 3) in [0, 1] (as
+    ``common.io.read_image`` returns), image and offset drawn from a numpy Generator seeded by ``seed``."""
+    if not images:
+        raise ValueError("crop_sampler needs at least one image")
+    h, w = crop
+    small = [i for i, im in enumerate(images) if im.shape[0] < h or im.shape[1] < w]
+    if small:
+        raise ValueError(f"image {small[0]} of shape {images[small[0]].shape[:2]} is smaller than the crop {crop}")
+    rng = np.random.default_rng(seed)
+
+    def sample() -> torch.Tensor:
+        out = np.empty((batch, h, w, 3), dtype=np.float32)
+        for b in range(batch):
+            im = images[int(rng.integers(len(images)))]
+            y, x = int(rng.integers(im.shape[0] - h + 1)), int(rng.integers(im.shape[1] - w + 1))
+            out[b] = im[y : y + h, x : x + w, :3]
+        return torch.from_numpy(out).permute(0, 3, 1, 2)
+
+    return sample
+
+
+# ------------------------------------------------------------------------------------------ training
+
+
+def _relative_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return F.mse_loss(pred, target) / target.detach().square().mean().clamp_min(1e-12)
+
+
+def _schedule(steps: int) -> Callable[[int], float]:
+    """lr factor at step i: linear warm-up over 5% of the steps (>= 1), then cosine from 1 to 0.01."""
+    warm = max(1, steps // 20)
+
+    def factor(i: int) -> float:
+        if i < warm:
+            return (i + 1) / warm
+        t = (i - warm) / max(1, steps - warm)
+        return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * t))
+
+    return factor
+
+
+def reconstruction_loss(
+    encoder: Encoder, decoder: Decoder, image: torch.Tensor, feature_weight: float = FEATURE_WEIGHT
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Eq. 8 for a batch (B, 3, H, W): (total, pixel MSE, relative feature MSE); no feature pass if weight 0."""
+    size = (image.shape[-2], image.shape[-1])
+    with torch.no_grad():
+        target = encoder.encode(image, decoder.level)
+    recon = decoder(target, size)
+    pixel = F.mse_loss(recon, image.contiguous(memory_format=torch.channels_last))
+    if feature_weight == 0:
+        return pixel, pixel.detach(), torch.zeros_like(pixel)
+    feature = _relative_mse(encoder.encode(recon, decoder.level), target)
+    return pixel + feature_weight * feature, pixel.detach(), feature.detach()
+
+
+def _stage_loss(encoder: Encoder, decoder: Decoder, image: torch.Tensor) -> torch.Tensor:
+    """Relative MSE of stage ``level`` regressing relu{level-1}_1 from relu{level}_1."""
+    k = decoder.level
+    with torch.no_grad():
+        taps = encoder.taps(image, (k - 1, k))
+    out = decoder.stages[str(k)](taps[k], (taps[k - 1].shape[-2], taps[k - 1].shape[-1]))
+    return _relative_mse(out, taps[k - 1])
+
+
+@dataclass(frozen=True)
+class _Settings:
+    lr: float
+    device: torch.device
+    log: Log | None
+    progress: bool
+    feature_weight: float
+
+
+def _run_phase(
+    name: str,
+    level: int,
+    params: list[nn.Parameter],
+    loss_fn: Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, float]]],
+    stream: Iterator[torch.Tensor],
+    steps: int,
+    lr: float,
+    cfg: _Settings,
+) -> None:
+    """``steps`` Adam steps on ``params`` from ``lr`` (warm-up + cosine schedule, grad norm clipped at 1)."""
+    optimiser = torch.optim.Adam(params, lr=lr)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, _schedule(steps))
+    for step in tqdm(range(steps), desc=f"level {level} {name}", disable=not cfg.progress, leave=False):
+        loss, parts = loss_fn(next(stream).to(cfg.device))
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimiser.step()
+        if cfg.log is not None:
+            cfg.log({"level": level, "phase": name, "step": step, "steps": steps, "loss": loss.item(),
+                     "lr": scheduler.get_last_lr()[0], **parts})  # fmt: skip
+        scheduler.step()
+
+
+@torch.no_grad()
+def fit_output_conv(
+    encoder: Encoder, decoder: Decoder, stream: Iterator[torch.Tensor], batches: int, device: torch.device
+) -> float:
+    """Set the output conv (64 -> 3, 3x3, zero padding) to the least-squares fit of the images from its
+    input activations over ``batches`` batches; returns the fit's MSE. The exact optimum of the pixel term
+    given the rest of the decoder. Normal equations: per-image products in float32 (fast), accumulated and
+    solved in float64 with a tiny ridge (``LSQ_RIDGE`` times their mean diagonal)."""
+    conv = decoder.output_conv
+    dim = conv.in_channels * 9 + 1
+    gram = torch.zeros(dim, dim, dtype=torch.float64, device=device)
+    rhs = torch.zeros(dim, 3, dtype=torch.float64, device=device)
+    count, sq = 0, 0.0
+    for _ in range(batches):
+        image = next(stream).to(device)
+        size = (image.shape[-2], image.shape[-1])
+        acts = decoder.penultimate(encoder.encode(image, decoder.level), size)
+        for a, y in zip(acts, image, strict=True):  # one image at a time keeps the patch matrix small
+            patches = F.unfold(a.unsqueeze(0), 3, padding=1)[0]  # (64*9, HW), ordered (c, ky, kx) like weights
+            xt = torch.cat([patches, torch.ones_like(patches[:1])], dim=0)
+            t = y.reshape(3, -1)
+            gram += (xt @ xt.mT).double()
+            rhs += (xt @ t.mT).double()
+            sq += float(t.double().square().sum())
+            count += t.shape[1]
+    ridge = LSQ_RIDGE * gram.diagonal().mean()
+    solution = torch.linalg.solve(gram + ridge * torch.eye(dim, dtype=gram.dtype, device=device), rhs)
+    conv.weight.copy_(solution[:-1].mT.reshape(conv.weight.shape).float())
+    conv.bias.copy_(solution[-1].float())
+    # Residual from the normal equations: (|t|^2 - 2 s^T r + s^T G s) / (3 N).
+    sse = sq - 2 * float((solution * rhs).sum()) + float((solution * (gram @ solution)).sum())
+    return max(sse, 0.0) / (3 * count)
+
+
+def train_decoders(
+    encoder: Encoder,
+    images: ImageBatches,
+    levels: Iterable[int],
+    steps_per_level: int | Mapping[int, int],
+    lr: float = 1e-3,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+    log: Log | None = None,
+    progress: bool = False,
+    feature_weight: float = FEATURE_WEIGHT,
+) -> dict[int, Decoder]:
+    """Train one decoder per level in ``levels`` (level 0, RGB, needs none and is skipped), lowest first
+    so each warm-starts from the one below (see the module docstring for the schedule).
+
+    ``images``: batches (B, 3, h, w) float RGB in [0, 1], a callable or an iterable (e.g.
+    :func:`crop_sampler`); ``steps_per_level``: optimiser steps for each level >= 2 (level 1 is closed
+    form); ``log`` receives one dict per step (level, phase, step, steps, loss, lr, ...) and one per
+    closed-form fit (phase "lsq", mse). Returns {level: decoder} in eval mode on ``device``.
+    """
+    cfg = _Settings(lr, torch.device(device), log, progress, feature_weight)
+    encoder = encoder.to(cfg.device)
+    stream = batch_stream(images)
+    decoders: dict[int, Decoder] = {}
+    for level in sorted(set(levels) - {RGB_LEVEL}):
+        steps = steps_per_level[level] if isinstance(steps_per_level, Mapping) else steps_per_level
+        decoder = new_decoder(level, seed).to(cfg.device)
+        decoders[level] = _train_level(encoder, decoder, decoders.get(level - 1), stream, steps, cfg)
+    return decoders
+
+
+def _train_level(
+    encoder: Encoder,
+    decoder: Decoder,
+    below: Decoder | None,
+    stream: Iterator[torch.Tensor],
+    steps: int,
+    cfg: _Settings,
+) -> Decoder:
+    """One level's schedule (module docstring): warm start, stage phase, joint phase, output-conv fit."""
+    level = decoder.level
+    decoder.train()
+    if level > 1:
+        stage_steps, joint_lr = 0, cfg.lr
+        if below is not None:
+            decoder.load_state_dict(below.state_dict(), strict=False)
+            stage_steps, joint_lr = int(round(steps * STAGE_FRACTION)), cfg.lr * JOINT_LR_FACTOR
+            stage = list(decoder.stages[str(level)].parameters())
+            _run_phase("stage", level, stage, lambda im: (_stage_loss(encoder, decoder, im), {}), stream,
+                       stage_steps, cfg.lr, cfg)  # fmt: skip
+
+        def joint(im: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+            total, pixel, feature = reconstruction_loss(encoder, decoder, im, cfg.feature_weight)
+            return total, {"pixel": pixel.item(), "feature": feature.item()}
+
+        _run_phase("joint", level, list(decoder.parameters()), joint, stream, steps - stage_steps, joint_lr, cfg)
+    decoder.eval()
+    mse = fit_output_conv(encoder, decoder, stream, LSQ_BATCHES, cfg.device)
+    if cfg.log is not None:
+        cfg.log({"level": level, "phase": "lsq", "mse": mse})
+    return decoder.requires_grad_(False)
+
+
+@torch.no_grad()
+def reconstruction_psnr(
+    encoder: Encoder, decoders: Mapping[int, Decoder], images: Iterable[torch.Tensor], device: torch.device | str
+) -> dict[int, float]:
+    """PSNR (dB, peak 1) of clamp(Dec_k(F_k(I))) against I over all ``images`` batches, per level."""
+    sums = dict.fromkeys(decoders, 0.0)
+    count = 0
+    for image in images:
+        image = image.to(device)
+        size = (image.shape[-2], image.shape[-1])
+        taps = encoder.taps(image, decoders)
+        for level, decoder in decoders.items():
+            sums[level] += float((decoder(taps[level], size).clamp(0, 1) - image).square().sum())
+        count += image.numel()
+    if count == 0:
+        raise ValueError("reconstruction_psnr got no images")
+    return {level: 10.0 * math.log10(count / max(s, 1e-20)) for level, s in sums.items()}
+
+
+# -------------------------------------------------------------------------------------------- AE.pt
+
+
+@dataclass
+class AutoEncoder:
+    """A loaded AE.pt: the frozen encoder, the decoders by level, and what was recorded with them.
+
+    ``levels`` are the decoders' levels; level 0 (RGB WCT) needs no decoder and is always available.
+    ``ae_id`` (sha256 of encoder and decoder weights) identifies the AE for SPNs trained on it.
+    """
+
+    encoder: Encoder
+    encoder_info: EncoderInfo
+    decoders: dict[int, Decoder]
+    ae_id: str
+    config: dict[str, Any] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def levels(self) -> tuple[int, ...]:
+        return tuple(sorted(self.decoders))
+
+
+def autoencoder_id(encoder_sha256: str, decoders: Mapping[int, nn.Module]) -> str:
+    """sha256 over the encoder's weight hash and each decoder's (level order)."""
+    parts = [encoder_sha256] + [f"{k}:{weights_sha256(decoders[k].state_dict())}" for k in sorted(decoders)]
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()
+
+
+def _check_plain(value: Any, where: str) -> None:
+    """AE.pt's config/metrics must load under weights_only: str/int/float/bool/None, lists and dicts."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str | int):
+                raise TypeError(f"{where}: key {k!r} must be str or int")
+            _check_plain(v, f"{where}.{k}")
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            _check_plain(v, f"{where}[{i}]")
+    elif not isinstance(value, str | int | float | bool | type(None)):
+        raise TypeError(f"{where}: {type(value).__name__} is not a plain value (str/int/float/bool/None)")
+
+
+def save_autoencoder(
+    path: str | Path,
+    encoder_info: EncoderInfo,
+    decoders: Mapping[int, Decoder],
+    config: Mapping[str, Any],
+    metrics: Mapping[str, Any],
+) -> str:
+    """Write AE.pt atomically; returns its ``ae_id``.
+
+    A plain dict: format, version, encoder info, the encoder's state when it is random (rebuilt from the
+    seed here and checked against ``encoder_info.sha256``; pretrained weights are found again at load time
+    and checked by sha256), decoder state dicts by level, levels, config, metrics, ae_id.
+    """
+    _check_plain(dict(config), "config")
+    _check_plain(dict(metrics), "metrics")
+    record: dict[str, Any] = {
+        "format": AE_FORMAT,
+        "version": AE_VERSION,
+        "encoder_info": encoder_info.to_dict(),
+        "levels": sorted(decoders),
+        "decoders": {k: {n: t.detach().cpu().contiguous() for n, t in d.state_dict().items()} for k, d in decoders.items()},
+        "config": dict(config),
+        "metrics": dict(metrics),
+        "ae_id": autoencoder_id(encoder_info.sha256, decoders),
+    }  # fmt: skip
+    if encoder_info.source == "random":
+        state = random_encoder(encoder_info.seed).state_dict()
+        if weights_sha256(state) != encoder_info.sha256:
+            raise ValueError(f"encoder_info says random seed {encoder_info.seed}, but its sha256 does not match")
+        record["encoder_state"] = {n: t.contiguous() for n, t in state.items()}
+    with atomic_path(path) as tmp:
+        torch.save(record, tmp)
+    return record["ae_id"]
+
+
+def _pretrained_encoder(path: Path, info: EncoderInfo, vgg_weights: Path | None) -> Encoder:
+    recorded = Path(info.path) if info.path else None
+    candidates = [p for p in (vgg_weights, recorded, hub_vgg19_weights()) if p is not None and p.exists()]
+    if not candidates:
+        raise DataError(path, f"its encoder weights {info.path} are not there (and none in the torch hub cache)")
+    encoder, found = load_encoder(candidates[0], info.seed)
+    if found.sha256 != info.sha256:
+        raise DataError(path, f"encoder weights {candidates[0]} differ from those the decoders were trained with")
+    return encoder
+
+
+def load_autoencoder(
+    path: str | Path, device: torch.device | str = "cpu", vgg_weights: Path | None = None
+) -> AutoEncoder:
+    """Read AE.pt (see :func:`save_autoencoder`) onto ``device``. A pretrained encoder is loaded from
+    ``vgg_weights``, else the recorded path, else the torch hub cache, and must match the recorded sha256.
+    DataError names the file if it is unreadable, of another format/version, or inconsistent."""
+    path = Path(path)
+    try:
+        record = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for unreadable / non-torch files
+        raise DataError(path, f"cannot read the auto-encoder file: {e}") from None
+    if not isinstance(record, dict) or record.get("format") != AE_FORMAT:
+        raise DataError(path, f"not an STM auto-encoder file (expected format {AE_FORMAT!r})")
+    if record.get("version") != AE_VERSION:
+        raise DataError(path, f"auto-encoder file version {record.get('version')!r}, this code reads {AE_VERSION}")
+    try:
+        info = EncoderInfo.from_dict(record["encoder_info"])
+        levels, states, ae_id = list(record["levels"]), record["decoders"], str(record["ae_id"])
+        config, metrics = dict(record["config"]), dict(record["metrics"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataError(path, f"auto-encoder file lacks or garbles a field: {e!r}") from None
+    if info.source == "random":
+        if "encoder_state" not in record:
+            raise DataError(path, "random encoder recorded without its weights (encoder_state)")
+        encoder = Encoder()
+        load_state(encoder, record["encoder_state"], path)
+        if weights_sha256(encoder.state_dict()) != info.sha256:
+            raise DataError(path, "stored encoder weights do not match their recorded sha256")
+    else:
+        encoder = _pretrained_encoder(path, info, vgg_weights)
+    decoders: dict[int, Decoder] = {}
+    for level in levels:
+        if level not in VGG_LEVELS or level not in states:
+            raise DataError(path, f"level {level!r} has no decoder weights or is not a VGG level (1..5)")
+        decoder = Decoder(level)
+        try:
+            decoder.load_state_dict(states[level])
+        except RuntimeError as e:
+            raise DataError(path, f"decoder for level {level} does not fit: {e}") from None
+        decoders[level] = decoder.requires_grad_(False).eval().to(device)
+    if autoencoder_id(info.sha256, decoders) != ae_id:
+        raise DataError(path, "weights do not match the recorded ae_id (corrupt or edited file)")
+    return AutoEncoder(encoder.to(device), info, decoders, ae_id, config, metrics)
