@@ -1,0 +1,721 @@
+"""The stylegen training stages behind ``stylegen fit-ae``, ``stylegen sparse`` and ``stylegen fit-spn``.
+
+fit-ae (:func:`fit_autoencoder`): the STM decoders (:func:`stylegen.decoder.train_decoders`) on random crops
+of the training list's images at their own size: every view named in the list's pair lists, every light,
+labeled and unlabeled alike (the auto-encoder never sees GT). A seeded set of ``held_out`` images is kept out
+of training; the reconstruction PSNR per level is measured on crops of them.
+
+sparse (:func:`build_sparse`): per scene, COLMAP points with the known cameras
+(:func:`stylegen.sparse.load_or_build`), from one light's images at their own size and the cameras at that
+size, cached as ``SPARSE_DIR/{scene}.npz``.
+
+fit-spn (:func:`fit_spn`): the GPM on Eq. 10 (:func:`stylegen.spn.spn_loss`). Its input is the auto-encoder's
+own distortion, :func:`reconstruct`: the image through the AE's decoders coarse to fine (deepest level
+first), each level encoding the previous level's output and decoding it again, WITHOUT the WCT; i.e. what
+``wct.stylize`` does with alpha = 0, so the SPN learns to undo what the decoders do to an image (method.md:
+most of the geometry loss comes from the decoders). Guide and target are the original images. One sample
+(reference + sources of a pair.txt entry, one light) per step, drawn with a seeded generator; one random crop
+offset shared by its views. The sparse term uses the COLMAP points of the sample's scene seen in the
+reference and in each source view (:func:`crop_correspondences`); a scene without points trains on the dense
+term alone. The reconstructions are computed once per image on the whole image (as render distorts whole
+images) and kept in memory up to ``cache_gb``. ``held_out`` samples are kept out of training together with
+every training sample that shares an image with them; PSNR of x and of SPN(x) against I is measured on them.
+
+Reproducibility and reuse: every random choice comes from ``numpy.random.default_rng([seed, purpose])`` or a
+torch generator seeded from the seed, so a CPU run is repeated exactly. AE.pt and SPN.pt record every option
+(``config``) and what the result depends on; when the file exists and that matches the request the stage is
+skipped (``force`` retrains). Identity = the training settings (not the device, log path or dataset path),
+the dataset fingerprint (:meth:`common.datasets.MVSDataset.fingerprint`: scenes, pairs and lights; not the
+pixel contents), and the encoder (source, path, sha256) for fit-ae, or the AE's ``ae_id`` and the sha256 of
+the sparse caches for fit-spn.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from common.datasets import MVSDataset
+from common.errors import DataError
+from common.io import PairEntry, read_image
+from stylegen.decoder import Decoder, crop_sampler, load_autoencoder, reconstruction_psnr, save_autoencoder
+from stylegen.decoder import train_decoders as run_decoder_training
+from stylegen.sparse import SparseOptions, SparseScene, load_or_build
+from stylegen.spn import SPN, SparseCorrespondences, load_spn, save_spn, spn_loss
+from stylegen.vgg import CHANNELS, RGB_LEVEL, Encoder, load_encoder
+
+# MVSDataset exposes a scene's pair lists only through its samples' sources, num_views - 1 of them: opened with
+# this many views, a sample lists every source of its pair.txt entry (real pair files hold 10).
+ALL_SOURCES_VIEWS = 64
+AE_EVAL_BATCHES = 4  # batches of held-out crops for the AE's PSNR
+FINAL_LOSS_SHARE = 10  # final losses: mean over the last 1/10 of the steps
+PURPOSE_HELD_OUT, PURPOSE_POOL, PURPOSE_CROPS, PURPOSE_EVAL, PURPOSE_SAMPLES, PURPOSE_INIT = range(6)
+
+# Per-dataset defaults (the Makefile's PROFILE). demo: the synthetic demo data (160x128), sized for `make all` on
+# 2 CPU cores (measured: fit-ae about 2.3 minutes, fit-spn about 2); dtu (640x512) and blendedmvs (768x576):
+# meant for a GPU.
+AE_PROFILES: dict[str, dict[str, int]] = {
+    "demo": {"steps_per_level": 40, "crop": 96, "batch": 8, "max_images": 0},
+    "dtu": {"steps_per_level": 2000, "crop": 256, "batch": 8, "max_images": 1024},
+    "blendedmvs": {"steps_per_level": 2000, "crop": 256, "batch": 8, "max_images": 1024},
+}
+# The SPN's gate head (tanh) saturates at +-1 within ~25 Adam steps at lr 1e-3 and learning stops there
+# (measured on the demo data: 100% of the gates past 0.99, held-out gain 0.49 dB); at 1e-4 about a third
+# saturate and the gain is 0.58 dB; 3e-5 learns almost nothing in 150 steps.
+SPN_LR = 1e-4
+SPN_PROFILES: dict[str, dict[str, int]] = {
+    "demo": {"steps": 150, "crop": 128},
+    "dtu": {"steps": 4000, "crop": 256},
+    "blendedmvs": {"steps": 4000, "crop": 256},
+}
+
+
+# ---------------------------------------------------------------------------------------------- options
+
+
+def select_device(name: str) -> torch.device:
+    """The device named: auto (CUDA when available, else the CPU), cpu or cuda[:i] (ValueError without CUDA)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise ValueError(f"device must be auto, cpu or cuda, got {name!r}")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("device cuda asked for, but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def parse_levels(text: str) -> tuple[int, ...]:
+    """Levels from text such as "5,4,3,2,1" or "rgb,1", deepest first (the STM's coarse-to-fine order, whatever
+    the order given). "rgb" or 0 is WCT on raw RGB, which needs no decoder. ValueError for anything else."""
+    names = [t.strip().lower() for t in text.split(",") if t.strip()]
+    levels = [RGB_LEVEL if t == "rgb" else int(t) if t.isdigit() else -1 for t in names]
+    bad = [t for t, k in zip(names, levels, strict=True) if k not in CHANNELS]
+    if not names or bad:
+        raise ValueError(f"levels are a comma-separated list of rgb (or 0) and 1..5, got {text!r}")
+    if len(set(levels)) != len(levels):
+        raise ValueError(f"levels repeat one: {text!r}")
+    return tuple(sorted(levels, reverse=True))
+
+
+def list_option(name: str) -> str | None:
+    """The ``--list`` value for MVSDataset: "all" means every scene (None)."""
+    return None if name == "all" else name
+
+
+def _resolved(profiles: Mapping[str, Mapping[str, int]], profile: str, given: Mapping[str, Any]) -> dict[str, Any]:
+    if profile not in profiles:
+        raise ValueError(f"unknown profile {profile!r}; expected one of {', '.join(profiles)}")
+    return {**profiles[profile], **{k: v for k, v in given.items() if v is not None}}
+
+
+@dataclass(frozen=True)
+class AESettings:
+    """What fit-ae's result depends on. levels: deepest first (:func:`parse_levels`); steps_per_level:
+    optimiser steps of each level >= 2 (level 1 is solved in closed form); crop: square crop side (px);
+    batch: crops per step; lr: Adam's peak rate; seed: every random choice (encoder when random, decoder
+    init, held-out images, crops); max_images: training images drawn from the pool (0: all); held_out:
+    images kept out of training for the PSNR."""
+
+    list_name: str
+    levels: tuple[int, ...]
+    steps_per_level: int
+    crop: int
+    batch: int
+    lr: float = 1e-3
+    seed: int = 0
+    max_images: int = 0
+    held_out: int = 8
+
+    @classmethod
+    def from_profile(cls, profile: str, **given: Any) -> AESettings:
+        """Options given (not None) over the profile's defaults (:data:`AE_PROFILES`)."""
+        return cls(**_resolved(AE_PROFILES, profile, given))
+
+    def __post_init__(self) -> None:
+        _check_positive(steps_per_level=self.steps_per_level, batch=self.batch, held_out=self.held_out, lr=self.lr)
+        if self.crop < 16:
+            raise ValueError(f"crop must be >= 16 px (level 5 features are crop / 16), got {self.crop}")
+        if self.max_images < 0 or self.seed < 0:
+            raise ValueError(f"max_images and seed must be >= 0, got {self.max_images} and {self.seed}")
+
+
+@dataclass(frozen=True)
+class SPNSettings:
+    """What fit-spn's result depends on. views: reference + sources per sample; size: input (W, H) or None
+    for the images' own size; steps: optimiser steps, one sample each; crop: square crop side (px; 0: whole
+    images); lr: Adam's initial rate (cosine decay to lr / 100); sparse_weight: weight of Eq. 10's sparse
+    term; seed: every random choice (SPN init, held-out samples, draws, crops); held_out: samples kept out
+    of training (with every sample sharing an image with them) for the PSNR."""
+
+    list_name: str
+    steps: int
+    crop: int
+    views: int = 3
+    size: tuple[int, int] | None = None
+    lr: float = SPN_LR
+    sparse_weight: float = 1.0
+    seed: int = 0
+    held_out: int = 4
+
+    @classmethod
+    def from_profile(cls, profile: str, **given: Any) -> SPNSettings:
+        """Options given (not None) over the profile's defaults (:data:`SPN_PROFILES`)."""
+        return cls(**_resolved(SPN_PROFILES, profile, given))
+
+    def __post_init__(self) -> None:
+        _check_positive(steps=self.steps, held_out=self.held_out, lr=self.lr)
+        if self.views < 2:
+            raise ValueError(f"views must be >= 2 (reference + a source), got {self.views}")
+        if self.crop < 0 or self.sparse_weight < 0 or self.seed < 0:
+            raise ValueError("crop, sparse_weight and seed must be >= 0")
+
+
+def _check_positive(**values: float) -> None:
+    bad = {k: v for k, v in values.items() if not v > 0}
+    if bad:
+        raise ValueError(f"must be > 0: {bad}")
+
+
+def _seed(seed: int, purpose: int) -> int:
+    """An int seed for one purpose, derived from the run's seed."""
+    return int(np.random.SeedSequence([seed, purpose]).generate_state(1)[0])
+
+
+def _rng(seed: int, purpose: int) -> np.random.Generator:
+    return np.random.default_rng([seed, purpose])
+
+
+def _plain(record: Mapping[str, Any]) -> dict[str, Any]:
+    """``record`` as JSON would give it back (tuples become lists), as recorded in AE.pt and SPN.pt."""
+    return json.loads(json.dumps(record))
+
+
+def _same(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+    """Equal as JSON (tuples and lists alike)."""
+    return _plain(a) == _plain(b)
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What a fit command did: the file, whether it was already complete (nothing trained), its metrics."""
+
+    path: Path
+    skipped: bool
+    metrics: dict[str, Any]
+
+
+LogWriter = Callable[[Mapping[str, Any]], None]
+
+
+@contextlib.contextmanager
+def jsonl_log(path: Path) -> Iterator[LogWriter]:
+    """A fresh JSON-lines log at ``path``; yields ``write(record)`` (one line, flushed)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+
+        def write(record: Mapping[str, Any]) -> None:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+
+        yield write
+
+
+def default_log(out: Path) -> Path:
+    """The log beside an output file: ``AE.pt`` -> ``AE.pt.log.jsonl``."""
+    return out.with_name(out.name + ".log.jsonl")
+
+
+# ---------------------------------------------------------------------------------------------- dataset
+
+
+def open_dataset(data: Path, list_name: str, layout: str = "auto", **options: Any) -> MVSDataset:
+    """The dataset without GT (no stage here reads it); DataError for bad data, before any work."""
+    return MVSDataset(data, list_name=list_option(list_name), layout=layout, load_depth=False, **options)
+
+
+def pair_lists(dataset: MVSDataset) -> dict[str, dict[int, tuple[int, ...]]]:
+    """Per scene, reference -> its usable pair.txt sources, of a dataset opened with ``num_views`` =
+    :data:`ALL_SOURCES_VIEWS` (so that its samples list every source)."""
+    pairs: dict[str, dict[int, tuple[int, ...]]] = {}
+    for scene, ref, sources, _ in dataset.keys:
+        pairs.setdefault(scene, {})[ref] = tuple(dict.fromkeys(sources))  # drops pick_sources' padding
+    return pairs
+
+
+def scene_views(pairs: Mapping[int, Sequence[int]]) -> list[int]:
+    """Every view a scene's pair lists name, sorted."""
+    return sorted(set(pairs) | {s for sources in pairs.values() for s in sources})
+
+
+# ----------------------------------------------------------------------------------------------- fit-ae
+
+
+def _identity_ae(settings: AESettings, fingerprint: str, encoder: Mapping[str, Any]) -> dict[str, Any]:
+    return {"settings": asdict(settings), "dataset_fingerprint": fingerprint, "encoder": dict(encoder)}
+
+
+def _reusable_ae(out: Path, identity: Mapping[str, Any], vgg_weights: Path | None) -> dict[str, Any] | None:
+    """The metrics of ``out`` when it exists and was made for ``identity``, else None (with the reason)."""
+    if not out.exists():
+        return None
+    try:
+        existing = load_autoencoder(out, "cpu", vgg_weights)
+    except DataError as e:
+        print(f"{out}: cannot be reused ({e}); training again")
+        return None
+    if _same(existing.config.get("identity", {}), identity):
+        return existing.metrics
+    print(f"{out}: made for other settings, data or encoder; training again")
+    return None
+
+
+def _ae_images(
+    dataset: MVSDataset, pairs: Mapping[str, Mapping[int, Sequence[int]]], settings: AESettings, progress: bool
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(training images, held-out images): float RGB (H, W, 3) at their own size, chosen with the seed."""
+    scene_lights = {(scene, light) for scene, _, _, light in dataset.keys}
+    paths = sorted({dataset.image_path(s, v, light) for s, light in scene_lights for v in scene_views(pairs[s])})
+    if settings.held_out >= len(paths):
+        raise ValueError(f"held_out {settings.held_out} leaves no training image of the {len(paths)} in the list")
+    order = _rng(settings.seed, PURPOSE_HELD_OUT).permutation(len(paths))
+    held, pool = sorted(order[: settings.held_out]), order[settings.held_out :]
+    if 0 < settings.max_images < len(pool):
+        pool = _rng(settings.seed, PURPOSE_POOL).choice(pool, settings.max_images, replace=False)
+    chosen = [paths[i] for i in sorted(pool)]
+    train = [read_image(p) for p in tqdm(chosen, desc="reading images", leave=False, disable=not progress)]
+    small = [(p, im.shape) for p, im in zip(chosen, train, strict=True) if min(im.shape[:2]) < settings.crop]
+    if small:
+        p, shape = small[0]
+        raise DataError(p, f"is {shape[1]}x{shape[0]}, smaller than the crop {settings.crop}; lower --crop")
+    return train, [read_image(paths[i]) for i in held]
+
+
+def fit_autoencoder(
+    data: Path,
+    out: Path,
+    settings: AESettings,
+    vgg_weights: Path | None = None,
+    layout: str = "auto",
+    device: str = "auto",
+    log: Path | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> FitResult:
+    """Train the decoders of ``settings.levels`` on the dataset's images and write AE.pt (module docstring).
+
+    The encoder: ``vgg_weights``, else the torch hub cache's VGG19, else a random one from the seed
+    (:func:`stylegen.vgg.load_encoder`, which warns). Skipped when ``out`` is complete for the same settings,
+    dataset and encoder, unless ``force``. DataError / ValueError for bad input before training starts.
+    """
+    torch_device = select_device(device)
+    dataset = open_dataset(data, settings.list_name, layout, num_views=ALL_SOURCES_VIEWS)
+    pairs = pair_lists(dataset)
+    vgg_path = None if vgg_weights is None else Path(vgg_weights).resolve()
+    encoder, info = load_encoder(vgg_path, settings.seed)
+    identity = _identity_ae(settings, dataset.fingerprint(), info.to_dict())
+    if not force and (metrics := _reusable_ae(out, identity, vgg_path)) is not None:
+        return FitResult(out, True, metrics)
+    train, held = _ae_images(dataset, pairs, settings, progress)
+    log_path = log or default_log(out)
+    config = _plain({**asdict(settings), "data": str(data), "vgg_weights": None if vgg_path is None else str(vgg_path),
+                     "device": str(torch_device), "log": str(log_path), "identity": identity})  # fmt: skip
+    start = time.perf_counter()
+    with jsonl_log(log_path) as write:
+        write({"event": "config", **config})
+        decoders = run_decoder_training(
+            encoder,
+            crop_sampler(train, (settings.crop, settings.crop), settings.batch, _seed(settings.seed, PURPOSE_CROPS)),
+            settings.levels,
+            settings.steps_per_level,
+            lr=settings.lr,
+            seed=settings.seed,
+            device=torch_device,
+            log=lambda record: write({"event": "step", **record}),
+            progress=progress,
+        )
+        sampler = crop_sampler(held, (settings.crop, settings.crop), settings.batch, _seed(settings.seed, PURPOSE_EVAL))
+        psnr = reconstruction_psnr(encoder, decoders, [sampler() for _ in range(AE_EVAL_BATCHES)], torch_device)
+        metrics = {
+            "psnr_db": {str(k): round(v, 3) for k, v in sorted(psnr.items())},
+            "train_images": len(train),
+            "held_out_images": len(held),
+            "encoder_source": info.source,
+            "seconds": round(time.perf_counter() - start, 1),
+        }
+        write({"event": "metrics", **metrics})
+    save_autoencoder(out, info, decoders, config, metrics)
+    return FitResult(out, False, metrics)
+
+
+# ----------------------------------------------------------------------------------------------- sparse
+
+
+@dataclass(frozen=True)
+class SparseReport:
+    """One scene's sparse result: views used, points, observations, mean reprojection error (px, NaN when
+    there is no point), seconds spent, whether the cache was reused."""
+
+    scene: str
+    views: int
+    points: int
+    observations: int
+    mean_error: float
+    seconds: float
+    reused: bool
+
+
+def _file_state(path: Path) -> tuple[int, int] | None:
+    return (path.stat().st_ino, path.stat().st_mtime_ns) if path.exists() else None
+
+
+def build_sparse(
+    data: Path,
+    out_dir: Path,
+    list_name: str = "train",
+    light: int = 0,
+    options: SparseOptions = SparseOptions(),
+    layout: str = "auto",
+) -> list[SparseReport]:
+    """Triangulate (or reuse the cache of) every scene of the list: ``out_dir/{scene}.npz`` from the images
+    of ``light`` at their own size, every view of the scene's pair lists, the cameras at that size and the
+    pairs (used when ``options.pair_guided``). A scene lacking the light is a DataError before any work."""
+    dataset = open_dataset(data, list_name, layout, num_views=ALL_SOURCES_VIEWS, lights=light)
+    pairs = pair_lists(dataset)
+    reports = []
+    for scene in tqdm(dataset.scenes, desc="sparse scenes", leave=False):
+        views = scene_views(pairs[scene])
+        cache = out_dir / f"{scene}.npz"
+        before = _file_state(cache)
+        start = time.perf_counter()
+        result = load_or_build(
+            cache,
+            {v: dataset.image_path(scene, v, light) for v in views},
+            {v: dataset.camera(scene, v) for v in views},
+            out_dir,
+            [PairEntry(ref, src, (0.0,) * len(src)) for ref, src in pairs[scene].items()],  # scores unused
+            options,
+            scene=scene,
+        )
+        reports.append(
+            SparseReport(
+                scene,
+                len(views),
+                result.num_points,
+                len(result.obs_point),
+                float(result.error.mean()) if result.num_points else math.nan,
+                time.perf_counter() - start,
+                before is not None and _file_state(cache) == before,
+            )
+        )
+    return reports
+
+
+def sparse_table(reports: Sequence[SparseReport]) -> str:
+    """The report table: one row per scene and a total row; empty scenes are named below it."""
+    rows = [f"{'scene':<24} {'views':>5} {'points':>8} {'obs':>9} {'err px':>7} {'time s':>7}  cache"]
+    for r in reports:
+        err = "-" if math.isnan(r.mean_error) else f"{r.mean_error:.3f}"
+        rows.append(f"{r.scene:<24} {r.views:>5} {r.points:>8} {r.observations:>9} {err:>7} {r.seconds:>7.1f}  "
+                    f"{'reused' if r.reused else 'built'}")  # fmt: skip
+    total = sum(r.seconds for r in reports)
+    rows.append(f"{'total':<24} {sum(r.views for r in reports):>5} {sum(r.points for r in reports):>8} "
+                f"{sum(r.observations for r in reports):>9} {'':>7} {total:>7.1f}")  # fmt: skip
+    empty = [r.scene for r in reports if r.points == 0]
+    if empty:
+        rows.append(f"WARNING: {len(empty)} scene(s) with no sparse point: {', '.join(empty)} "
+                    "(fit-spn falls back to the dense term for them)")  # fmt: skip
+    return "\n".join(rows)
+
+
+# ---------------------------------------------------------------------------------------------- fit-spn
+
+
+@torch.no_grad()
+def reconstruct(encoder: Encoder, decoders: Mapping[int, Decoder], image: torch.Tensor) -> torch.Tensor:
+    """The SPN's training input x = Dec(F(I)): ``image`` (B, 3, H, W) in [0, 1] through every decoder's level,
+    deepest first, each level encoding the previous level's output (as ``wct.stylize`` with alpha = 0: the
+    same chain without the transform); intermediate results unclamped, the result clamped to [0, 1]."""
+    size = (image.shape[-2], image.shape[-1])
+    x = image
+    for level in sorted(decoders, reverse=True):
+        x = decoders[level](encoder.encode(x, level), size)
+    return x.clamp(0.0, 1.0)
+
+
+ImageKey = tuple[str, int, int]  # (scene, view, light)
+
+
+class ReconstructionCache:
+    """x = :func:`reconstruct` per image, kept (on the device it was computed on) while the total stays under
+    ``limit_bytes``. The images a call lacks are computed together, in one batch (1.5-2x faster per image on
+    the CPU than one at a time); results then differ from one-at-a-time ones by float rounding only, so a run
+    is repeated exactly for the same draws and limit, and another limit changes nothing more than rounding."""
+
+    def __init__(self, encoder: Encoder, decoders: Mapping[int, Decoder], limit_bytes: int) -> None:
+        self._encoder, self._decoders, self._limit = encoder, decoders, limit_bytes
+        self._store: dict[ImageKey, torch.Tensor] = {}
+        self._bytes = 0
+
+    def __call__(self, keys: Sequence[ImageKey], images: torch.Tensor) -> torch.Tensor:
+        """x (N, 3, H, W) of ``images`` (N, 3, H, W), image i being ``keys[i]``."""
+        missing = {key: i for i, key in enumerate(keys) if key not in self._store}
+        fresh: dict[ImageKey, torch.Tensor] = {}
+        if missing:
+            computed = reconstruct(self._encoder, self._decoders, images[list(missing.values())])
+            for key, x in zip(missing, computed, strict=True):
+                fresh[key] = x
+                if self._bytes + x.numel() * x.element_size() <= self._limit:
+                    self._store[key] = x
+                    self._bytes += x.numel() * x.element_size()
+        return torch.stack([fresh[key] if key in fresh else self._store[key] for key in keys])
+
+
+def _within(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(P,) bool: the pixel lies within the outer pixel centres of a width x height image."""
+    return (uv[:, 0] >= 0) & (uv[:, 0] <= width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= height - 1)
+
+
+def crop_correspondences(
+    scene: SparseScene,
+    ref: int,
+    sources: Sequence[int],
+    scale: tuple[float, float],
+    offset: tuple[int, int],
+    size: tuple[int, int],
+) -> SparseCorrespondences:
+    """The points of ``scene`` seen in ``ref`` and in each source, in a crop of the resized images.
+
+    Pixels (u, v) at the scene's image size are resized by ``scale`` = (sx, sy) (u' = sx * u, as
+    ``Camera.scaled``), shifted by the crop's top-left ``offset`` = (x0, y0), and kept where both lie within
+    the crop's outer pixel centres, [0, w - 1] x [0, h - 1] for ``size`` = (w, h): bilinear samples there
+    read only pixels of the crop."""
+    factor, shift = np.asarray(scale, np.float64), np.asarray(offset, np.float64)
+    ref_sets, src_sets = [], []
+    for src in sources:
+        ref_uv, src_uv = (uv * factor - shift for uv in scene.pairs(ref, src))
+        keep = _within(ref_uv, *size) & _within(src_uv, *size)
+        ref_sets.append(torch.from_numpy(ref_uv[keep].astype(np.float32)))
+        src_sets.append(torch.from_numpy(src_uv[keep].astype(np.float32)))
+    return SparseCorrespondences(tuple(ref_sets), tuple(src_sets))
+
+
+def load_sparse_dir(sparse_dir: Path, scenes: Sequence[str]) -> tuple[dict[str, SparseScene], str]:
+    """Every scene's cache ``sparse_dir/{scene}.npz`` and a sha256 over their contents.
+
+    DataError naming the folder and the scenes when caches are missing, or the file when one is malformed."""
+    missing = [s for s in scenes if not (sparse_dir / f"{s}.npz").is_file()]
+    if missing:
+        shown = ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else "")
+        raise DataError(
+            sparse_dir, f"has no sparse cache for {len(missing)} scene(s) of the list: {shown} (run stylegen sparse)"
+        )
+    digest = hashlib.sha256()
+    loaded = {}
+    for scene in scenes:
+        path = sparse_dir / f"{scene}.npz"
+        digest.update(f"{scene}:{hashlib.sha256(path.read_bytes()).hexdigest()}|".encode())
+        loaded[scene] = SparseScene.load(path)
+    return loaded, digest.hexdigest()
+
+
+def _check_sparse_sizes(dataset: MVSDataset, sparse: Mapping[str, SparseScene], sparse_dir: Path) -> None:
+    """Each cache must come from images of the scene's own size (read from one of its images)."""
+    for scene, points in sparse.items():
+        scene_key = next(k for k in dataset.keys if k[0] == scene)
+        height, width = read_image(dataset.image_path(scene, scene_key[1], scene_key[3])).shape[:2]
+        if points.image_size != (width, height):
+            w, h = points.image_size
+            raise DataError(
+                sparse_dir / f"{scene}.npz",
+                f"was built from {w}x{h} images, scene {scene}'s are {width}x{height}; run stylegen sparse again",
+            )
+
+
+def _held_out_samples(dataset: MVSDataset, count: int, seed: int) -> tuple[list[int], list[int]]:
+    """(held-out sample indices, training sample indices): ``count`` samples drawn with the seed, and every
+    sample that shares no image (scene, view, light) with them."""
+    if count >= len(dataset):
+        raise ValueError(f"held_out {count} leaves no training sample of the {len(dataset)} in the list")
+    held = sorted(int(i) for i in _rng(seed, PURPOSE_HELD_OUT).permutation(len(dataset))[:count])
+    images = {(s, v, light) for s, r, src, light in (dataset.keys[i] for i in held) for v in (r, *src)}
+    train = [
+        i for i, (s, r, src, light) in enumerate(dataset.keys) if not any((s, v, light) in images for v in (r, *src))
+    ]
+    if not train:
+        raise ValueError(f"every sample shares an image with the {count} held-out one(s); lower held_out")
+    return held, train
+
+
+def new_spn(seed: int) -> SPN:
+    """An SPN with PyTorch's default initialisation drawn from ``seed`` (the global RNG is left untouched)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(_seed(seed, PURPOSE_INIT))
+        return SPN()
+
+
+def _views(dataset: MVSDataset, index: int) -> tuple[str, tuple[int, ...], int]:
+    scene, ref, sources, light = dataset.keys[index]
+    return scene, (ref, *sources), light
+
+
+@torch.no_grad()
+def _held_out_psnr(
+    spn: SPN, dataset: MVSDataset, held: Sequence[int], cache: ReconstructionCache, device: torch.device
+) -> tuple[float, float]:
+    """PSNR (dB, peak 1) of x and of clamp(SPN(x, I)) against I over every view of the held-out samples."""
+    spn.eval()
+    before = after = 0.0
+    count = 0
+    for index in held:
+        scene, views, light = _views(dataset, index)
+        images = dataset[index]["imgs"].to(device)
+        x = cache([(scene, v, light) for v in views], images)
+        before += float((x - images).square().sum())
+        after += float((spn(x, images).clamp(0.0, 1.0) - images).square().sum())
+        count += images.numel()
+    return _psnr(before, count), _psnr(after, count)
+
+
+def _psnr(sse: float, count: int) -> float:
+    return 10.0 * math.log10(count / max(sse, 1e-20))
+
+
+def _reusable_spn(out: Path, identity: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The metrics of ``out`` when it exists and was made for ``identity``, else None (with the reason)."""
+    if not out.exists():
+        return None
+    try:
+        existing = load_spn(out, "cpu")
+    except DataError as e:
+        print(f"{out}: cannot be reused ({e}); training again")
+        return None
+    if existing.ae_id == identity["ae_id"] and _same(existing.config.get("identity", {}), identity):
+        return existing.metrics
+    print(f"{out}: made for other settings, data, sparse points or auto-encoder; training again")
+    return None
+
+
+def _crop_window(rng: np.random.Generator, crop: int, size: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
+    """((x0, y0), (w, h)) of a random crop of side ``crop`` in an image of ``size`` (W, H); 0: the image."""
+    if crop == 0:
+        return (0, 0), size
+    return (int(rng.integers(size[0] - crop + 1)), int(rng.integers(size[1] - crop + 1))), (crop, crop)
+
+
+def fit_spn(
+    data: Path,
+    ae_path: Path,
+    sparse_dir: Path,
+    out: Path,
+    settings: SPNSettings,
+    layout: str = "auto",
+    device: str = "auto",
+    log: Path | None = None,
+    force: bool = False,
+    cache_gb: float = 4.0,
+    progress: bool = True,
+) -> FitResult:
+    """Train the GPM's SPN on Eq. 10 with the AE's reconstructions and the sparse points; write SPN.pt
+    (module docstring). Refuses (DataError) an unreadable AE.pt and a sparse folder lacking scenes of the
+    list before any work; skipped when ``out`` is complete for the same settings, data, sparse points and
+    AE, unless ``force``."""
+    torch_device = select_device(device)
+    dataset = open_dataset(data, settings.list_name, layout, num_views=settings.views, size=settings.size)
+    ae = load_autoencoder(ae_path, torch_device)
+    sparse, sparse_sha = load_sparse_dir(sparse_dir, dataset.scenes)
+    identity = {"settings": asdict(settings), "dataset_fingerprint": dataset.fingerprint(),
+                "sparse_sha256": sparse_sha, "ae_id": ae.ae_id}  # fmt: skip
+    if not force and (metrics := _reusable_spn(out, identity)) is not None:
+        return FitResult(out, True, metrics)
+    _check_sparse_sizes(dataset, sparse, sparse_dir)
+    small = [s for s in dataset.scenes if settings.crop > min(dataset.input_size(s))]
+    if small:
+        w, h = dataset.input_size(small[0])
+        raise ValueError(f"crop {settings.crop} is larger than scene {small[0]}'s {w}x{h} images; lower crop")
+    held, train = _held_out_samples(dataset, settings.held_out, settings.seed)
+    log_path = log or default_log(out)
+    config = {**asdict(settings), "data": str(data), "ae": str(ae_path), "sparse": str(sparse_dir),
+              "device": str(torch_device), "log": str(log_path), "cache_gb": cache_gb, "identity": identity}  # fmt: skip
+    start = time.perf_counter()
+    spn = new_spn(settings.seed).to(torch_device)
+    cache = ReconstructionCache(ae.encoder, ae.decoders, int(cache_gb * 2**30))
+    with jsonl_log(log_path) as write:
+        write({"event": "config", **config})
+        history = _train_spn(spn, dataset, train, sparse, cache, settings, torch_device, write, progress)
+        psnr_x, psnr_spn = _held_out_psnr(spn, dataset, held, cache, torch_device)
+        tail = history[-max(1, settings.steps // FINAL_LOSS_SHARE) :]
+        with_points = [h["sparse"] for h in tail if h["points"] > 0]
+        metrics = {
+            "final_dense": float(np.mean([h["dense"] for h in tail])),
+            "final_sparse": float(np.mean(with_points)) if with_points else None,
+            "dense_only_steps": sum(h["points"] == 0 for h in history),
+            "scenes_without_points": [s for s in dataset.scenes if sparse[s].num_points == 0],
+            "psnr_x_db": round(psnr_x, 3),
+            "psnr_spn_db": round(psnr_spn, 3),
+            "train_samples": len(train),
+            "held_out_samples": len(held),
+            "seconds": round(time.perf_counter() - start, 1),
+        }
+        write({"event": "metrics", **metrics})
+    save_spn(out, spn.cpu(), ae.ae_id, config, metrics)
+    return FitResult(out, False, metrics)
+
+
+def _train_spn(
+    spn: SPN,
+    dataset: MVSDataset,
+    train: Sequence[int],
+    sparse: Mapping[str, SparseScene],
+    cache: ReconstructionCache,
+    settings: SPNSettings,
+    device: torch.device,
+    write: LogWriter,
+    progress: bool,
+) -> list[dict[str, Any]]:
+    """The optimisation loop: Adam, cosine decay to lr / 100, gradient norm clipped at 1; returns the log."""
+    optimiser = torch.optim.Adam(spn.parameters(), lr=settings.lr)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, settings.steps, eta_min=settings.lr / 100)
+    rng = _rng(settings.seed, PURPOSE_SAMPLES)
+    history = []
+    start = time.perf_counter()
+    spn.train()
+    bar = tqdm(range(settings.steps), desc="fit-spn", disable=not progress, leave=False)
+    for step in bar:
+        index = train[int(rng.integers(len(train)))]
+        scene, views, light = _views(dataset, index)
+        images = dataset[index]["imgs"].to(device)
+        x = cache([(scene, v, light) for v in views], images)
+        width, height = dataset.input_size(scene)
+        (x0, y0), (w, h) = _crop_window(rng, settings.crop, (width, height))
+        native_w, native_h = sparse[scene].image_size
+        matches = crop_correspondences(
+            sparse[scene], views[0], views[1:], (width / native_w, height / native_h), (x0, y0), (w, h)
+        )
+        window = (..., slice(y0, y0 + h), slice(x0, x0 + w))
+        loss, parts = spn_loss(
+            spn, x[window].contiguous(), images[window].contiguous(), matches.to(device), settings.sparse_weight
+        )
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(spn.parameters(), 1.0)
+        optimiser.step()
+        record = {"step": step, "loss": float(loss.detach()), "dense": parts.dense, "sparse": parts.sparse,
+                  "points": parts.num_points, "lr": scheduler.get_last_lr()[0],
+                  "sample": f"{scene}/{views[0]:08d}/{light}", "seconds": round(time.perf_counter() - start, 2)}  # fmt: skip
+        scheduler.step()
+        write({"event": "step", **record})
+        history.append(record)
+        bar.set_postfix(loss=f"{record['loss']:.4f}", points=parts.num_points)
+    spn.eval()
+    return history
