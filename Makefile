@@ -1,5 +1,10 @@
 # SDA-MVS. Quick start: `make all` (venv + demo dataset + every stage) and `make test`.
-# Every target creates the virtual environment on first use. DATA=<root> runs the pipeline on your data.
+# `make all DATA=<root> [PROFILE=demo|dtu|blendedmvs]` runs the pipeline on your data. Every stage skips
+# what is already complete (its output exists), so a second `make all` takes seconds; a failing stage
+# stops the chain with its own message. Intermediate outputs go to $(WORK).
+
+SHELL       := /bin/bash
+.SHELLFLAGS := -o pipefail -c
 
 PYTHON ?= python3
 VENV   ?= .venv
@@ -7,15 +12,47 @@ BIN    := $(VENV)/bin
 PY     := $(BIN)/python
 STAMP  := $(VENV)/.installed
 
-PROFILE ?= demo
-WORK    ?= work/$(PROFILE)
-DEMO    := work/demo-data
-DATA    ?= $(DEMO)
+PROFILE   ?= demo
+DEMO      := work/demo-data
+DATA      ?= $(DEMO)
+TEST_DATA ?= $(DATA)
+WORK      ?= work/$(PROFILE)$(if $(filter $(DEMO),$(DATA)),,-$(notdir $(abspath $(DATA))))
+RATIO     ?= 0.1
+MODE      ?= scenes
+SEED      ?= 0
+VARIANTS  ?= 1
+EVAL_ARGS ?=
 
-.PHONY: all venv demo-data test test-all lint format clean
+ifeq ($(PROFILE),demo)
+SIZE         := 160x128
+PREDICT_ARGS := --size 160x128 --views 5
+else ifeq ($(PROFILE),dtu)
+SIZE         := 640x512
+PREDICT_ARGS := --profile dtu
+else ifeq ($(PROFILE),blendedmvs)
+SIZE         := 768x576
+PREDICT_ARGS := --profile blendedmvs --list val
+else
+$(error PROFILE must be demo, dtu or blendedmvs, not '$(PROFILE)')
+endif
 
-all: $(STAMP) $(if $(filter $(DEMO),$(DATA)),demo-data)
-	@echo "== SDA-MVS pipeline on $(DATA) (profile $(PROFILE)); outputs in $(WORK)"
+SPLIT   := $(WORK)/split.json
+AE      := $(WORK)/ae.pt
+SPARSE  := $(WORK)/sparse
+SPN     := $(WORK)/spn.pt
+SHARDS  := $(WORK)/shards
+RUN     := $(WORK)/run
+PRED    := $(WORK)/pred
+METRICS := $(WORK)/metrics.json
+
+STYLEGEN := $(BIN)/stylegen
+TRAINER  := $(BIN)/trainer
+
+.PHONY: all venv demo-data check-data test test-all lint format clean bench-synth bench-train bench-stylegen bench-eval
+
+all: $(METRICS)
+	@cat $(WORK)/metrics.md
+	@echo "== done: $(WORK) (metrics $(METRICS); clouds $(PRED)/*.ply)"
 
 venv: $(STAMP)
 
@@ -28,8 +65,51 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
-demo-data: $(STAMP)
+demo-data: $(DEMO)/synth.json
+
+$(DEMO)/synth.json: | $(STAMP)
 	$(PY) -m common.synth --profile demo --out $(DEMO)
+
+# The demo dataset is generated on demand; a user's DATA must exist.
+check-data:
+	@test -d $(DATA) || { echo "DATA=$(DATA) is not a folder" >&2; exit 1; }
+
+DATA_READY := $(if $(filter $(DEMO),$(DATA)),$(DEMO)/synth.json,check-data)
+
+# ------------------------------------------------------------------------------------------- pipeline
+
+$(SPLIT): | $(STAMP) $(DATA_READY)
+	$(TRAINER) split --data $(DATA) --out $@ --ratio $(RATIO) --mode $(MODE) --seed $(SEED)
+
+$(AE): | $(STAMP) $(DATA_READY)
+	$(STYLEGEN) fit-ae --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED)
+
+$(SPARSE)/.done: | $(STAMP) $(DATA_READY)
+	$(STYLEGEN) sparse --data $(DATA) --out $(SPARSE)
+	touch $@
+
+$(SPN): $(AE) $(SPARSE)/.done
+	$(STYLEGEN) fit-spn --data $(DATA) --ae $(AE) --sparse $(SPARSE) --out $@ --profile $(PROFILE) --seed $(SEED)
+
+$(SHARDS)/manifest.json: $(SPLIT) $(AE) $(SPN)
+	$(STYLEGEN) render --data $(DATA) --split $(SPLIT) --ae $(AE) --spn $(SPN) --out $(SHARDS) \
+		--size $(SIZE) --variants $(VARIANTS) --seed $(SEED) --preview 2
+
+$(RUN)/.done: $(SPLIT) $(SHARDS)/manifest.json
+	$(TRAINER) fit --data $(DATA) --split $(SPLIT) --shards $(SHARDS) --out $(RUN) --profile $(PROFILE) \
+		--seed $(SEED) --resume
+	touch $@
+
+$(PRED)/.done: $(RUN)/.done
+	$(TRAINER) predict --data $(TEST_DATA) --checkpoint $(RUN) --out $(PRED) $(PREDICT_ARGS)
+	$(TRAINER) fuse --data $(TEST_DATA) --depths $(PRED) --out $(PRED)
+	touch $@
+
+$(METRICS): $(PRED)/.done
+	$(TRAINER) evaluate --pred $(PRED) --data $(TEST_DATA) --out $@ $(EVAL_ARGS) | tee $(WORK)/.metrics.md
+	mv $(WORK)/.metrics.md $(WORK)/metrics.md
+
+# ---------------------------------------------------------------------------------------------- tests
 
 test: $(STAMP) lint
 	$(BIN)/pytest -q
@@ -44,6 +124,23 @@ lint: $(STAMP)
 format: $(STAMP)
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
+
+# ------------------------------------------------------------------------------------------ benchmarks
+
+bench-synth: $(STAMP)
+	$(PY) -m bench.synth
+
+bench-train: $(STAMP)
+	$(PY) -m bench.train_step --size 160x128
+	$(PY) -m bench.train_step --size 640x512
+	$(PY) -m bench.train_semi --size 160x128
+	$(PY) -m bench.train_semi --size 640x512
+
+bench-stylegen: $(STAMP)
+	$(PY) -m bench.stylegen
+
+bench-eval: $(STAMP)
+	$(PY) -m bench.eval
 
 clean:
 	rm -rf work

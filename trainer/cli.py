@@ -149,7 +149,9 @@ def _scene_list(text: str | None) -> tuple[str, ...] | None:
 @app.command()
 def predict(
     data: Path = typer.Option(..., help="Dataset root (any supported layout)."),
-    checkpoint: Path = typer.Option(..., help="CasMVSNet checkpoint: ours (trainer fit), an official .ckpt, or a run directory (its newest)."),
+    checkpoint: Path = typer.Option(
+        ..., help="CasMVSNet checkpoint: ours (trainer fit), an official .ckpt, or a run directory (its newest)."
+    ),
     out: Path = typer.Option(..., help="Prediction folder (MVSNet layout: SCENE/depth_est, confidence, cams)."),
     views: int | None = typer.Option(None, help="Views per sample, reference included (default: profile's, else 5)."),
     size: str | None = typer.Option(None, help="Input size WxH, multiples of 32 (default: profile's, else native)."),
