@@ -23,15 +23,24 @@ SEED      ?= 0
 VARIANTS  ?= 1
 EVAL_ARGS ?=
 
+# STM_LEVELS: the WCT levels fit-ae trains (fit-spn and render follow the AE). The demo uses 2,1: with the
+# seeded random encoder deeper levels destroy the geometry (README, "Style and geometry"); the paper's 5..1
+# is the default for real data, where torchvision's VGG19 is usually in the torch hub cache.
 ifeq ($(PROFILE),demo)
 SIZE         := 160x128
+STM_LEVELS   ?= 2,1
 PREDICT_ARGS := --size 160x128 --views 5
+FUSE_ARGS    ?= --preset mvsnet
 else ifeq ($(PROFILE),dtu)
 SIZE         := 640x512
+STM_LEVELS   ?= 5,4,3,2,1
 PREDICT_ARGS := --profile dtu
+FUSE_ARGS    ?=
 else ifeq ($(PROFILE),blendedmvs)
 SIZE         := 768x576
+STM_LEVELS   ?= 5,4,3,2,1
 PREDICT_ARGS := --profile blendedmvs --list val
+FUSE_ARGS    ?=
 else
 $(error PROFILE must be demo, dtu or blendedmvs, not '$(PROFILE)')
 endif
@@ -82,7 +91,7 @@ $(SPLIT): | $(STAMP) $(DATA_READY)
 	$(TRAINER) split --data $(DATA) --out $@ --ratio $(RATIO) --mode $(MODE) --seed $(SEED)
 
 $(AE): | $(STAMP) $(DATA_READY)
-	$(STYLEGEN) fit-ae --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED)
+	$(STYLEGEN) fit-ae --data $(DATA) --out $@ --profile $(PROFILE) --levels $(STM_LEVELS) --seed $(SEED)
 
 $(SPARSE)/.done: | $(STAMP) $(DATA_READY)
 	$(STYLEGEN) sparse --data $(DATA) --out $(SPARSE)
@@ -102,7 +111,7 @@ $(RUN)/.done: $(SPLIT) $(SHARDS)/manifest.json
 
 $(PRED)/.done: $(RUN)/.done
 	$(TRAINER) predict --data $(TEST_DATA) --checkpoint $(RUN) --out $(PRED) $(PREDICT_ARGS)
-	$(TRAINER) fuse --data $(TEST_DATA) --depths $(PRED) --out $(PRED)
+	$(TRAINER) fuse --data $(TEST_DATA) --depths $(PRED) --out $(PRED) $(FUSE_ARGS)
 	touch $@
 
 $(METRICS): $(PRED)/.done

@@ -33,11 +33,12 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from bench.stylegen_stm import _report, _timed
 from common.datasets import MVSDataset
+from common.options import parse_size
 from common.splits import make_split, write_split
 from common.synth import config_for, generate
 from stylegen.decoder import new_decoder, save_autoencoder
 from stylegen.fitting import parse_levels
-from stylegen.render import RenderInputs, RenderOptions, parse_size, run_render
+from stylegen.render import RenderInputs, RenderOptions, run_render
 from stylegen.spn import SPN, save_spn
 from stylegen.vgg import VGG_LEVELS, EncoderInfo, random_encoder, weights_sha256
 from stylegen.wct import style_taps, stylize

@@ -104,6 +104,7 @@ from common.io import (
     write_ply,
     write_text_atomic,
 )
+from common.options import parse_size
 from common.textures import FAMILIES, make_texture
 
 VERSION = 1
@@ -1160,15 +1161,6 @@ def generate(out: Path, config: SynthConfig, progress: bool = True) -> None:
 app = typer.Typer(add_completion=False, help="Generate synthetic DTU-like multi-view scenes with exact GT.")
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """'WxH' -> (W, H)."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise typer.BadParameter(f"expected WIDTHxHEIGHT such as 160x128, got {text!r}") from None
-    return w, h
-
-
 def config_for(profile: str, **overrides) -> SynthConfig:
     """The profile's config with the given (non-None) fields replaced."""
     if profile not in PROFILES:
@@ -1199,7 +1191,10 @@ def main(
 ) -> None:
     """Generate synthetic DTU-like scenes (textured ground, backdrop and objects; exact depth, masks, cams,
     pairs, GT points and observation masks). Explicit options override the profile."""
-    width, height = parse_size(size) if size is not None else (None, None)
+    try:
+        width, height = parse_size(size) if size is not None else (None, None)
+    except ValueError as error:
+        raise typer.BadParameter(str(error), param_hint="--size") from None
     try:
         config = config_for(profile, scenes=scenes, views=views, lights=lights, width=width, height=height,
                             seed=seed, layout=layout)  # fmt: skip

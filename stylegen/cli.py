@@ -147,9 +147,13 @@ def fit_spn(
     crop: int | None = typer.Option(
         None, help="Square crop side in px, 0 = whole images (default: demo 128, dtu 256, blendedmvs 256)."
     ),
+    levels: str | None = typer.Option(
+        None,
+        help="STM levels whose distortion the SPN learns to undo, e.g. 2,1 (default: the AE's; render uses these).",
+    ),
     views: int = typer.Option(3, help="Views per sample: reference + sources of its pair.txt entry."),
     size: str | None = typer.Option(None, help="Image size WxH, multiples of 32 (default: the images' own)."),
-    lr: float = typer.Option(1e-4, help="Adam's initial learning rate (cosine decay to lr / 100)."),
+    lr: float = typer.Option(1e-3, help="Adam's initial learning rate (cosine decay to lr / 100)."),
     sparse_weight: float = typer.Option(1.0, help="Weight of Eq. 10's sparse cross-view term."),
     held_out: int = typer.Option(4, help="Samples kept out of training (with all sharing an image): PSNR on them."),
     cache_gb: float = typer.Option(4.0, help="Memory for the precomputed reconstructions (GiB); the rest is redone."),
@@ -166,13 +170,14 @@ def fit_spn(
     Scenes without sparse points train on the dense term only (counted). Returns at once when --out is
     complete for the same settings, dataset, sparse points and AE.
     """
-    from common.synth import parse_size
-    from stylegen.fitting import SPNSettings
+    from common.options import parse_size
+    from stylegen.fitting import SPNSettings, parse_levels
     from stylegen.fitting import fit_spn as run_fit_spn
 
     with _refuse_bad_input():
         settings = SPNSettings.from_profile(
             profile, list_name=list_name, steps=steps, crop=crop, views=views,
+            levels=None if levels is None else parse_levels(levels),
             size=None if size is None else parse_size(size), lr=lr, sparse_weight=sparse_weight, seed=seed,
             held_out=held_out,
         )  # fmt: skip

@@ -49,6 +49,7 @@ from tqdm import tqdm
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import PairEntry, read_image
+from common.options import select_device
 from stylegen.decoder import Decoder, crop_sampler, load_autoencoder, reconstruction_psnr, save_autoencoder
 from stylegen.decoder import train_decoders as run_decoder_training
 from stylegen.sparse import SparseOptions, SparseScene, load_or_build
@@ -70,10 +71,10 @@ AE_PROFILES: dict[str, dict[str, int]] = {
     "dtu": {"steps_per_level": 2000, "crop": 256, "batch": 8, "max_images": 1024},
     "blendedmvs": {"steps_per_level": 2000, "crop": 256, "batch": 8, "max_images": 1024},
 }
-# The SPN's gate head (tanh) saturates at +-1 within ~25 Adam steps at lr 1e-3 and learning stops there
-# (measured on the demo data: 100% of the gates past 0.99, held-out gain 0.49 dB); at 1e-4 about a third
-# saturate and the gain is 0.58 dB; 3e-5 learns almost nothing in 150 steps.
-SPN_LR = 1e-4
+# SPN learning rate. The first gate head (tanh) saturated at +-1 within ~25 Adam steps at 1e-3 (pure propagation,
+# streaks); with bounded gates (stylegen.spn.bounded_gates) 1e-3 trains stably. Measured on the demo data with STM
+# levels 2,1, 150 steps: held-out PSNR 23.05 dB (AE reconstruction) -> 23.19 dB (SPN) at 1e-3.
+SPN_LR = 1e-3
 SPN_PROFILES: dict[str, dict[str, int]] = {
     "demo": {"steps": 150, "crop": 128},
     "dtu": {"steps": 4000, "crop": 256},
@@ -82,17 +83,6 @@ SPN_PROFILES: dict[str, dict[str, int]] = {
 
 
 # ---------------------------------------------------------------------------------------------- options
-
-
-def select_device(name: str) -> torch.device:
-    """The device named: auto (CUDA when available, else the CPU), cpu or cuda[:i] (ValueError without CUDA)."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name != "cpu" and not name.startswith("cuda"):
-        raise ValueError(f"device must be auto, cpu or cuda, got {name!r}")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError("device cuda asked for, but torch sees no CUDA device")
-    return torch.device(name)
 
 
 def parse_levels(text: str) -> tuple[int, ...]:
@@ -152,15 +142,17 @@ class AESettings:
 
 @dataclass(frozen=True)
 class SPNSettings:
-    """What fit-spn's result depends on. views: reference + sources per sample; size: input (W, H) or None
-    for the images' own size; steps: optimiser steps, one sample each; crop: square crop side (px; 0: whole
-    images); lr: Adam's initial rate (cosine decay to lr / 100); sparse_weight: weight of Eq. 10's sparse
-    term; seed: every random choice (SPN init, held-out samples, draws, crops); held_out: samples kept out
-    of training (with every sample sharing an image with them) for the PSNR."""
+    """What fit-spn's result depends on. levels: the STM levels whose distortion x is (deepest first, the
+    render's level set; None: the AE's levels); views: reference + sources per sample; size: input (W, H)
+    or None for the images' own size; steps: optimiser steps, one sample each; crop: square crop side (px;
+    0: whole images); lr: Adam's initial rate (cosine decay to lr / 100); sparse_weight: weight of Eq. 10's
+    sparse term; seed: every random choice (SPN init, held-out samples, draws, crops); held_out: samples
+    kept out of training (with every sample sharing an image with them) for the PSNR."""
 
     list_name: str
     steps: int
     crop: int
+    levels: tuple[int, ...] | None = None
     views: int = 3
     size: tuple[int, int] | None = None
     lr: float = SPN_LR
@@ -179,6 +171,8 @@ class SPNSettings:
             raise ValueError(f"views must be >= 2 (reference + a source), got {self.views}")
         if self.crop < 0 or self.sparse_weight < 0 or self.seed < 0:
             raise ValueError("crop, sparse_weight and seed must be >= 0")
+        if self.levels is not None and (not self.levels or len(set(self.levels)) != len(self.levels)):
+            raise ValueError(f"levels must be distinct, at least one, got {self.levels}")
 
 
 def _check_positive(**values: float) -> None:
@@ -557,6 +551,16 @@ def _held_out_samples(dataset: MVSDataset, count: int, seed: int) -> tuple[list[
     return held, train
 
 
+def spn_levels(ae_path: Path, ae_levels: Sequence[int], asked: Sequence[int] | None) -> tuple[int, ...]:
+    """The STM levels fit-spn distorts with, deepest first: ``asked``, else the AE's; DataError naming AE.pt
+    when it lacks a decoder for one (level 0, RGB WCT, needs none and distorts nothing)."""
+    levels = tuple(sorted(ae_levels if asked is None else asked, reverse=True))
+    missing = [k for k in levels if k != RGB_LEVEL and k not in ae_levels]
+    if missing:
+        raise DataError(ae_path, f"has decoders for levels {sorted(ae_levels)}, fit-spn asks for {list(levels)}")
+    return levels
+
+
 def new_spn(seed: int) -> SPN:
     """An SPN with PyTorch's default initialisation drawn from ``seed`` (the global RNG is left untouched)."""
     with torch.random.fork_rng(devices=[]):
@@ -633,8 +637,9 @@ def fit_spn(
     torch_device = select_device(device)
     dataset = open_dataset(data, settings.list_name, layout, num_views=settings.views, size=settings.size)
     ae = load_autoencoder(ae_path, torch_device)
+    levels = spn_levels(ae_path, ae.levels, settings.levels)
     sparse, sparse_sha = load_sparse_dir(sparse_dir, dataset.scenes)
-    identity = {"settings": asdict(settings), "dataset_fingerprint": dataset.fingerprint(),
+    identity = {"settings": asdict(settings), "levels": list(levels), "dataset_fingerprint": dataset.fingerprint(),
                 "sparse_sha256": sparse_sha, "ae_id": ae.ae_id}  # fmt: skip
     if not force and (metrics := _reusable_spn(out, identity)) is not None:
         return FitResult(out, True, metrics)
@@ -645,11 +650,13 @@ def fit_spn(
         raise ValueError(f"crop {settings.crop} is larger than scene {small[0]}'s {w}x{h} images; lower crop")
     held, train = _held_out_samples(dataset, settings.held_out, settings.seed)
     log_path = log or default_log(out)
-    config = {**asdict(settings), "data": str(data), "ae": str(ae_path), "sparse": str(sparse_dir),
+    config = {**asdict(settings), "levels": list(levels), "data": str(data), "ae": str(ae_path), "sparse": str(sparse_dir),
               "device": str(torch_device), "log": str(log_path), "cache_gb": cache_gb, "identity": identity}  # fmt: skip
     start = time.perf_counter()
     spn = new_spn(settings.seed).to(torch_device)
-    cache = ReconstructionCache(ae.encoder, ae.decoders, int(cache_gb * 2**30))
+    cache = ReconstructionCache(
+        ae.encoder, {k: ae.decoders[k] for k in levels if k != RGB_LEVEL}, int(cache_gb * 2**30)
+    )
     with jsonl_log(log_path) as write:
         write({"event": "config", **config})
         history = _train_spn(spn, dataset, train, sparse, cache, settings, torch_device, write, progress)

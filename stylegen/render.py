@@ -62,6 +62,7 @@ from tqdm import tqdm
 from common.datasets import MVSDataset, check_size
 from common.errors import DataError
 from common.io import Camera, PairEntry, to_uint8, write_image, write_text_atomic
+from common.options import parse_size, select_device
 from common.shards import (
     MANIFEST_NAME,
     Manifest,
@@ -75,7 +76,7 @@ from common.shards import (
 )
 from common.splits import check_split, read_split, split_fingerprint
 from stylegen.decoder import AutoEncoder, load_autoencoder
-from stylegen.fitting import parse_levels, select_device
+from stylegen.fitting import parse_levels
 from stylegen.sparse import SparseOptions, triangulate_scene
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
@@ -112,7 +113,7 @@ class RenderOptions:
     """What the shards' contents depend on (besides the inputs' contents).
 
     variants: style copies K per labeled sample; levels: STM levels in the order run (coarse to fine, 0 = RGB
-    WCT), None = the AE's decoder levels, deepest first; alpha: WCT blend; size: (W, H) of the images, multiples
+    WCT), None = the levels the SPN was trained for (SPN.pt's config; older files: the AE's decoder levels); alpha: WCT blend; size: (W, H) of the images, multiples
     of 32 (the training size); views: reference + sources per sample (the training ``num_views`` or more);
     seed: of the style draws; samples_per_shard: samples per shard file; gpm: filter the STM output with the
     SPN (False: the STM-only ablation); layout, list_name: how to read ``data`` (as ``trainer split`` did);
@@ -142,14 +143,6 @@ class RenderOptions:
             raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
         if self.levels is not None and (not self.levels or len(set(self.levels)) != len(self.levels)):
             raise ValueError(f"levels must be distinct, at least one, got {self.levels}")
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """``"640x512"`` -> (640, 512) (W, H)."""
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(part.strip().isdigit() for part in parts):
-        raise ValueError(f"--size takes WIDTHxHEIGHT, e.g. 640x512, not {text!r}")
-    return int(parts[0]), int(parts[1])
 
 
 def options_from_text(levels: str | None, size: str, **fields: Any) -> RenderOptions:
@@ -353,11 +346,19 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
         )  # fmt: skip
     device = select_device(options.device)
     ae = load_autoencoder(inputs.ae, device)
-    levels = options.levels if options.levels is not None else tuple(sorted(ae.levels, reverse=True))
+    checkpoint = load_spn(inputs.spn, device, expected_ae_id=ae.ae_id)
+    trained = checkpoint.config.get("levels")
+    trained = tuple(trained) if isinstance(trained, list) else tuple(sorted(ae.levels, reverse=True))
+    levels = options.levels if options.levels is not None else trained
     missing = [k for k in levels if k != RGB_LEVEL and k not in ae.decoders]
     if missing or not levels:
         raise DataError(inputs.ae, f"has decoders for levels {list(ae.levels)}, the render asks for {list(levels)}")
-    checkpoint = load_spn(inputs.spn, device, expected_ae_id=ae.ae_id)
+    if options.gpm and levels != trained:
+        warnings.warn(
+            f"{inputs.spn}: the SPN was trained on the distortion of STM levels {list(trained)}, the render uses "
+            f"{list(levels)}; train it for these levels (fit-spn --levels) for the GPM to fit",
+            stacklevel=2,
+        )
     spn_id = weights_sha256(checkpoint.spn.state_dict())
     return Renderer(
         inputs, options, samples, labeled, styles, ae, checkpoint.spn, spn_id, levels, split_fingerprint(split), device

@@ -47,7 +47,9 @@ from common.io import atomic_path
 
 DIRECTIONS = ("LR", "RL", "TB", "BT")
 CHECKPOINT_FORMAT = "sda-mvs/spn"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: bounded gates (GuidanceNet); version 1 files (tanh gates) are refused
+# Least weight the input keeps in every scan step (bounded_gates); measured on the demo data, see stylegen.fitting.
+MIN_INPUT_WEIGHT = 0.1
 
 # ---------------------------------------------------------------------------------------------- scan
 
@@ -220,16 +222,37 @@ def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1), nn.ReLU(inplace=True))
 
 
-class GuidanceNet(nn.Module):
-    """CNN encoder-decoder on the guide image (B, 3, H, W) -> raw gates (B, 12*C, H, W) in (-1, 1) (tanh).
+def bounded_gates(raw: torch.Tensor, min_input_weight: float) -> torch.Tensor:
+    """Map unbounded head outputs a (B, 12*C, H, W) to gates with ``sum |g| < 1 - min_input_weight`` per
+    direction, channel and pixel: ``g_k = (1 - m) * a_k / (1 + |a_1| + |a_2| + |a_3|)``.
 
-    Three stride-2 levels (1/2, 1/4, 1/8) with skip connections; each decoder level is bilinearly upsampled
-    (align_corners=False) to its skip's exact size, so any H, W >= 1 works (no multiple-of-8 constraint).
-    The gate head starts at zero weights and bias: an untrained network outputs zero gates.
+    The input x therefore always keeps a weight ``1 - g1 - g2 - g3 > m`` (and :func:`propagate`'s stability
+    normalisation never fires), which bounds how far a value is carried along a scan (about 1 / m pixels for
+    same-sign gates) instead of letting the scan become pure propagation (input weight 0: the streaks of
+    saturated tanh gates). Softsign-like: the gradient decays polynomially, not exponentially as tanh's, so
+    large outputs can still be pulled back; a = 0 gives g = 0.
+    """
+    b, c12, h, w = raw.shape
+    a = raw.reshape(b, 4, 3, c12 // 12, h, w)
+    scale = (1.0 - min_input_weight) / (1.0 + a.abs().sum(dim=2, keepdim=True))
+    return (a * scale).reshape(b, c12, h, w)
+
+
+class GuidanceNet(nn.Module):
+    """CNN encoder-decoder on the guide image (B, 3, H, W) in [0, 1] -> gates (B, 12*C, H, W) with
+    ``sum |g| < 1 - min_input_weight`` per direction (:func:`bounded_gates`).
+
+    The guide is centred (minus 0.5) on entry. Three stride-2 levels (1/2, 1/4, 1/8) with skip connections;
+    each decoder level is bilinearly upsampled (align_corners=False) to its skip's exact size, so any H, W >= 1
+    works (no multiple-of-8 constraint). The gate head starts at zero weights and bias: an untrained network
+    outputs zero gates.
     """
 
-    def __init__(self, channels: int = 3, width: int = 16) -> None:
+    def __init__(self, channels: int = 3, width: int = 16, min_input_weight: float = MIN_INPUT_WEIGHT) -> None:
         super().__init__()
+        if not 0.0 < min_input_weight <= 1.0:
+            raise ValueError(f"min_input_weight must be in (0, 1], got {min_input_weight}")
+        self.min_input_weight = min_input_weight
         w = width
         self.enc0 = _conv(3, w)
         self.enc1 = nn.Sequential(_conv(w, 2 * w, stride=2), _conv(2 * w, 2 * w))
@@ -248,14 +271,14 @@ class GuidanceNet(nn.Module):
         return torch.cat((up, skip), dim=1)
 
     def forward(self, guide: torch.Tensor) -> torch.Tensor:
-        e0 = self.enc0(guide)
+        e0 = self.enc0(guide - 0.5)
         e1 = self.enc1(e0)
         e2 = self.enc2(e1)
         e3 = self.enc3(e2)
         d2 = self.dec2(self._up_cat(e3, e2))
         d1 = self.dec1(self._up_cat(d2, e1))
         d0 = self.dec0(self._up_cat(d1, e0))
-        return torch.tanh(self.head(d0))
+        return bounded_gates(self.head(d0), self.min_input_weight)
 
 
 class SPN(nn.Module):
@@ -266,11 +289,11 @@ class SPN(nn.Module):
     width) are the constructor arguments a checkpoint stores (:attr:`hparams`).
     """
 
-    def __init__(self, channels: int = 3, width: int = 16) -> None:
+    def __init__(self, channels: int = 3, width: int = 16, min_input_weight: float = MIN_INPUT_WEIGHT) -> None:
         super().__init__()
-        self.hparams = {"channels": channels, "width": width}
+        self.hparams = {"channels": channels, "width": width, "min_input_weight": min_input_weight}
         self.channels = channels
-        self.guidance = GuidanceNet(channels, width)
+        self.guidance = GuidanceNet(channels, width, min_input_weight)
 
     def forward(self, x: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
         if x.ndim != 4 or x.shape[1] != self.channels:
@@ -439,7 +462,7 @@ def _field(path: Path, payload: Mapping[str, Any], key: str, kind: type) -> Any:
 def load_spn(path: str | Path, device: torch.device | str, expected_ae_id: str | None = None) -> SPNCheckpoint:
     """Read a checkpoint written by :func:`save_spn` (``torch.load(weights_only=True)``).
 
-    Raises DataError naming the file when it is unreadable, not an SPN checkpoint, of a newer version, its
+    Raises DataError naming the file when it is unreadable, not an SPN checkpoint, of another version, its
     weights do not fit the stored architecture, or (``expected_ae_id`` given) it was trained on another
     auto-encoder.
     """
@@ -451,8 +474,10 @@ def load_spn(path: str | Path, device: torch.device | str, expected_ae_id: str |
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise DataError(path, f"not an SPN checkpoint (expected format tag {CHECKPOINT_FORMAT!r})")
     version = _field(path, payload, "version", int)
-    if version > CHECKPOINT_VERSION:
-        raise DataError(path, f"SPN checkpoint version {version} is newer than this code's {CHECKPOINT_VERSION}")
+    if version != CHECKPOINT_VERSION:
+        raise DataError(
+            path, f"SPN checkpoint version {version}, this code reads version {CHECKPOINT_VERSION}; run fit-spn again"
+        )
     ae_id = _field(path, payload, "ae_id", str)
     if expected_ae_id is not None and ae_id != expected_ae_id:
         raise DataError(

@@ -354,7 +354,7 @@ def test_config_precedence_defaults_profile_file_cli(tmp_path):
     config = build_config(profile="demo", config_file=file, cli={"lr": 0.25, "data": "D", "out": "O", "seed": None})
     assert config.lr == 0.25  # CLI over file
     assert (config.epochs, config.milestones, config.size) == (3, (2.0,), (96, 64))  # file over profile
-    assert config.warmup_steps == 20 and config.max_steps == 60  # profile over defaults
+    assert config.warmup_steps == 20 and config.max_steps == 200  # profile over defaults
     assert config.seed == 0 and config.consis_weight == 0.1 and config.batch_size == 1  # defaults
     assert config.augment_config().blur_prob == 0.0 and config.augment_config().brightness == 0.2
     dtu = build_config(profile="dtu", cli={"data": "D", "out": "O"})

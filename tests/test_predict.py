@@ -21,11 +21,9 @@ from trainer.model import CascadeMVSNet
 from trainer.predict import (
     PROFILES,
     PredictSettings,
-    parse_size,
     predict_dataset,
     resolve_checkpoint,
     resolve_views_and_size,
-    select_device,
     view_outputs,
 )
 
@@ -157,26 +155,17 @@ def test_native_size_must_be_a_multiple_of_32(data: Path, checkpoints, tmp_path:
     assert result.exit_code == 1 and "48x40" in result.stderr and "--size" in result.stderr
 
 
-def test_profiles_sizes_and_devices():
+def test_profiles_and_their_overrides():
     assert resolve_views_and_size("dtu", None, None) == (5, (1152, 864))
     assert resolve_views_and_size("blendedmvs", None, None) == (5, (768, 576))
     assert resolve_views_and_size("tnt", None, None) == (7, (1920, 1056))
     assert resolve_views_and_size("tnt", 3, (64, 32)) == (3, (64, 32))  # explicit options override
     assert resolve_views_and_size(None, None, None) == (5, None)  # native size
     assert set(PROFILES) == {"dtu", "blendedmvs", "tnt"}
-    assert parse_size("1152x864") == (1152, 864)
-    for bad in ("1152", "axb", "1152*864"):
-        with pytest.raises(ValueError):
-            parse_size(bad)
     with pytest.raises(ValueError):
         resolve_views_and_size("eth3d", None, None)
     with pytest.raises(ValueError):
         resolve_views_and_size(None, 1, None)
-    assert select_device("cpu") == torch.device("cpu")
-    if not torch.cuda.is_available():
-        assert select_device("auto") == torch.device("cpu")
-        with pytest.raises(ValueError, match="CUDA"):
-            select_device("cuda")
 
 
 def test_a_run_directory_resolves_to_its_newest_checkpoint(tmp_path):

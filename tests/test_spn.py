@@ -11,6 +11,7 @@ from stylegen.spn import (
     DIRECTIONS,
     SPN,
     SparseCorrespondences,
+    bounded_gates,
     load_spn,
     propagate,
     propagate_directions,
@@ -95,6 +96,19 @@ def test_gradcheck_unnormalised_scan_values():
     x = torch.rand(1, 1, 5, 3, generator=gen, dtype=torch.float64, requires_grad=True)
     gates = (torch.rand(1, 12, 5, 3, generator=gen, dtype=torch.float64) * 0.6 - 0.3).requires_grad_(True)
     assert torch.autograd.gradcheck(propagate_directions, (x, gates), eps=1e-6, atol=1e-7)
+
+
+def test_bounded_gates_keep_the_input_weight_for_any_head_output():
+    m = 0.1
+    raw = torch.randn(2, 12 * 3, 5, 7, dtype=torch.float64) * 50.0
+    gates = bounded_gates(raw, m).reshape(2, 4, 3, 3, 5, 7)
+    a = raw.reshape(2, 4, 3, 3, 5, 7)
+    for d in range(4):
+        for k in range(3):
+            expected = (1 - m) * a[:, d, k] / (1 + a[:, d].abs().sum(dim=1))  # by hand, one gate at a time
+            torch.testing.assert_close(gates[:, d, k], expected)
+    assert (gates.abs().sum(dim=2) < 1 - m).all()
+    assert (bounded_gates(torch.zeros(1, 12, 2, 2), m) == 0).all()
 
 
 def test_untrained_spn_is_identity_for_any_size():

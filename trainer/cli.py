@@ -19,11 +19,6 @@ app = typer.Typer(
 )
 
 
-def _not_yet(name: str) -> None:
-    typer.echo(f"trainer {name}: not implemented yet", err=True)
-    raise typer.Exit(2)
-
-
 @app.command()
 def split(
     data: Path = typer.Option(..., help="Dataset root (any supported layout)."),
@@ -166,7 +161,8 @@ def predict(
     force: bool = typer.Option(False, help="Predict complete scenes again."),
 ) -> None:
     """Predict depth and confidence per view (batch 1, inference mode); complete scenes are skipped."""
-    from trainer.predict import PredictSettings, parse_size, predict_dataset, resolve_views_and_size
+    from common.options import parse_size
+    from trainer.predict import PredictSettings, predict_dataset, resolve_views_and_size
 
     with _input_errors():
         if amp not in ("none", "bf16", "fp16"):
@@ -280,8 +276,9 @@ def render_cloud(
     background: str = typer.Option("white", help="white or black."),
 ) -> None:
     """Render a point cloud from one of the scene's cameras (z-buffered splats), optionally coloured by error."""
+    from common.options import parse_size
     from trainer.pictures import BACKGROUNDS, render_cloud_files
-    from trainer.predict import open_dataset, parse_size
+    from trainer.predict import open_dataset
 
     with _input_errors():
         if background not in BACKGROUNDS:

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from common.errors import DataError
+from common.options import parse_size
 
 if TYPE_CHECKING:
     from trainer.augment import AugmentConfig
@@ -143,14 +144,6 @@ def field_type(name: str) -> Any:
     if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
         (hint,) = [arg for arg in typing.get_args(hint) if arg is not type(None)]
     return hint
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """``"640x512"`` -> (640, 512)."""
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-        raise ValueError(f"size must be WIDTHxHEIGHT, e.g. 640x512, not {text!r}")
-    return int(parts[0]), int(parts[1])
 
 
 def coerce(name: str, value: Any) -> Any:

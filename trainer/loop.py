@@ -81,6 +81,7 @@ from tqdm import tqdm
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import atomic_path, write_text_atomic
+from common.options import select_device
 from common.shards import MANIFEST_NAME, ShardReader
 from common.splits import Split, check_split, read_split, split_fingerprint
 from trainer.augment import augment_views
@@ -687,9 +688,7 @@ class Process:
 def start_process(device_choice: str) -> Process:
     """Pick the device (``auto``: CUDA when available) and, under torchrun (WORLD_SIZE > 1), join the
     process group (nccl on CUDA, gloo on CPU; env:// initialisation)."""
-    if device_choice == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda but no CUDA device is available")
-    use_cuda = device_choice == "cuda" or (device_choice == "auto" and torch.cuda.is_available())
+    use_cuda = select_device(device_choice).type == "cuda"
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = torch.device("cuda", local_rank) if use_cuda else torch.device("cpu")

@@ -64,6 +64,7 @@ from common.io import (
     write_pfm,
     write_text_atomic,
 )
+from common.options import select_device
 from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
 from trainer.metrics import (
     GroundTruth,
@@ -100,14 +101,6 @@ PROFILES = {
 }
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """A size "WxH" -> (W, H); ValueError for anything else."""
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not m:
-        raise ValueError(f"expected a size WxH such as 1152x864, got {text!r}")
-    return int(m[1]), int(m[2])
-
-
 def resolve_views_and_size(
     profile: str | None, views: int | None, size: tuple[int, int] | None
 ) -> tuple[int, tuple[int, int] | None]:
@@ -119,18 +112,6 @@ def resolve_views_and_size(
     if num_views < 2:
         raise ValueError(f"need at least 2 views (reference + 1 source), got {num_views}")
     return num_views, size if size is not None else base.size if base else None
-
-
-def select_device(name: str) -> torch.device:
-    """The device for a name: "auto" (CUDA when available, else CPU), "cpu" or "cuda" (refused when CUDA is
-    not available)."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
-        raise ValueError(f"device must be auto, cpu or cuda, got {name!r}")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError("device cuda asked for, but torch sees no CUDA device")
-    return torch.device(name)
 
 
 def _autocast(device: torch.device, amp: Amp) -> contextlib.AbstractContextManager:
