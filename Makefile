@@ -22,6 +22,9 @@ MODE      ?= scenes
 SEED      ?= 0
 VARIANTS  ?= 1
 EVAL_ARGS ?=
+# SKIP_BAD=1: every stage drops bad scenes/views with a warning instead of refusing the data.
+SKIP_BAD  ?=
+export SDA_MVS_SKIP_BAD := $(SKIP_BAD)
 
 # STM_LEVELS: the WCT levels fit-ae trains (fit-spn and render follow the AE). The demo uses 2,1: with the
 # seeded random encoder deeper levels destroy the geometry (README, "Style and geometry"); the paper's 5..1
@@ -57,7 +60,9 @@ METRICS := $(WORK)/metrics.json
 STYLEGEN := $(BIN)/stylegen
 TRAINER  := $(BIN)/trainer
 
-.PHONY: all venv demo-data check-data test test-all lint format clean bench-synth bench-train bench-stylegen bench-eval
+ABLATION := $(WORK)/ablation
+
+.PHONY: all ablation venv demo-data check-data test test-all lint format clean bench-synth bench-train bench-stylegen bench-eval
 
 all: $(METRICS)
 	@cat $(WORK)/metrics.md
@@ -118,6 +123,24 @@ $(METRICS): $(PRED)/.done
 	$(TRAINER) evaluate --pred $(PRED) --data $(TEST_DATA) --out $@ $(EVAL_ARGS) | tee $(WORK)/.metrics.md
 	mv $(WORK)/.metrics.md $(WORK)/metrics.md
 
+# The paper's ablation rows beside the main run ($(RUN): 10% with consis + style), same profile and steps:
+# photo0 (0% labels, photometric only), consis10 (10%, without the style term), sup100 (100% supervised).
+# Each is trained, predicted, fused and evaluated under $(ABLATION)/NAME/ (metrics.md there).
+ABLATION_ROWS := photo0 consis10 sup100
+ABLATION_ARGS_photo0   := --labels none --terms photo
+ABLATION_ARGS_consis10 := --split $(SPLIT) --terms sup,photo,consis
+ABLATION_ARGS_sup100   := --labels all
+
+ablation: $(METRICS) $(foreach r,$(ABLATION_ROWS),$(ABLATION)/$(r)/metrics.json)
+	@for r in $(ABLATION_ROWS); do echo "== $$r"; cat $(ABLATION)/$$r/metrics.md; done
+
+$(ABLATION)/%/metrics.json: | $(SPLIT)
+	$(TRAINER) fit --data $(DATA) $(ABLATION_ARGS_$*) --out $(ABLATION)/$*/run --profile $(PROFILE) --seed $(SEED) --resume
+	$(TRAINER) predict --data $(TEST_DATA) --checkpoint $(ABLATION)/$*/run --out $(ABLATION)/$*/pred $(PREDICT_ARGS)
+	$(TRAINER) fuse --data $(TEST_DATA) --depths $(ABLATION)/$*/pred --out $(ABLATION)/$*/pred $(FUSE_ARGS)
+	$(TRAINER) evaluate --pred $(ABLATION)/$*/pred --data $(TEST_DATA) --out $@ $(EVAL_ARGS) | tee $(ABLATION)/$*/.metrics.md
+	mv $(ABLATION)/$*/.metrics.md $(ABLATION)/$*/metrics.md
+
 # ---------------------------------------------------------------------------------------------- tests
 
 test: $(STAMP) lint
@@ -146,7 +169,9 @@ bench-train: $(STAMP)
 	$(PY) -m bench.train_semi --size 640x512
 
 bench-stylegen: $(STAMP)
-	$(PY) -m bench.stylegen
+	$(PY) -m bench.stylegen --level-sets "3,2,1;2,1;rgb"
+	$(PY) -m bench.stylegen --levels 3,2,1 --repeats 2
+	$(PY) -m bench.stylegen --levels 2,1 --repeats 2
 
 bench-eval: $(STAMP)
 	$(PY) -m bench.eval

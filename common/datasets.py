@@ -47,6 +47,9 @@ Conventions and choices
 Bad data is reported when the dataset is opened: every problem found by cheap checks (folders, cam and pair
 parsing, file existence, the size of one image and one depth header per scene) is collected and raised as one
 :class:`DataError`; ``skip_bad=True`` drops the scenes and views concerned with a warning per scene instead.
+``skip_bad=None`` (the default) reads the environment variable ``SDA_MVS_SKIP_BAD`` (:data:`SKIP_BAD_ENV`;
+"1" = skip), so one setting reaches every command of both stages (the Makefile's ``SKIP_BAD=1``) and they
+all see the same scenes, hence the same dataset fingerprint.
 A reference view whose cam depth range is unusable (depth_min <= 0, interval <= 0, max <= min; BlendedMVS
 has such cams) is always dropped as a reference with a warning. A GT map without one valid pixel (BlendedMVS
 has empty renders) can only be seen when read: that sample is returned with an all-zero mask and a warning.
@@ -57,6 +60,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import os
 import re
 import warnings
 from collections.abc import Callable, Iterable, Sequence
@@ -682,7 +686,7 @@ def _report(root: Path, problems: list[_Problem], skip_bad: bool) -> None:
         lines = "\n".join(f"  [{p.scene}] {p.error}" for p in fatal)
         raise DataError(
             root,
-            f"{len(fatal)} problem(s) in {len(scenes)} scene(s) (skip_bad=True drops them with a warning):\n{lines}",
+            f"{len(fatal)} problem(s) in {len(scenes)} scene(s) (SDA_MVS_SKIP_BAD=1, make SKIP_BAD=1, drops them with a warning):\n{lines}",
         )
     for scene in dict.fromkeys(p.scene for p in problems):
         lines = "\n".join(f"  {p.error} -> {_consequence(p)}" for p in problems if p.scene == scene)
@@ -698,6 +702,17 @@ def _consequence(problem: _Problem) -> str:
 # ------------------------------------------------------------------------------------------ dataset
 
 
+SKIP_BAD_ENV = "SDA_MVS_SKIP_BAD"
+
+
+def skip_bad_from_env() -> bool:
+    """``SDA_MVS_SKIP_BAD``: unset, "" or "0" = refuse bad data, "1" = drop it with a warning; ValueError else."""
+    value = os.environ.get(SKIP_BAD_ENV, "").strip()
+    if value not in ("", "0", "1"):
+        raise ValueError(f"{SKIP_BAD_ENV} must be 0 or 1, got {value!r}")
+    return value == "1"
+
+
 class MVSDataset(Dataset):
     """Multi-view samples (reference + sources) from a DTU-train, generic or BlendedMVS folder.
 
@@ -706,7 +721,8 @@ class MVSDataset(Dataset):
     32, or None for each scene's own image size. num_depths: hypotheses in ``depth_values``. interval_scale:
     None = the layout's default (1.06 DTU train, 1.0 elsewhere). lights: "all", one light or a list.
     load_depth: read GT when the layout has it. skip_bad: drop bad scenes/views with a warning instead of
-    raising. depth_format: "interval" | "min_max" (second cam depth field, see :func:`common.io.read_cam`).
+    raising (None: :func:`skip_bad_from_env`). depth_format: "interval" | "min_max" (second cam depth field,
+    see :func:`common.io.read_cam`).
     units: restrict to these unit ids ("scene/%08d"). depth_source: DTU train GT, "auto" | "raw" | "quarter".
     resize_filter: "area" | "linear". rescale_depth_min: None, or per-scene rescaling (module doc).
     Per-scene metadata (cams, pair) is read when the dataset is opened; images and GT in ``__getitem__``.
@@ -723,7 +739,7 @@ class MVSDataset(Dataset):
         interval_scale: float | None = None,
         lights: str | int | Sequence[int] = "all",
         load_depth: bool = True,
-        skip_bad: bool = False,
+        skip_bad: bool | None = None,
         depth_format: DepthFormat = "interval",
         units: Iterable[str] | None = None,
         depth_source: DepthSource = "auto",
@@ -760,6 +776,7 @@ class MVSDataset(Dataset):
             if named - set(scenes):
                 raise ValueError(f"units name scenes not in this dataset's list: {sorted(named - set(scenes))[:10]}")
             scenes = [s for s in scenes if s in named]
+        skip_bad = skip_bad_from_env() if skip_bad is None else skip_bad
         self._scenes, self.has_depth = self._open_scenes(scenes, skip_bad)
         self.keys: list[Key] = [
             (scene.name, ref, pick_sources(sources, num_views - 1), light)

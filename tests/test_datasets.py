@@ -393,6 +393,22 @@ def test_every_bad_scene_reported_in_one_error(tmp_path: Path) -> None:
     assert re.search(r"\[ghost_view\] .*ghost_view/images: no image .* for view 3", text)
 
 
+def test_skip_bad_from_the_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    write_bad_scenes(tmp_path)
+    monkeypatch.setenv("SDA_MVS_SKIP_BAD", "0")
+    with pytest.raises(DataError, match="SDA_MVS_SKIP_BAD=1"):
+        MVSDataset(tmp_path, None)
+    monkeypatch.setenv("SDA_MVS_SKIP_BAD", "1")
+    with pytest.warns(UserWarning, match="scene no_cam:"):
+        skipped = MVSDataset(tmp_path, None)
+    assert {key[0] for key in skipped.keys} >= {"good", "no_cam"}
+    with pytest.raises(DataError):
+        MVSDataset(tmp_path, None, skip_bad=False)  # an explicit choice wins over the environment
+    monkeypatch.setenv("SDA_MVS_SKIP_BAD", "yes")
+    with pytest.raises(ValueError, match="SDA_MVS_SKIP_BAD must be 0 or 1"):
+        MVSDataset(tmp_path, None)
+
+
 def test_skip_bad_warns_and_drops(tmp_path: Path) -> None:
     write_bad_scenes(tmp_path)
     with pytest.warns(UserWarning) as record:
