@@ -399,8 +399,9 @@ def test_skip_bad_from_the_environment(tmp_path: Path, monkeypatch: pytest.Monke
     with pytest.raises(DataError, match="SDA_MVS_SKIP_BAD=1"):
         MVSDataset(tmp_path, None)
     monkeypatch.setenv("SDA_MVS_SKIP_BAD", "1")
-    with pytest.warns(UserWarning, match="scene no_cam:"):
+    with pytest.warns(UserWarning) as record:
         skipped = MVSDataset(tmp_path, None)
+    assert any("scene no_cam:" in str(w.message) for w in record)
     assert {key[0] for key in skipped.keys} >= {"good", "no_cam"}
     with pytest.raises(DataError):
         MVSDataset(tmp_path, None, skip_bad=False)  # an explicit choice wins over the environment
