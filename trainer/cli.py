@@ -44,8 +44,8 @@ def split(
         raise typer.BadParameter(str(e)) from None
     write_split(out, result)
     typer.echo(
-        f"{out}: {len(result.labeled)} labeled and {len(result.unlabeled)} unlabeled units "
-        f"({mode}, ratio {ratio}, seed {seed}) of {len(dataset.scenes)} scenes in {data}"
+        f"{out}: {len(result.labeled)} labeled and {len(result.unlabeled)} unlabeled (scene, reference view) units, "
+        f"every light alike (mode {mode}, ratio {ratio}, seed {seed}) of {len(dataset.scenes)} scenes in {data}"
     )
 
 
