@@ -16,7 +16,6 @@ Prints wall seconds per repeat (the median and the best). Goals: fusion under 30
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
 import time
 from collections.abc import Callable
@@ -26,6 +25,7 @@ import numpy as np
 import scipy.ndimage
 import torch
 
+from bench.timing import timed
 from common.io import Camera, PairEntry, write_cam, write_pfm
 from trainer.fusion import PRESETS, fuse_scene, prediction_paths
 from trainer.metrics import GroundTruth, ObservationMask, evaluate_dtu, evaluate_tnt
@@ -38,17 +38,12 @@ GROUND_HALF_SIZE = 200.0  # mm, the sampled part of the ground plane z = 0
 def _timed(name: str, fn: Callable[[], object], repeats: int) -> object:
     """Run ``fn`` ``repeats`` times; print the median and best wall seconds and the median CPU seconds
     (process time: on a machine shared with other jobs, wall time also counts the waiting)."""
-    walls, cpus, result = [], [], None
-    for _ in range(repeats):
-        start, cpu = time.perf_counter(), time.process_time()
-        result = fn()
-        walls.append(time.perf_counter() - start)
-        cpus.append(time.process_time() - cpu)
+    timing = timed(fn, repeats)
     print(
-        f"{name:<40s} wall median {statistics.median(walls):6.2f} s  best {min(walls):6.2f} s   "
-        f"CPU median {statistics.median(cpus):6.2f} s   ({repeats} runs)"
+        f"{name:<40s} wall median {timing.median:6.2f} s  best {timing.best:6.2f} s   "
+        f"CPU median {timing.cpu_median:6.2f} s   ({repeats} runs)"
     )
-    return result
+    return timing.result
 
 
 def _cap_cameras(count: int, width: int, height: int) -> list[Camera]:

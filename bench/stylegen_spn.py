@@ -11,29 +11,18 @@ and the best of the repeats in seconds (after one warm-up run). Cases:
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from collections.abc import Callable
 
 import torch
 
+from bench.timing import timed
 from stylegen.spn import SPN, SparseCorrespondences, propagate, spn_loss
 
 
 def _timed(fn: Callable[[], object], repeats: int, device: torch.device) -> tuple[float, float]:
     """(median, best) wall seconds of ``fn`` over ``repeats`` runs after two warm-up runs."""
-    fn()
-    fn()
-    times = []
-    for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), min(times)
+    timing = timed(fn, repeats, device, warmup=2)
+    return timing.median, timing.best
 
 
 def _report(name: str, result: tuple[float, float]) -> None:

@@ -15,12 +15,11 @@ Level 0 (RGB WCT) can be timed with ``--levels 0``.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from collections.abc import Callable
 
 import torch
 
+from bench.timing import timed
 from stylegen.decoder import Decoder, load_autoencoder, new_decoder
 from stylegen.vgg import RGB_LEVEL, Encoder, random_encoder
 from stylegen.wct import DEFAULT_CONTENT_REG, style_taps, stylize, transfer
@@ -28,20 +27,9 @@ from stylegen.wct import DEFAULT_CONTENT_REG, style_taps, stylize, transfer
 
 def _timed(fn: Callable[[], object], repeats: int, device: torch.device) -> tuple[float, float, float]:
     """(median wall s, best wall s, median process CPU s / threads) of ``fn`` over ``repeats`` runs after one
-    warm-up. On a CPU shared with other jobs the wall time swings 2-3x; CPU time / threads stays close to
-    the wall time the run would take alone (OpenMP threads spin while they wait, so waits are counted too)."""
-    fn()
-    walls, cpus = [], []
-    for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start, cpu = time.perf_counter(), time.process_time()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        walls.append(time.perf_counter() - start)
-        cpus.append((time.process_time() - cpu) / torch.get_num_threads())
-    return statistics.median(walls), min(walls), statistics.median(cpus)
+    warm-up (:class:`bench.timing.Timing` on why CPU / threads)."""
+    timing = timed(fn, repeats, device, warmup=1)
+    return timing.median, timing.best, timing.cpu_median / torch.get_num_threads()
 
 
 def _report(name: str, result: tuple[float, float, float], per: int = 1) -> None:

@@ -13,12 +13,12 @@ process) and, on CUDA, the peak allocated memory. ``--threads`` sets torch's CPU
 from __future__ import annotations
 
 import argparse
-import resource
-import statistics
 
 import torch
 
-from bench.train_step import synthetic_batch, timed, to_device
+from bench.timing import report_steps, timed
+from bench.train_step import synthetic_batch, to_device
+from common.options import parse_size
 from trainer.augment import AugmentConfig, augment_views
 from trainer.config import FitConfig
 from trainer.loop import MicroBatch, SemiSupervisedObjective, train_step
@@ -49,7 +49,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    width, height = (int(v) for v in args.size.lower().split("x"))
+    width, height = parse_size(args.size)
     device = torch.device(args.device)
     torch.manual_seed(args.seed)
     model = CascadeMVSNet().to(device).train()
@@ -59,15 +59,10 @@ def main() -> None:
     batch = semi_supervised_batch(height, width, args.seed, device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    times = timed(lambda: train_step(objective, objective, optimizer, scaler, [batch]), args.warmup, args.steps, device)
-    peak_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # ru_maxrss is in KiB on Linux
-    print(
-        f"semi-supervised step (sup+photo+consis+style) {width}x{height} on {device} (torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads): median {statistics.median(times):.3f} s, best {min(times):.3f} s, "
-        f"worst {max(times):.3f} s over {args.steps} steps after {args.warmup} warm-up; peak RSS {peak_rss_gb:.2f} GB"
+    timing = timed(
+        lambda: train_step(objective, objective, optimizer, scaler, [batch]), args.steps, device, args.warmup
     )
-    if device.type == "cuda":
-        print(f"peak CUDA memory allocated {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GB")
+    report_steps("semi-supervised step (sup+photo+consis+style)", (width, height), device, timing, args.warmup)
 
 
 if __name__ == "__main__":

@@ -13,13 +13,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import resource
-import statistics
-import time
-from collections.abc import Callable
 
 import torch
 
+from bench.timing import report_steps, timed
+from common.options import parse_size
 from trainer.losses import supervised_loss
 from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet
 
@@ -75,22 +73,6 @@ def supervised_step(model: CascadeMVSNet, optimizer: torch.optim.Optimizer, samp
     optimizer.step()
 
 
-def timed(step: Callable[[], None], warmup: int, steps: int, device: torch.device) -> list[float]:
-    """Wall seconds of each of ``steps`` calls of ``step`` after ``warmup`` untimed calls."""
-    for _ in range(warmup):
-        step()
-    times = []
-    for _ in range(steps):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        step()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        times.append(time.perf_counter() - start)
-    return times
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", default="160x128", help="WIDTHxHEIGHT, multiples of 32")
@@ -99,7 +81,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    width, height = (int(v) for v in args.size.lower().split("x"))
+    width, height = parse_size(args.size)
     device = torch.device(args.device)
     torch.manual_seed(args.seed)
     model = CascadeMVSNet().to(device).train()
@@ -107,15 +89,8 @@ def main() -> None:
     sample = to_device(synthetic_batch(height, width, torch.Generator().manual_seed(args.seed)), device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    times = timed(lambda: supervised_step(model, optimizer, sample), args.warmup, args.steps, device)
-    peak_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # ru_maxrss is in KiB on Linux
-    print(
-        f"supervised step {width}x{height} on {device} (torch {torch.__version__}, {torch.get_num_threads()} threads):"
-        f" median {statistics.median(times):.3f} s, best {min(times):.3f} s, worst {max(times):.3f} s"
-        f" over {args.steps} steps after {args.warmup} warm-up; peak RSS {peak_rss_gb:.2f} GB"
-    )
-    if device.type == "cuda":
-        print(f"peak CUDA memory allocated {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GB")
+    timing = timed(lambda: supervised_step(model, optimizer, sample), args.steps, device, args.warmup)
+    report_steps("supervised step", (width, height), device, timing, args.warmup)
 
 
 if __name__ == "__main__":

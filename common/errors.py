@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
+
+import typer
 
 
 class DataError(Exception):
@@ -18,3 +22,14 @@ class DataError(Exception):
         self.reason = message
         where = "" if path is None else f"{path}:{line}: " if line is not None else f"{path}: "
         super().__init__(f"{where}{message}")
+
+
+@contextlib.contextmanager
+def refuse_bad_input(exit_code: int = 1) -> Iterator[None]:
+    """For a command-line command: bad input (DataError naming the file, ValueError for an option) ends it
+    with "error: <message>" on stderr and ``exit_code``, no traceback."""
+    try:
+        yield
+    except (DataError, ValueError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(exit_code) from None

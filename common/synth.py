@@ -91,7 +91,7 @@ import typer
 from scipy import ndimage
 from tqdm import tqdm
 
-from common.errors import DataError
+from common.errors import DataError, refuse_bad_input
 from common.io import (
     Camera,
     PairEntry,
@@ -1195,13 +1195,10 @@ def main(
         width, height = parse_size(size) if size is not None else (None, None)
     except ValueError as error:
         raise typer.BadParameter(str(error), param_hint="--size") from None
-    try:
+    with refuse_bad_input(exit_code=2):
         config = config_for(profile, scenes=scenes, views=views, lights=lights, width=width, height=height,
                             seed=seed, layout=layout)  # fmt: skip
         generate(out, config, progress=not quiet)
-    except (ValueError, DataError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from None
 
 
 if __name__ == "__main__":

@@ -2,29 +2,17 @@
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from pathlib import Path
 
 import typer
+
+from common.errors import refuse_bad_input
 
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     help="Offline style augmentation: fit the WCT auto-encoder and the SPN, render style shards.",
 )
-
-
-@contextlib.contextmanager
-def _refuse_bad_input() -> Iterator[None]:
-    """Bad input (DataError naming the file, ValueError for an option) ends the command: "error: ...", exit 1."""
-    from common.errors import DataError
-
-    try:
-        yield
-    except (DataError, ValueError) as error:
-        typer.echo(f"error: {error}", err=True)
-        raise typer.Exit(1) from None
 
 
 _DATA = typer.Option(..., help="Dataset root (the one the split was made of).")
@@ -90,7 +78,7 @@ def fit_ae(
     """
     from stylegen.fitting import AESettings, fit_autoencoder, parse_levels
 
-    with _refuse_bad_input():
+    with refuse_bad_input():
         settings = AESettings.from_profile(
             profile, list_name=list_name, levels=parse_levels(levels), steps_per_level=steps_per_level, crop=crop,
             batch=batch, max_images=max_images, held_out=held_out, lr=lr, seed=seed,
@@ -127,7 +115,7 @@ def sparse(
     from stylegen.fitting import build_sparse, sparse_table
     from stylegen.sparse import SparseOptions
 
-    with _refuse_bad_input():
+    with refuse_bad_input():
         options = SparseOptions(max_image_size=max_image_size, pair_guided=pair_guided)
         reports = build_sparse(data, out, list_name, light, options, layout)
     typer.echo(sparse_table(reports))
@@ -174,7 +162,7 @@ def fit_spn(
     from stylegen.fitting import SPNSettings, parse_levels
     from stylegen.fitting import fit_spn as run_fit_spn
 
-    with _refuse_bad_input():
+    with refuse_bad_input():
         settings = SPNSettings.from_profile(
             profile, list_name=list_name, steps=steps, crop=crop, views=views,
             levels=None if levels is None else parse_levels(levels),
@@ -228,7 +216,7 @@ def render(
     """
     from stylegen.render import RenderInputs, options_from_text, run_render
 
-    with _refuse_bad_input():
+    with refuse_bad_input():
         options = options_from_text(
             levels, size, alpha=alpha, views=views, seed=seed, layout=layout, list_name=list_name, device=device,
             variants=variants, samples_per_shard=samples_per_shard, gpm=not no_gpm,
@@ -259,7 +247,7 @@ def preview(
     """Write contact sheets: rows = views, columns content | style | STM only | STM+GPM."""
     from stylegen.render import RenderInputs, options_from_text, run_preview
 
-    with _refuse_bad_input():
+    with refuse_bad_input():
         options = options_from_text(
             levels, size, alpha=alpha, views=views, seed=seed, layout=layout, list_name=list_name, device=device
         )

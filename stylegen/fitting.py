@@ -551,13 +551,15 @@ def _held_out_samples(dataset: MVSDataset, count: int, seed: int) -> tuple[list[
     return held, train
 
 
-def spn_levels(ae_path: Path, ae_levels: Sequence[int], asked: Sequence[int] | None) -> tuple[int, ...]:
-    """The STM levels fit-spn distorts with, deepest first: ``asked``, else the AE's; DataError naming AE.pt
-    when it lacks a decoder for one (level 0, RGB WCT, needs none and distorts nothing)."""
+def stm_levels(
+    ae_path: Path, ae_levels: Sequence[int], asked: Sequence[int] | None, user: str = "fit-spn"
+) -> tuple[int, ...]:
+    """The STM levels a stage (``user``, for the message) runs, deepest first: ``asked``, else the AE's;
+    DataError naming AE.pt when there are none or it lacks a decoder for one (level 0, RGB WCT, needs none)."""
     levels = tuple(sorted(ae_levels if asked is None else asked, reverse=True))
     missing = [k for k in levels if k != RGB_LEVEL and k not in ae_levels]
-    if missing:
-        raise DataError(ae_path, f"has decoders for levels {sorted(ae_levels)}, fit-spn asks for {list(levels)}")
+    if missing or not levels:
+        raise DataError(ae_path, f"has decoders for levels {sorted(ae_levels)}, {user} asks for {list(levels)}")
     return levels
 
 
@@ -637,7 +639,7 @@ def fit_spn(
     torch_device = select_device(device)
     dataset = open_dataset(data, settings.list_name, layout, num_views=settings.views, size=settings.size)
     ae = load_autoencoder(ae_path, torch_device)
-    levels = spn_levels(ae_path, ae.levels, settings.levels)
+    levels = stm_levels(ae_path, ae.levels, settings.levels)
     sparse, sparse_sha = load_sparse_dir(sparse_dir, dataset.scenes)
     identity = {"settings": asdict(settings), "levels": list(levels), "dataset_fingerprint": dataset.fingerprint(),
                 "sparse_sha256": sparse_sha, "ae_id": ae.ae_id}  # fmt: skip

@@ -76,7 +76,7 @@ from common.shards import (
 )
 from common.splits import check_split, read_split, split_fingerprint
 from stylegen.decoder import AutoEncoder, load_autoencoder
-from stylegen.fitting import parse_levels
+from stylegen.fitting import parse_levels, stm_levels
 from stylegen.sparse import SparseOptions, triangulate_scene
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
@@ -349,10 +349,7 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
     checkpoint = load_spn(inputs.spn, device, expected_ae_id=ae.ae_id)
     trained = checkpoint.config.get("levels")
     trained = tuple(trained) if isinstance(trained, list) else tuple(sorted(ae.levels, reverse=True))
-    levels = options.levels if options.levels is not None else trained
-    missing = [k for k in levels if k != RGB_LEVEL and k not in ae.decoders]
-    if missing or not levels:
-        raise DataError(inputs.ae, f"has decoders for levels {list(ae.levels)}, the render asks for {list(levels)}")
+    levels = stm_levels(inputs.ae, ae.levels, options.levels if options.levels is not None else trained, "the render")
     if options.gpm and levels != trained:
         warnings.warn(
             f"{inputs.spn}: the SPN was trained on the distortion of STM levels {list(trained)}, the render uses "

@@ -283,3 +283,18 @@ def test_split_is_frozen() -> None:
     assert isinstance(split, Split)
     with pytest.raises(AttributeError):
         split.seed = 1  # type: ignore[misc]
+
+
+def test_split_command_refuses_bad_input_with_one_line(synth_root: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from trainer.cli import app
+
+    out = tmp_path / "split.json"
+    missing = CliRunner().invoke(app, ["split", "--data", str(tmp_path / "nope"), "--out", str(out)])
+    assert missing.exit_code == 1 and "dataset root is not a folder" in missing.output
+    ratio = CliRunner().invoke(app, ["split", "--data", str(synth_root), "--out", str(out), "--ratio", "1.5"])
+    assert ratio.exit_code == 1 and ratio.output.startswith("error: ")
+    assert not out.exists()
+    made = CliRunner().invoke(app, ["split", "--data", str(synth_root), "--out", str(out), "--ratio", "0.5"])
+    assert made.exit_code == 0 and out.exists(), made.output

@@ -28,7 +28,7 @@ from stylegen.fitting import (
     crop_correspondences,
     parse_levels,
     reconstruct,
-    spn_levels,
+    stm_levels,
 )
 from stylegen.sparse import SparseScene
 from stylegen.spn import load_spn
@@ -153,13 +153,13 @@ def test_parse_levels() -> None:
             parse_levels(bad)
 
 
-def test_spn_levels_default_to_the_ae_and_name_it_when_one_is_missing(tmp_path: Path) -> None:
+def test_stm_levels_default_to_the_ae_and_name_it_when_one_is_missing(tmp_path: Path) -> None:
     ae = tmp_path / "AE.pt"
-    assert spn_levels(ae, (1, 2, 5), None) == (5, 2, 1)
-    assert spn_levels(ae, (5, 4, 3, 2, 1), (1, 2)) == (2, 1)
-    assert spn_levels(ae, (1,), (0, 1)) == (1, 0)  # RGB WCT needs no decoder
+    assert stm_levels(ae, (1, 2, 5), None) == (5, 2, 1)
+    assert stm_levels(ae, (5, 4, 3, 2, 1), (1, 2)) == (2, 1)
+    assert stm_levels(ae, (1,), (0, 1)) == (1, 0)  # RGB WCT needs no decoder
     with pytest.raises(DataError, match=r"AE\.pt.*levels \[1\].*\[3, 1\]"):
-        spn_levels(ae, (1,), (3, 1))
+        stm_levels(ae, (1,), (3, 1))
 
 
 def test_help_states_every_default_of_the_settings() -> None:

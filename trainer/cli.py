@@ -5,12 +5,12 @@ Each command imports its module lazily so `--help` stays fast.
 
 from __future__ import annotations
 
-import contextlib
 import inspect
-from collections.abc import Iterator
 from pathlib import Path
 
 import typer
+
+from common.errors import refuse_bad_input
 
 app = typer.Typer(
     add_completion=False,
@@ -37,11 +37,9 @@ def split(
     from common.datasets import MVSDataset
     from common.splits import make_split, write_split
 
-    dataset = MVSDataset(data, list_name=list_name, layout=layout, load_depth=False)
-    try:
+    with refuse_bad_input():
+        dataset = MVSDataset(data, list_name=list_name, layout=layout, load_depth=False)
         result = make_split(dataset.units(), dataset.fingerprint(), ratio, mode, seed, dataset=str(data))
-    except ValueError as e:
-        raise typer.BadParameter(str(e)) from None
     write_split(out, result)
     typer.echo(
         f"{out}: {len(result.labeled)} labeled and {len(result.unlabeled)} unlabeled (scene, reference view) units, "
@@ -107,7 +105,7 @@ def fit(
     from trainer.loop import NonFiniteLoss
     from trainer.loop import fit as run_fit
 
-    with _input_errors():
+    with refuse_bad_input():
         run_config = build_config(profile, config, settings)
         try:
             result = run_fit(run_config, resume=resume)
@@ -123,18 +121,6 @@ fit.__signature__ = inspect.Signature(
     [p for p in inspect.signature(fit).parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
     + _fit_options()
 )
-
-
-@contextlib.contextmanager
-def _input_errors() -> Iterator[None]:
-    """Bad input (DataError naming the file, ValueError for an option) ends the command with its message."""
-    from common.errors import DataError
-
-    try:
-        yield
-    except (DataError, ValueError) as error:
-        typer.echo(f"error: {error}", err=True)
-        raise typer.Exit(1) from None
 
 
 def _scene_list(text: str | None) -> tuple[str, ...] | None:
@@ -164,7 +150,7 @@ def predict(
     from common.options import parse_size
     from trainer.predict import PredictSettings, predict_dataset, resolve_views_and_size
 
-    with _input_errors():
+    with refuse_bad_input():
         if amp not in ("none", "bf16", "fp16"):
             raise ValueError(f"--amp must be none, bf16 or fp16, got {amp!r}")
         num_views, input_size = resolve_views_and_size(profile, views, None if size is None else parse_size(size))
@@ -208,7 +194,7 @@ def fuse(
     from trainer.fusion import PRESETS
     from trainer.predict import fuse_predictions
 
-    with _input_errors():
+    with refuse_bad_input():
         if preset not in PRESETS:
             raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
         overrides = {
@@ -246,7 +232,7 @@ def evaluate(
     from trainer.metrics import format_table
     from trainer.predict import EvalSettings, evaluate_predictions, table_rows
 
-    with _input_errors():
+    with refuse_bad_input():
         if protocol not in ("auto", "dtu", "tnt"):
             raise ValueError(f"--protocol must be auto, dtu or tnt, got {protocol!r}")
         settings = EvalSettings(clouds, protocol, tau, dtu_gt, spacing, cap, _scene_list(scenes))
@@ -280,7 +266,7 @@ def render_cloud(
     from trainer.pictures import BACKGROUNDS, render_cloud_files
     from trainer.predict import open_dataset
 
-    with _input_errors():
+    with refuse_bad_input():
         if background not in BACKGROUNDS:
             raise ValueError(f"--background must be one of {sorted(BACKGROUNDS)}, got {background!r}")
         dataset = open_dataset(
