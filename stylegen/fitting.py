@@ -64,8 +64,8 @@ FINAL_LOSS_SHARE = 10  # final losses: mean over the last 1/10 of the steps
 PURPOSE_HELD_OUT, PURPOSE_POOL, PURPOSE_CROPS, PURPOSE_EVAL, PURPOSE_SAMPLES, PURPOSE_INIT = range(6)
 
 # Per-dataset defaults (the Makefile's PROFILE). demo: the synthetic demo data (160x128), sized for `make all` on
-# 2 CPU cores (measured: fit-ae about 2.3 minutes, fit-spn about 2); dtu (640x512) and blendedmvs (768x576):
-# meant for a GPU.
+# 2 CPU cores (measured in `make all` with STM levels 2,1: fit-ae 17 s, fit-spn 30 s); dtu (640x512) and
+# blendedmvs (768x576): meant for a GPU.
 AE_PROFILES: dict[str, dict[str, int]] = {
     "demo": {"steps_per_level": 40, "crop": 96, "batch": 8, "max_images": 0},
     "dtu": {"steps_per_level": 2000, "crop": 256, "batch": 8, "max_images": 1024},
