@@ -35,7 +35,8 @@ from bench.stylegen_stm import _report, _timed
 from common.datasets import MVSDataset
 from common.options import parse_size
 from common.splits import make_split, write_split
-from common.synth import config_for, generate
+from common.synth.config import config_for
+from common.synth.generate import generate
 from stylegen.decoder import new_decoder, save_autoencoder
 from stylegen.fitting import parse_levels
 from stylegen.render import RenderInputs, RenderOptions, run_render

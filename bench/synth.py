@@ -33,7 +33,14 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import synth  # noqa: E402
+from common.synth.config import PROFILES  # noqa: E402
+from common.synth.generate import generate  # noqa: E402
+from common.synth.gt import ObservationCounter, VoxelThinner  # noqa: E402
+from common.synth.raycast import backproject_depth, raw_depth_map  # noqa: E402
+from common.synth.render import render_view  # noqa: E402
+from common.synth.rig import make_rig  # noqa: E402
+from common.synth.scene import make_scene  # noqa: E402
+from common.synth.writers import GenericWriter  # noqa: E402
 
 
 def _seconds(fn: Callable[[], object]) -> tuple[float, object]:
@@ -55,12 +62,12 @@ def main() -> None:
     args = parser.parse_args()
     cv2.setNumThreads(1)
 
-    config = synth.PROFILES["dtu"]
-    rig = synth.make_rig(config)
-    t_scene, scene = _seconds(lambda: synth.make_scene(config, 0))
+    config = PROFILES["dtu"]
+    rig = make_rig(config)
+    t_scene, scene = _seconds(lambda: make_scene(config, 0))
     print(f"scene (geometry, style, 3 textures of {config.texture_size}^2): {t_scene:.2f} s")
-    thinner = synth.VoxelThinner(config.gt_spacing)
-    observed = synth.ObservationCounter(config.voxel_size)
+    thinner = VoxelThinner(config.gt_spacing)
+    observed = ObservationCounter(config.voxel_size)
     times: dict[str, list[float]] = {
         "view": [],
         "view (cpu)": [],
@@ -70,17 +77,17 @@ def main() -> None:
         "write": [],
     }
     with tempfile.TemporaryDirectory() as tmp:
-        writer = synth.GenericWriter(Path(tmp))
+        writer = GenericWriter(Path(tmp))
         for view in np.linspace(0, config.views - 1, args.views).round().astype(int):
-            t, render = _seconds(lambda v=view: synth.render_view(scene, rig, v, np.random.default_rng(v)))
+            t, render = _seconds(lambda v=view: render_view(scene, rig, v, np.random.default_rng(v)))
             times["view"].append(t)
             times["view (cpu)"].append(
-                _cpu_seconds(lambda v=view: synth.render_view(scene, rig, v, np.random.default_rng(v)))
+                _cpu_seconds(lambda v=view: render_view(scene, rig, v, np.random.default_rng(v)))
             )
-            times["raw depth"].append(_seconds(lambda v=view, r=render: synth.raw_depth_map(scene, rig, v, r.depth))[0])
+            times["raw depth"].append(_seconds(lambda v=view, r=render: raw_depth_map(scene, rig, v, r.depth))[0])
             times["gt thinning"].append(_seconds(lambda r=render: thinner.add(r.samples, r.sample_colours))[0])
             times["obs count"].append(
-                _seconds(lambda v=view, r=render: observed.add(synth.backproject_depth(rig, v, r.depth)))[0]
+                _seconds(lambda v=view, r=render: observed.add(backproject_depth(rig, v, r.depth)))[0]
             )
             times["write"].append(_seconds(lambda v=view, r=render: writer.write_view(0, v, r, None))[0])
     h, w = config.height, config.width
@@ -91,7 +98,7 @@ def main() -> None:
 
     if not args.skip_demo:
         with tempfile.TemporaryDirectory() as tmp:
-            t_demo, _ = _seconds(lambda: synth.generate(Path(tmp) / "demo", synth.PROFILES["demo"], progress=False))
+            t_demo, _ = _seconds(lambda: generate(Path(tmp) / "demo", PROFILES["demo"], progress=False))
         print(f"demo profile total: {t_demo:.1f} s  [goal < 60 s]")
 
 

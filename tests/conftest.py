@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from common.synth import config_for, generate
+from common.synth.config import config_for
+from common.synth.generate import generate
 
 
 @pytest.fixture(scope="session")

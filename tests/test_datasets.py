@@ -441,7 +441,8 @@ def test_input_size_must_be_a_multiple_of_32(tmp_path: Path) -> None:
 
 def test_synth_layouts_read_back_identically(synth_root: Path, tmp_path: Path) -> None:
     """The generator's generic and DTU-training layouts of one seed give the readers identical samples."""
-    from common.synth import config_for, generate
+    from common.synth.config import config_for
+    from common.synth.generate import generate
 
     generate(tmp_path / "dtu", config_for("test", layout="dtu"), progress=False)
     generic, dtu = MVSDataset(synth_root, "train"), MVSDataset(tmp_path / "dtu", "train")

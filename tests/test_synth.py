@@ -1,4 +1,4 @@
-"""Tests of the synthetic dataset generator (common.synth) and its textures (common.textures).
+"""Tests of the synthetic dataset generator (common.synth) and its textures (common.synth.textures).
 
 Outputs are generated into tmp folders and read back with common.io; geometry is checked against
 independent computations (implicit surface equations of the objects recorded in synth.json, ray marching,
@@ -19,35 +19,40 @@ import numpy as np
 import pytest
 import torch
 
-from common import synth
 from common.errors import DataError
 from common.geometry import backproject, project
 from common.io import Camera, read_cam, read_image, read_mask, read_pair, read_pfm, read_ply
-from common.textures import FAMILIES, fractal_noise, make_texture, worley
+from common.synth.config import BACKDROP_TOP, BACKDROP_Y, GROUND_HALF, LOOK_AT, PROFILES, SynthConfig, config_for
+from common.synth.generate import VERSION, generate
+from common.synth.gt import GROUND_MARGIN, VoxelThinner
+from common.synth.render import render_view
+from common.synth.rig import make_rig
+from common.synth.scene import make_scene
+from common.synth.textures import FAMILIES, fractal_noise, make_texture, worley
 
-TEST = synth.PROFILES["test"]
-FINE = synth.SynthConfig(scenes=3, views=3, lights=1, width=320, height=256, seed=1)
-TINY = synth.SynthConfig(scenes=3, views=3, lights=1, width=64, height=32, seed=7)
+TEST = PROFILES["test"]
+FINE = SynthConfig(scenes=3, views=3, lights=1, width=320, height=256, seed=1)
+TINY = SynthConfig(scenes=3, views=3, lights=1, width=64, height=32, seed=7)
 
 
 @pytest.fixture(scope="module")
 def generic(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("synth") / "generic"
-    synth.generate(out, TEST, progress=False)
+    generate(out, TEST, progress=False)
     return out
 
 
 @pytest.fixture(scope="module")
 def dtu(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("synth") / "dtu"
-    synth.generate(out, dataclasses.replace(TEST, layout="dtu"), progress=False)
+    generate(out, dataclasses.replace(TEST, layout="dtu"), progress=False)
     return out
 
 
 @pytest.fixture(scope="module")
 def fine(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("synth") / "fine"
-    synth.generate(out, FINE, progress=False)
+    generate(out, FINE, progress=False)
     return out
 
 
@@ -70,12 +75,12 @@ def _box_local(o: dict, p: np.ndarray) -> np.ndarray:
 
 def surface_residual(objects: list[dict], p: np.ndarray) -> np.ndarray:
     """(N,) distance-like residual of points (N, 3) to the nearest surface of the scene (0 on a surface)."""
-    gx, gy = synth.GROUND_HALF
+    gx, gy = GROUND_HALF
     x, y, z = p.T
     eps = 1e-3
-    out = [np.where((np.abs(x) <= gx + eps) & (y >= -gy - eps) & (y <= synth.BACKDROP_Y + eps), np.abs(z), np.inf)]
-    out.append(np.where((np.abs(x) <= gx + eps) & (z >= -eps) & (z <= synth.BACKDROP_TOP + eps),
-                        np.abs(y - synth.BACKDROP_Y), np.inf))  # fmt: skip
+    out = [np.where((np.abs(x) <= gx + eps) & (y >= -gy - eps) & (y <= BACKDROP_Y + eps), np.abs(z), np.inf)]
+    out.append(np.where((np.abs(x) <= gx + eps) & (z >= -eps) & (z <= BACKDROP_TOP + eps),
+                        np.abs(y - BACKDROP_Y), np.inf))  # fmt: skip
     for o in objects:
         if o["kind"] == "sphere":
             out.append(np.abs(np.linalg.norm(p - np.array(o["centre"]), axis=1) - o["radius"]))
@@ -92,10 +97,10 @@ def surface_residual(objects: list[dict], p: np.ndarray) -> np.ndarray:
 
 def inside_any(objects: list[dict], p: np.ndarray, eps: float = 1e-3) -> np.ndarray:
     """(N,) True where a point is inside a solid or behind the ground/backdrop within their extents."""
-    gx, gy = synth.GROUND_HALF
+    gx, gy = GROUND_HALF
     x, y, z = p.T
-    inside = (np.abs(x) < gx) & (y > -gy) & (y < synth.BACKDROP_Y) & (z < -eps)
-    inside |= (np.abs(x) < gx) & (z > 0) & (z < synth.BACKDROP_TOP) & (y > synth.BACKDROP_Y + eps)
+    inside = (np.abs(x) < gx) & (y > -gy) & (y < BACKDROP_Y) & (z < -eps)
+    inside |= (np.abs(x) < gx) & (z > 0) & (z < BACKDROP_TOP) & (y > BACKDROP_Y + eps)
     for o in objects:
         if o["kind"] == "sphere":
             inside |= np.linalg.norm(p - np.array(o["centre"]), axis=1) < o["radius"] - eps
@@ -132,9 +137,9 @@ def test_generic_layout_files_and_readback(generic: Path) -> None:
     assert all(lists.values()) and sorted(sum(lists.values(), [])) == names
 
     record = json.loads((generic / "synth.json").read_text())
-    assert record["config"] == dataclasses.asdict(TEST) and record["version"] == synth.VERSION
+    assert record["config"] == dataclasses.asdict(TEST) and record["version"] == VERSION
     assert len({s["style"]["family"] for s in record["scenes"]}) == TEST.scenes  # styles differ on purpose
-    rig = synth.make_rig(TEST)
+    rig = make_rig(TEST)
     rng_depth = record["rig"]
     for s in names:
         pairs = read_pair(generic / s / "pair.txt", num_views=v)
@@ -162,7 +167,7 @@ def test_generic_layout_files_and_readback(generic: Path) -> None:
 
 def test_pairs_rank_neighbours_first(generic: Path) -> None:
     cams = [read_cam(generic / "scene000" / "cams" / f"{i:08d}_cam.txt") for i in range(TEST.views)]
-    dirs = np.array([c.center - np.array(synth.LOOK_AT) for c in cams])
+    dirs = np.array([c.center - np.array(LOOK_AT) for c in cams])
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     angle = np.degrees(np.arccos(np.clip(dirs @ dirs.T, -1, 1)))
     for entry in read_pair(generic / "scene000" / "pair.txt"):
@@ -237,7 +242,7 @@ def test_ground_truth_cloud_and_observation_mask(generic: Path) -> None:
         cloud = read_ply(gt / "points.ply")
         assert len(cloud) > 1000 and cloud.rgb is not None and len(np.unique(cloud.rgb, axis=0)) > 100
         assert surface_residual(_objects(generic, scene), cloud.xyz.astype(np.float64)).max() < 1e-3
-        grid = synth.VoxelThinner(TEST.gt_spacing)
+        grid = VoxelThinner(TEST.gt_spacing)
         cube = np.floor((cloud.xyz - grid.origin) / grid.spacing).astype(np.int64)
         assert len(np.unique(cube, axis=0)) >= 0.995 * len(cube)  # one point per cube (float32 rounding aside)
         with np.load(gt / "obs_mask.npz") as data:
@@ -250,7 +255,7 @@ def test_ground_truth_cloud_and_observation_mask(generic: Path) -> None:
         assert mask[tuple(idx.T)].mean() > 0.95
         above = cloud.xyz @ plane[:3] + plane[3] > 0
         assert 0.2 < above.mean() < 0.95  # objects and backdrop above, the ground below
-        assert cloud.xyz[~above, 2].max() <= synth.GROUND_MARGIN and (above | (cloud.xyz[:, 2] > 1e-3)).any()
+        assert cloud.xyz[~above, 2].max() <= GROUND_MARGIN and (above | (cloud.xyz[:, 2] > 1e-3)).any()
         assert not above[np.abs(cloud.xyz[:, 2]) < 1e-3].any()
 
 
@@ -305,21 +310,21 @@ def test_dtu_layout_holds_the_same_data(generic: Path, dtu: Path) -> None:
 
 def test_deterministic_and_rerun_is_a_noop(tmp_path: Path) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
-    synth.generate(a, TINY, progress=False)
-    synth.generate(b, TINY, progress=False)
+    generate(a, TINY, progress=False)
+    generate(b, TINY, progress=False)
     files = _files(a)
     assert files == _files(b)
     stamps = {p: p.stat().st_mtime_ns for p in a.rglob("*")}
-    synth.generate(a, TINY, progress=False)  # same config: nothing is touched
+    generate(a, TINY, progress=False)  # same config: nothing is touched
     assert {p: p.stat().st_mtime_ns for p in a.rglob("*")} == stamps
     with pytest.raises(DataError, match="seed: 7 there, 8 requested"):
-        synth.generate(a, dataclasses.replace(TINY, seed=8), progress=False)
+        generate(a, dataclasses.replace(TINY, seed=8), progress=False)
     assert _files(a) == files
     c = tmp_path / "c"
-    synth.generate(c, dataclasses.replace(TINY, seed=8), progress=False)
+    generate(c, dataclasses.replace(TINY, seed=8), progress=False)
     assert _files(c)["scene000/images/00000000_0.png"] != files["scene000/images/00000000_0.png"]
     (a / "synth.json").unlink()  # an interrupted run: generated again
-    synth.generate(a, TINY, progress=False)
+    generate(a, TINY, progress=False)
     assert _files(a) == files
 
 
@@ -328,8 +333,8 @@ def test_config_validation() -> None:
         with pytest.raises(ValueError):
             dataclasses.replace(TEST, **bad)
     with pytest.raises(ValueError, match="unknown profile"):
-        synth.config_for("huge")
-    assert synth.config_for("demo", views=9, width=None) == dataclasses.replace(synth.PROFILES["demo"], views=9)
+        config_for("huge")
+    assert config_for("demo", views=9, width=None) == dataclasses.replace(PROFILES["demo"], views=9)
 
 
 def test_cli(tmp_path: Path) -> None:
@@ -370,15 +375,15 @@ def test_textures_are_rich_and_deterministic() -> None:
 
 def test_every_family_gives_sift_matches() -> None:
     """Neighbouring demo-size views of a scene of each texture family share RANSAC-verified SIFT matches."""
-    config = synth.PROFILES["demo"]
-    rig = synth.make_rig(config)
+    config = PROFILES["demo"]
+    rig = make_rig(config)
     sift = cv2.SIFT_create()
     families = set()
     for index in range(len(FAMILIES)):
-        scene = synth.make_scene(config, index)
+        scene = make_scene(config, index)
         families.add(scene.style.family)
         grey = [
-            cv2.cvtColor(synth.render_view(scene, rig, v, np.random.default_rng(v)).images[0], cv2.COLOR_RGB2GRAY)
+            cv2.cvtColor(render_view(scene, rig, v, np.random.default_rng(v)).images[0], cv2.COLOR_RGB2GRAY)
             for v in (0, 1)
         ]
         (k0, d0), (k1, d1) = (sift.detectAndCompute(g, None) for g in grey)

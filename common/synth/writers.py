@@ -1,0 +1,120 @@
+"""The on-disk layouts of a synthetic dataset (``generic`` and ``dtu``, see :mod:`common.synth`) and the
+byte-stable ``.npz`` writer.
+
+Every file is written atomically (temp + rename) by :mod:`common.io`; file names use 8-digit view ids
+(``generic``) or DTU's own patterns (``dtu``: ``rect_{vid+1:03d}``, ``depth_map_{vid:04d}``).
+"""
+
+from __future__ import annotations
+
+import io as _io
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar, Protocol
+
+import cv2
+import numpy as np
+
+from common.io import Camera, PairEntry, atomic_path, write_cam, write_image, write_pair, write_pfm
+from common.synth.config import SynthLayout
+from common.synth.render import ViewRender
+from common.synth.rig import NUM_DEPTHS, DepthRange, Rig
+
+
+class LayoutWriter(Protocol):
+    """Where and how one layout writes a scene's views, its GT folder and the rig's cams and pairs."""
+
+    needs_raw: bool
+
+    def scene_name(self, index: int) -> str: ...
+    def write_view(self, index: int, view: int, render: ViewRender, raw: np.ndarray | None) -> None: ...
+    def gt_dir(self, index: int) -> Path: ...
+    def write_rig(self, rig: Rig, depth_range: DepthRange, pairs: list[PairEntry], scenes: int) -> None: ...
+
+
+def _mask_png(depth: np.ndarray) -> np.ndarray:
+    return np.where(depth > 0, 255, 0).astype(np.uint8)
+
+
+def _camera(rig: Rig, view: int, depth_range: DepthRange, four_fields: bool) -> Camera:
+    if four_fields:
+        return Camera(rig.extrinsics[view], rig.intrinsic, depth_range.minimum, depth_range.interval, NUM_DEPTHS,
+                      depth_range.maximum)  # fmt: skip
+    return Camera(rig.extrinsics[view], rig.intrinsic, depth_range.minimum, depth_range.interval)
+
+
+@dataclass(frozen=True)
+class GenericWriter:
+    """The per-scene layout (see the module docstring)."""
+
+    out: Path
+    needs_raw: ClassVar[bool] = False
+
+    def scene_name(self, index: int) -> str:
+        return f"scene{index:03d}"
+
+    def write_view(self, index: int, view: int, render: ViewRender, raw: np.ndarray | None) -> None:
+        root = self.out / self.scene_name(index)
+        for light, image in enumerate(render.images):
+            write_image(root / "images" / f"{view:08d}_{light}.png", image)
+        write_pfm(root / "depths" / f"{view:08d}.pfm", render.depth)
+        write_image(root / "masks" / f"{view:08d}.png", _mask_png(render.depth))
+
+    def gt_dir(self, index: int) -> Path:
+        return self.out / self.scene_name(index) / "gt"
+
+    def write_rig(self, rig: Rig, depth_range: DepthRange, pairs: list[PairEntry], scenes: int) -> None:
+        for index in range(scenes):
+            root = self.out / self.scene_name(index)
+            write_pair(root / "pair.txt", pairs)
+            for view in range(len(rig)):
+                write_cam(root / "cams" / f"{view:08d}_cam.txt", _camera(rig, view, depth_range, True))
+
+
+@dataclass(frozen=True)
+class DtuWriter:
+    """The DTU training layout (see the module docstring)."""
+
+    out: Path
+    needs_raw: ClassVar[bool] = True
+
+    def scene_name(self, index: int) -> str:
+        return f"scan{index + 1}"
+
+    def write_view(self, index: int, view: int, render: ViewRender, raw: np.ndarray | None) -> None:
+        assert raw is not None
+        scan = self.scene_name(index)
+        for light, image in enumerate(render.images):
+            write_image(self.out / "Rectified" / f"{scan}_train" / f"rect_{view + 1:03d}_{light}_r5000.png", image)
+        h, w = render.depth.shape
+        quarter = cv2.resize(render.depth, (w // 4, h // 4), interpolation=cv2.INTER_NEAREST)
+        for folder, depth in ((self.out / "Depths" / f"{scan}_train", quarter), (self.out / "Depths_raw" / scan, raw)):
+            write_pfm(folder / f"depth_map_{view:04d}.pfm", depth.astype(np.float32))
+            write_image(folder / f"depth_visual_{view:04d}.png", _mask_png(depth))
+
+    def gt_dir(self, index: int) -> Path:
+        return self.out / f"{self.scene_name(index)}_gt"
+
+    def write_rig(self, rig: Rig, depth_range: DepthRange, pairs: list[PairEntry], scenes: int) -> None:
+        write_pair(self.out / "Cameras" / "pair.txt", pairs)
+        for view in range(len(rig)):
+            cam = _camera(rig, view, depth_range, False).scaled(0.25, 0.25)
+            write_cam(self.out / "Cameras" / "train" / f"{view:08d}_cam.txt", cam)
+
+
+def writer_for(out: Path, layout: SynthLayout) -> GenericWriter | DtuWriter:
+    """The writer of ``layout`` into ``out``."""
+    return GenericWriter(out) if layout == "generic" else DtuWriter(out)
+
+
+def write_npz(path: Path, **arrays: np.ndarray) -> None:
+    """Write arrays as an ``.npz`` (deflated members; np.load reads it) with fixed member timestamps, so
+    reruns are byte-identical (np.savez stamps the current time)."""
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w") as zf:
+        for name, array in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            buf = _io.BytesIO()
+            np.lib.format.write_array(buf, np.asarray(array), allow_pickle=False)
+            zf.writestr(info, buf.getvalue())
