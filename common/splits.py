@@ -1,10 +1,11 @@
 """Label splits: which sample units keep their GT depth ("labeled") and which do not ("unlabeled").
 
-A sample unit is a (scene, reference view) pair named ``"scene/%08d"``; every light of a unit shares its
-label. Two modes, as in the paper: ``"scenes"`` (10%-S) labels whole scenes, so labeled and unlabeled units
-never share a scene; ``"views"`` (10%-V) labels units drawn across all scenes. The number labeled is
-``round(ratio * count)`` rounded half up (count = scenes or units), drawn with ``numpy.random.default_rng(seed)``
-from the sorted groups, so a split depends only on the set of units, the ratio, the mode and the seed.
+A sample unit is a (scene, reference view) pair named ``"scene/%08d"`` (:mod:`common.units`); every light of
+a unit shares its label. Two modes, as in the paper: ``"scenes"`` (10%-S) labels whole scenes, so labeled
+and unlabeled units never share a scene; ``"views"`` (10%-V) labels units drawn across all scenes. The number
+labeled is ``round(ratio * count)`` rounded half up (count = scenes or units), drawn with
+``numpy.random.default_rng(seed)`` from the sorted groups, so a split depends only on the set of units, the
+ratio, the mode and the seed.
 
 The split file (JSON, sorted keys, one id per line) records every parameter and the dataset fingerprint;
 the trainer and stylegen refuse a split made for another dataset (:func:`check_split`).
@@ -15,7 +16,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import re
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -26,12 +26,11 @@ import numpy as np
 
 from common.errors import DataError
 from common.io import write_text_atomic
+from common.units import parse_unit
 
 SplitMode = Literal["scenes", "views"]
 SPLIT_MODES: tuple[str, ...] = ("scenes", "views")
 SPLIT_VERSION = 1
-
-_UNIT_ID = re.compile(r"^(?P<scene>.+)/(?P<ref>[0-9]{8})$")
 
 
 @dataclass(frozen=True)
@@ -51,14 +50,6 @@ class Split:
     fingerprint: str
     dataset: str = ""
     version: int = SPLIT_VERSION
-
-
-def unit_scene(unit: str) -> str:
-    """The scene of a unit id ``"scene/%08d"`` (everything before the last "/"); ValueError if malformed."""
-    match = _UNIT_ID.match(unit) if isinstance(unit, str) else None
-    if match is None:
-        raise ValueError(f"unit id {unit!r} is not 'scene/%08d' (scene name, '/', 8-digit reference view)")
-    return match.group("scene")
 
 
 def labeled_count(ratio: float, count: int) -> int:
@@ -81,7 +72,7 @@ def make_split(
     either side empty (too few scenes/units for this ratio).
     """
     _check_parameters(ratio, mode, seed, fingerprint, dataset)
-    scene_of = {u: unit_scene(u) for u in units}
+    scene_of = {u: parse_unit(u)[0] for u in units}
     duplicates = sorted(u for u, n in Counter(units).items() if n > 1)
     if duplicates:
         raise ValueError(f"duplicate unit ids, e.g. {duplicates[0]!r} ({len(duplicates)} in all)")
@@ -138,7 +129,7 @@ def read_split(path: str | Path) -> Split:
     if overlap:
         raise DataError(path, f"{len(overlap)} units are both labeled and unlabeled, e.g. {overlap[0]!r}")
     if record["mode"] == "scenes":
-        shared = sorted({unit_scene(u) for u in labeled} & {unit_scene(u) for u in unlabeled})
+        shared = sorted({parse_unit(u)[0] for u in labeled} & {parse_unit(u)[0] for u in unlabeled})
         if shared:
             raise DataError(path, f"mode 'scenes' but scene {shared[0]!r} has labeled and unlabeled units")
     return Split(
@@ -194,7 +185,7 @@ def _unit_list(path: Path, record: dict, key: str) -> tuple[str, ...]:
         raise DataError(path, f"{key!r} is empty: a split needs labeled and unlabeled units")
     for u in units:
         try:
-            unit_scene(u)
+            parse_unit(u)
         except ValueError as e:
             raise DataError(path, f"{key!r}: {e}") from None
     duplicates = sorted(u for u, n in Counter(units).items() if n > 1)

@@ -59,10 +59,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.datasets import MVSDataset, check_size
+from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import Camera, PairEntry, to_uint8, write_image, write_text_atomic
 from common.options import parse_size, select_device
+from common.scene_checks import check_size
 from common.shards import (
     MANIFEST_NAME,
     Manifest,

@@ -209,6 +209,22 @@ def test_sources_padded_by_repeating_the_best_and_sourceless_views_skipped(tmp_p
     assert torch.equal(ds[0]["imgs"][1], ds[0]["imgs"][3])
 
 
+def test_pairs_list_every_usable_source_whatever_num_views(tmp_path: Path) -> None:
+    pair = [PairEntry(0, (1, 2, 3, 4), (1.0,) * 4), PairEntry(1, (), ()), PairEntry(2, (4, 0), (1.0, 0.5))]
+    pair += [PairEntry(3, (0,), (1.0,)), PairEntry(4, (2, 3), (1.0, 0.5))]
+    write_generic_scene(tmp_path / "s", views=5, pair=pair)
+    (tmp_path / "s" / "cams" / "00000003_cam.txt").unlink()  # view 3 is dropped: as a reference and a source
+    with pytest.warns(UserWarning, match=r"view 3 dropped"):
+        ds = MVSDataset(tmp_path, None, num_views=2, skip_bad=True)
+    expected = {0: (1, 2, 4), 2: (4, 0), 4: (2,)}  # view 1 has no source: not a reference
+    assert ds.pairs("s") == expected and ds.keys[0].sources == (1,)
+    with pytest.warns(UserWarning, match=r"view 3 dropped"):
+        assert MVSDataset(tmp_path, None, num_views=5, skip_bad=True).pairs("s") == expected
+    assert ds.subset(["s/00000002"]).pairs("s") == {2: (4, 0)}
+    with pytest.raises(KeyError, match="'t' has no sample"):
+        ds.pairs("t")
+
+
 def test_generic_lights_masks_and_images_post(tmp_path: Path) -> None:
     write_generic_scene(tmp_path / "multi", views=3, lights=(0, 1, 2))
     mask = np.full((64, 96), 255, dtype=np.uint8)

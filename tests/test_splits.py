@@ -17,9 +17,9 @@ from common.splits import (
     labeled_count,
     make_split,
     read_split,
-    unit_scene,
     write_split,
 )
+from common.units import parse_unit, unit_id
 
 FINGERPRINT = "3f2a" * 16
 SCENES = [f"scan{n}" for n in (1, 2, 4, 9, 10, 11, 12, 13, 15, 23)]
@@ -146,8 +146,29 @@ def test_make_split_refuses_empty_fingerprint() -> None:
 
 
 def test_unit_scene() -> None:
-    assert unit_scene("scan1/00000048") == "scan1"
-    assert unit_scene("tanks/Family/00000003") == "tanks/Family"  # the scene is what precedes the last "/"
+    assert parse_unit("scan1/00000048")[0] == "scan1"
+    assert parse_unit("tanks/Family/00000003")[0] == "tanks/Family"  # the scene is what precedes the last "/"
+
+
+@pytest.mark.parametrize("scene, ref", [("scan1", 0), ("scan1", 48), ("tanks/Family", 3), ("s", 123456789)])
+def test_unit_id_and_parse_unit_round_trip(scene: str, ref: int) -> None:
+    text = unit_id(scene, ref)
+    assert parse_unit(text) == (scene, ref) and unit_id(*parse_unit(text)) == text
+    assert text == f"{scene}/{ref:08d}"
+
+
+@pytest.mark.parametrize(
+    "text", ["scan1/12", "scan1", "/00000001", "scan1/", "scan1/0000000x", "scan1/000000001", "scan1/00000001\n", 7]
+)
+def test_parse_unit_refuses_a_malformed_id(text: object) -> None:
+    with pytest.raises(ValueError, match=re.escape(f"unit id {text!r} is not 'scene/%08d'")):
+        parse_unit(text)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("scene, ref", [("", 1), ("scan1", -1)])
+def test_unit_id_refuses_what_it_cannot_name(scene: str, ref: int) -> None:
+    with pytest.raises(ValueError, match="a unit needs a scene name and a reference view >= 0"):
+        unit_id(scene, ref)
 
 
 # ------------------------------------------------------------------------------------------ split file
@@ -251,7 +272,7 @@ def test_read_split_refuses_a_scene_on_both_sides_in_scenes_mode(tmp_path: Path)
     moved = record["unlabeled"].pop(0)
     record["labeled"].append(moved)
     message = read_error(tmp_path, record)
-    assert f"scene {unit_scene(moved)!r} has labeled and unlabeled units" in message
+    assert f"scene {parse_unit(moved)[0]!r} has labeled and unlabeled units" in message
     record["mode"] = "views"  # the same partition is a valid views split
     (tmp_path / "views.json").write_text(json.dumps(record))
     assert read_split(tmp_path / "views.json").mode == "views"

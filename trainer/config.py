@@ -231,7 +231,7 @@ def build_config(
 def validate(config: FitConfig) -> None:
     """ValueError for a setting out of range or inconsistent with the others (data-dependent checks are the
     loop's)."""
-    from common.datasets import check_size
+    from common.scene_checks import check_size
     from trainer.losses import parse_terms
 
     choices = {"labels": LABEL_MODES, "device": DEVICES, "amp": AMP_MODES, "sup_kind": SUP_KINDS}

@@ -51,7 +51,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.datasets import LAYOUTS, SIZE_MULTIPLE, MVSDataset, depth_hypotheses, detect_layout
+from common.datasets import MVSDataset, depth_hypotheses
 from common.errors import DataError
 from common.io import (
     Camera,
@@ -64,7 +64,9 @@ from common.io import (
     write_pfm,
     write_text_atomic,
 )
+from common.layouts import LAYOUTS, detect_layout
 from common.options import select_device
+from common.scene_checks import SIZE_MULTIPLE
 from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
 from trainer.metrics import (
     GroundTruth,

@@ -1,4 +1,4 @@
-"""What a synthetic dataset is made of: the fixed world every scene shares and :class:`SynthConfig`, what varies.
+"""What a synthetic dataset is made of: the world every scene shares, and what varies (:class:`SynthConfig`).
 
 World units are mm, z up (see :mod:`common.synth` for the full specification). The profiles are named
 configs; :func:`config_for` applies explicit overrides to one.

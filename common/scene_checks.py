@@ -1,0 +1,309 @@
+"""Open-time checks of an MVS dataset's scenes: every problem found cheaply, reported at once, or skipped.
+
+:func:`check_scenes` runs the cheap checks (folders, cam and pair parsing, file existence, the size of one
+image and one depth header per scene) on every scene before any sample is read. Every fatal problem is
+collected and raised as one :class:`DataError`; with ``skip_bad`` the scenes and views concerned are dropped
+with a warning per scene instead. ``SDA_MVS_SKIP_BAD`` (:data:`SKIP_BAD_ENV`, "1" = skip) sets ``skip_bad``
+for every command of both stages (the Makefile's ``SKIP_BAD=1``), so they all see the same scenes.
+A reference view whose cam depth range is unusable (depth_min <= 0, interval <= 0, max <= min; BlendedMVS
+has such cams) is always dropped as a reference with a warning (a known quirk, never fatal).
+
+The input size rule lives here too: (W, H) multiples of :data:`SIZE_MULTIPLE` (CasMVSNet's three stages).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+
+from common.errors import DataError
+from common.io import Camera, DepthFormat, PairEntry, read_cam, read_pair, read_pfm_header
+from common.layouts import DatasetLayout, DepthGrid, SceneFiles
+
+SIZE_MULTIPLE = 32
+SKIP_BAD_ENV = "SDA_MVS_SKIP_BAD"
+
+
+def nearest_valid_sizes(n: int) -> tuple[int, int]:
+    """The multiples of 32 just below and just above ``n`` (at least 32)."""
+    low = max(SIZE_MULTIPLE, n // SIZE_MULTIPLE * SIZE_MULTIPLE)
+    return low, low if low >= n else low + SIZE_MULTIPLE
+
+
+def _size_advice(width: int, height: int) -> str:
+    (w0, w1), (h0, h1) = nearest_valid_sizes(width), nearest_valid_sizes(height)
+    return f"{width}x{height} is not a multiple of {SIZE_MULTIPLE} in both dims; nearest valid: {w0}x{h0} or {w1}x{h1}"
+
+
+def check_size(size: tuple[int, int]) -> tuple[int, int]:
+    """Validate an input size (W, H): positive multiples of 32. Raises ValueError naming the nearest valid ones."""
+    width, height = (int(v) for v in size)
+    if width <= 0 or height <= 0 or width % SIZE_MULTIPLE or height % SIZE_MULTIPLE:
+        raise ValueError(f"input size (W, H) = {_size_advice(width, height)}")
+    return width, height
+
+
+def depth_size_problem(grid: DepthGrid, depth_wh: tuple[int, int], image_wh: tuple[int, int]) -> str | None:
+    """Why a GT map of ``depth_wh`` cannot belong to images of ``image_wh`` under ``grid``, or None."""
+    (dw, dh), (w, h) = depth_wh, image_wh
+    if grid == "halve_crop" and (dw // 2 < w or dh // 2 < h):
+        return f"is {dw}x{dh}; halved it must cover the {w}x{h} images"
+    if grid == "quarter" and (dw * 4, dh * 4) != (w, h):
+        return f"is {dw}x{dh}, expected a quarter of the {w}x{h} images ({w // 4}x{h // 4})"
+    if grid == "image" and (dw, dh) != (w, h):
+        return f"is {dw}x{dh} but the images are {w}x{h}"
+    return None
+
+
+def _depth_range_problem(cam: Camera) -> str | None:
+    """Why a reference camera's depth range cannot give hypotheses, or None."""
+    if not cam.depth_min > 0:
+        return f"depth_min {cam.depth_min} <= 0"
+    if cam.depth_interval is not None and not cam.depth_interval > 0:
+        return f"depth interval {cam.depth_interval} <= 0"
+    if cam.depth_interval is None and not cam.depth_max > cam.depth_min:
+        return f"depth_max {cam.depth_max} <= depth_min {cam.depth_min}"
+    return None
+
+
+def _rescaled(cam: Camera, factor: float) -> Camera:
+    """The camera with scene units multiplied by ``factor`` (translation and depth fields; K unchanged)."""
+    extrinsic = cam.extrinsic.copy()
+    extrinsic[:3, 3] *= factor
+    return replace(
+        cam,
+        extrinsic=extrinsic,
+        depth_min=cam.depth_min * factor,
+        depth_interval=None if cam.depth_interval is None else cam.depth_interval * factor,
+        depth_max=None if cam.depth_max is None else cam.depth_max * factor,
+    )
+
+
+def _native_cam(cam: Camera, cam_scale: float) -> Camera:
+    return cam if cam_scale == 1.0 else cam.scaled(cam_scale, cam_scale)
+
+
+@dataclass(frozen=True)
+class CheckSettings:
+    """What the checks need of the dataset's options. lights: "all" or light ids; size: the input (W, H) or
+    None (each scene's own image size, which must then be valid); depth_format: the cams' second depth field;
+    rescale_depth_min: None or the per-scene rescaling target; expects_depth: GT must be there."""
+
+    lights: str | tuple[int, ...]
+    size: tuple[int, int] | None
+    depth_format: DepthFormat
+    rescale_depth_min: float | None
+    expects_depth: bool
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """A problem found at open. ``view`` None: the whole scene; ``reference_only``: the view can still be a
+    source; ``fatal`` False: a known data quirk, always dropped with a warning."""
+
+    scene: str
+    error: DataError
+    view: int | None = None
+    reference_only: bool = False
+    fatal: bool = True
+
+
+@dataclass(frozen=True)
+class CheckedScene:
+    """A checked scene: cams at the native image size (rescaled), usable refs -> usable sources (pair order)."""
+
+    name: str
+    files: SceneFiles
+    lights: tuple[int, ...]
+    native_size: tuple[int, int]
+    cams: dict[int, Camera]
+    pairs: dict[int, tuple[int, ...]]
+    depth_factor: float
+
+
+def _requested_lights(files: SceneFiles, lights: str | tuple[int, ...]) -> tuple[int, ...] | str:
+    """The lights to read in this scene, or why they are not available."""
+    if lights == "all":
+        return files.lights if files.lights else f"no images in {files.image_dir}"
+    missing = [light for light in lights if light not in files.lights]
+    if missing:
+        return f"light(s) {missing} not available (this scene has {list(files.lights)})"
+    return lights
+
+
+def _check_scene(
+    layout: DatasetLayout,
+    scene: str,
+    files: SceneFiles,
+    settings: CheckSettings,
+    cam_cache: dict[Path, Camera | DataError],
+) -> tuple[CheckedScene | None, list[_Problem]]:
+    """Cheap checks of one scene; returns the scene with its bad views dropped (None if unusable) and problems."""
+    absent = [_Problem(scene, DataError(p, "missing")) for p in files.required if not p.exists()]
+    if settings.expects_depth and not files.depth_dir.is_dir():
+        absent.append(_Problem(scene, DataError(files.depth_dir, "missing GT depth folder")))
+    if absent:
+        return None, absent
+    try:
+        entries = read_pair(files.pair)
+    except DataError as e:
+        return None, [_Problem(scene, e)]
+    if not any(e.sources for e in entries):
+        return None, [_Problem(scene, DataError(files.pair, "lists no view with source views"))]
+    lights = _requested_lights(files, settings.lights)
+    if isinstance(lights, str):
+        return None, [_Problem(scene, DataError(files.image_dir, lights))]
+
+    problems: list[_Problem] = []
+    cams: dict[int, Camera] = {}
+    for view in sorted({e.ref for e in entries} | {s for e in entries for s in e.sources}):
+        problems += _check_view(layout, scene, files, view, lights, settings, cams, cam_cache)
+    refs = [e for e in entries if e.sources]
+    for e in refs:
+        if settings.expects_depth and e.ref not in files.depths:
+            what = f"no GT depth ({layout.depth_pattern}) for view {e.ref}"
+            problems.append(_Problem(scene, DataError(files.depth_dir, what), e.ref, reference_only=True))
+        why = _depth_range_problem(cams[e.ref]) if e.ref in cams else None
+        if why is not None:
+            what = f"unusable depth range for a reference view: {why}"
+            problems.append(_Problem(scene, DataError(files.cams[e.ref], what), e.ref, True, fatal=False))
+    pairs = _usable_pairs(entries, problems)
+    if not pairs:
+        return None, problems
+
+    native, size_problem = _native_size(files.images[(next(iter(pairs)), lights[0])], settings.size)
+    if size_problem is not None:
+        return None, [*problems, _Problem(scene, size_problem)]
+    depth_problem = _depth_header_problem(files, pairs, native) if settings.expects_depth else None
+    if depth_problem is not None:
+        return None, [*problems, _Problem(scene, depth_problem)]
+
+    factor = 1.0
+    if settings.rescale_depth_min is not None:
+        factor = settings.rescale_depth_min / min(cams[ref].depth_min for ref in pairs)
+        cams = {v: _rescaled(c, factor) for v, c in cams.items()}
+    return CheckedScene(scene, files, lights, native, cams, pairs, factor), problems
+
+
+def _check_view(
+    layout: DatasetLayout,
+    scene: str,
+    files: SceneFiles,
+    view: int,
+    lights: tuple[int, ...],
+    settings: CheckSettings,
+    cams: dict[int, Camera],
+    cam_cache: dict[Path, Camera | DataError],
+) -> list[_Problem]:
+    """Cam parse and image existence of one view named in pair.txt; a parsed cam goes into ``cams``."""
+    problems = []
+    if view not in files.cams:
+        problems.append(
+            _Problem(scene, DataError(files.cam_dir, f"no cam file ({view:08d}_cam.txt) for view {view}"), view)
+        )
+    else:
+        path = files.cams[view]
+        if path not in cam_cache:
+            try:
+                cam_cache[path] = _native_cam(read_cam(path, settings.depth_format), layout.cam_scale)
+            except DataError as e:
+                cam_cache[path] = e
+        cam = cam_cache[path]
+        if isinstance(cam, DataError):
+            problems.append(_Problem(scene, cam, view))
+        else:
+            cams[view] = cam
+    missing = [light for light in lights if (view, light) not in files.images]
+    if missing:
+        what = f"no image ({layout.image_pattern}) for view {view}, light(s) {missing}"
+        problems.append(_Problem(scene, DataError(files.image_dir, what), view))
+    return problems
+
+
+def _usable_pairs(entries: list[PairEntry], problems: list[_Problem]) -> dict[int, tuple[int, ...]]:
+    """Refs -> sources without the views that problems rule out; refs left with no source are dropped."""
+    bad_views = {p.view for p in problems if not p.reference_only}
+    bad_refs = bad_views | {p.view for p in problems if p.reference_only}
+    pairs = {}
+    for e in entries:
+        sources = tuple(s for s in e.sources if s not in bad_views)
+        if e.ref not in bad_refs and sources:
+            pairs[e.ref] = sources
+    return pairs
+
+
+def _native_size(path: Path, size: tuple[int, int] | None) -> tuple[tuple[int, int], DataError | None]:
+    """The scene's image size (W, H) from one of its images, and a problem when it is unreadable or, with
+    ``size=None``, not usable as the input size."""
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        return (0, 0), DataError(path, "cannot read image (missing, empty or not an image)")
+    native = (image.shape[1], image.shape[0])
+    if size is None and (native[0] % SIZE_MULTIPLE or native[1] % SIZE_MULTIPLE):
+        return native, DataError(path, f"image size {_size_advice(*native)}; pass size=(W, H)")
+    return native, None
+
+
+def _depth_header_problem(
+    files: SceneFiles, pairs: dict[int, tuple[int, ...]], native: tuple[int, int]
+) -> DataError | None:
+    """Checks the PFM header of one reference view's GT against the image size."""
+    path = files.depths[next(iter(pairs))]
+    try:
+        why = depth_size_problem(files.depth_grid, read_pfm_header(path)[1::-1], native)
+    except DataError as e:
+        return e
+    return None if why is None else DataError(path, why)
+
+
+def _report(root: Path, problems: list[_Problem], skip_bad: bool) -> None:
+    """Raise one DataError listing every fatal problem (unless ``skip_bad``); warn per scene about drops."""
+    fatal = [p for p in problems if p.fatal]
+    if fatal and not skip_bad:
+        scenes = sorted({p.scene for p in fatal})
+        lines = "\n".join(f"  [{p.scene}] {p.error}" for p in fatal)
+        raise DataError(
+            root,
+            f"{len(fatal)} problem(s) in {len(scenes)} scene(s) (SDA_MVS_SKIP_BAD=1, make SKIP_BAD=1, drops them with a warning):\n{lines}",
+        )
+    for scene in dict.fromkeys(p.scene for p in problems):
+        lines = "\n".join(f"  {p.error} -> {_consequence(p)}" for p in problems if p.scene == scene)
+        warnings.warn(f"{root}: scene {scene}:\n{lines}", stacklevel=5)
+
+
+def _consequence(problem: _Problem) -> str:
+    if problem.view is None:
+        return "scene dropped"
+    return f"view {problem.view} dropped" + (" as a reference" if problem.reference_only else "")
+
+
+def check_scenes(
+    root: Path, layout: DatasetLayout, files: dict[str, SceneFiles], settings: CheckSettings, skip_bad: bool
+) -> dict[str, CheckedScene]:
+    """Check every scene (in ``files`` order) and return the usable ones with their bad views dropped.
+
+    Every fatal problem is raised as one DataError naming ``root`` unless ``skip_bad``; dropped scenes and views
+    are warned about per scene. A cam file shared by several scenes (DTU's) is read once.
+    """
+    problems: list[_Problem] = []
+    checked: dict[str, CheckedScene] = {}
+    cam_cache: dict[Path, Camera | DataError] = {}
+    for scene, scene_files in files.items():
+        meta, found = _check_scene(layout, scene, scene_files, settings, cam_cache)
+        problems += found
+        if meta is not None:
+            checked[scene] = meta
+    _report(root, problems, skip_bad)
+    return checked
+
+
+def skip_bad_from_env() -> bool:
+    """``SDA_MVS_SKIP_BAD``: unset, "" or "0" = refuse bad data, "1" = drop it with a warning; ValueError else."""
+    value = os.environ.get(SKIP_BAD_ENV, "").strip()
+    if value not in ("", "0", "1"):
+        raise ValueError(f"{SKIP_BAD_ENV} must be 0 or 1, got {value!r}")
+    return value == "1"
