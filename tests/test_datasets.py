@@ -209,6 +209,22 @@ def test_sources_padded_by_repeating_the_best_and_sourceless_views_skipped(tmp_p
     assert torch.equal(ds[0]["imgs"][1], ds[0]["imgs"][3])
 
 
+def test_pairs_list_every_usable_source_whatever_num_views(tmp_path: Path) -> None:
+    pair = [PairEntry(0, (1, 2, 3, 4), (1.0,) * 4), PairEntry(1, (), ()), PairEntry(2, (4, 0), (1.0, 0.5))]
+    pair += [PairEntry(3, (0,), (1.0,)), PairEntry(4, (2, 3), (1.0, 0.5))]
+    write_generic_scene(tmp_path / "s", views=5, pair=pair)
+    (tmp_path / "s" / "cams" / "00000003_cam.txt").unlink()  # view 3 is dropped: as a reference and a source
+    with pytest.warns(UserWarning, match=r"view 3 dropped"):
+        ds = MVSDataset(tmp_path, None, num_views=2, skip_bad=True)
+    expected = {0: (1, 2, 4), 2: (4, 0), 4: (2,)}  # view 1 has no source: not a reference
+    assert ds.pairs("s") == expected and ds.keys[0].sources == (1,)
+    with pytest.warns(UserWarning, match=r"view 3 dropped"):
+        assert MVSDataset(tmp_path, None, num_views=5, skip_bad=True).pairs("s") == expected
+    assert ds.subset(["s/00000002"]).pairs("s") == {2: (4, 0)}
+    with pytest.raises(KeyError, match="'t' has no sample"):
+        ds.pairs("t")
+
+
 def test_generic_lights_masks_and_images_post(tmp_path: Path) -> None:
     write_generic_scene(tmp_path / "multi", views=3, lights=(0, 1, 2))
     mask = np.full((64, 96), 255, dtype=np.uint8)
@@ -441,7 +457,8 @@ def test_input_size_must_be_a_multiple_of_32(tmp_path: Path) -> None:
 
 def test_synth_layouts_read_back_identically(synth_root: Path, tmp_path: Path) -> None:
     """The generator's generic and DTU-training layouts of one seed give the readers identical samples."""
-    from common.synth import config_for, generate
+    from common.synth.config import config_for
+    from common.synth.generate import generate
 
     generate(tmp_path / "dtu", config_for("test", layout="dtu"), progress=False)
     generic, dtu = MVSDataset(synth_root, "train"), MVSDataset(tmp_path / "dtu", "train")
