@@ -37,7 +37,7 @@ from common.options import parse_size
 from common.splits import make_split, write_split
 from common.synth import config_for, generate
 from stylegen.decoder import new_decoder, save_autoencoder
-from stylegen.fitting import parse_levels
+from stylegen.options import parse_levels
 from stylegen.render import RenderInputs, RenderOptions, run_render
 from stylegen.spn import SPN, save_spn
 from stylegen.vgg import VGG_LEVELS, EncoderInfo, random_encoder, weights_sha256

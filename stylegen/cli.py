@@ -76,7 +76,8 @@ def fit_ae(
     hub cache; nothing is downloaded) the encoder is a seeded RANDOM network: said on stderr and recorded in
     AE.pt. Returns at once when --out is complete for the same settings, dataset and encoder.
     """
-    from stylegen.fitting import AESettings, fit_autoencoder, parse_levels
+    from stylegen.fit_ae import AESettings, fit_autoencoder
+    from stylegen.options import parse_levels
 
     with refuse_bad_input():
         settings = AESettings.from_profile(
@@ -112,8 +113,7 @@ def sparse(
     Images at their own size, poses and intrinsics fixed. A re-run reuses each scene's cache while its
     images, cameras, pairs and options are unchanged.
     """
-    from stylegen.fitting import build_sparse, sparse_table
-    from stylegen.sparse import SparseOptions
+    from stylegen.sparse import SparseOptions, build_sparse, sparse_table
 
     with refuse_bad_input():
         options = SparseOptions(max_image_size=max_image_size, pair_guided=pair_guided)
@@ -159,8 +159,9 @@ def fit_spn(
     complete for the same settings, dataset, sparse points and AE.
     """
     from common.options import parse_size
-    from stylegen.fitting import SPNSettings, parse_levels
-    from stylegen.fitting import fit_spn as run_fit_spn
+    from stylegen.fit_spn import SPNSettings
+    from stylegen.fit_spn import fit_spn as run_fit_spn
+    from stylegen.options import parse_levels
 
     with refuse_bad_input():
         settings = SPNSettings.from_profile(

@@ -76,7 +76,7 @@ from common.shards import (
 )
 from common.splits import check_split, read_split, split_fingerprint
 from stylegen.decoder import AutoEncoder, load_autoencoder
-from stylegen.fitting import parse_levels, stm_levels
+from stylegen.options import parse_levels, stm_levels
 from stylegen.sparse import SparseOptions, triangulate_scene
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
@@ -146,7 +146,7 @@ class RenderOptions:
 
 
 def options_from_text(levels: str | None, size: str, **fields: Any) -> RenderOptions:
-    """RenderOptions from command-line text: ``levels`` as :func:`stylegen.fitting.parse_levels` reads them
+    """RenderOptions from command-line text: ``levels`` as :func:`stylegen.options.parse_levels` reads them
     (deepest first; None: the AE's), ``size`` as "WxH", the other fields as they are."""
     return RenderOptions(levels=None if levels is None else parse_levels(levels), size=parse_size(size), **fields)
 

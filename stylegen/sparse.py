@@ -9,17 +9,23 @@ Conventions: pixel coordinates have pixel centres at integer coordinates (the to
 (0, 0), as in MVSNet/OpenCV K); COLMAP's are 0.5 larger, which is converted here in both directions (the
 principal point gets +0.5 going in, keypoints -0.5 coming out). World units are the cam files' (mm on DTU).
 Observations are at the images' own size; for an image resized by s, ``u' = s * u`` (as ``Camera.scaled``).
+
+The ``stylegen sparse`` command (:func:`build_sparse`): per scene of the list, the points from one light's
+images at their own size and the cameras at that size (:func:`load_or_build`), cached as
+``SPARSE_DIR/{scene}.npz``; :func:`sparse_table` reports them.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 import shutil
 import subprocess
 import sys
 import tempfile
+import time
 import warnings
 import zipfile
 from collections.abc import Mapping, Sequence
@@ -28,9 +34,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from common.errors import DataError
 from common.io import Camera, PairEntry, atomic_path
+from stylegen.options import ALL_SOURCES_VIEWS, open_dataset, pair_lists, scene_views
 
 _WORKER = Path(__file__).with_name("_colmap_worker.py")
 _FEW_VIEWS = 5  # up to this many views, two-view tracks are kept by default (COLMAP drops them otherwise)
@@ -402,3 +410,83 @@ def _read_cache(path: Path) -> tuple[SparseScene, str]:
         raise DataError(path, "inconsistent sparse-scene arrays (shapes or point indices)")
     w, h = (int(s) for s in arrays["image_size"])
     return SparseScene(xyz, error, point, view, uv, (w, h)), str(arrays["inputs"])
+
+
+# --------------------------------------------------------------------------------------- the command
+
+
+@dataclass(frozen=True)
+class SparseReport:
+    """One scene's sparse result: views used, points, observations, mean reprojection error (px, NaN when
+    there is no point), seconds spent, whether the cache was reused."""
+
+    scene: str
+    views: int
+    points: int
+    observations: int
+    mean_error: float
+    seconds: float
+    reused: bool
+
+
+def _file_state(path: Path) -> tuple[int, int] | None:
+    return (path.stat().st_ino, path.stat().st_mtime_ns) if path.exists() else None
+
+
+def build_sparse(
+    data: Path,
+    out_dir: Path,
+    list_name: str = "train",
+    light: int = 0,
+    options: SparseOptions = SparseOptions(),
+    layout: str = "auto",
+) -> list[SparseReport]:
+    """Triangulate (or reuse the cache of) every scene of the list: ``out_dir/{scene}.npz`` from the images
+    of ``light`` at their own size, every view of the scene's pair lists, the cameras at that size and the
+    pairs (used when ``options.pair_guided``). A scene lacking the light is a DataError before any work."""
+    dataset = open_dataset(data, list_name, layout, num_views=ALL_SOURCES_VIEWS, lights=light)
+    pairs = pair_lists(dataset)
+    reports = []
+    for scene in tqdm(dataset.scenes, desc="sparse scenes", leave=False):
+        views = scene_views(pairs[scene])
+        cache = out_dir / f"{scene}.npz"
+        before = _file_state(cache)
+        start = time.perf_counter()
+        result = load_or_build(
+            cache,
+            {v: dataset.image_path(scene, v, light) for v in views},
+            {v: dataset.camera(scene, v) for v in views},
+            out_dir,
+            [PairEntry(ref, src, (0.0,) * len(src)) for ref, src in pairs[scene].items()],  # scores unused
+            options,
+            scene=scene,
+        )
+        reports.append(
+            SparseReport(
+                scene,
+                len(views),
+                result.num_points,
+                len(result.obs_point),
+                float(result.error.mean()) if result.num_points else math.nan,
+                time.perf_counter() - start,
+                before is not None and _file_state(cache) == before,
+            )
+        )
+    return reports
+
+
+def sparse_table(reports: Sequence[SparseReport]) -> str:
+    """The report table: one row per scene and a total row; empty scenes are named below it."""
+    rows = [f"{'scene':<24} {'views':>5} {'points':>8} {'obs':>9} {'err px':>7} {'time s':>7}  cache"]
+    for r in reports:
+        err = "-" if math.isnan(r.mean_error) else f"{r.mean_error:.3f}"
+        rows.append(f"{r.scene:<24} {r.views:>5} {r.points:>8} {r.observations:>9} {err:>7} {r.seconds:>7.1f}  "
+                    f"{'reused' if r.reused else 'built'}")  # fmt: skip
+    total = sum(r.seconds for r in reports)
+    rows.append(f"{'total':<24} {sum(r.views for r in reports):>5} {sum(r.points for r in reports):>8} "
+                f"{sum(r.observations for r in reports):>9} {'':>7} {total:>7.1f}")  # fmt: skip
+    empty = [r.scene for r in reports if r.points == 0]
+    if empty:
+        rows.append(f"WARNING: {len(empty)} scene(s) with no sparse point: {', '.join(empty)} "
+                    "(fit-spn falls back to the dense term for them)")  # fmt: skip
+    return "\n".join(rows)

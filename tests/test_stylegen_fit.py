@@ -1,4 +1,4 @@
-"""`stylegen fit-ae`, `stylegen sparse`, `stylegen fit-spn` (stylegen.fitting) on the synthetic test data.
+"""`stylegen fit-ae`, `stylegen sparse`, `stylegen fit-spn` (stylegen.fit_ae, stylegen.sparse, stylegen.fit_spn) on the synthetic test data.
 
 Everything runs through the real CLI on real files at tiny settings (levels 2 and 1, a few steps, 32 px
 crops); the torch hub cache points at an empty folder, so the encoder is the seeded random one.
@@ -19,17 +19,9 @@ from typer.testing import CliRunner
 from common.errors import DataError
 from stylegen.cli import app
 from stylegen.decoder import load_autoencoder, new_decoder
-from stylegen.fitting import (
-    AE_PROFILES,
-    SPN_PROFILES,
-    AESettings,
-    ReconstructionCache,
-    SPNSettings,
-    crop_correspondences,
-    parse_levels,
-    reconstruct,
-    stm_levels,
-)
+from stylegen.fit_ae import AE_PROFILES, AESettings
+from stylegen.fit_spn import SPN_PROFILES, ReconstructionCache, SPNSettings, crop_correspondences, reconstruct
+from stylegen.options import parse_levels, stm_levels
 from stylegen.sparse import SparseScene
 from stylegen.spn import load_spn
 from stylegen.vgg import random_encoder

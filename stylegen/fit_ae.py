@@ -1,0 +1,191 @@
+"""`stylegen fit-ae`: the STM decoders (:func:`stylegen.decoder.train_decoders`) on random crops of the training
+list's images at their own size: every view named in the list's pair lists, every light, labeled and unlabeled
+alike (the auto-encoder never sees GT). A seeded set of ``held_out`` images is kept out of training; the
+reconstruction PSNR per level is measured on crops of them.
+
+AE.pt records every option and its identity: the training settings (not the device, log path or dataset
+path), the dataset fingerprint (:meth:`common.datasets.MVSDataset.fingerprint`: scenes, pairs and lights; not
+the pixel contents) and the encoder (source, path, sha256); a request matching an existing AE.pt is skipped
+(reuse and seeds: :mod:`stylegen.options`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from common.datasets import MVSDataset
+from common.errors import DataError
+from common.io import read_image
+from common.options import select_device
+from stylegen.decoder import crop_sampler, load_autoencoder, reconstruction_psnr, save_autoencoder
+from stylegen.decoder import train_decoders as run_decoder_training
+from stylegen.options import (
+    ALL_SOURCES_VIEWS,
+    PURPOSE_CROPS,
+    PURPOSE_EVAL,
+    PURPOSE_HELD_OUT,
+    PURPOSE_POOL,
+    FitOutcome,
+    check_positive,
+    default_log,
+    jsonl_log,
+    open_dataset,
+    pair_lists,
+    plain_json,
+    purpose_rng,
+    purpose_seed,
+    resolve_profile,
+    same_json,
+    scene_views,
+)
+from stylegen.vgg import load_encoder
+
+AE_EVAL_BATCHES = 4  # batches of held-out crops for the AE's PSNR
+
+# Per-dataset defaults (the Makefile's PROFILE). demo: the synthetic demo data (160x128), sized for `make all` on
+# 2 CPU cores (measured in `make all` with STM levels 2,1: fit-ae 17 s); dtu (640x512) and blendedmvs (768x576):
+# meant for a GPU.
+AE_PROFILES: dict[str, dict[str, int]] = {
+    "demo": {"steps_per_level": 40, "crop": 96, "batch": 8, "max_images": 0},
+    "dtu": {"steps_per_level": 2000, "crop": 256, "batch": 8, "max_images": 1024},
+    "blendedmvs": {"steps_per_level": 2000, "crop": 256, "batch": 8, "max_images": 1024},
+}
+
+
+@dataclass(frozen=True)
+class AESettings:
+    """What fit-ae's result depends on. levels: deepest first (:func:`stylegen.options.parse_levels`); steps_per_level:
+    optimiser steps of each level >= 2 (level 1 is solved in closed form); crop: square crop side (px);
+    batch: crops per step; lr: Adam's peak rate; seed: every random choice (encoder when random, decoder
+    init, held-out images, crops); max_images: training images drawn from the pool (0: all); held_out:
+    images kept out of training for the PSNR."""
+
+    list_name: str
+    levels: tuple[int, ...]
+    steps_per_level: int
+    crop: int
+    batch: int
+    lr: float = 1e-3
+    seed: int = 0
+    max_images: int = 0
+    held_out: int = 8
+
+    @classmethod
+    def from_profile(cls, profile: str, **given: Any) -> AESettings:
+        """Options given (not None) over the profile's defaults (:data:`AE_PROFILES`)."""
+        return cls(**resolve_profile(AE_PROFILES, profile, given))
+
+    def __post_init__(self) -> None:
+        check_positive(steps_per_level=self.steps_per_level, batch=self.batch, held_out=self.held_out, lr=self.lr)
+        if self.crop < 16:
+            raise ValueError(f"crop must be >= 16 px (level 5 features are crop / 16), got {self.crop}")
+        if self.max_images < 0 or self.seed < 0:
+            raise ValueError(f"max_images and seed must be >= 0, got {self.max_images} and {self.seed}")
+
+
+def _identity_ae(settings: AESettings, fingerprint: str, encoder: Mapping[str, Any]) -> dict[str, Any]:
+    return {"settings": asdict(settings), "dataset_fingerprint": fingerprint, "encoder": dict(encoder)}
+
+
+def _reusable_ae(out: Path, identity: Mapping[str, Any], vgg_weights: Path | None) -> dict[str, Any] | None:
+    """The metrics of ``out`` when it exists and was made for ``identity``, else None (with the reason)."""
+    if not out.exists():
+        return None
+    try:
+        existing = load_autoencoder(out, "cpu", vgg_weights)
+    except DataError as e:
+        print(f"{out}: cannot be reused ({e}); training again")
+        return None
+    if same_json(existing.config.get("identity", {}), identity):
+        return existing.metrics
+    print(f"{out}: made for other settings, data or encoder; training again")
+    return None
+
+
+def _ae_images(
+    dataset: MVSDataset, pairs: Mapping[str, Mapping[int, Sequence[int]]], settings: AESettings, progress: bool
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(training images, held-out images): float RGB (H, W, 3) at their own size, chosen with the seed."""
+    scene_lights = {(scene, light) for scene, _, _, light in dataset.keys}
+    paths = sorted({dataset.image_path(s, v, light) for s, light in scene_lights for v in scene_views(pairs[s])})
+    if settings.held_out >= len(paths):
+        raise ValueError(f"held_out {settings.held_out} leaves no training image of the {len(paths)} in the list")
+    order = purpose_rng(settings.seed, PURPOSE_HELD_OUT).permutation(len(paths))
+    held, pool = sorted(order[: settings.held_out]), order[settings.held_out :]
+    if 0 < settings.max_images < len(pool):
+        pool = purpose_rng(settings.seed, PURPOSE_POOL).choice(pool, settings.max_images, replace=False)
+    chosen = [paths[i] for i in sorted(pool)]
+    train = [read_image(p) for p in tqdm(chosen, desc="reading images", leave=False, disable=not progress)]
+    small = [(p, im.shape) for p, im in zip(chosen, train, strict=True) if min(im.shape[:2]) < settings.crop]
+    if small:
+        p, shape = small[0]
+        raise DataError(p, f"is {shape[1]}x{shape[0]}, smaller than the crop {settings.crop}; lower --crop")
+    return train, [read_image(paths[i]) for i in held]
+
+
+def fit_autoencoder(
+    data: Path,
+    out: Path,
+    settings: AESettings,
+    vgg_weights: Path | None = None,
+    layout: str = "auto",
+    device: str = "auto",
+    log: Path | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> FitOutcome:
+    """Train the decoders of ``settings.levels`` on the dataset's images and write AE.pt (module docstring).
+
+    The encoder: ``vgg_weights``, else the torch hub cache's VGG19, else a random one from the seed
+    (:func:`stylegen.vgg.load_encoder`, which warns). Skipped when ``out`` is complete for the same settings,
+    dataset and encoder, unless ``force``. DataError / ValueError for bad input before training starts.
+    """
+    torch_device = select_device(device)
+    dataset = open_dataset(data, settings.list_name, layout, num_views=ALL_SOURCES_VIEWS)
+    pairs = pair_lists(dataset)
+    vgg_path = None if vgg_weights is None else Path(vgg_weights).resolve()
+    encoder, info = load_encoder(vgg_path, settings.seed)
+    identity = _identity_ae(settings, dataset.fingerprint(), info.to_dict())
+    if not force and (metrics := _reusable_ae(out, identity, vgg_path)) is not None:
+        return FitOutcome(out, True, metrics)
+    train, held = _ae_images(dataset, pairs, settings, progress)
+    log_path = log or default_log(out)
+    config = plain_json({**asdict(settings), "data": str(data), "vgg_weights": None if vgg_path is None else str(vgg_path),
+                     "device": str(torch_device), "log": str(log_path), "identity": identity})  # fmt: skip
+    start = time.perf_counter()
+    with jsonl_log(log_path) as write:
+        write({"event": "config", **config})
+        decoders = run_decoder_training(
+            encoder,
+            crop_sampler(
+                train, (settings.crop, settings.crop), settings.batch, purpose_seed(settings.seed, PURPOSE_CROPS)
+            ),
+            settings.levels,
+            settings.steps_per_level,
+            lr=settings.lr,
+            seed=settings.seed,
+            device=torch_device,
+            log=lambda record: write({"event": "step", **record}),
+            progress=progress,
+        )
+        sampler = crop_sampler(
+            held, (settings.crop, settings.crop), settings.batch, purpose_seed(settings.seed, PURPOSE_EVAL)
+        )
+        psnr = reconstruction_psnr(encoder, decoders, [sampler() for _ in range(AE_EVAL_BATCHES)], torch_device)
+        metrics = {
+            "psnr_db": {str(k): round(v, 3) for k, v in sorted(psnr.items())},
+            "train_images": len(train),
+            "held_out_images": len(held),
+            "encoder_source": info.source,
+            "seconds": round(time.perf_counter() - start, 1),
+        }
+        write({"event": "metrics", **metrics})
+    save_autoencoder(out, info, decoders, config, metrics)
+    return FitOutcome(out, False, metrics)

@@ -1,0 +1,154 @@
+"""What the stylegen commands (fit-ae, sparse, fit-spn, render) share: their options as read and checked (STM
+levels, the scene list, profile defaults), the dataset as they open it (pair lists, the views a scene's pairs
+name), seeds per purpose, identity records compared as JSON, and the JSON-lines log beside an output file.
+
+Reproducibility and reuse: every random choice comes from ``numpy.random.default_rng([seed, purpose])``
+(:func:`purpose_rng`) or a torch generator seeded from the seed (:func:`purpose_seed`), so a CPU run is
+repeated exactly. AE.pt and SPN.pt record every option (``config``) and what the result depends on; when the
+file exists and that matches the request (:func:`same_json`) the stage is skipped (``force`` retrains).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.datasets import MVSDataset
+from common.errors import DataError
+from stylegen.vgg import CHANNELS, RGB_LEVEL
+
+# MVSDataset exposes a scene's pair lists only through its samples' sources, num_views - 1 of them: opened with
+# this many views, a sample lists every source of its pair.txt entry (real pair files hold 10).
+ALL_SOURCES_VIEWS = 64
+PURPOSE_HELD_OUT, PURPOSE_POOL, PURPOSE_CROPS, PURPOSE_EVAL, PURPOSE_SAMPLES, PURPOSE_INIT = range(6)
+
+
+# ---------------------------------------------------------------------------------------------- options
+
+
+def parse_levels(text: str) -> tuple[int, ...]:
+    """Levels from text such as "5,4,3,2,1" or "rgb,1", deepest first (the STM's coarse-to-fine order, whatever
+    the order given). "rgb" or 0 is WCT on raw RGB, which needs no decoder. ValueError for anything else."""
+    names = [t.strip().lower() for t in text.split(",") if t.strip()]
+    levels = [RGB_LEVEL if t == "rgb" else int(t) if t.isdigit() else -1 for t in names]
+    bad = [t for t, k in zip(names, levels, strict=True) if k not in CHANNELS]
+    if not names or bad:
+        raise ValueError(f"levels are a comma-separated list of rgb (or 0) and 1..5, got {text!r}")
+    if len(set(levels)) != len(levels):
+        raise ValueError(f"levels repeat one: {text!r}")
+    return tuple(sorted(levels, reverse=True))
+
+
+def stm_levels(
+    ae_path: Path, ae_levels: Sequence[int], asked: Sequence[int] | None, user: str = "fit-spn"
+) -> tuple[int, ...]:
+    """The STM levels a stage (``user``, for the message) runs, deepest first: ``asked``, else the AE's;
+    DataError naming AE.pt when there are none or it lacks a decoder for one (level 0, RGB WCT, needs none)."""
+    levels = tuple(sorted(ae_levels if asked is None else asked, reverse=True))
+    missing = [k for k in levels if k != RGB_LEVEL and k not in ae_levels]
+    if missing or not levels:
+        raise DataError(ae_path, f"has decoders for levels {sorted(ae_levels)}, {user} asks for {list(levels)}")
+    return levels
+
+
+def list_option(name: str) -> str | None:
+    """The ``--list`` value for MVSDataset: "all" means every scene (None)."""
+    return None if name == "all" else name
+
+
+def resolve_profile(
+    profiles: Mapping[str, Mapping[str, int]], profile: str, given: Mapping[str, Any]
+) -> dict[str, Any]:
+    """The options ``given`` (those not None) over the defaults of ``profiles[profile]``; ValueError for an
+    unknown profile."""
+    if profile not in profiles:
+        raise ValueError(f"unknown profile {profile!r}; expected one of {', '.join(profiles)}")
+    return {**profiles[profile], **{k: v for k, v in given.items() if v is not None}}
+
+
+def check_positive(**values: float) -> None:
+    """ValueError naming every value that is not > 0."""
+    bad = {k: v for k, v in values.items() if not v > 0}
+    if bad:
+        raise ValueError(f"must be > 0: {bad}")
+
+
+# ---------------------------------------------------------------------------------------------- dataset
+
+
+def open_dataset(data: Path, list_name: str, layout: str = "auto", **options: Any) -> MVSDataset:
+    """The dataset without GT (no stage here reads it); DataError for bad data, before any work."""
+    return MVSDataset(data, list_name=list_option(list_name), layout=layout, load_depth=False, **options)
+
+
+def pair_lists(dataset: MVSDataset) -> dict[str, dict[int, tuple[int, ...]]]:
+    """Per scene, reference -> its usable pair.txt sources, of a dataset opened with ``num_views`` =
+    :data:`ALL_SOURCES_VIEWS` (so that its samples list every source)."""
+    pairs: dict[str, dict[int, tuple[int, ...]]] = {}
+    for scene, ref, sources, _ in dataset.keys:
+        pairs.setdefault(scene, {})[ref] = tuple(dict.fromkeys(sources))  # drops pick_sources' padding
+    return pairs
+
+
+def scene_views(pairs: Mapping[int, Sequence[int]]) -> list[int]:
+    """Every view a scene's pair lists name, sorted."""
+    return sorted(set(pairs) | {s for sources in pairs.values() for s in sources})
+
+
+# ------------------------------------------------------------------------------------- seeds, records, logs
+
+
+def purpose_seed(seed: int, purpose: int) -> int:
+    """An int seed for one purpose, derived from the run's seed."""
+    return int(np.random.SeedSequence([seed, purpose]).generate_state(1)[0])
+
+
+def purpose_rng(seed: int, purpose: int) -> np.random.Generator:
+    """The numpy Generator of one purpose, derived from the run's seed."""
+    return np.random.default_rng([seed, purpose])
+
+
+def plain_json(record: Mapping[str, Any]) -> dict[str, Any]:
+    """``record`` as JSON would give it back (tuples become lists), as recorded in AE.pt and SPN.pt."""
+    return json.loads(json.dumps(record))
+
+
+def same_json(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+    """Equal as JSON (tuples and lists alike)."""
+    return plain_json(a) == plain_json(b)
+
+
+@dataclass(frozen=True)
+class FitOutcome:
+    """What fit-ae or fit-spn did: the file, whether it was already complete (nothing trained), its metrics."""
+
+    path: Path
+    skipped: bool
+    metrics: dict[str, Any]
+
+
+LogWriter = Callable[[Mapping[str, Any]], None]
+
+
+@contextlib.contextmanager
+def jsonl_log(path: Path) -> Iterator[LogWriter]:
+    """A fresh JSON-lines log at ``path``; yields ``write(record)`` (one line, flushed)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+
+        def write(record: Mapping[str, Any]) -> None:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+
+        yield write
+
+
+def default_log(out: Path) -> Path:
+    """The log beside an output file: ``AE.pt`` -> ``AE.pt.log.jsonl``."""
+    return out.with_name(out.name + ".log.jsonl")
