@@ -38,7 +38,8 @@ from common.splits import make_split, write_split
 from common.synth import config_for, generate
 from stylegen.decoder import new_decoder, save_autoencoder
 from stylegen.options import parse_levels
-from stylegen.render import RenderInputs, RenderOptions, run_render
+from stylegen.render import RenderInputs, RenderOptions
+from stylegen.render_run import run_render
 from stylegen.spn import SPN, save_spn
 from stylegen.vgg import VGG_LEVELS, EncoderInfo, random_encoder, weights_sha256
 from stylegen.wct import style_taps, stylize

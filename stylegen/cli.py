@@ -215,7 +215,8 @@ def render(
     feature space), then the SPN, guided by the original view, filters it. Re-running resumes an interrupted
     render and returns at once for a finished one. Under torchrun each rank writes its own shards.
     """
-    from stylegen.render import RenderInputs, options_from_text, run_render
+    from stylegen.render import RenderInputs, options_from_text
+    from stylegen.render_run import run_render
 
     with refuse_bad_input():
         options = options_from_text(
@@ -246,7 +247,8 @@ def preview(
     device: str = _DEVICE,
 ) -> None:
     """Write contact sheets: rows = views, columns content | style | STM only | STM+GPM."""
-    from stylegen.render import RenderInputs, options_from_text, run_preview
+    from stylegen.preview import run_preview
+    from stylegen.render import RenderInputs, options_from_text
 
     with refuse_bad_input():
         options = options_from_text(

@@ -25,26 +25,27 @@ from common.shards import MANIFEST_NAME, ShardReader, read_manifest, shard_name
 from common.splits import Split, make_split, read_split, split_fingerprint, write_split
 from stylegen.cli import app
 from stylegen.decoder import crop_sampler, load_autoencoder, save_autoencoder, train_decoders
-from stylegen.render import (
-    CONFIG_NAME,
+from stylegen.measure import (
     GABOR_BANK,
+    lab_statistics,
+    measure_geometry,
+    measure_style,
+    sift_inliers,
+    texture_gram,
+    verdicts,
+)
+from stylegen.preview import contact_sheet
+from stylegen.render import (
     Comparison,
     RenderInputs,
     RenderOptions,
     StyleJob,
     chunk_jobs,
-    contact_sheet,
     evenly_spaced,
-    lab_statistics,
-    measure_geometry,
-    measure_style,
     plan_jobs,
-    run_render,
-    sift_inliers,
     style_choice,
-    texture_gram,
-    verdicts,
 )
+from stylegen.render_run import CONFIG_NAME, run_render
 from stylegen.spn import SPN, load_spn, save_spn
 from stylegen.vgg import load_encoder, random_encoder
 from stylegen.wct import stylize
