@@ -7,6 +7,12 @@ Conventions
 - Images are float32 RGB in [0, 1], shape (H, W, 3).
 - Every malformed file raises :class:`common.errors.DataError` naming the file, the line and what was
   expected; nothing half-written is left behind by the writers (temp file + rename).
+- A write that fails (disk full, read-only location, a file in the way) raises
+  :class:`common.errors.OutputError` ("no space left on device while writing X"); the temporary file is
+  removed and the final name keeps its old content (or stays absent). Writers whose libraries cannot report a
+  failed write reliably encode in memory first and write the bytes themselves (cv2.imwrite returns True for a
+  truncated JPEG on a full disk; torch.save and h5py fail with an unhelpful RuntimeError or a crash).
+  No fsync: a completed write is not promised to survive a power cut, only never to appear half-written.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from common.errors import DataError
+from common.errors import DataError, OutputError
 
 DepthFormat = Literal["interval", "min_max"]
 
@@ -36,17 +42,31 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds.
 
     The temporary name keeps the suffix (OpenCV and h5py choose formats by it) and starts with a dot, so
-    directory listings of finished outputs never see it. On error the temporary file is removed.
+    directory listings of finished outputs never see it. On error the temporary file is removed; an
+    OSError (from the block, the folder's creation or the rename) becomes :class:`OutputError` naming ``path``.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise OutputError(path, f"a file is in the way of folder {path.parent} while writing {path}") from None
+    except OSError as error:
+        raise OutputError.from_os_error(path, error) from error
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as error:
+        raise OutputError.from_os_error(path, error) from error
     finally:
-        if tmp.exists():
+        with contextlib.suppress(OSError):
             tmp.unlink()
+
+
+def write_bytes_atomic(path: str | Path, data: bytes | memoryview) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename (OutputError on failure)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
@@ -159,7 +179,9 @@ def read_cam(path: str | Path, depth_format: DepthFormat = "interval") -> Camera
     ``depth_format`` says what the second depth field is: ``"interval"`` (DTU, MVSNet, BlendedMVS,
     colmap2mvsnet; the default) or ``"min_max"`` (PatchmatchNet's converter writes ``DEPTH_MIN DEPTH_MAX``).
     A two-field line whose "interval" exceeds its minimum looks like the min/max variant: that is warned
-    about, never silently reinterpreted.
+    about, never silently reinterpreted. The depth range must make sense: DEPTH_MIN > 0, DEPTH_INTERVAL > 0,
+    DEPTH_MAX > DEPTH_MIN, every field finite; else DataError naming the file and the depth line (a dataset
+    that skips bad views maps ``error.path`` back to the view it was reading).
     """
     path = Path(path)
     try:
@@ -185,6 +207,7 @@ def read_cam(path: str | Path, depth_format: DepthFormat = "interval") -> Camera
     if depth_format == "min_max":
         if len(fields) != 2:
             raise DataError(path, f"min_max cam files hold exactly 'DEPTH_MIN DEPTH_MAX', found {line!r}", j + 1)
+        _check_depth_range(path, j + 1, fields[0], None, fields[1])
         return Camera(extrinsic, intrinsic, fields[0], None, None, fields[1])
     if len(fields) == 2 and fields[1] > abs(fields[0]) > 0:
         warnings.warn(
@@ -195,7 +218,21 @@ def read_cam(path: str | Path, depth_format: DepthFormat = "interval") -> Camera
     num = int(fields[2]) if len(fields) >= 3 else None
     if len(fields) >= 3 and (fields[2] != num or num < 1):
         raise DataError(path, f"DEPTH_NUM must be a positive integer, found {fields[2]}", j + 1)
-    return Camera(extrinsic, intrinsic, fields[0], fields[1], num, fields[3] if len(fields) == 4 else None)
+    depth_max = fields[3] if len(fields) == 4 else None
+    _check_depth_range(path, j + 1, fields[0], fields[1], depth_max)
+    return Camera(extrinsic, intrinsic, fields[0], fields[1], num, depth_max)
+
+
+def _check_depth_range(
+    path: Path, lineno: int, depth_min: float, interval: float | None, depth_max: float | None
+) -> None:
+    """DataError unless 0 < DEPTH_MIN, 0 < DEPTH_INTERVAL and DEPTH_MIN < DEPTH_MAX (those given)."""
+    if depth_min <= 0:
+        raise DataError(path, f"DEPTH_MIN must be positive (a depth in front of the camera), found {depth_min}", lineno)
+    if interval is not None and interval <= 0:
+        raise DataError(path, f"DEPTH_INTERVAL must be positive, found {interval}", lineno)
+    if depth_max is not None and depth_max <= depth_min:
+        raise DataError(path, f"DEPTH_MAX {depth_max} must exceed DEPTH_MIN {depth_min}", lineno)
 
 
 def write_cam(path: str | Path, cam: Camera) -> None:
@@ -232,9 +269,16 @@ class PairEntry:
     scores: tuple[float, ...]
 
 
-def read_pair(path: str | Path, num_views: int | None = None) -> list[PairEntry]:
-    """Read pair.txt. Checks the view count, each entry's source count and that every id names a view
-    (``0 <= id < TOTAL_VIEWS``, or ``< num_views`` when given). Entries keep the file's order."""
+def read_pair(path: str | Path, num_views: int | None = None, skip_bad: bool = False) -> list[PairEntry]:
+    """Read pair.txt. Entries keep the file's order.
+
+    Layout problems (header, counts, non-numbers) always raise DataError naming file and line. Content
+    problems of one entry raise too, unless ``skip_bad``: then the entry is dropped with a warning naming
+    file and line (the message a DataError would have had) and the good entries are returned. Content
+    problems: a reference id seen before, an id that names no view (``0 <= id < TOTAL_VIEWS``, or
+    ``< num_views`` when given), no source view, the view among its own sources, a source listed twice, a
+    non-finite score.
+    """
     path = Path(path)
     try:
         lines = [(i + 1, ln) for i, ln in enumerate(path.read_text().splitlines()) if ln.strip()]
@@ -253,31 +297,60 @@ def read_pair(path: str | Path, num_views: int | None = None) -> list[PairEntry]
             f"header says {total} views, so {2 * total} lines (ref id, sources) should follow; found {len(lines) - 1}",
             lineno,
         )
-    entries = []
+    entries: list[PairEntry] = []
+    seen: dict[int, int] = {}  # reference id -> line of its first entry
     for k in range(total):
         (ln_ref, ref_line), (ln_src, src_line) = lines[1 + 2 * k], lines[2 + 2 * k]
-        if not _COUNT.match(ref_line.strip()):
-            raise DataError(path, f"expected a reference view id, found {ref_line.strip()!r}", ln_ref)
-        ref = int(ref_line)
-        if ref >= limit:
-            raise DataError(path, f"view {ref} does not exist (there are {limit} views)", ln_ref)
-        tokens = src_line.split()
-        if not tokens or not _COUNT.match(tokens[0]):
-            raise DataError(path, f"expected 'N id score ...', found {src_line.strip()!r}", ln_src)
-        n = int(tokens[0])
-        if len(tokens) != 1 + 2 * n:
-            raise DataError(
-                path, f"says {n} source views, so {2 * n} numbers should follow; found {len(tokens) - 1}", ln_src
-            )
-        if not all(_INTEGER.match(t) for t in tokens[1::2]) or not all(_NUMBER.match(t) for t in tokens[2::2]):
-            raise DataError(path, f"expected integer ids and numeric scores, found {src_line.strip()!r}", ln_src)
-        srcs = tuple(int(t) for t in tokens[1::2])
-        scores = tuple(float(t) for t in tokens[2::2])
-        bad = [s for s in srcs if not 0 <= s < limit]
-        if bad:
-            raise DataError(path, f"source view {bad[0]} does not exist (there are {limit} views)", ln_src)
-        entries.append(PairEntry(ref, srcs, scores))
+        entry = _pair_entry(path, ln_ref, ref_line, ln_src, src_line)
+        problem = _pair_entry_problem(path, entry, ln_ref, ln_src, limit, seen)
+        seen.setdefault(entry.ref, ln_ref)
+        if problem is None:
+            entries.append(entry)
+        elif skip_bad:
+            warnings.warn(f"{problem}; entry dropped", stacklevel=2)
+        else:
+            raise problem
     return entries
+
+
+def _pair_entry(path: Path, ln_ref: int, ref_line: str, ln_src: int, src_line: str) -> PairEntry:
+    """Parse one entry's two lines; DataError for a layout problem."""
+    if not _COUNT.match(ref_line.strip()):
+        raise DataError(path, f"expected a reference view id, found {ref_line.strip()!r}", ln_ref)
+    tokens = src_line.split()
+    if not tokens or not _COUNT.match(tokens[0]):
+        raise DataError(path, f"expected 'N id score ...', found {src_line.strip()!r}", ln_src)
+    n = int(tokens[0])
+    if len(tokens) != 1 + 2 * n:
+        raise DataError(
+            path, f"says {n} source views, so {2 * n} numbers should follow; found {len(tokens) - 1}", ln_src
+        )
+    if not all(_INTEGER.match(t) for t in tokens[1::2]) or not all(_NUMBER.match(t) for t in tokens[2::2]):
+        raise DataError(path, f"expected integer ids and numeric scores, found {src_line.strip()!r}", ln_src)
+    return PairEntry(int(ref_line), tuple(int(t) for t in tokens[1::2]), tuple(float(t) for t in tokens[2::2]))
+
+
+def _pair_entry_problem(
+    path: Path, entry: PairEntry, ln_ref: int, ln_src: int, limit: int, seen: dict[int, int]
+) -> DataError | None:
+    """The first content problem of a parsed entry (see :func:`read_pair`), None if it has none."""
+    if entry.ref >= limit:
+        return DataError(path, f"view {entry.ref} does not exist (there are {limit} views)", ln_ref)
+    if entry.ref in seen:
+        return DataError(path, f"view {entry.ref} has a second entry (the first is at line {seen[entry.ref]})", ln_ref)
+    bad = [s for s in entry.sources if not 0 <= s < limit]
+    if bad:
+        return DataError(path, f"source view {bad[0]} does not exist (there are {limit} views)", ln_src)
+    if not entry.sources:
+        return DataError(path, f"view {entry.ref} has no source views", ln_src)
+    if entry.ref in entry.sources:
+        return DataError(path, f"view {entry.ref} is listed among its own source views", ln_src)
+    twice = sorted({s for s in entry.sources if entry.sources.count(s) > 1})
+    if twice:
+        return DataError(path, f"source view {twice[0]} is listed twice for view {entry.ref}", ln_src)
+    if not np.isfinite(entry.scores).all():
+        return DataError(path, f"view {entry.ref} has a non-finite source score", ln_src)
+    return None
 
 
 def write_pair(path: str | Path, entries: Sequence[PairEntry]) -> None:
@@ -309,10 +382,13 @@ def read_pfm_header(path: str | Path) -> tuple[int, int, int]:
     return int(dims[1]), int(dims[0]), 3 if header == b"PF" else 1
 
 
-def read_pfm(path: str | Path, expected_shape: tuple[int, int] | None = None) -> np.ndarray:
+def read_pfm(
+    path: str | Path, expected_shape: tuple[int, int] | None = None, channels: int | None = None
+) -> np.ndarray:
     """Read a PFM file: (H, W) for ``Pf``, (H, W, 3) for ``PF``, float32, top row first.
 
-    ``expected_shape`` (H, W), when given, must match (e.g. the image the depth map belongs to).
+    ``expected_shape`` (H, W) and ``channels`` (1 for a depth map), when given, must match; a mismatch is a
+    DataError naming this PFM (checked from the header, before the data is read).
     """
     path = Path(path)
     try:
@@ -325,25 +401,28 @@ def read_pfm(path: str | Path, expected_shape: tuple[int, int] | None = None) ->
         raise DataError(path, f"cannot read PFM file: {e}") from None
     if header not in (b"PF", b"Pf"):
         raise DataError(path, f"expected 'PF' or 'Pf' header, found {header[:20]!r}", 1)
-    channels = 3 if header == b"PF" else 1
+    stored = 3 if header == b"PF" else 1
     if len(dims) != 2 or not all(d.isdigit() for d in dims) or 0 in (int(dims[0]), int(dims[1])):
         raise DataError(path, f"expected 'WIDTH HEIGHT' (positive integers), found {b' '.join(dims)!r}", 2)
     width, height = int(dims[0]), int(dims[1])
+    if channels is not None and channels != stored:
+        found = "3 channels (PF)" if header == b"PF" else "1 channel (Pf)"
+        raise DataError(path, f"has {found}; expected {channels} (a depth map is a 1-channel 'Pf' file)", 1)
+    if expected_shape is not None and (height, width) != tuple(expected_shape):
+        raise DataError(path, f"is {height}x{width} (HxW) but its image is {expected_shape[0]}x{expected_shape[1]}")
     try:
         scale = float(scale_line)
     except ValueError:
         raise DataError(path, f"expected a scale (negative = little endian), found {scale_line!r}", 3) from None
     if scale == 0 or not np.isfinite(scale):
         raise DataError(path, f"scale must be non-zero and finite, found {scale}", 3)
-    expected = width * height * channels * 4
+    expected = width * height * stored * 4
     if len(data) != expected:
         what = "truncated" if len(data) < expected else "too long"
-        raise DataError(path, f"{what}: {width}x{height}x{channels} float32 needs {expected} bytes, found {len(data)}")
+        raise DataError(path, f"{what}: {width}x{height}x{stored} float32 needs {expected} bytes, found {len(data)}")
     dtype = "<f4" if scale < 0 else ">f4"
-    arr = np.frombuffer(data, dtype=dtype).reshape(height, width, channels)[::-1]
-    arr = arr[..., 0] if channels == 1 else arr
-    if expected_shape is not None and arr.shape[:2] != tuple(expected_shape):
-        raise DataError(path, f"is {height}x{width} (HxW) but its image is {expected_shape[0]}x{expected_shape[1]}")
+    arr = np.frombuffer(data, dtype=dtype).reshape(height, width, stored)[::-1]
+    arr = arr[..., 0] if stored == 1 else arr
     return np.ascontiguousarray(arr, dtype=np.float32)
 
 
@@ -504,12 +583,18 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
 
 
 def write_image(path: str | Path, image: np.ndarray) -> None:
-    """Write an RGB (H, W, 3) or grey (H, W) image, float in [0, 1] or uint8, atomically."""
+    """Write an RGB (H, W, 3) or grey (H, W) image, float in [0, 1] or uint8, atomically; the format is
+    the suffix's (encoded in memory, then written: a full disk is an OutputError, never a truncated file)."""
     img = to_uint8(image)
     if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
         raise ValueError(f"write_image takes (H, W, 3) RGB or (H, W) grey images, got shape {img.shape}")
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), img):
-            raise OSError(f"cv2.imwrite failed for {path}")
+    path = Path(path)
+    try:
+        ok, encoded = cv2.imencode(path.suffix, img)
+    except cv2.error:
+        ok = False
+    if not ok:
+        raise OutputError(path, f"cannot encode an image as {path.suffix or '(no suffix)'} for {path}")
+    write_bytes_atomic(path, encoded.data)

@@ -29,10 +29,20 @@ holding
 
 Files written with h5py are byte-identical for identical content (no time stamps are tracked), so a
 resumed render can be compared with an uninterrupted one by the manifest's hashes.
+
+A shard is built in memory (HDF5's core driver; the file image is byte-identical to one written to disk) and
+written with one plain write: HDF5 crashes the process (a segfault) when a write or flush of its own fails
+with ENOSPC, so it never writes to disk here; a full disk is an OutputError and leaves no temporary file.
+
+Integrity: :func:`verify_shards` checks each shard's sha256 against the manifest. Hashes that matched are
+remembered by (size, mtime_ns) in ``.verified-shards.json`` beside the manifest (best effort: a read-only
+shard folder just hashes again next time) and in memory per process, so a resumed or repeated run does not
+rehash unchanged shards. A change that keeps both size and mtime_ns (a deliberate ``touch -d``) goes unseen.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from collections.abc import Iterator, Sequence
@@ -43,13 +53,14 @@ from typing import Any
 import h5py
 import numpy as np
 
-from common.errors import DataError
-from common.io import atomic_path, write_text_atomic
+from common.errors import DataError, OutputError
+from common.io import write_bytes_atomic, write_text_atomic
 
 FORMAT_VERSION = 1
 SHARD_FORMAT = "sda-mvs-shard"
 MANIFEST_FORMAT = "sda-mvs-shards"
 MANIFEST_NAME = "manifest.json"
+VERIFIED_NAME = ".verified-shards.json"
 
 
 def shard_name(index: int) -> str:
@@ -93,7 +104,8 @@ class StyleSample:
 class ShardWriter:
     """Write one shard: ``with ShardWriter(path, index) as w: w.add(sample)``.
 
-    The file appears under its final name only when the block ends without error (temp name + rename).
+    The file is built in memory and appears under its final name only when the block ends without error
+    (one write to a temp name + rename); a failed write raises OutputError and leaves nothing behind.
     """
 
     def __init__(self, path: str | Path, index: int, compression: str | None = "gzip") -> None:
@@ -101,12 +113,14 @@ class ShardWriter:
         self.index = index
         self.compression = compression
         self.names: list[str] = []
-        self._ctx = atomic_path(self.path)
         self._file: h5py.File | None = None
 
     def __enter__(self) -> ShardWriter:
-        tmp = self._ctx.__enter__()
-        self._file = h5py.File(tmp, "w", libver=("earliest", "v110"), track_order=True)
+        # the name only labels the in-memory file: backing_store=False never touches the disk
+        self._file = h5py.File(
+            f"{self.path}#{id(self)}", "w", driver="core", backing_store=False, block_size=1 << 20,
+            libver=("earliest", "v110"), track_order=True,
+        )  # fmt: skip
         self._file.attrs["format"] = SHARD_FORMAT
         self._file.attrs["version"] = FORMAT_VERSION
         self._file.attrs["index"] = self.index
@@ -129,8 +143,15 @@ class ShardWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         assert self._file is not None
-        self._file.close()
-        self._ctx.__exit__(exc_type, exc, tb)
+        try:
+            if exc_type is None:
+                self._file.flush()
+                image = self._file.id.get_file_image()
+        finally:
+            self._file.close()
+            self._file = None
+        if exc_type is None:
+            write_bytes_atomic(self.path, image)
 
 
 @dataclass
@@ -192,23 +213,91 @@ def read_manifest(directory: str | Path) -> Manifest:
     )
 
 
+_VERIFIED: dict[tuple[str, int, int], str] = {}  # this process's (resolved path, size, mtime_ns) -> sha256
+
+
+def _stat_key(path: Path) -> tuple[int, int] | None:
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_size, st.st_mtime_ns
+
+
+def _read_verified(directory: Path) -> dict[str, list]:
+    """The cache file's name -> [size, mtime_ns, sha256]; empty when absent or unreadable (it is only a cache)."""
+    try:
+        body = json.loads((directory / VERIFIED_NAME).read_text())
+        return {k: v for k, v in body["shards"].items() if isinstance(v, list) and len(v) == 3}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def shard_problems(directory: str | Path, manifest: Manifest | None = None) -> dict[str, str]:
+    """Every manifest shard that is missing or whose sha256 differs from the manifest's: name -> reason.
+
+    Hashes only shards not already verified at their current (size, mtime_ns) (see the module docstring);
+    records the newly verified ones in memory and, when the folder is writable, in ``.verified-shards.json``.
+    """
+    directory = Path(directory)
+    manifest = read_manifest(directory) if manifest is None else manifest
+    cached = _read_verified(directory)
+    problems: dict[str, str] = {}
+    changed = False
+    for entry in manifest.shards:
+        name, want = entry["name"], entry["sha256"]
+        path = directory / name
+        key = _stat_key(path)
+        if key is None or not path.is_file():
+            problems[name] = "shard listed in the manifest is missing"
+            continue
+        memory_key = (str(path.resolve()), *key)
+        if _VERIFIED.get(memory_key) == want or cached.get(name) == [*key, want]:
+            _VERIFIED[memory_key] = want
+            continue
+        if sha256_file(path) != want:
+            problems[name] = "shard content does not match the manifest's sha256 (truncated, modified or corrupt)"
+            continue
+        _VERIFIED[memory_key] = want
+        cached[name] = [*key, want]
+        changed = True
+    if changed:
+        with contextlib.suppress(OutputError):  # a read-only shard folder: hash again next time
+            write_text_atomic(directory / VERIFIED_NAME, json.dumps({"shards": cached}, sort_keys=True) + "\n")
+    return problems
+
+
+def verify_shards(directory: str | Path, manifest: Manifest | None = None) -> None:
+    """DataError naming the first shard that is missing or does not match the manifest's sha256 (and how
+    many more do); see :func:`shard_problems` for the caching."""
+    directory = Path(directory)
+    problems = shard_problems(directory, manifest)
+    if problems:
+        name, reason = next(iter(problems.items()))
+        more = f" ({len(problems) - 1} more shards too)" if len(problems) > 1 else ""
+        raise DataError(
+            directory / name, f"{reason}{more}; run `stylegen render` again with the same --out to re-render it"
+        )
+
+
 class ShardReader:
     """Random access to the style samples of a shard directory, keyed by (scene, ref_view, light).
 
-    Opens HDF5 files lazily (safe to construct before DataLoader workers fork). ``verify=True`` checks
-    every shard's sha256 against the manifest (reads everything once); existence is always checked.
+    Opens HDF5 files lazily (safe to construct before DataLoader workers fork). ``verify=True`` (the
+    default) checks every shard's sha256 against the manifest with :func:`verify_shards` (cached: unchanged
+    shards are hashed once); existence is always checked.
     """
 
-    def __init__(self, directory: str | Path, verify: bool = False) -> None:
+    def __init__(self, directory: str | Path, verify: bool = True) -> None:
         self.directory = Path(directory)
         self.manifest = read_manifest(self.directory)
         self._where: dict[tuple[str, int, int], list[tuple[str, str]]] = {}
+        if verify:
+            verify_shards(self.directory, self.manifest)
         for entry in self.manifest.shards:
             path = self.directory / entry["name"]
             if not path.is_file():
                 raise DataError(path, "shard listed in the manifest is missing")
-            if verify and sha256_file(path) != entry["sha256"]:
-                raise DataError(path, "shard content does not match the manifest's sha256 (modified or corrupt)")
             for name in entry["samples"]:
                 scene, ref, light, _ = name.split("|")
                 self._where.setdefault((scene, int(ref), int(light)), []).append((entry["name"], name))

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from common.errors import DataError
+from common.errors import DataError, OutputError
 from common.io import (
     Camera,
     PairEntry,
@@ -184,6 +184,25 @@ def test_cam_bad_depth_line(tmp_path: Path, depth: str, expected: str) -> None:
     assert e.line == 12 and expected in str(e)
 
 
+@pytest.mark.parametrize(
+    "depth, depth_format, expected",
+    [
+        ("425.0 -2.5", "interval", "DEPTH_INTERVAL must be positive, found -2.5"),
+        ("425.0 0", "interval", "DEPTH_INTERVAL must be positive, found 0.0"),
+        ("948.9778 2.43 192 457", "interval", "DEPTH_MAX 457.0 must exceed DEPTH_MIN 948.9778"),
+        ("425.0 2.5 192 425.0", "interval", "DEPTH_MAX 425.0 must exceed DEPTH_MIN 425.0"),
+        ("-425.0 2.5", "interval", "DEPTH_MIN must be positive"),
+        ("0 2.5 192", "interval", "DEPTH_MIN must be positive"),
+        ("425.0 2.5 192 inf", "interval", "expected 2 to 4 finite depth fields"),
+        ("935.0 425.0", "min_max", "DEPTH_MAX 425.0 must exceed DEPTH_MIN 935.0"),
+        ("-1 425.0", "min_max", "DEPTH_MIN must be positive"),
+    ],
+)
+def test_cam_depth_range_must_make_sense(tmp_path: Path, depth: str, depth_format: str, expected: str) -> None:
+    e = cam_error(tmp_path, cam_lines(depth), depth_format=depth_format)
+    assert e.line == 12 and expected in str(e) and e.path == tmp_path / "cam.txt"
+
+
 def test_cam_min_max_needs_two_fields(tmp_path: Path) -> None:
     e = cam_error(tmp_path, cam_lines("425.0 2.5 192"), depth_format="min_max")
     assert e.line == 12 and "DEPTH_MIN DEPTH_MAX" in str(e)
@@ -251,11 +270,11 @@ def test_camera_depth_end() -> None:
 def test_pair_round_trip(tmp_path: Path) -> None:
     entries = [
         PairEntry(0, (1, 2), (1024.5, 3.25)),
-        PairEntry(1, (), ()),
+        PairEntry(1, (2,), (7.0,)),
         PairEntry(2, (0,), (0.125,)),
     ]
     write_pair(tmp_path / "pair.txt", entries)
-    assert (tmp_path / "pair.txt").read_text() == "3\n0\n2 1 1024.5 2 3.25\n1\n0\n2\n1 0 0.125\n"
+    assert (tmp_path / "pair.txt").read_text() == "3\n0\n2 1 1024.5 2 3.25\n1\n1 2 7\n2\n1 0 0.125\n"
     assert read_pair(tmp_path / "pair.txt") == entries
     assert read_pair(tmp_path / "pair.txt", num_views=3) == entries
 
@@ -293,6 +312,40 @@ def test_pair_views_beyond_num_views(tmp_path: Path) -> None:
     assert e.line == 3 and "source view 2 does not exist (there are 2 views)" in str(e)
     e = pair_error(tmp_path, "3\n0\n1 1 2.0\n1\n1 0 2.0\n2\n1 0 1.0\n", num_views=2)
     assert e.line == 6 and "view 2 does not exist (there are 2 views)" in str(e)
+
+
+PAIR_CONTENT_PROBLEMS = [
+    ("3\n0\n1 1 2.0\n0\n1 2 2.0\n2\n1 0 1.0\n", 4, "view 0 has a second entry (the first is at line 2)"),
+    ("3\n0\n2 1 2.0 0 1.0\n1\n1 0 2.0\n2\n1 0 1.0\n", 3, "view 0 is listed among its own source views"),
+    ("3\n0\n1 1 2.0\n1\n0\n2\n1 0 1.0\n", 5, "view 1 has no source views"),
+    ("3\n0\n2 1 2.0 1 1.0\n1\n1 0 2.0\n2\n1 0 1.0\n", 3, "source view 1 is listed twice for view 0"),
+    ("3\n0\n1 1 nan\n1\n1 0 2.0\n2\n1 0 1.0\n", 3, "view 0 has a non-finite source score"),
+    ("3\n0\n1 7 2.0\n1\n1 0 2.0\n2\n1 0 1.0\n", 3, "source view 7 does not exist"),
+]
+
+
+@pytest.mark.parametrize("text, line, expected", PAIR_CONTENT_PROBLEMS)
+def test_pair_content_problems(tmp_path: Path, text: str, line: int, expected: str) -> None:
+    e = pair_error(tmp_path, text)
+    assert e.line == line and expected in str(e)
+
+
+@pytest.mark.parametrize("text, line, expected", PAIR_CONTENT_PROBLEMS)
+def test_pair_skip_bad_drops_the_entry_with_a_warning(tmp_path: Path, text: str, line: int, expected: str) -> None:
+    path = tmp_path / "pair.txt"
+    path.write_text(text)
+    with pytest.warns(UserWarning) as caught:
+        entries = read_pair(path, skip_bad=True)
+    assert len(caught) == 1
+    message = str(caught[0].message)
+    assert message.startswith(f"{path}:{line}: ") and expected in message and message.endswith("; entry dropped")
+    assert len(entries) == 2 and all(e.sources and e.ref not in e.sources for e in entries)
+
+
+def test_pair_skip_bad_keeps_layout_errors(tmp_path: Path) -> None:
+    path = write_lines(tmp_path / "pair.txt", ["3", "0", "1 1 2.0"])
+    with pytest.raises(DataError, match="header says 3 views"):
+        read_pair(path, skip_bad=True)
 
 
 @pytest.mark.parametrize(
@@ -565,6 +618,24 @@ def test_unreadable_image(tmp_path: Path) -> None:
         assert str(info.value).startswith(str(tmp_path / name))
     with pytest.raises(DataError, match="cannot read mask image"):
         read_mask(tmp_path / "fake.png")
+
+
+def test_write_image_unknown_format_is_an_output_error(tmp_path: Path) -> None:
+    with pytest.raises(OutputError, match=r"cannot encode an image as \.xyz for .*x\.xyz"):
+        write_image(tmp_path / "x.xyz", np.zeros((4, 4, 3), np.uint8))
+    assert not list(tmp_path.iterdir())
+
+
+def test_atomic_path_turns_os_errors_into_output_errors(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(
+        OutputError, match=rf"^a file is in the way of folder {tmp_path}/file while writing {tmp_path}/file/a\.txt$"
+    ):
+        write_text_atomic(tmp_path / "file" / "a.txt", "y")
+    (tmp_path / "folder.txt").mkdir()
+    with pytest.raises(OutputError, match=rf"^is a directory while writing {tmp_path}/folder\.txt$"):
+        write_text_atomic(tmp_path / "folder.txt", "y")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "folder.txt"]
 
 
 def test_write_image_refuses_bad_shape(tmp_path: Path) -> None:
