@@ -173,15 +173,15 @@ def _matrix_block(
     return m, first_row, i
 
 
-def read_cam(path: str | Path, depth_format: DepthFormat = "interval") -> Camera:
+def read_cam(path: str | Path, depth_format: DepthFormat = "interval", check_depth: bool = False) -> Camera:
     """Read an MVSNet cam.txt (extrinsic world->camera 4x4, intrinsic 3x3, depth line).
 
     ``depth_format`` says what the second depth field is: ``"interval"`` (DTU, MVSNet, BlendedMVS,
     colmap2mvsnet; the default) or ``"min_max"`` (PatchmatchNet's converter writes ``DEPTH_MIN DEPTH_MAX``).
     A two-field line whose "interval" exceeds its minimum looks like the min/max variant: that is warned
-    about, never silently reinterpreted. The depth range must make sense: DEPTH_MIN > 0, DEPTH_INTERVAL > 0,
-    DEPTH_MAX > DEPTH_MIN, every field finite; else DataError naming the file and the depth line (a dataset
-    that skips bad views maps ``error.path`` back to the view it was reading).
+    about, never silently reinterpreted. Depth fields must be finite. ``check_depth``: the depth range must
+    also make sense (:func:`depth_range_problem`), else DataError naming the file and the depth line. It is
+    off by default because a pose with an unusable range still serves as a source view (BlendedMVS quirk).
     """
     path = Path(path)
     try:
@@ -207,32 +207,34 @@ def read_cam(path: str | Path, depth_format: DepthFormat = "interval") -> Camera
     if depth_format == "min_max":
         if len(fields) != 2:
             raise DataError(path, f"min_max cam files hold exactly 'DEPTH_MIN DEPTH_MAX', found {line!r}", j + 1)
-        _check_depth_range(path, j + 1, fields[0], None, fields[1])
-        return Camera(extrinsic, intrinsic, fields[0], None, None, fields[1])
-    if len(fields) == 2 and fields[1] > abs(fields[0]) > 0:
-        warnings.warn(
-            f"{path}:{j + 1}: depth interval {fields[1]} exceeds depth min {fields[0]}; if this file holds "
-            "'DEPTH_MIN DEPTH_MAX', read it with depth_format='min_max'",
-            stacklevel=2,
-        )
-    num = int(fields[2]) if len(fields) >= 3 else None
-    if len(fields) >= 3 and (fields[2] != num or num < 1):
-        raise DataError(path, f"DEPTH_NUM must be a positive integer, found {fields[2]}", j + 1)
-    depth_max = fields[3] if len(fields) == 4 else None
-    _check_depth_range(path, j + 1, fields[0], fields[1], depth_max)
-    return Camera(extrinsic, intrinsic, fields[0], fields[1], num, depth_max)
+        cam = Camera(extrinsic, intrinsic, fields[0], None, None, fields[1])
+    else:
+        if len(fields) == 2 and fields[1] > abs(fields[0]) > 0:
+            warnings.warn(
+                f"{path}:{j + 1}: depth interval {fields[1]} exceeds depth min {fields[0]}; if this file holds "
+                "'DEPTH_MIN DEPTH_MAX', read it with depth_format='min_max'",
+                stacklevel=2,
+            )
+        num = int(fields[2]) if len(fields) >= 3 else None
+        if len(fields) >= 3 and (fields[2] != num or num < 1):
+            raise DataError(path, f"DEPTH_NUM must be a positive integer, found {fields[2]}", j + 1)
+        cam = Camera(extrinsic, intrinsic, fields[0], fields[1], num, fields[3] if len(fields) == 4 else None)
+    problem = depth_range_problem(cam) if check_depth else None
+    if problem is not None:
+        raise DataError(path, problem, j + 1)
+    return cam
 
 
-def _check_depth_range(
-    path: Path, lineno: int, depth_min: float, interval: float | None, depth_max: float | None
-) -> None:
-    """DataError unless 0 < DEPTH_MIN, 0 < DEPTH_INTERVAL and DEPTH_MIN < DEPTH_MAX (those given)."""
-    if depth_min <= 0:
-        raise DataError(path, f"DEPTH_MIN must be positive (a depth in front of the camera), found {depth_min}", lineno)
-    if interval is not None and interval <= 0:
-        raise DataError(path, f"DEPTH_INTERVAL must be positive, found {interval}", lineno)
-    if depth_max is not None and depth_max <= depth_min:
-        raise DataError(path, f"DEPTH_MAX {depth_max} must exceed DEPTH_MIN {depth_min}", lineno)
+def depth_range_problem(cam: Camera) -> str | None:
+    """Why a camera's depth range cannot give hypotheses (DEPTH_MIN <= 0, DEPTH_INTERVAL <= 0, DEPTH_MAX <=
+    DEPTH_MIN: whenever DEPTH_MAX is given, also on a 4-field interval line), or None."""
+    if cam.depth_min <= 0:
+        return f"DEPTH_MIN must be positive (a depth in front of the camera), found {cam.depth_min}"
+    if cam.depth_interval is not None and cam.depth_interval <= 0:
+        return f"DEPTH_INTERVAL must be positive, found {cam.depth_interval}"
+    if cam.depth_max is not None and cam.depth_max <= cam.depth_min:
+        return f"DEPTH_MAX {cam.depth_max} must exceed DEPTH_MIN {cam.depth_min}"
+    return None
 
 
 def write_cam(path: str | Path, cam: Camera) -> None:
@@ -269,15 +271,18 @@ class PairEntry:
     scores: tuple[float, ...]
 
 
-def read_pair(path: str | Path, num_views: int | None = None, skip_bad: bool = False) -> list[PairEntry]:
+def read_pair(
+    path: str | Path, num_views: int | None = None, skip_bad: bool = False, require_sources: bool = False
+) -> list[PairEntry]:
     """Read pair.txt. Entries keep the file's order.
 
     Layout problems (header, counts, non-numbers) always raise DataError naming file and line. Content
     problems of one entry raise too, unless ``skip_bad``: then the entry is dropped with a warning naming
     file and line (the message a DataError would have had) and the good entries are returned. Content
     problems: a reference id seen before, an id that names no view (``0 <= id < TOTAL_VIEWS``, or
-    ``< num_views`` when given), no source view, the view among its own sources, a source listed twice, a
-    non-finite score.
+    ``< num_views`` when given), the view among its own sources, a source listed twice, a non-finite score,
+    and, with ``require_sources``, no source view. Without it an entry with no source is kept (CasMVSNet's
+    loaders, and ours, skip such a view as a reference) with a warning naming file and line.
     """
     path = Path(path)
     try:
@@ -302,7 +307,7 @@ def read_pair(path: str | Path, num_views: int | None = None, skip_bad: bool = F
     for k in range(total):
         (ln_ref, ref_line), (ln_src, src_line) = lines[1 + 2 * k], lines[2 + 2 * k]
         entry = _pair_entry(path, ln_ref, ref_line, ln_src, src_line)
-        problem = _pair_entry_problem(path, entry, ln_ref, ln_src, limit, seen)
+        problem = _pair_entry_problem(path, entry, ln_ref, ln_src, limit, seen, require_sources)
         seen.setdefault(entry.ref, ln_ref)
         if problem is None:
             entries.append(entry)
@@ -331,7 +336,7 @@ def _pair_entry(path: Path, ln_ref: int, ref_line: str, ln_src: int, src_line: s
 
 
 def _pair_entry_problem(
-    path: Path, entry: PairEntry, ln_ref: int, ln_src: int, limit: int, seen: dict[int, int]
+    path: Path, entry: PairEntry, ln_ref: int, ln_src: int, limit: int, seen: dict[int, int], require_sources: bool
 ) -> DataError | None:
     """The first content problem of a parsed entry (see :func:`read_pair`), None if it has none."""
     if entry.ref >= limit:
@@ -342,7 +347,9 @@ def _pair_entry_problem(
     if bad:
         return DataError(path, f"source view {bad[0]} does not exist (there are {limit} views)", ln_src)
     if not entry.sources:
-        return DataError(path, f"view {entry.ref} has no source views", ln_src)
+        if require_sources:
+            return DataError(path, f"view {entry.ref} has no source views", ln_src)
+        warnings.warn(f"{path}:{ln_src}: view {entry.ref} has no source views; it is no reference view", stacklevel=3)
     if entry.ref in entry.sources:
         return DataError(path, f"view {entry.ref} is listed among its own source views", ln_src)
     twice = sorted({s for s in entry.sources if entry.sources.count(s) > 1})

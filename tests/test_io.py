@@ -15,6 +15,7 @@ from common.io import (
     Camera,
     PairEntry,
     atomic_path,
+    depth_range_problem,
     read_cam,
     read_image,
     read_mask,
@@ -56,10 +57,10 @@ def write_lines(path: Path, lines: list[str]) -> Path:
     return path
 
 
-def cam_error(tmp_path: Path, lines: list[str], depth_format: str = "interval") -> DataError:
+def cam_error(tmp_path: Path, lines: list[str], depth_format: str = "interval", check_depth: bool = False) -> DataError:
     path = write_lines(tmp_path / "cam.txt", lines)
     with pytest.raises(DataError) as info:
-        read_cam(path, depth_format=depth_format)
+        read_cam(path, depth_format=depth_format, check_depth=check_depth)
     assert str(info.value).startswith(f"{path}")
     return info.value
 
@@ -199,8 +200,11 @@ def test_cam_bad_depth_line(tmp_path: Path, depth: str, expected: str) -> None:
     ],
 )
 def test_cam_depth_range_must_make_sense(tmp_path: Path, depth: str, depth_format: str, expected: str) -> None:
-    e = cam_error(tmp_path, cam_lines(depth), depth_format=depth_format)
+    e = cam_error(tmp_path, cam_lines(depth), depth_format=depth_format, check_depth=True)
     assert e.line == 12 and expected in str(e) and e.path == tmp_path / "cam.txt"
+    if "finite" not in expected:  # without check_depth the pose is read (it can still serve as a source)
+        cam = read_cam(tmp_path / "cam.txt", depth_format=depth_format)
+        assert expected in (depth_range_problem(cam) or "")
 
 
 def test_cam_min_max_needs_two_fields(tmp_path: Path) -> None:
@@ -279,11 +283,11 @@ def test_pair_round_trip(tmp_path: Path) -> None:
     assert read_pair(tmp_path / "pair.txt", num_views=3) == entries
 
 
-def pair_error(tmp_path: Path, text: str, num_views: int | None = None) -> DataError:
+def pair_error(tmp_path: Path, text: str, num_views: int | None = None, require_sources: bool = False) -> DataError:
     path = tmp_path / "pair.txt"
     path.write_text(text)
     with pytest.raises(DataError) as info:  # never a bare IndexError / ValueError
-        read_pair(path, num_views=num_views)
+        read_pair(path, num_views=num_views, require_sources=require_sources)
     assert str(info.value).startswith(f"{path}")
     return info.value
 
@@ -317,7 +321,6 @@ def test_pair_views_beyond_num_views(tmp_path: Path) -> None:
 PAIR_CONTENT_PROBLEMS = [
     ("3\n0\n1 1 2.0\n0\n1 2 2.0\n2\n1 0 1.0\n", 4, "view 0 has a second entry (the first is at line 2)"),
     ("3\n0\n2 1 2.0 0 1.0\n1\n1 0 2.0\n2\n1 0 1.0\n", 3, "view 0 is listed among its own source views"),
-    ("3\n0\n1 1 2.0\n1\n0\n2\n1 0 1.0\n", 5, "view 1 has no source views"),
     ("3\n0\n2 1 2.0 1 1.0\n1\n1 0 2.0\n2\n1 0 1.0\n", 3, "source view 1 is listed twice for view 0"),
     ("3\n0\n1 1 nan\n1\n1 0 2.0\n2\n1 0 1.0\n", 3, "view 0 has a non-finite source score"),
     ("3\n0\n1 7 2.0\n1\n1 0 2.0\n2\n1 0 1.0\n", 3, "source view 7 does not exist"),
@@ -340,6 +343,18 @@ def test_pair_skip_bad_drops_the_entry_with_a_warning(tmp_path: Path, text: str,
     message = str(caught[0].message)
     assert message.startswith(f"{path}:{line}: ") and expected in message and message.endswith("; entry dropped")
     assert len(entries) == 2 and all(e.sources and e.ref not in e.sources for e in entries)
+
+
+def test_pair_entry_without_sources(tmp_path: Path) -> None:
+    """Kept with a warning by default (datasets skip such a reference); a content problem when required."""
+    path = tmp_path / "pair.txt"
+    path.write_text("3\n0\n1 1 2.0\n1\n0\n2\n1 0 1.0\n")
+    with pytest.warns(UserWarning, match=rf"^{path}:5: view 1 has no source views; it is no reference view$"):
+        assert read_pair(path)[1] == PairEntry(1, (), ())
+    e = pair_error(tmp_path, path.read_text(), require_sources=True)
+    assert e.line == 5 and "view 1 has no source views" in str(e)
+    with pytest.warns(UserWarning, match=rf"^{path}:5: view 1 has no source views; entry dropped$"):
+        assert [e.ref for e in read_pair(path, skip_bad=True, require_sources=True)] == [0, 2]
 
 
 def test_pair_skip_bad_keeps_layout_errors(tmp_path: Path) -> None:
