@@ -21,9 +21,9 @@ from bench.train_step import synthetic_batch, to_device
 from common.options import parse_size
 from trainer.augment import AugmentConfig, augment_views
 from trainer.config import FitConfig
-from trainer.loop import MicroBatch, SemiSupervisedObjective, train_step
 from trainer.losses import parse_terms
 from trainer.model import CascadeMVSNet
+from trainer.objective import MicroBatch, SemiSupervisedObjective, train_step
 
 
 def semi_supervised_batch(height: int, width: int, seed: int, device: torch.device) -> MicroBatch:

@@ -1,4 +1,5 @@
-"""Shared fixtures: the embedded synthetic dataset (generated once per session) and the CasMVSNet reference."""
+"""Shared fixtures: the embedded synthetic dataset (generated once per session), the CasMVSNet reference, and
+``one_thread`` for the modules that ask for it."""
 
 from __future__ import annotations
 
@@ -28,3 +29,13 @@ def reference_dir() -> Path:
 def casmvsnet_fixture(reference_dir: Path) -> dict:
     """Official CasMVSNet weights, inputs and outputs (formats.md, "Fixture")."""
     return torch.load(reference_dir / "casmvsnet-fixture.pt", weights_only=True)
+
+
+@pytest.fixture
+def one_thread():
+    """In-process runs use one torch thread (as the subprocess runs do): on the shared 2-core machine two
+    OpenMP threads beside other busy processes spin-wait and run several times slower. Restored after."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.multiprocessing as mp
-from test_loop import read_log, settings, split_and_shards
+from helpers import read_log, settings, split_and_shards
 
 from trainer.config import FitConfig, build_config
 from trainer.loop import fit

@@ -9,88 +9,29 @@ import math
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
+from helpers import SIZE, read_log, settings, split_and_shards
 from typer.testing import CliRunner
 
 from common.datasets import MVSDataset
 from common.errors import DataError
-from common.io import to_uint8
-from common.shards import MANIFEST_NAME, Manifest, ShardWriter, StyleSample, sha256_file, shard_name, write_manifest
-from common.splits import Split, make_split, read_split, split_fingerprint, write_split
+from common.shards import MANIFEST_NAME, shard_name
+from common.splits import Split, read_split, write_split
+from trainer.checkpoint import CHECKPOINT_FORMAT, LAST_CHECKPOINT, epoch_checkpoint_name, newest_checkpoint
 from trainer.cli import app
 from trainer.config import build_config, read_config_file
-from trainer.loop import (
-    CHECKPOINT_FORMAT,
-    LAST_CHECKPOINT,
-    BatchPlan,
-    LabeledSamples,
-    MicroBatch,
-    NonFiniteLoss,
-    SemiSupervisedObjective,
-    epoch_checkpoint_name,
-    fit,
-    lr_factor,
-    micro_batches,
-    newest_checkpoint,
-    stage_images,
-    steps_per_epoch,
-    stream_order,
-)
+from trainer.data import LabeledSamples
+from trainer.loop import NonFiniteLoss, fit
 from trainer.losses import parse_terms
 from trainer.model import CascadeMVSNet, load_checkpoint
+from trainer.objective import MicroBatch, SemiSupervisedObjective, stage_images
+from trainer.schedule import BatchPlan, lr_factor, micro_batches, steps_per_epoch, stream_order
 
-SIZE = (32, 32)  # the synthetic 64x64 images at half size: a 4-term step takes about a second on one core
-TINTS = ((0.8, 1.0, 1.2), (1.2, 0.9, 0.7))  # the "style" of the test shards: a colour change per variant
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ------------------------------------------------------------------------------------------- fixtures
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """In-process runs use one torch thread (as the subprocess runs do): on the shared 2-core machine two
-    OpenMP threads beside other busy processes spin-wait and run several times slower. Restored after."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def write_style_shards(root: Path, split: Split, out: Path, size: tuple[int, int], skip: int = 0) -> Path:
-    """A real shard directory for the split's labeled samples: their own images, tinted (one variant per
-    tint); ``skip`` leaves the first samples out (a shard set that misses some)."""
-    dataset = MVSDataset(root, units=split.labeled, size=size, num_views=3)
-    out.mkdir(parents=True, exist_ok=True)
-    with ShardWriter(out / shard_name(0), 0) as writer:
-        for index in range(skip, len(dataset)):
-            sample = dataset[index]
-            images = sample["imgs"].permute(0, 2, 3, 1).numpy()
-            views = (sample["ref_view"], *sample["src_views"].tolist())
-            for variant, tint in enumerate(TINTS):
-                styled = to_uint8(np.clip(images * np.asarray(tint, dtype=np.float32), 0, 1))
-                writer.add(
-                    StyleSample(styled, sample["scene"], sample["ref_view"], views, sample["light"], "s", 0, 0, variant)
-                )
-    entry = {"name": shard_name(0), "sha256": sha256_file(out / shard_name(0)), "samples": writer.names}
-    manifest = Manifest(split_fingerprint(split), split.fingerprint, size, 3, len(TINTS), {"test": True}, [entry])
-    write_manifest(out, manifest)
-    return out
-
-
-def write_test_split(root: Path, path: Path) -> Split:
-    """A 50% scene split of the synthetic train list: one labeled and one unlabeled scene (10 samples each)."""
-    dataset = MVSDataset(root, load_depth=False)
-    split = make_split(dataset.units(), dataset.fingerprint(), ratio=0.5, mode="scenes", seed=0)
-    write_split(path, split)
-    return split
-
-
-def split_and_shards(root: Path, folder: Path) -> tuple[Path, Path]:
-    """The test split file and its style shards at SIZE, under ``folder``."""
-    split = write_test_split(root, folder / "split.json")
-    return folder / "split.json", write_style_shards(root, split, folder / "shards", SIZE)
 
 
 @pytest.fixture(scope="module")
@@ -106,15 +47,6 @@ def split_path(inputs: tuple[Path, Path]) -> Path:
 @pytest.fixture
 def shards(inputs: tuple[Path, Path]) -> Path:
     return inputs[1]
-
-
-def settings(root: Path, out: Path, **overrides: object) -> dict:
-    """CLI-style settings of a tiny run."""
-    return {"data": str(root), "out": str(out), "size": "32x32", "tensorboard": False, **overrides}
-
-
-def read_log(run_dir: Path) -> list[dict]:
-    return [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
 
 
 # ------------------------------------------------------------------------------------------ real runs

@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 
 from common.errors import DataError
 from common.io import PairEntry, read_cam, read_image, read_pair, read_pfm, write_cam, write_image, write_pair
+from trainer.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from trainer.cli import app
-from trainer.loop import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from trainer.model import CascadeMVSNet
 from trainer.predict import (
     PROFILES,

@@ -49,7 +49,7 @@ from stylegen.spn import SPN, load_spn, save_spn
 from stylegen.vgg import load_encoder, random_encoder
 from stylegen.wct import stylize
 from trainer.config import FitConfig
-from trainer.loop import open_shards, style_images
+from trainer.data import open_shards, style_images
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE = (64, 64)

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_loop import read_log, split_and_shards
+from helpers import read_log, split_and_shards
 
-from trainer.loop import LAST_CHECKPOINT
+from trainer.checkpoint import LAST_CHECKPOINT
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -256,7 +256,7 @@ class SceneResult:
 
 def resolve_checkpoint(checkpoint: str | Path) -> Path:
     """A checkpoint file as given, or for a `trainer fit` run directory its newest checkpoint."""
-    from trainer.loop import newest_checkpoint
+    from trainer.checkpoint import newest_checkpoint
 
     checkpoint = Path(checkpoint)
     if not checkpoint.is_dir():

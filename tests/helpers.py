@@ -1,0 +1,61 @@
+"""Helpers shared by the `trainer fit` tests (test_loop, test_ddp, test_resume): a split of the synthetic
+dataset with real style shards, tiny-run settings, the run log."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from common.datasets import MVSDataset
+from common.io import to_uint8
+from common.shards import Manifest, ShardWriter, StyleSample, sha256_file, shard_name, write_manifest
+from common.splits import Split, make_split, split_fingerprint, write_split
+
+SIZE = (32, 32)  # the synthetic 64x64 images at half size: a 4-term step takes about a second on one core
+TINTS = ((0.8, 1.0, 1.2), (1.2, 0.9, 0.7))  # the "style" of the test shards: a colour change per variant
+
+
+def write_style_shards(root: Path, split: Split, out: Path, size: tuple[int, int], skip: int = 0) -> Path:
+    """A real shard directory for the split's labeled samples: their own images, tinted (one variant per
+    tint); ``skip`` leaves the first samples out (a shard set that misses some)."""
+    dataset = MVSDataset(root, units=split.labeled, size=size, num_views=3)
+    out.mkdir(parents=True, exist_ok=True)
+    with ShardWriter(out / shard_name(0), 0) as writer:
+        for index in range(skip, len(dataset)):
+            sample = dataset[index]
+            images = sample["imgs"].permute(0, 2, 3, 1).numpy()
+            views = (sample["ref_view"], *sample["src_views"].tolist())
+            for variant, tint in enumerate(TINTS):
+                styled = to_uint8(np.clip(images * np.asarray(tint, dtype=np.float32), 0, 1))
+                writer.add(
+                    StyleSample(styled, sample["scene"], sample["ref_view"], views, sample["light"], "s", 0, 0, variant)
+                )
+    entry = {"name": shard_name(0), "sha256": sha256_file(out / shard_name(0)), "samples": writer.names}
+    manifest = Manifest(split_fingerprint(split), split.fingerprint, size, 3, len(TINTS), {"test": True}, [entry])
+    write_manifest(out, manifest)
+    return out
+
+
+def write_test_split(root: Path, path: Path) -> Split:
+    """A 50% scene split of the synthetic train list: one labeled and one unlabeled scene (10 samples each)."""
+    dataset = MVSDataset(root, load_depth=False)
+    split = make_split(dataset.units(), dataset.fingerprint(), ratio=0.5, mode="scenes", seed=0)
+    write_split(path, split)
+    return split
+
+
+def split_and_shards(root: Path, folder: Path) -> tuple[Path, Path]:
+    """The test split file and its style shards at SIZE, under ``folder``."""
+    split = write_test_split(root, folder / "split.json")
+    return folder / "split.json", write_style_shards(root, split, folder / "shards", SIZE)
+
+
+def settings(root: Path, out: Path, **overrides: object) -> dict:
+    """CLI-style settings of a tiny run."""
+    return {"data": str(root), "out": str(out), "size": "32x32", "tensorboard": False, **overrides}
+
+
+def read_log(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]

@@ -1,0 +1,178 @@
+"""Opening a run's two sample streams from its config, with every open-time refusal.
+
+The labeled stream (GT depth; with the style term, each sample also carries a style variant's images from
+the shards) and the unlabeled stream (GT not loaded) follow the label mode: ``split`` (a `trainer split`
+file: its labeled and unlabeled units), ``all`` (every sample labeled) or ``none`` (every sample
+unlabeled); ``unlabeled_data`` adds or replaces the unlabeled stream. Bad input (a split of another
+dataset, labeled samples without GT, shards that do not fit the run) is refused here, before any training,
+with a DataError naming the file; a setting the streams cannot serve with a ValueError. The fingerprints
+returned identify the data a checkpoint was trained on (:mod:`trainer.checkpoint`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from common.datasets import MVSDataset
+from common.errors import DataError
+from common.shards import MANIFEST_NAME, ShardReader
+from common.splits import Split, check_split, read_split, split_fingerprint
+from trainer.config import FitConfig
+from trainer.losses import TERM_NAMES, Terms, parse_terms
+
+
+class LabeledSamples(Dataset):
+    """Labeled samples addressed by (index, style variant draw); with ``shards`` each sample also carries
+    "style_imgs" (V, 3, H, W) float in [0, 1], its style variant number ``draw % variants``."""
+
+    def __init__(self, dataset: MVSDataset, shards: ShardReader | None) -> None:
+        self.dataset = dataset
+        self.shards = shards
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, item: tuple[int, int]) -> dict:
+        index, variant = item
+        sample = self.dataset[index]
+        if self.shards is not None:
+            sample["style_imgs"] = style_images(self.shards, sample, variant)
+        return sample
+
+
+def style_images(shards: ShardReader, sample: dict, variant: int) -> torch.Tensor:
+    """The style variant's images for ``sample`` as (V, 3, H, W) float /255; DataError naming the shard
+    directory if its views or size do not match the sample."""
+    views = (sample["ref_view"], *sample["src_views"].tolist())
+    style = shards.get(sample["scene"], sample["ref_view"], sample["light"], variant)
+    images = style.images[: len(views)]
+    if tuple(style.view_ids[: len(views)]) != views:
+        raise DataError(shards.directory, f"style sample {style.name} has views {style.view_ids}, expected {views}")
+    if images.shape[1:3] != tuple(sample["imgs"].shape[-2:]):
+        raise DataError(
+            shards.directory, f"style sample {style.name} is {images.shape[2]}x{images.shape[1]} (WxH), the sample "
+            f"{sample['imgs'].shape[-1]}x{sample['imgs'].shape[-2]}"
+        )  # fmt: skip
+    return torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))).float() / 255.0
+
+
+@dataclass
+class TrainingData:
+    """The two streams (either may be None), the terms they support and what identifies them."""
+
+    labeled: LabeledSamples | None
+    unlabeled: MVSDataset | None
+    terms: Terms
+    fingerprints: dict[str, str | None]
+
+
+def open_training_data(config: FitConfig) -> TrainingData:
+    """Open the streams the label mode asks for and refuse bad input before any training (DataError naming
+    the file): a split of another dataset, labeled samples without GT, unusable shards."""
+    options = dict(
+        num_views=config.num_views,
+        size=tuple(config.size),
+        num_depths=config.num_depths,
+        interval_scale=config.interval_scale,
+        rescale_depth_min=config.rescale_depth_min,
+    )
+    source = dict(list_name=config.list_name, layout=config.layout, **options)
+    split, labeled, unlabeled = None, None, None
+    if config.labels == "split":
+        if config.split is None:
+            raise ValueError("--labels split needs --split SPLIT.json (made by `trainer split`)")
+        split = read_split(config.split)
+        everything = MVSDataset(config.data, load_depth=False, **source)
+        check_split(split, everything.fingerprint(), config.split)
+        labeled = MVSDataset(config.data, units=split.labeled, **source)
+        unlabeled = everything.subset(split.unlabeled)
+        dataset_fingerprint = everything.fingerprint()
+    else:
+        if config.split is not None:
+            raise ValueError(f"--labels {config.labels} uses every sample of --data; drop --split")
+        everything = MVSDataset(config.data, load_depth=config.labels == "all", **source)
+        labeled, unlabeled = (everything, None) if config.labels == "all" else (None, everything)
+        dataset_fingerprint = everything.fingerprint()
+    if labeled is not None and not labeled.has_depth:
+        raise DataError(config.data, "labeled samples need GT depth, but their scenes have none (depths/ folders)")
+    if config.unlabeled_data is not None:
+        if config.labels == "none":
+            raise ValueError("--labels none already makes every sample of --data unlabeled; drop --unlabeled-data")
+        unlabeled = MVSDataset(
+            config.unlabeled_data,
+            list_name=config.unlabeled_list,
+            layout=config.unlabeled_layout,
+            load_depth=False,
+            **options,
+        )
+    terms = resolve_terms(config, labeled is not None, unlabeled is not None)
+    shards = open_shards(config, split, labeled) if terms.style else None
+    if config.shards is not None and not terms.style:
+        raise ValueError("--shards is only read by the style term; add style to --terms or drop --shards")
+    fingerprints = {
+        "dataset": dataset_fingerprint,
+        "unlabeled_dataset": None if config.unlabeled_data is None else unlabeled.fingerprint(),
+        "split": None if split is None else split_fingerprint(split),
+        "shards": None if shards is None else shards.manifest.digest,
+    }
+    return TrainingData(None if labeled is None else LabeledSamples(labeled, shards), unlabeled, terms, fingerprints)
+
+
+def resolve_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> Terms:
+    """The terms to train with: ``config.terms``, or every term the label mode allows; ValueError for a term
+    the streams cannot feed."""
+    why_not = {
+        "sup": None if has_labeled else f"--labels {config.labels} has no labeled samples",
+        "style": (
+            None
+            if config.labels == "split"
+            else "style-augmented samples belong to a split's labeled samples (--labels split)"
+        ),
+        "photo": None if has_unlabeled else "there is no unlabeled stream (use --labels split or --unlabeled-data)",
+        "consis": None if has_unlabeled else "there is no unlabeled stream (use --labels split or --unlabeled-data)",
+    }
+    if config.terms is None:
+        terms = Terms(**{name: why_not[name] is None for name in TERM_NAMES})
+        if terms.style and config.shards is None:
+            raise ValueError(
+                "the default terms include style, which needs --shards DIR (`stylegen render`); "
+                "pass --terms sup,photo,consis to train without it"
+            )
+        return terms
+    terms = parse_terms(config.terms)
+    for name in terms.names():
+        if why_not[name] is not None:
+            raise ValueError(f"term {name!r} cannot be trained: {why_not[name]}")
+    if terms.style and config.shards is None:
+        raise ValueError("the style term needs --shards DIR (the output of `stylegen render`)")
+    return terms
+
+
+def open_shards(config: FitConfig, split: Split | None, labeled: MVSDataset) -> ShardReader:
+    """The shard directory, checked against the run: image size, views, split, a variant for every labeled
+    sample. DataError naming its manifest otherwise."""
+    reader = ShardReader(config.shards)
+    manifest, path = reader.manifest, Path(config.shards) / MANIFEST_NAME
+    if tuple(manifest.image_size) != tuple(config.size):
+        raise DataError(
+            path, f"style images are {'x'.join(map(str, manifest.image_size))} but --size is "
+            f"{'x'.join(map(str, config.size))}; render the shards at the training size"
+        )  # fmt: skip
+    if manifest.num_views < config.num_views:
+        raise DataError(path, f"style samples have {manifest.num_views} views, training uses {config.num_views}")
+    if split is not None and manifest.split_fingerprint != split_fingerprint(split):
+        raise DataError(path, f"shards were rendered for another split than {config.split}; render them for it")
+    wanted = sorted({(scene, ref, light) for scene, ref, _, light in labeled.keys})
+    missing = reader.missing(wanted)
+    if missing:
+        scene, ref, light = missing[0]
+        raise DataError(
+            path, f"{len(missing)} of {len(wanted)} labeled samples have no style variant, e.g. {scene} view "
+            f"{ref} light {light}"
+        )  # fmt: skip
+    return reader

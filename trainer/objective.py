@@ -1,0 +1,236 @@
+"""The SDA-MVS objective (paper Eq. 13) and one optimizer step over a process's micro-batches.
+
+L = sup L_sup + photo L_photo + consis L_consis + style L_style
+- labeled batch -> model -> supervised_loss vs GT; its style variant (same cameras and GT, images from the
+  shards) -> model -> style_loss; unlabeled batch -> model -> photometric_loss of each stage's depth (images
+  box-filtered to the stage size, weights ``photo_stage_weights``; stage 1/2 would never learn from a
+  stage-3-only term, their hypotheses being detached); its augmented copy -> model -> consistency_loss vs
+  the clean stage-1 volume. Switched-off terms cost nothing.
+- Memory: each pass group is backpropagated right after its forward (gradients accumulate), so one pass's
+  graph is alive at a time (two in "photo+consis"): the same gradient as one backward of the sum, at the
+  memory of a supervised step (measured: 4.3 GB peak RSS at 640x512 on the CPU). Groups: "photo" (the clean pass;
+  it hands its detached stage-1 log-probabilities to "consis"), "consis" (the augmented pass, plus a no-grad
+  clean pass when photo is off), "photo+consis" (one group when the clean target is not detached), "style",
+  "sup". Each micro-batch's losses are divided by ``accumulate``; DDP averages over ranks. One process
+  sums whole micro-batch gradients (:func:`stash_gradients`), as DDP's all-reduce sums ranks, so (world 2,
+  accumulate 1) and (world 1, accumulate 2) reach the same parameter bits on the CPU.
+- A step is skipped (no update) when a term or the gradient norm is not finite on any rank (the flag is
+  all-reduced); what a run does about a streak of them is :mod:`trainer.loop`'s business.
+- Under DDP (``module`` is the objective's DistributedDataParallel wrapper) pass groups run under
+  ``no_sync`` except the last one of a step, whose backward all-reduces the accumulated gradients.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import nn
+
+from trainer.config import FitConfig
+from trainer.losses import (
+    TERM_NAMES,
+    LossWeights,
+    Terms,
+    consistency_loss,
+    photometric_loss,
+    split_cameras,
+    style_loss,
+    supervised_loss,
+    total_loss,
+)
+from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet
+
+
+def stage_images(imgs: torch.Tensor, scale: int) -> torch.Tensor:
+    """Images (B, V, 3, H, W) box-filtered to 1/scale of their size so that output pixel i is centred on
+    input pixel scale*i, the convention of the stage's K (u' = u / scale): a (scale+1)-wide average with
+    stride ``scale`` (edges average the pixels inside)."""
+    if scale == 1:
+        return imgs
+    flat = F.avg_pool2d(imgs.flatten(0, 1), scale + 1, stride=scale, padding=scale // 2, count_include_pad=False)
+    return flat.unflatten(0, imgs.shape[:2])
+
+
+class SemiSupervisedObjective(nn.Module):
+    """The model and the enabled terms of Eq. 13; ``forward(group, batch, augmented, target)`` runs one pass
+    group (see the module doc) and returns {"loss": weighted group loss, term: unweighted value, and for the
+    "photo" group with consis on, "target": the detached clean stage-1 log-probabilities}."""
+
+    def __init__(self, model: CascadeMVSNet, terms: Terms, config: FitConfig, amp_dtype: torch.dtype | None) -> None:
+        super().__init__()
+        self.model = model
+        self.terms = terms
+        self.weights = LossWeights(config.sup_weight, config.photo_weight, config.consis_weight, config.style_weight)
+        self.stage_weights = tuple(config.stage_weights)
+        self.photo_stage_weights = tuple(config.photo_stage_weights)
+        self.sup_kind = config.sup_kind
+        self.consis_detach = config.consis_detach
+        self.ssim_weight, self.smooth_weight = config.ssim_weight, config.smooth_weight
+        self.amp_dtype = amp_dtype
+
+    def groups(self) -> list[str]:
+        """The pass groups of one micro-batch, in order (the last one's backward synchronises DDP)."""
+        terms = self.terms
+        if terms.photo and terms.consis and not self.consis_detach:
+            groups = ["photo+consis"]
+        else:
+            groups = [name for name in ("photo", "consis") if getattr(terms, name)]
+        return groups + [name for name in ("style", "sup") if getattr(terms, name)]
+
+    def last_group_uses_every_parameter(self) -> bool:
+        """Whether the last group's loss reaches every parameter (else DDP must look for unused ones):
+        sup and style do through all stages, photo when every stage weighs, consis never (stage 1 only)."""
+        last = self.groups()[-1]
+        return last in ("sup", "style") or (last == "photo" and min(self.photo_stage_weights) > 0)
+
+    def run_model(self, imgs: torch.Tensor, batch: dict) -> dict:
+        """The model on ``imgs`` with the batch's cameras and hypotheses (under autocast when AMP is on)."""
+        with torch.autocast(imgs.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
+            return self.model(imgs, batch["proj_matrices"], batch["depth_values"])
+
+    def photometric(self, outputs: dict, batch: dict) -> torch.Tensor:
+        """Sum over stages of photo_stage_weight x L_photo of the stage's depth (images box-filtered to it)."""
+        total = outputs["depth"].new_zeros(())
+        for stage, scale, weight in zip(STAGES, STAGE_SCALES, self.photo_stage_weights, strict=True):
+            if weight > 0:
+                imgs = stage_images(batch["imgs"], scale)
+                loss, _ = photometric_loss(
+                    imgs[:, 0],
+                    imgs[:, 1:],
+                    outputs[stage]["depth"].float(),
+                    *split_cameras(batch["proj_matrices"][stage]),
+                    ssim_weight=self.ssim_weight,
+                    smooth_weight=self.smooth_weight,
+                )
+                total = total + weight * loss
+        return total
+
+    def forward(
+        self, group: str, batch: dict, augmented: torch.Tensor | None = None, target: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        parts = set(group.split("+"))
+        result: dict[str, torch.Tensor] = {}
+        if parts & {"photo", "consis"}:
+            clean = None
+            if "photo" in parts or target is None:
+                with torch.set_grad_enabled("photo" in parts or not self.consis_detach):
+                    clean = self.run_model(batch["imgs"], batch)
+            if "photo" in parts:
+                result["photo"] = self.photometric(clean, batch)
+                if self.terms.consis and "consis" not in parts:
+                    result["target"] = clean["stage1"]["log_prob_volume"].detach()
+            if "consis" in parts:
+                reference = clean if clean is not None else {"stage1": {"log_prob_volume": target}}
+                augmented_outputs = self.run_model(augmented, batch)
+                result["consis"] = consistency_loss(reference, augmented_outputs, detach_clean=self.consis_detach)
+        elif group == "style":
+            outputs = self.run_model(batch["style_imgs"], batch)
+            result["style"], _ = style_loss(outputs, batch["depth"], batch["mask"], self.stage_weights, self.sup_kind)
+        elif group == "sup":
+            outputs = self.run_model(batch["imgs"], batch)
+            result["sup"], _ = supervised_loss(
+                outputs, batch["depth"], batch["mask"], self.stage_weights, self.sup_kind
+            )
+        else:
+            raise ValueError(f"unknown pass group {group!r}")
+        result["loss"] = total_loss({k: v for k, v in result.items() if k in TERM_NAMES}, self.weights)
+        return result
+
+
+@dataclass
+class MicroBatch:
+    """One micro-batch of each stream (None where the stream is absent) and the augmented unlabeled images."""
+
+    labeled: dict | None
+    unlabeled: dict | None
+    augmented: torch.Tensor | None = None
+
+
+@dataclass
+class StepResult:
+    """Mean term values over the global batch (NaN where not finite), their Eq. 13 total, the gradient norm
+    and whether the step was skipped."""
+
+    terms: dict[str, float]
+    total: float
+    grad_norm: float
+    skipped: bool
+
+
+def train_step(
+    module: nn.Module,
+    objective: SemiSupervisedObjective,
+    optimizer: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    batches: Sequence[MicroBatch],
+    world_size: int = 1,
+) -> StepResult:
+    """One optimizer step over this process's micro-batches: every pass group forward + backward (losses
+    divided by the number of micro-batches), the gradient all-reduced by DDP (``module`` is the objective
+    or its DistributedDataParallel wrapper), then Adam unless a term or the gradient norm is non-finite on
+    any rank (all ranks agree)."""
+    optimizer.zero_grad(set_to_none=True)
+    groups = objective.groups()
+    names = objective.terms.names()
+    parameters = list(objective.parameters())
+    stash: list[torch.Tensor | None] = [None] * len(parameters)
+    sums = torch.zeros(len(names), dtype=torch.float64)
+    for index, micro in enumerate(batches):
+        target = None
+        for position, group in enumerate(groups):
+            last = index == len(batches) - 1 and position == len(groups) - 1
+            synced = contextlib.nullcontext() if last or world_size == 1 else module.no_sync()
+            batch = micro.labeled if group in ("style", "sup") else micro.unlabeled
+            with synced:
+                result = module(group, batch, micro.augmented, target)
+                scaler.scale(result["loss"] / len(batches)).backward()
+            target = result.get("target")
+            for k, name in enumerate(names):
+                if name in result:
+                    sums[k] += result[name].detach().double().cpu() / len(batches)
+        if world_size == 1 and len(batches) > 1:
+            stash_gradients(parameters, stash)
+    if world_size == 1 and len(batches) > 1:
+        for parameter, grad in zip(parameters, stash, strict=True):
+            parameter.grad = grad
+    scaler.unscale_(optimizer)
+    grads = [p.grad for p in parameters if p.grad is not None]
+    grad_norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.float()) for g in grads]))
+    device = grads[0].device
+    summary = torch.cat([sums.to(device=device, dtype=torch.float64), grad_norm.double().reshape(1)])
+    checked = summary[:-1] if scaler.is_enabled() else summary  # fp16: the GradScaler handles gradient overflow
+    if world_size > 1:
+        finite = torch.isfinite(checked).all().double().reshape(1)
+        summary = torch.cat([summary, finite])
+        dist.all_reduce(summary)
+        finite_everywhere = bool(summary[-1] == world_size)
+        summary = summary[:-1] / world_size
+    else:
+        finite_everywhere = bool(torch.isfinite(checked).all())
+    values = summary.cpu().tolist()
+    terms = dict(zip(names, values[: len(names)], strict=True))
+    if finite_everywhere:
+        scaler.step(optimizer)
+    else:
+        optimizer.zero_grad(set_to_none=True)
+    scaler.update()
+    total = float(total_loss({k: torch.tensor(v) for k, v in terms.items()}, objective.weights))
+    return StepResult(terms, total, values[len(names)], skipped=not finite_everywhere)
+
+
+def stash_gradients(parameters: Sequence[torch.Tensor], stash: list[torch.Tensor | None]) -> None:
+    """Move each parameter's gradient into ``stash`` (adding to what is there) and clear it.
+
+    Accumulation sums whole micro-batch gradients, (m0 + m1) + ..., the order in which DDP's all-reduce sums
+    the ranks' gradients, so world 2 x accumulate 1 and world 1 x accumulate 2 give the same gradient bits
+    (and not merely the same up to round-off, which Adam's first step turns into +-lr on near-zero entries).
+    """
+    for k, parameter in enumerate(parameters):
+        if parameter.grad is not None:
+            stash[k] = parameter.grad if stash[k] is None else stash[k].add_(parameter.grad)
+            parameter.grad = None
