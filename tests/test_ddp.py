@@ -1,5 +1,6 @@
 """`trainer fit` under DistributedDataParallel: two real gloo processes on the CPU (torch.multiprocessing
-spawn, the torchrun environment variables) train all four terms, several pass groups per backward.
+spawn, the torchrun environment variables) train all four terms, several pass groups per backward; and
+common.distributed.rank_zero_sync between two such processes.
 
 What is compared: the parameters. Both ranks must hold the same bits, and those of one process with
 accumulate 2 (the same micro-batches in the same roles). BatchNorm running buffers are not compared: DDP
@@ -8,15 +9,19 @@ accumulate 2 updates them with both."""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 from pathlib import Path
 
 import pytest
 import torch
+import torch.distributed as dist
 import torch.multiprocessing as mp
 from helpers import read_log, settings, split_and_shards
 
+from common.distributed import rank_zero_sync
+from common.errors import DataError
 from trainer.config import FitConfig, build_config
 from trainer.loop import fit
 
@@ -27,10 +32,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def worker(rank: int, config: FitConfig, port: int, out: Path) -> None:
-    """One torchrun-like process: the environment torchrun would set, then fit."""
+def torchrun_environment(rank: int, port: int) -> None:
+    """The environment torchrun sets for ``rank`` of 2."""
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE="2", RANK=str(rank))
     os.environ["LOCAL_RANK"] = str(rank)
+
+
+def worker(rank: int, config: FitConfig, port: int, out: Path) -> None:
+    """One torchrun-like process: the environment torchrun would set, then fit."""
+    torchrun_environment(rank, port)
     result = fit(config)
     torch.save(dict(result.model.named_parameters()), out / f"rank{rank}.pt")
 
@@ -62,3 +72,38 @@ def test_two_gloo_ranks_match_one_process_accumulating_two(synth_root, inputs, t
     assert max_diff <= 1e-6  # the same bits where gloo sums two ranks as one process sums two micro-batches
     assert [r["step"] for r in read_log(tmp_path / "ddp")] == [1, 2, 3]  # rank 0 alone wrote it
     assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["config.json", "last.ckpt", "log.jsonl"]
+
+
+def sync_worker(rank: int, port: int, out: Path) -> None:
+    """One torchrun-like process: what rank_zero_sync hands it, which functions ran here, the error it got."""
+    torchrun_environment(rank, port)
+    ran: list[str] = []
+
+    def refuse() -> None:
+        ran.append("refuse")
+        raise DataError(out / "input.json", "bad input")
+
+    with rank_zero_sync(2) as sync:
+        value = sync(lambda: ran.append("value") or {"from": dist.get_rank()})
+        try:
+            sync(refuse)
+            error = None
+        except DataError as caught:
+            error = [str(caught.path), str(caught)]
+        sync(lambda: None)  # a barrier
+        inside = dist.is_initialized()
+    record = {"value": value, "ran": ran, "error": error, "inside": inside, "after": dist.is_initialized()}
+    (out / f"sync{rank}.json").write_text(json.dumps(record))
+
+
+def test_rank_zero_sync_runs_on_rank_0_and_hands_result_and_error_to_every_rank(tmp_path):
+    mp.start_processes(sync_worker, args=(free_port(), tmp_path), nprocs=2, start_method="spawn")
+    records = [json.loads((tmp_path / f"sync{rank}.json").read_text()) for rank in (0, 1)]
+    error = [str(tmp_path / "input.json"), f"{tmp_path / 'input.json'}: bad input"]
+    for rank, record in enumerate(records):
+        assert record["value"] == {"from": 0}  # rank 0's result on both ranks
+        assert record["error"] == error  # rank 0's DataError raised on both ranks
+        assert record["ran"] == (["value", "refuse"] if rank == 0 else [])  # the functions ran on rank 0 only
+        assert record["inside"] and not record["after"]  # the group it started is ended on leaving
+    with rank_zero_sync(1) as sync:  # one process: no group, the function is just called
+        assert sync(lambda: 42) == 42 and not dist.is_initialized()

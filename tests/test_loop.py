@@ -1,4 +1,4 @@
-"""`trainer fit` (trainer.loop, trainer.config): short real runs on the synthetic dataset in every label mode,
+"""`trainer fit` (trainer.loop and the modules it assembles, trainer.config): short real runs on the synthetic dataset in every label mode,
 the log and checkpoint layout, the lr schedule and epoch definition against hand computations, the refusals
 of bad input (each names its file), non-finite handling with a real divergence, and config precedence."""
 

@@ -118,8 +118,13 @@ class Checkpoint:
                 f"has {global_batch} and {steps_per_epoch} (batch size x accumulate x processes must match)"
             )  # fmt: skip
         expected = {**schedule.record(), "last_step": self.global_step}
-        if self.scheduler != expected:
-            raise DataError(path, f"lr schedule {self.scheduler} does not continue as this run's, {expected}")
+        differing = [
+            f"{key} {self.scheduler.get(key)!r}, expected {expected.get(key)!r}"
+            for key in {**self.scheduler, **expected}
+            if self.scheduler.get(key) != expected.get(key)
+        ]
+        if differing:
+            raise DataError(path, f"its lr schedule does not continue as this run's: {'; '.join(differing)}")
 
 
 def read_checkpoint_record(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
