@@ -23,7 +23,7 @@ from trainer.checkpoint import (
 )
 from trainer.config import FitConfig, build_config, to_record
 from trainer.model import CascadeMVSNet, load_checkpoint
-from trainer.schedule import LrSchedule, milestone_steps
+from trainer.schedule import LrSchedule
 
 STEPS_PER_EPOCH = 5
 GLOBAL_BATCH = 4
@@ -35,8 +35,7 @@ def run_config(**overrides: object) -> FitConfig:
 
 
 def run_schedule(config: FitConfig) -> LrSchedule:
-    milestones = tuple(milestone_steps(config.milestones, STEPS_PER_EPOCH))
-    return LrSchedule(config.lr, milestones, config.lr_gamma, config.warmup_steps, config.warmup_factor)
+    return LrSchedule.for_run(config, STEPS_PER_EPOCH)
 
 
 def trained_state() -> tuple[CascadeMVSNet, torch.optim.Optimizer]:

@@ -52,7 +52,7 @@ from trainer.losses import TERM_NAMES
 from trainer.model import CascadeMVSNet, load_checkpoint
 from trainer.objective import MicroBatch, SemiSupervisedObjective, train_step
 from trainer.runlog import RunLog, finite_or_none
-from trainer.schedule import BatchPlan, LrSchedule, micro_batches, milestone_steps, seeded_generator, steps_per_epoch
+from trainer.schedule import BatchPlan, LrSchedule, micro_batches, seeded_generator, steps_per_epoch
 
 CONFIG_NAME = "config.json"
 
@@ -125,13 +125,7 @@ def _fit(config: FitConfig, resume: bool, process: Process) -> FitResult:
     plan = BatchPlan(config.batch_size, config.accumulate, process.world_size)
     lengths = {"labeled": len(data.labeled or ()), "unlabeled": len(data.unlabeled or ())}
     epoch_steps = steps_per_epoch(lengths["labeled"], lengths["unlabeled"], plan.global_batch)
-    schedule = LrSchedule(
-        config.lr,
-        tuple(milestone_steps(config.milestones, epoch_steps)),
-        config.lr_gamma,
-        config.warmup_steps,
-        config.warmup_factor,
-    )
+    schedule = LrSchedule.for_run(config, epoch_steps)
     total_steps = config.epochs * epoch_steps
     if config.max_steps is not None:
         total_steps = min(total_steps, config.max_steps)

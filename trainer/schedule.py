@@ -35,6 +35,8 @@ from typing import Any
 
 import torch
 
+from trainer.config import FitConfig
+
 # ------------------------------------------------------------------------------------------- randomness
 
 
@@ -138,6 +140,12 @@ class LrSchedule:
     gamma: float
     warmup_steps: int
     warmup_factor: float
+
+    @classmethod
+    def for_run(cls, config: FitConfig, steps_in_epoch: int) -> LrSchedule:
+        """The schedule ``config`` asks for, its epoch milestones turned into steps."""
+        milestones = tuple(milestone_steps(config.milestones, steps_in_epoch))
+        return cls(config.lr, milestones, config.lr_gamma, config.warmup_steps, config.warmup_factor)
 
     def lr(self, step: int) -> float:
         """The lr of iteration ``step`` (0-based global step)."""
