@@ -137,7 +137,8 @@ def test_generic_layout_files_and_readback(generic: Path) -> None:
     assert all(lists.values()) and sorted(sum(lists.values(), [])) == names
 
     record = json.loads((generic / "synth.json").read_text())
-    assert record["config"] == dataclasses.asdict(TEST) and record["version"] == VERSION
+    assert record["config"] == {k: v for k, v in dataclasses.asdict(TEST).items() if k != "domain"}  # mixed: unnamed
+    assert record["version"] == VERSION
     assert len({s["style"]["family"] for s in record["scenes"]}) == TEST.scenes  # styles differ on purpose
     rig = make_rig(TEST)
     rng_depth = record["rig"]

@@ -1,11 +1,12 @@
 """Synthetic DTU-like multi-view scenes with exact ground truth: ``python -m common.synth --out DIR``.
 
 This docstring is the dataset's specification; the modules hold one step each, in pipeline order:
-:mod:`.config` (the fixed world and what a dataset varies: SynthConfig, profiles), :mod:`.rig` (the cameras
-and the depth range), :mod:`.primitives` (ray-surface intersection), :mod:`.textures` and :mod:`.scene`
-(drawing a scene from the seed), :mod:`.raycast` (rays, exact depth, back-projection), :mod:`.render`
-(shading and tone), :mod:`.gt` (the GT cloud and observation mask), :mod:`.pairs` (view selection),
-:mod:`.writers` (the two on-disk layouts), :mod:`.generate` (the whole dataset, reruns) and :mod:`.cli`.
+:mod:`.config` (the fixed world and what a dataset varies: SynthConfig, profiles), :mod:`.domains` (how
+scenes are imaged), :mod:`.rig` (the cameras and the depth range), :mod:`.primitives` (ray-surface
+intersection), :mod:`.textures` and :mod:`.scene` (drawing a scene from the seed), :mod:`.raycast` (rays,
+exact depth, back-projection), :mod:`.render` (shading and tone), :mod:`.gt` (the GT cloud and observation
+mask), :mod:`.pairs` (view selection), :mod:`.writers` (the two on-disk layouts), :mod:`.generate` (the
+whole dataset, reruns) and :mod:`.cli`.
 
 The embedded default dataset for demos and tests: every stage of the project runs on it with nothing
 downloaded. Each scene is a textured ground plane and backdrop with 3-6 textured boxes, spheres and
@@ -23,16 +24,22 @@ Geometry and conventions
   ray casting in float64 (vectorised numpy, no per-pixel Python), then stored as float32. Colour is
   rendered at 2x2 samples per pixel (offsets +-0.25 px) and area-averaged, so edges are anti-aliased
   while depth stays exact at pixel centres.
-- Shading: Lambertian albedo * (ambient + strength * max(0, n . l)) per light, white balance and exposure,
-  then gamma, contrast, Gaussian blur and Gaussian sensor noise (no shadows).
+- Shading: Lambertian albedo * (ambient + strength * max(0, n . l)) per light, plus the domain's fill
+  lights (none in ``mixed``), white balance and exposure, then gamma, contrast, Gaussian blur and Gaussian
+  sensor noise (no shadows).
 - Scenes differ in visual style on purpose (the distribution gap SDA-MVS is about): texture family
   (:mod:`common.synth.textures`), palette, white balance, lights, contrast, noise, blur. All drawn from the seed
   and recorded in ``synth.json``. Every random choice comes from ``numpy.random.default_rng([seed, ...])``;
   the same config gives byte-identical files.
+- Domains (``--domain``, :mod:`common.synth.domains`, its docstring has the table): the ranges those looks are
+  drawn from. ``mixed`` (the default) gives every scene its own; ``studio``, ``dusk`` and ``overcast`` image
+  every scene alike. The domain changes images and GT point colours only: depth maps, masks, cams,
+  pair.txt, lists, GT point positions and obs_mask.npz are byte-identical across domains for one seed.
 
 Layout ``generic`` (per-scene, the colmap2mvsnet-like layout)::
 
-    DIR/synth.json                         config, version, rig, per-scene style and objects (written last)
+    DIR/synth.json                         config, version, rig, per-scene style and objects, a named
+                                           domain's parameters (written last; no domain entry: mixed)
     DIR/lists/{train,val,test}.txt         scene names
     DIR/SCENE/pair.txt                     10 best sources per view (the rig's pair: same in every scene)
     DIR/SCENE/cams/{id:08d}_cam.txt        K at the image size, "DEPTH_MIN DEPTH_INTERVAL 192 DEPTH_MAX"
@@ -76,6 +83,6 @@ view's colour-sample hits (exact surface points, 2x the image resolution), thinn
 ``gt_spacing`` mm; colour = the surface's albedo (the texture, unlit). Sizes follow the pixel footprint f at
 CAP_RADIUS (0.56 mm at 640x512, 2.26 mm at 160x128): voxel_size = ceil(2 f) mm, gt_spacing = max(0.5, f/2) mm.
 
-Reruns: ``synth.json`` is written last; the same config again is a no-op, another config is refused
-(:class:`DataError`), a folder without ``synth.json`` (an interrupted run) is written over.
+Reruns: ``synth.json`` is written last; the same config again is a no-op, another config (another domain
+included) is refused (:class:`DataError`), a folder without ``synth.json`` (an interrupted run) is written over.
 """

@@ -12,9 +12,14 @@ import typer
 from common.errors import refuse_bad_input
 from common.options import parse_size
 from common.synth.config import PROFILES, config_for
+from common.synth.domains import DOMAINS
 from common.synth.generate import generate
 
 app = typer.Typer(add_completion=False, help="Generate synthetic DTU-like multi-view scenes with exact GT.")
+
+DOMAIN_HELP = "Domains (--domain; the same seed gives the same geometry in every domain):\n\n" + "\n".join(
+    f"{name}: {domain.summary}" for name, domain in DOMAINS.items()
+)
 
 
 def _profile_help() -> str:
@@ -24,7 +29,7 @@ def _profile_help() -> str:
     )
 
 
-@app.command()
+@app.command(epilog=DOMAIN_HELP)
 def main(
     out: Path = typer.Option(..., help="Output folder (created; re-running with the same config is a no-op)."),
     profile: str = typer.Option("demo", help=f"Preset sizes: {_profile_help()}."),
@@ -36,6 +41,11 @@ def main(
     layout: str | None = typer.Option(
         None, help="'generic' (per-scene folders) or 'dtu' (DTU training layout) (default: generic)."
     ),  # fmt: skip
+    domain: str | None = typer.Option(
+        None,
+        help="How the scenes are imaged (lights, cast, tone, noise, blur, palette; not the geometry): "
+        f"{', '.join(DOMAINS)} (default: mixed). See the list below.",
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Generate synthetic DTU-like scenes (textured ground, backdrop and objects; exact depth, masks, cams,
@@ -46,5 +56,5 @@ def main(
         raise typer.BadParameter(str(error), param_hint="--size") from None
     with refuse_bad_input(exit_code=2):
         config = config_for(profile, scenes=scenes, views=views, lights=lights, width=width, height=height,
-                            seed=seed, layout=layout)  # fmt: skip
+                            seed=seed, layout=layout, domain=domain)  # fmt: skip
         generate(out, config, progress=not quiet)

@@ -11,6 +11,8 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+from common.synth.domains import DOMAINS
+
 CAP_RADIUS = 650.0  # mm, camera distance to LOOK_AT
 LOOK_AT = (0.0, 0.0, 60.0)  # mm
 GROUND_HALF = (340.0, 360.0)  # ground rectangle: |x| <= 340, -360 <= y <= BACKDROP_Y
@@ -32,6 +34,7 @@ class SynthConfig:
     height: int = 128
     seed: int = 0
     layout: SynthLayout = "generic"
+    domain: str = "mixed"  # how scenes are imaged (common.synth.domains); never changes the geometry
 
     def __post_init__(self) -> None:
         if self.scenes < 3:
@@ -44,6 +47,8 @@ class SynthConfig:
             raise ValueError(f"image size must be multiples of 32, got {self.width}x{self.height}")
         if self.layout not in ("generic", "dtu"):
             raise ValueError(f"layout must be 'generic' or 'dtu', got {self.layout!r}")
+        if self.domain not in DOMAINS:
+            raise ValueError(f"unknown domain {self.domain!r}; expected one of {', '.join(DOMAINS)}")
 
     @property
     def focal(self) -> float:

@@ -1,8 +1,9 @@
 """Generating a whole dataset: every scene's views and GT, then the rig's cams, pairs, lists and synth.json.
 
-``synth.json`` is written last and records the generator, VERSION and the config: the same config again is
-a no-op, another config is refused (:class:`DataError`), a folder without it is written over. Split lists
-come from ``default_rng([seed, 0, 0])``, view noise from ``[seed, 3, scene, view]``.
+``synth.json`` is written last and records the generator, VERSION, the config and a named domain's
+parameters: the same config again is a no-op, another config (another domain included) is refused
+(:class:`DataError`), a folder without it is written over. Split lists come from ``default_rng([seed, 0,
+0])``, view noise from ``[seed, 3, scene, view]`` (in every domain).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from tqdm import tqdm
 from common.errors import DataError
 from common.io import write_ply, write_text_atomic
 from common.synth.config import CAP_RADIUS, LOOK_AT, SynthConfig
+from common.synth.domains import DOMAINS
 from common.synth.gt import GROUND_MARGIN, ObservationCounter, VoxelThinner
 from common.synth.pairs import select_pairs, visible_fractions
 from common.synth.raycast import backproject_depth, raw_depth_map
@@ -41,7 +43,15 @@ def split_scenes(config: SynthConfig) -> dict[str, list[int]]:
 
 
 def _stamp(config: SynthConfig) -> dict:
-    return {"generator": "common.synth", "version": VERSION, "config": dataclasses.asdict(config)}
+    """What synth.json records of the generator and config. The default domain ``mixed`` is recorded by its
+    absence (so the files of datasets made before domains existed still match); a named domain adds its
+    parameters under ``domain``."""
+    stamp = {"generator": "common.synth", "version": VERSION, "config": dataclasses.asdict(config)}
+    if config.domain == "mixed":
+        del stamp["config"]["domain"]
+    else:
+        stamp["domain"] = DOMAINS[config.domain].describe()
+    return stamp
 
 
 def _up_to_date(stamp_path: Path, config: SynthConfig) -> bool:
@@ -51,18 +61,22 @@ def _up_to_date(stamp_path: Path, config: SynthConfig) -> bool:
     try:
         record = json.loads(stamp_path.read_text())
         found = {key: record[key] for key in ("generator", "version", "config")}
+        found |= {"domain": record["domain"]} if "domain" in record else {}
+        found_config = {"domain": "mixed", **found["config"]}
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise DataError(stamp_path, f"unreadable synth.json ({e}); delete the folder to regenerate") from None
-    wanted = _stamp(config)
+    wanted = json.loads(json.dumps(_stamp(config)))  # as read back (tuples become lists)
     if found == wanted:
         return True
     diff = [
-        f"{key}: {found['config'].get(key)!r} there, {value!r} requested"
-        for key, value in wanted["config"].items()
-        if not isinstance(found["config"], dict) or found["config"].get(key) != value
+        f"{key}: {found_config.get(key)!r} there, {value!r} requested"
+        for key, value in dataclasses.asdict(config).items()
+        if found_config.get(key) != value
     ]
     if found["version"] != VERSION or found["generator"] != wanted["generator"]:
         diff.insert(0, f"generator {found['generator']} version {found['version']} there, version {VERSION} here")
+    elif not diff:
+        diff.append(f"domain {config.domain!r} made with other parameters than this generator's")
     raise DataError(
         stamp_path,
         f"holds a different synthetic dataset ({', '.join(diff)}); choose another output folder or delete this one",

@@ -1,8 +1,9 @@
 """Shading one view: surface samples, texture lookup, Lambertian lights, tone curve and sensor noise.
 
 Colour is rendered at SUPERSAMPLE x SUPERSAMPLE samples per pixel (offsets +-0.25 px) and area-averaged;
-Lambertian albedo * (ambient + strength * max(0, n . l)) per light (no shadows), then white balance,
-exposure, gamma, contrast, blur and noise. Depth stays exact at pixel centres.
+Lambertian albedo * (ambient + strength * max(0, n . l)) per light, plus the scene's fill lights in every
+image (no shadows), then white balance, exposure, gamma, contrast, blur and noise. Depth stays exact at
+pixel centres.
 """
 
 from __future__ import annotations
@@ -115,7 +116,7 @@ def render_view(scene: Scene, rig: Rig, view: int, noise_rng: np.random.Generato
     albedo = albedo.reshape(*samples, 3)
     normals = np.zeros((3, samples[0] * samples[1]), np.float32)
     normals[:, surf.flat] = surf.normals
-    directions = np.array([light.direction for light in style.lights], np.float32)
+    directions = np.array([light.direction for light in (*style.lights, *scene.fill)], np.float32)
     lambert = np.maximum(np.stack([dot(ld, normals) for ld in directions]), np.float32(0)).reshape(-1, *samples, 1)
 
     size = (rig.width, rig.height)
@@ -123,12 +124,16 @@ def render_view(scene: Scene, rig: Rig, view: int, noise_rng: np.random.Generato
     background = np.where(hits.prim >= 0, np.float32(0), np.float32(BACKGROUND))
     background = cv2.resize(background, size, interpolation=cv2.INTER_AREA)[..., None]
     lit = np.empty_like(albedo)
-    images = []
-    for light, lam in zip(style.lights, lambert, strict=True):
+    shaded = []  # (H, W, 3) albedo * strength * lambert per light, key lights then fill lights
+    for light, lam in zip((*style.lights, *scene.fill), lambert, strict=True):
         np.multiply(albedo, lam, out=lit)
         linear = cv2.resize(lit, size, interpolation=cv2.INTER_AREA)
         linear *= np.float32(light.strength)
-        linear += np.float32(light.ambient) * unlit + background
+        shaded.append(linear)
+    fill = sum(shaded[len(style.lights) :], start=background)
+    images = []
+    for light, linear in zip(style.lights, shaded[: len(style.lights)], strict=True):
+        linear += np.float32(light.ambient) * unlit + fill
         images.append(_tone(linear, style, noise_rng))
     depth = depth_map(scene, rig, view).astype(np.float32)
     return ViewRender(np.stack(images), depth, surf.points.T, to_uint8(surf.albedo))

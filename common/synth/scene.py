@@ -1,7 +1,10 @@
 """One scene drawn from the seed: ground, backdrop and 3-6 objects, their textures and the scene's style.
 
 Every random choice comes from ``numpy.random.default_rng([seed, 1, index])`` (geometry and style) and
-``[seed, 2, index, k]`` (texture k); the texture family cycles over a seeded permutation.
+``[seed, 2, index, k]`` (texture k); the texture family cycles over a seeded permutation. The geometry
+stream starts with a ``mixed`` style draw in every domain, so the objects never depend on the domain; a
+named domain then draws the style it uses from its own stream ``[seed, 4, index]``, with the mixed
+draw's palette size (the textures keep their pattern and change colour).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import cv2
 import numpy as np
 
 from common.synth.config import BACKDROP_TOP, BACKDROP_Y, GROUND_HALF, SynthConfig
+from common.synth.domains import DOMAINS, Domain
 from common.synth.primitives import Box, Cylinder, Primitive, Rect, Sphere
 from common.synth.textures import FAMILIES, make_texture
 
@@ -48,13 +52,15 @@ class Style:
 @dataclass(frozen=True)
 class Scene:
     """One scene: primitives (ground, backdrop, then the objects), textures (for the ground, the backdrop
-    and all objects, in that order), style; texel_mm is the textures' sample spacing."""
+    and all objects, in that order), style; texel_mm is the textures' sample spacing; fill: the domain's
+    fixed fill lights, lit in every lighting condition (recorded with the domain, not per scene)."""
 
     index: int
     primitives: tuple[Primitive, ...]
     textures: tuple[np.ndarray, ...]
     texel_mm: float
     style: Style
+    fill: tuple[Light, ...]
 
     def describe(self) -> dict:
         """JSON-able record of the scene's random draws (objects and style)."""
@@ -68,40 +74,58 @@ def _tuple(v) -> tuple[float, ...]:
     return tuple(float(x) for x in v)
 
 
-def _draw_style(rng: np.random.Generator, family: str, lights: int) -> Style:
+def _light_direction(azimuth_deg: float, elevation_deg: float) -> tuple[float, float, float]:
+    """Unit vector towards a light at this azimuth (0: the cameras' side, -y) and elevation (degrees)."""
+    az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
+    return (math.sin(az) * math.cos(el), -math.cos(az) * math.cos(el), math.sin(el))
+
+
+def _fill_lights(domain: Domain) -> tuple[Light, ...]:
+    """The domain's fixed fill sources as lights (no ambient term of their own)."""
+    return tuple(Light(_light_direction(f.azimuth, f.elevation), f.strength, 0.0) for f in domain.fill)
+
+
+def _draw_style(
+    domain: Domain, rng: np.random.Generator, family: str, lights: int, colours: int | None = None
+) -> Style:
+    """A scene's look drawn from ``domain``'s ranges (see :mod:`common.synth.domains`); ``colours``: the
+    palette size (default: drawn, 3-5)."""
     photo = family == "photo"
-    count = int(rng.integers(3, 6))
-    hue0 = rng.uniform(0, 1)
-    hues = (hue0 + rng.uniform(-0.5, 0.5, count) * rng.uniform(0.1, 1.0)) % 1.0
-    sat = rng.uniform(0.1, 0.5, count) if photo else rng.uniform(0.3, 0.95, count)
-    val = rng.uniform(0.25, 0.95, count)
+    count = int(rng.integers(3, 6)) if colours is None else colours
+    hue0 = rng.uniform(*domain.hue)
+    hues = (hue0 + rng.uniform(-0.5, 0.5, count) * rng.uniform(*domain.hue_spread)) % 1.0
+    sat = rng.uniform(*domain.photo_saturation, count) if photo else rng.uniform(*domain.saturation, count)
+    val = rng.uniform(*domain.value, count)
     hsv = np.stack([hues * 179, sat * 255, val * 255], axis=1).astype(np.uint8)[None]
     palette = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0].astype(np.float64) / 255.0
     palette = np.clip(palette, 0.04, 0.95)
-    wb = rng.uniform(0.75, 1.25, 3)
+    wb = np.array(domain.cast) * rng.uniform(1.0 - domain.cast_jitter, 1.0 + domain.cast_jitter, 3)
     wb /= wb.mean()
-    base_az, base_el = rng.uniform(-60, 60), rng.uniform(30, 70)
-    strength = rng.uniform(0.6, 0.9)
+    base_az, base_el = rng.uniform(*domain.azimuth), rng.uniform(*domain.elevation)
+    strength = rng.uniform(*domain.strength)
     light_list = []
     for _ in range(lights):
-        az = math.radians(base_az + rng.uniform(-45, 45))
-        el = math.radians(float(np.clip(base_el + rng.uniform(-20, 20), 15, 85)))
-        direction = (math.sin(az) * math.cos(el), -math.cos(az) * math.cos(el), math.sin(el))
+        az = base_az + rng.uniform(-domain.azimuth_jitter, domain.azimuth_jitter)
+        el = float(np.clip(base_el + rng.uniform(-domain.elevation_jitter, domain.elevation_jitter), 15, 85))
         light_list.append(
-            Light(_tuple(direction), float(strength * rng.uniform(0.6, 1.0)), float(rng.uniform(0.12, 0.35)))
+            Light(
+                _light_direction(az, el), float(strength * rng.uniform(0.6, 1.0)), float(rng.uniform(*domain.ambient))
+            )
         )
     # auto exposure: mean linear radiance about 0.45 (textures average ~0.85 of the palette, lambert ~0.5)
     level = 0.85 * float(np.mean(palette @ np.array([0.299, 0.587, 0.114])))
-    level *= float(np.mean([lt.ambient + 0.5 * lt.strength for lt in light_list]))
+    fill = sum(0.5 * f.strength for f in domain.fill)
+    level *= float(np.mean([lt.ambient + 0.5 * lt.strength + fill for lt in light_list]))
+    sharp, blur_low, blur_high = domain.blur
     return Style(
         family=family,
         palette=tuple(_tuple(c) for c in palette),
         white_balance=_tuple(wb),
-        exposure=float(rng.uniform(0.8, 1.2) * 0.45 / level),
-        gamma=float(rng.uniform(0.8, 1.25)),
-        contrast=float(rng.uniform(0.75, 1.25)),
-        noise_sigma=float(rng.uniform(0.002, 0.015)),
-        blur_sigma=float(rng.choice([0.0, rng.uniform(0.3, 0.9)])),
+        exposure=float(rng.uniform(*domain.exposure) * 0.45 / level),
+        gamma=float(rng.uniform(*domain.gamma)),
+        contrast=float(rng.uniform(*domain.contrast)),
+        noise_sigma=float(rng.uniform(*domain.noise)),
+        blur_sigma=float(rng.choice([sharp, rng.uniform(blur_low, blur_high)])),
         lights=tuple(light_list),
     )
 
@@ -145,7 +169,12 @@ def _draw_family(config: SynthConfig, index: int) -> str:
 def make_scene(config: SynthConfig, index: int) -> Scene:
     """Draw scene ``index`` of the dataset (geometry, style, textures) from the config's seed."""
     rng = np.random.default_rng([config.seed, 1, index])
-    style = _draw_style(rng, _draw_family(config, index), config.lights)
+    family = _draw_family(config, index)
+    style = _draw_style(DOMAINS["mixed"], rng, family, config.lights)
+    domain = DOMAINS[config.domain]
+    if domain.name != "mixed":
+        own = np.random.default_rng([config.seed, 4, index])
+        style = _draw_style(domain, own, family, config.lights, colours=len(style.palette))
     period = config.texture_size * config.texel_mm
     gx, gy = GROUND_HALF
     ground = Rect(
@@ -163,4 +192,4 @@ def make_scene(config: SynthConfig, index: int) -> Scene:
                      np.random.default_rng([config.seed, 2, index, k]))
         for k, scale in enumerate((0.75, 0.85, 1.0))
     )  # fmt: skip
-    return Scene(index, primitives, textures, config.texel_mm, style)
+    return Scene(index, primitives, textures, config.texel_mm, style, _fill_lights(domain))
