@@ -26,26 +26,11 @@ EVAL_ARGS ?=
 SKIP_BAD  ?=
 export SDA_MVS_SKIP_BAD := $(SKIP_BAD)
 
-# STM_LEVELS: the WCT levels fit-ae trains (fit-spn and render follow the AE). The demo uses 2,1: with the
-# seeded random encoder deeper levels destroy the geometry (README, "Style and geometry"); the paper's 5..1
-# is the default for real data, where torchvision's VGG19 is usually in the torch hub cache.
-ifeq ($(PROFILE),demo)
-SIZE         := 160x128
-STM_LEVELS   ?= 2,1
-PREDICT_ARGS := --size 160x128 --views 5
-FUSE_ARGS    ?= --preset mvsnet
-else ifeq ($(PROFILE),dtu)
-SIZE         := 640x512
-STM_LEVELS   ?= 5,4,3,2,1
-PREDICT_ARGS := --profile dtu
-FUSE_ARGS    ?=
-else ifeq ($(PROFILE),blendedmvs)
-SIZE         := 768x576
-STM_LEVELS   ?= 5,4,3,2,1
-PREDICT_ARGS := --profile blendedmvs --list val
-FUSE_ARGS    ?=
-else
-$(error PROFILE must be demo, dtu or blendedmvs, not '$(PROFILE)')
+# Every stage reads its settings from common/profiles/$(PROFILE).toml (one table per command: the render size,
+# the STM levels, predict's size and views, fuse's preset...); the rules below pass only --profile and paths.
+PROFILES := $(basename $(notdir $(wildcard common/profiles/*.toml)))
+ifeq ($(filter $(PROFILE),$(PROFILES)),)
+$(error PROFILE must be one of $(PROFILES), not '$(PROFILE)')
 endif
 
 SPLIT   := $(WORK)/split.json
@@ -96,7 +81,7 @@ $(SPLIT): | $(STAMP) $(DATA_READY)
 	$(TRAINER) split --data $(DATA) --out $@ --ratio $(RATIO) --mode $(MODE) --seed $(SEED)
 
 $(AE): | $(STAMP) $(DATA_READY)
-	$(STYLEGEN) fit-ae --data $(DATA) --out $@ --profile $(PROFILE) --levels $(STM_LEVELS) --seed $(SEED)
+	$(STYLEGEN) fit-ae --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED)
 
 $(SPARSE)/.done: | $(STAMP) $(DATA_READY)
 	$(STYLEGEN) sparse --data $(DATA) --out $(SPARSE)
@@ -107,7 +92,7 @@ $(SPN): $(AE) $(SPARSE)/.done
 
 $(SHARDS)/manifest.json: $(SPLIT) $(AE) $(SPN)
 	$(STYLEGEN) render --data $(DATA) --split $(SPLIT) --ae $(AE) --spn $(SPN) --out $(SHARDS) \
-		--size $(SIZE) --variants $(VARIANTS) --seed $(SEED) --preview 2
+		--profile $(PROFILE) --variants $(VARIANTS) --seed $(SEED) --preview 2
 
 $(RUN)/.done: $(SPLIT) $(SHARDS)/manifest.json
 	$(TRAINER) fit --data $(DATA) --split $(SPLIT) --shards $(SHARDS) --out $(RUN) --profile $(PROFILE) \
@@ -115,8 +100,8 @@ $(RUN)/.done: $(SPLIT) $(SHARDS)/manifest.json
 	touch $@
 
 $(PRED)/.done: $(RUN)/.done
-	$(TRAINER) predict --data $(TEST_DATA) --checkpoint $(RUN) --out $(PRED) $(PREDICT_ARGS)
-	$(TRAINER) fuse --data $(TEST_DATA) --depths $(PRED) --out $(PRED) $(FUSE_ARGS)
+	$(TRAINER) predict --data $(TEST_DATA) --checkpoint $(RUN) --out $(PRED) --profile $(PROFILE)
+	$(TRAINER) fuse --data $(TEST_DATA) --depths $(PRED) --out $(PRED) --profile $(PROFILE)
 	touch $@
 
 $(METRICS): $(PRED)/.done
@@ -136,8 +121,8 @@ ablation: $(METRICS) $(foreach r,$(ABLATION_ROWS),$(ABLATION)/$(r)/metrics.json)
 
 $(ABLATION)/%/metrics.json: | $(SPLIT)
 	$(TRAINER) fit --data $(DATA) $(ABLATION_ARGS_$*) --out $(ABLATION)/$*/run --profile $(PROFILE) --seed $(SEED) --resume
-	$(TRAINER) predict --data $(TEST_DATA) --checkpoint $(ABLATION)/$*/run --out $(ABLATION)/$*/pred $(PREDICT_ARGS)
-	$(TRAINER) fuse --data $(TEST_DATA) --depths $(ABLATION)/$*/pred --out $(ABLATION)/$*/pred $(FUSE_ARGS)
+	$(TRAINER) predict --data $(TEST_DATA) --checkpoint $(ABLATION)/$*/run --out $(ABLATION)/$*/pred --profile $(PROFILE)
+	$(TRAINER) fuse --data $(TEST_DATA) --depths $(ABLATION)/$*/pred --out $(ABLATION)/$*/pred --profile $(PROFILE)
 	$(TRAINER) evaluate --pred $(ABLATION)/$*/pred --data $(TEST_DATA) --out $@ $(EVAL_ARGS) | tee $(ABLATION)/$*/.metrics.md
 	mv $(ABLATION)/$*/.metrics.md $(ABLATION)/$*/metrics.md
 

@@ -1,10 +1,27 @@
-"""Command-line values every stage reads the same way: image sizes and torch devices."""
+"""Command-line values every stage reads the same way: image sizes, torch devices, dataset layouts, and the one
+check of enum-like settings (:func:`check_choice`, for any ``Literal`` of strings)."""
 
 from __future__ import annotations
 
 import re
+import typing
+from dataclasses import MISSING, field, fields
+from typing import TYPE_CHECKING, Any, Literal
 
-import torch
+if TYPE_CHECKING:
+    import torch
+
+# Layouts of a dataset root: auto (detected, :func:`common.layouts.detect_layout`) or one of common.layouts.LAYOUTS.
+Layout = Literal["auto", "dtu_train", "generic", "blendedmvs"]
+DEVICE_NAMES = "auto, cpu, cuda or cuda:N"
+
+
+def check_choice(name: str, value: Any, choices: Any) -> Any:
+    """``value`` when it is one of the ``Literal`` ``choices``; ValueError naming ``name`` and listing them."""
+    allowed = typing.get_args(choices)
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(map(str, allowed))}, got {value!r}")
+    return value
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -15,13 +32,45 @@ def parse_size(text: str) -> tuple[int, int]:
     return int(m[1]), int(m[2])
 
 
+def check_device_name(name: str) -> str:
+    """``name`` when it names a device: auto, cpu, cuda or cuda:N; ValueError otherwise (CUDA not looked for)."""
+    if name not in ("auto", "cpu") and not re.fullmatch(r"cuda(:\d+)?", name):
+        raise ValueError(f"device must be {DEVICE_NAMES}, got {name!r}")
+    return name
+
+
 def select_device(name: str) -> torch.device:
     """The device named: ``auto`` (CUDA when available, else the CPU), ``cpu`` or ``cuda[:i]``; ValueError for
     another name or for CUDA when torch sees none."""
-    if name == "auto":
+    import torch  # imported late: torch is slow to import and --help is not
+
+    if check_device_name(name) == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name != "cpu" and not re.fullmatch(r"cuda(:\d+)?", name):
-        raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {name!r}")
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {name} asked for, but torch sees no CUDA device")
     return torch.device(name)
+
+
+def bounded(default: Any = MISSING, *, min: float | None = None, max: float | None = None) -> Any:
+    """A dataclass field with a range: the one declaration that :func:`check_bounds` checks and that
+    :func:`bounds_of` hands to the field's command-line option (whose --help then states it)."""
+    return field(default=default, metadata={"min": min, "max": max})
+
+
+def bounds_of(cls: type, name: str) -> dict[str, float | None]:
+    """``{"min": .., "max": ..}`` of field ``name`` of dataclass ``cls`` (None: unbounded), for ``typer.Option``."""
+    (spec,) = [f for f in fields(cls) if f.name == name]
+    return {"min": spec.metadata.get("min"), "max": spec.metadata.get("max")}
+
+
+def check_bounds(settings: Any) -> None:
+    """ValueError naming the first field of dataclass instance ``settings`` outside its declared range (None
+    values, meaning "not set", pass)."""
+    for spec in fields(settings):
+        value, low, high = getattr(settings, spec.name), spec.metadata.get("min"), spec.metadata.get("max")
+        if value is None:
+            continue
+        if low is not None and value < low:
+            raise ValueError(f"{spec.name} must be >= {low}, got {value}")
+        if high is not None and value > high:
+            raise ValueError(f"{spec.name} must be <= {high}, got {value}")

@@ -3,10 +3,25 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
+from common.cli_options import (
+    data_option,
+    device_option,
+    force_option,
+    layout_option,
+    list_option,
+    profile_option,
+    size_option,
+)
 from common.errors import refuse_bad_input
+from common.options import Layout, bounds_of
+from common.profiles import Command, profile_values, shown_value
+from stylegen.fit_ae import AESettings
+from stylegen.fit_spn import SPNSettings
+from stylegen.render import RenderOptions
 
 app = typer.Typer(
     add_completion=False,
@@ -15,57 +30,82 @@ app = typer.Typer(
 )
 
 
-_DATA = typer.Option(..., help="Dataset root (the one the split was made of).")
+def _defaults(command: Command, key: str, default: object) -> str:
+    """The help text's default: the built-in one and what each profile's table sets."""
+    in_profiles = profile_values(command, key)
+    return f"default {shown_value(key, default)}" + (f"; profiles: {in_profiles}" if in_profiles else "")
+
+
+AE, SPN, RENDER = AESettings(), SPNSettings(), RenderOptions()
 _SPLIT = typer.Option(..., help="Split file of `trainer split`: labeled samples get styles of unlabeled ones.")
 _AE = typer.Option(..., help="AE.pt of `stylegen fit-ae` (encoder + decoders).")
 _SPN = typer.Option(..., help="SPN.pt of `stylegen fit-spn`, trained on that AE.")
-_LEVELS = typer.Option(None, help="STM levels, coarse to fine, e.g. 5,4,3,2,1 or rgb (RGB WCT); default the AE's.")
-_ALPHA = typer.Option(1.0, help="WCT blend alpha in [0, 1] (1: full style).")
-_SIZE = typer.Option("640x512", help="Image size WxH (multiples of 32): the training size.")
-_VIEWS = typer.Option(3, help="Views per sample (reference + sources), at least the training's.")
-_SEED = typer.Option(0, help="Seed of the style draws.")
-_LAYOUT = typer.Option("auto", help="Dataset layout: auto, dtu_train, generic, blendedmvs.")
-_LIST = typer.Option("train", "--list", help="Scene list of --data (as `trainer split` used).")
-_DEVICE = typer.Option("auto", help="auto (CUDA when available), cpu, cuda, cuda:N.")
-
-
-_PROFILE = typer.Option(
-    "demo",
-    help="Defaults sized per dataset: demo (the synthetic demo data, 2 CPU cores), dtu (640x512) or blendedmvs "
-    "(768x576; both for a GPU).",
+_LEVELS = typer.Option(
+    None,
+    help=f"STM levels, coarse to fine, e.g. 5,4,3,2,1 or rgb (RGB WCT) (default: the SPN's; {_defaults('render', 'levels', 'the SPN')}).",
 )
-_FIT_LIST = typer.Option("train", "--list", help="Scene list of --data to train on ('all': every scene).")
-_FIT_SEED = typer.Option(0, help="Seed of every random choice (same seed, same result on the CPU).")
+_ALPHA = typer.Option(
+    None,
+    **bounds_of(RenderOptions, "alpha"),
+    help=f"WCT blend alpha (1: full style) ({_defaults('render', 'alpha', RENDER.alpha)}).",
+)
+_SIZE = size_option(f"Image size, the training size ({_defaults('render', 'size', RENDER.size)})")
+_VIEWS = typer.Option(
+    None,
+    **bounds_of(RenderOptions, "views"),
+    help=f"Views per sample (reference + sources), at least the training's ({_defaults('render', 'views', RENDER.views)}).",
+)
+_SEED = typer.Option(
+    None,
+    **bounds_of(RenderOptions, "seed"),
+    help=f"Seed of the style draws ({_defaults('render', 'seed', RENDER.seed)}).",
+)
+_LIST = list_option("Scene list of --data (as `trainer split` used)")
+_FIT_SEED = "Seed of every random choice (same seed, same result on the CPU)"
 _FIT_LOG = typer.Option(None, help="JSON-lines log (default: next to --out, OUT.log.jsonl).")
-_FIT_FORCE = typer.Option(False, "--force", help="Train again even when --out is complete for this request.")
+_FIT_FORCE = force_option("Train again even when --out is complete for this request.")
 _FIT_PROGRESS = typer.Option(True, "--progress/--no-progress", help="Progress bars.")
+
+
+def _ae_option(key: str, text: str) -> Any:
+    return typer.Option(
+        None, **bounds_of(AESettings, key), help=f"{text} ({_defaults('fit-ae', key, getattr(AE, key))})."
+    )
+
+
+def _spn_option(key: str, text: str) -> Any:
+    return typer.Option(
+        None, **bounds_of(SPNSettings, key), help=f"{text} ({_defaults('fit-spn', key, getattr(SPN, key))})."
+    )
 
 
 @app.command("fit-ae")
 def fit_ae(
-    data: Path = typer.Option(..., help="Dataset root (any supported layout)."),
+    data: Path = data_option(),
     out: Path = typer.Option(..., help="AE.pt to write (encoder provenance, decoders, config, metrics)."),
-    list_name: str = _FIT_LIST,
-    levels: str = typer.Option(
-        "5,4,3,2,1", help="STM levels to train and use: 1..5 (relu{k}_1) and rgb (or 0, RGB WCT: no decoder)."
+    list_name: str | None = list_option(
+        f"Scene list of --data to train on ({_defaults('fit-ae', 'list_name', AE.list_name)})", default=None
+    ),
+    levels: str | None = typer.Option(
+        None,
+        help="STM levels to train and use: 1..5 (relu{k}_1) and rgb (or 0, RGB WCT: no decoder) "
+        f"({_defaults('fit-ae', 'levels', AE.levels)}).",
     ),
     vgg_weights: Path | None = typer.Option(
         None, help="torchvision VGG19 weights (vgg19-dcbb9e9d.pth); default the torch hub cache's, else RANDOM."
     ),
-    profile: str = _PROFILE,
-    steps_per_level: int | None = typer.Option(
-        None, help="Adam steps per level >= 2 (level 1 is closed form) (default: demo 40, dtu 2000, blendedmvs 2000)."
+    profile: str | None = profile_option("fit-ae"),
+    steps_per_level: int | None = _ae_option("steps_per_level", "Adam steps per level (level 1 is closed form)"),
+    crop: int | None = _ae_option("crop", "Square crop side in px"),
+    batch: int | None = _ae_option("batch", "Crops per step"),
+    max_images: int | None = _ae_option("max_images", "Training images drawn from the list's, 0 = all"),
+    held_out: int | None = _ae_option(
+        "held_out", "Images kept out of training; PSNR per level is measured on their crops"
     ),
-    crop: int | None = typer.Option(None, help="Square crop side in px (default: demo 96, dtu 256, blendedmvs 256)."),
-    batch: int | None = typer.Option(None, help="Crops per step (default: demo 8, dtu 8, blendedmvs 8)."),
-    max_images: int | None = typer.Option(
-        None, help="Training images drawn from the list's, 0 = all (default: demo 0, dtu 1024, blendedmvs 1024)."
-    ),
-    held_out: int = typer.Option(8, help="Images kept out of training; PSNR per level is measured on their crops."),
-    lr: float = typer.Option(1e-3, help="Adam's peak learning rate (warm-up, cosine decay)."),
-    seed: int = _FIT_SEED,
-    layout: str = _LAYOUT,
-    device: str = _DEVICE,
+    lr: float | None = _ae_option("lr", "Adam's peak learning rate (warm-up, cosine decay), > 0"),
+    seed: int | None = _ae_option("seed", _FIT_SEED),
+    layout: Layout = layout_option(),
+    device: str = device_option(),
     log: Path | None = _FIT_LOG,
     force: bool = _FIT_FORCE,
     progress: bool = _FIT_PROGRESS,
@@ -76,13 +116,14 @@ def fit_ae(
     hub cache; nothing is downloaded) the encoder is a seeded RANDOM network: said on stderr and recorded in
     AE.pt. Returns at once when --out is complete for the same settings, dataset and encoder.
     """
-    from stylegen.fit_ae import AESettings, fit_autoencoder
+    from stylegen.fit_ae import fit_autoencoder
     from stylegen.options import parse_levels
 
     with refuse_bad_input():
         settings = AESettings.from_profile(
-            profile, list_name=list_name, levels=parse_levels(levels), steps_per_level=steps_per_level, crop=crop,
-            batch=batch, max_images=max_images, held_out=held_out, lr=lr, seed=seed,
+            profile, list_name=list_name, levels=None if levels is None else parse_levels(levels),
+            steps_per_level=steps_per_level, crop=crop, batch=batch, max_images=max_images, held_out=held_out,
+            lr=lr, seed=seed,
         )  # fmt: skip
         result = fit_autoencoder(data, out, settings, vgg_weights, layout, device, log, force, progress)
     metrics = result.metrics
@@ -98,15 +139,17 @@ def fit_ae(
 
 @app.command()
 def sparse(
-    data: Path = typer.Option(..., help="Dataset root (any supported layout)."),
+    data: Path = data_option(),
     out: Path = typer.Option(..., help="Folder of the per-scene caches (OUT/SCENE.npz)."),
-    list_name: str = typer.Option("train", "--list", help="Scene list of --data ('all': every scene)."),
-    light: int = typer.Option(0, help="The light whose images COLMAP sees (one per view)."),
+    list_name: str = list_option("Scene list of --data"),
+    light: int = typer.Option(0, min=0, help="The light whose images COLMAP sees (one per view)."),
     pair_guided: bool = typer.Option(
         False, "--pair-guided", help="Match each view with its pair.txt sources only (default: every view pair)."
     ),
-    max_image_size: int = typer.Option(1600, help="SIFT on images downscaled to this longest side (-1: full size)."),
-    layout: str = _LAYOUT,
+    max_image_size: int = typer.Option(
+        1600, min=-1, help="SIFT on images downscaled to this longest side (-1: full size)."
+    ),
+    layout: Layout = layout_option(),
 ) -> None:
     """Triangulate sparse COLMAP points per scene with the dataset's known cameras (the GPM's sparse term).
 
@@ -123,31 +166,33 @@ def sparse(
 
 @app.command("fit-spn")
 def fit_spn(
-    data: Path = typer.Option(..., help="Dataset root (any supported layout)."),
+    data: Path = data_option(),
     ae: Path = typer.Option(..., help="AE.pt of `stylegen fit-ae`: its decoders make the distorted input."),
     sparse: Path = typer.Option(..., help="Folder of `stylegen sparse` (one SCENE.npz per scene of the list)."),
     out: Path = typer.Option(..., help="SPN.pt to write (weights, the AE's id, config, metrics)."),
-    list_name: str = _FIT_LIST,
-    profile: str = _PROFILE,
-    steps: int | None = typer.Option(
-        None, help="Adam steps, one sample each (default: demo 150, dtu 4000, blendedmvs 4000)."
+    list_name: str | None = list_option(
+        f"Scene list of --data to train on ({_defaults('fit-spn', 'list_name', SPN.list_name)})", default=None
     ),
-    crop: int | None = typer.Option(
-        None, help="Square crop side in px, 0 = whole images (default: demo 128, dtu 256, blendedmvs 256)."
-    ),
+    profile: str | None = profile_option("fit-spn"),
+    steps: int | None = _spn_option("steps", "Adam steps, one sample each"),
+    crop: int | None = _spn_option("crop", "Square crop side in px, 0 = whole images"),
     levels: str | None = typer.Option(
         None,
         help="STM levels whose distortion the SPN learns to undo, e.g. 2,1 (default: the AE's; render uses these).",
     ),
-    views: int = typer.Option(3, help="Views per sample: reference + sources of its pair.txt entry."),
-    size: str | None = typer.Option(None, help="Image size WxH, multiples of 32 (default: the images' own)."),
-    lr: float = typer.Option(1e-3, help="Adam's initial learning rate (cosine decay to lr / 100)."),
-    sparse_weight: float = typer.Option(1.0, help="Weight of Eq. 10's sparse cross-view term."),
-    held_out: int = typer.Option(4, help="Samples kept out of training (with all sharing an image): PSNR on them."),
-    cache_gb: float = typer.Option(4.0, help="Memory for the precomputed reconstructions (GiB); the rest is redone."),
-    seed: int = _FIT_SEED,
-    layout: str = _LAYOUT,
-    device: str = _DEVICE,
+    views: int | None = _spn_option("views", "Views per sample: reference + sources of its pair.txt entry"),
+    size: str | None = size_option("Image size (default: the images' own)"),
+    lr: float | None = _spn_option("lr", "Adam's initial learning rate (cosine decay to lr / 100), > 0"),
+    sparse_weight: float | None = _spn_option("sparse_weight", "Weight of Eq. 10's sparse cross-view term"),
+    held_out: int | None = _spn_option(
+        "held_out", "Samples kept out of training (with all sharing an image): PSNR on them"
+    ),
+    cache_gb: float = typer.Option(
+        4.0, min=0.0, help="Memory for the precomputed reconstructions (GiB); the rest is redone."
+    ),
+    seed: int | None = _spn_option("seed", _FIT_SEED),
+    layout: Layout = layout_option(),
+    device: str = device_option(),
     log: Path | None = _FIT_LOG,
     force: bool = _FIT_FORCE,
     progress: bool = _FIT_PROGRESS,
@@ -159,7 +204,6 @@ def fit_spn(
     complete for the same settings, dataset, sparse points and AE.
     """
     from common.options import parse_size
-    from stylegen.fit_spn import SPNSettings
     from stylegen.fit_spn import fit_spn as run_fit_spn
     from stylegen.options import parse_levels
 
@@ -185,28 +229,37 @@ def fit_spn(
 
 @app.command()
 def render(
-    data: Path = _DATA,
+    data: Path = data_option("Dataset root (the one the split was made of)."),
     split: Path = _SPLIT,
     ae: Path = _AE,
     spn: Path = _SPN,
     out: Path = typer.Option(..., help="Shard directory to write (manifest.json + shard-*.h5)."),
-    variants: int = typer.Option(1, help="Style-augmented copies K of every labeled sample."),
+    profile: str | None = profile_option("render"),
+    variants: int | None = typer.Option(
+        None,
+        **bounds_of(RenderOptions, "variants"),
+        help=f"Style-augmented copies K of every labeled sample ({_defaults('render', 'variants', RENDER.variants)}).",
+    ),
     levels: str | None = _LEVELS,
-    alpha: float = _ALPHA,
-    size: str = _SIZE,
-    views: int = _VIEWS,
-    seed: int = _SEED,
-    samples_per_shard: int = typer.Option(32, help="Samples per shard file (the unit of resuming)."),
-    workers: int = typer.Option(1, help="Worker processes, each writing its own shards (i % N)."),
-    threads: int | None = typer.Option(None, help="Intra-op threads per worker (default: cores / workers)."),
-    layout: str = _LAYOUT,
+    alpha: float | None = _ALPHA,
+    size: str | None = _SIZE,
+    views: int | None = _VIEWS,
+    seed: int | None = _SEED,
+    samples_per_shard: int | None = typer.Option(
+        None,
+        **bounds_of(RenderOptions, "samples_per_shard"),
+        help=f"Samples per shard file, the unit of resuming ({_defaults('render', 'samples_per_shard', RENDER.samples_per_shard)}).",
+    ),
+    workers: int = typer.Option(1, min=1, help="Worker processes, each writing its own shards (i % N)."),
+    threads: int | None = typer.Option(None, min=1, help="Intra-op threads per worker (default: cores / workers)."),
+    layout: Layout = layout_option(),
     list_name: str = _LIST,
-    device: str = _DEVICE,
+    device: str = device_option(),
     no_gpm: bool = typer.Option(False, "--no-gpm", help="STM only, no SPN filtering (the ablation)."),
     measure: bool = typer.Option(True, "--measure/--no-measure", help="Measure style and geometry (figures)."),
     colmap: bool = typer.Option(True, "--colmap/--no-colmap", help="Include COLMAP triangulation in the figures."),
-    preview: int = typer.Option(0, help="Also write this many contact sheets to OUT/preview."),
-    force: bool = typer.Option(False, "--force", help="Replace another configuration's output in --out."),
+    preview: int = typer.Option(0, min=0, help="Also write this many contact sheets to OUT/preview."),
+    force: bool = force_option("Replace another configuration's output in --out."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar over samples."),
 ) -> None:
     """Render K style-augmented copies of every labeled sample into HDF5 shards (Eq. 9, 11).
@@ -220,8 +273,8 @@ def render(
 
     with refuse_bad_input():
         options = options_from_text(
-            levels, size, alpha=alpha, views=views, seed=seed, layout=layout, list_name=list_name, device=device,
-            variants=variants, samples_per_shard=samples_per_shard, gpm=not no_gpm,
+            profile, levels, size, alpha=alpha, views=views, seed=seed, layout=layout, list_name=list_name,
+            device=device, variants=variants, samples_per_shard=samples_per_shard, gpm=False if no_gpm else None,
         )  # fmt: skip
         run_render(
             RenderInputs(data, split, ae, spn), options, out, workers=workers, threads=threads, force=force, measure=measure, colmap=colmap,
@@ -231,29 +284,31 @@ def render(
 
 @app.command()
 def preview(
-    data: Path = _DATA,
+    data: Path = data_option("Dataset root (the one the split was made of)."),
     split: Path = _SPLIT,
     ae: Path = _AE,
     spn: Path = _SPN,
     out: Path = typer.Option(..., help="Folder for the contact sheets (PNG)."),
-    samples: int = typer.Option(4, help="Contact sheets to write (samples spread over the labeled set)."),
+    profile: str | None = profile_option("render"),
+    samples: int = typer.Option(4, min=1, help="Contact sheets to write (samples spread over the labeled set)."),
     levels: str | None = _LEVELS,
-    alpha: float = _ALPHA,
-    size: str = _SIZE,
-    views: int = _VIEWS,
-    seed: int = _SEED,
-    layout: str = _LAYOUT,
+    alpha: float | None = _ALPHA,
+    size: str | None = _SIZE,
+    views: int | None = _VIEWS,
+    seed: int | None = _SEED,
+    layout: Layout = layout_option(),
     list_name: str = _LIST,
-    device: str = _DEVICE,
+    device: str = device_option(),
 ) -> None:
-    """Write contact sheets: rows = views, columns content | style | STM only | STM+GPM."""
+    """Write contact sheets: rows = views, columns content | style | STM only | STM+GPM (settings as render's)."""
     from stylegen.preview import run_preview
     from stylegen.render import RenderInputs, options_from_text
 
     with refuse_bad_input():
         options = options_from_text(
-            levels, size, alpha=alpha, views=views, seed=seed, layout=layout, list_name=list_name, device=device
-        )
+            profile, levels, size, alpha=alpha, views=views, seed=seed, layout=layout, list_name=list_name,
+            device=device,
+        )  # fmt: skip
         run_preview(RenderInputs(data, split, ae, spn), options, out, samples, echo=typer.echo)
 
 

@@ -23,7 +23,7 @@ from tqdm import tqdm
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
-from common.options import select_device
+from common.options import bounded, check_bounds, select_device
 from stylegen.decoder import crop_sampler, load_autoencoder, reconstruction_psnr, save_autoencoder
 from stylegen.decoder import train_decoders as run_decoder_training
 from stylegen.options import (
@@ -41,53 +41,42 @@ from stylegen.options import (
     plain_json,
     purpose_rng,
     purpose_seed,
-    resolve_profile,
     same_json,
     scene_views,
+    settings_from_profile,
 )
 from stylegen.vgg import load_encoder
 
 AE_EVAL_BATCHES = 4  # batches of held-out crops for the AE's PSNR
 
-# Per-dataset defaults (the Makefile's PROFILE). demo: the synthetic demo data (160x128), sized for `make all` on
-# 2 CPU cores (measured in `make all` with STM levels 2,1: fit-ae 17 s); dtu (640x512) and blendedmvs (768x576):
-# meant for a GPU.
-AE_PROFILES: dict[str, dict[str, int]] = {
-    "demo": {"steps_per_level": 40, "crop": 96, "batch": 8, "max_images": 0},
-    "dtu": {"steps_per_level": 2000, "crop": 256, "batch": 8, "max_images": 1024},
-    "blendedmvs": {"steps_per_level": 2000, "crop": 256, "batch": 8, "max_images": 1024},
-}
-
 
 @dataclass(frozen=True)
 class AESettings:
     """What fit-ae's result depends on. levels: deepest first (:func:`stylegen.options.parse_levels`); steps_per_level:
-    optimiser steps of each level >= 2 (level 1 is solved in closed form); crop: square crop side (px);
-    batch: crops per step; lr: Adam's peak rate; seed: every random choice (encoder when random, decoder
-    init, held-out images, crops); max_images: training images drawn from the pool (0: all); held_out:
-    images kept out of training for the PSNR."""
+    optimiser steps of each level >= 2 (level 1 is solved in closed form); crop: square crop side (px, >= 16:
+    level 5 features are crop / 16); batch: crops per step; lr: Adam's peak rate; seed: every random choice
+    (encoder when random, decoder init, held-out images, crops); max_images: training images drawn from the
+    pool (0: all); held_out: images kept out of training for the PSNR. The defaults are the paper-scale ones
+    (for a GPU); the profiles' [fit-ae] tables (:mod:`common.profiles`) size them per dataset."""
 
-    list_name: str
-    levels: tuple[int, ...]
-    steps_per_level: int
-    crop: int
-    batch: int
+    list_name: str = "train"
+    levels: tuple[int, ...] = (5, 4, 3, 2, 1)
+    steps_per_level: int = bounded(2000, min=2)
+    crop: int = bounded(256, min=16)
+    batch: int = bounded(8, min=1)
     lr: float = 1e-3
-    seed: int = 0
-    max_images: int = 0
-    held_out: int = 8
+    seed: int = bounded(0, min=0)
+    max_images: int = bounded(1024, min=0)
+    held_out: int = bounded(8, min=1)
 
     @classmethod
-    def from_profile(cls, profile: str, **given: Any) -> AESettings:
-        """Options given (not None) over the profile's defaults (:data:`AE_PROFILES`)."""
-        return cls(**resolve_profile(AE_PROFILES, profile, given))
+    def from_profile(cls, profile: str | None, **given: Any) -> AESettings:
+        """Options given (not None) over the profile's [fit-ae] table over the defaults."""
+        return settings_from_profile(cls, "fit-ae", profile, given)
 
     def __post_init__(self) -> None:
-        check_positive(steps_per_level=self.steps_per_level, batch=self.batch, held_out=self.held_out, lr=self.lr)
-        if self.crop < 16:
-            raise ValueError(f"crop must be >= 16 px (level 5 features are crop / 16), got {self.crop}")
-        if self.max_images < 0 or self.seed < 0:
-            raise ValueError(f"max_images and seed must be >= 0, got {self.max_images} and {self.seed}")
+        check_bounds(self)
+        check_positive(lr=self.lr)
 
 
 def _identity_ae(settings: AESettings, fingerprint: str, encoder: Mapping[str, Any]) -> dict[str, Any]:

@@ -35,7 +35,7 @@ from tqdm import tqdm
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
-from common.options import select_device
+from common.options import bounded, check_bounds, select_device
 from stylegen.decoder import Decoder, load_autoencoder
 from stylegen.options import (
     PURPOSE_HELD_OUT,
@@ -49,8 +49,8 @@ from stylegen.options import (
     open_dataset,
     purpose_rng,
     purpose_seed,
-    resolve_profile,
     same_json,
+    settings_from_profile,
     stm_levels,
 )
 from stylegen.sparse import SparseScene
@@ -63,14 +63,6 @@ FINAL_LOSS_SHARE = 10  # final losses: mean over the last 1/10 of the steps
 # streaks); with bounded gates (stylegen.spn.bounded_gates) 1e-3 trains stably. Measured on the demo data with STM
 # levels 2,1, 150 steps: held-out PSNR 23.05 dB (AE reconstruction) -> 23.19 dB (SPN) at 1e-3.
 SPN_LR = 1e-3
-# Per-dataset defaults (the Makefile's PROFILE). demo: the synthetic demo data (160x128), sized for `make all` on
-# 2 CPU cores (measured in `make all` with STM levels 2,1: fit-spn 30 s); dtu (640x512) and blendedmvs (768x576):
-# meant for a GPU.
-SPN_PROFILES: dict[str, dict[str, int]] = {
-    "demo": {"steps": 150, "crop": 128},
-    "dtu": {"steps": 4000, "crop": 256},
-    "blendedmvs": {"steps": 4000, "crop": 256},
-}
 
 
 @dataclass(frozen=True)
@@ -80,30 +72,28 @@ class SPNSettings:
     or None for the images' own size; steps: optimiser steps, one sample each; crop: square crop side (px;
     0: whole images); lr: Adam's initial rate (cosine decay to lr / 100); sparse_weight: weight of Eq. 10's
     sparse term; seed: every random choice (SPN init, held-out samples, draws, crops); held_out: samples
-    kept out of training (with every sample sharing an image with them) for the PSNR."""
+    kept out of training (with every sample sharing an image with them) for the PSNR. The defaults are the
+    paper-scale ones (for a GPU); the profiles' [fit-spn] tables (:mod:`common.profiles`) size them per dataset."""
 
-    list_name: str
-    steps: int
-    crop: int
+    list_name: str = "train"
+    steps: int = bounded(4000, min=1)
+    crop: int = bounded(256, min=0)
     levels: tuple[int, ...] | None = None
-    views: int = 3
+    views: int = bounded(3, min=2)
     size: tuple[int, int] | None = None
     lr: float = SPN_LR
-    sparse_weight: float = 1.0
-    seed: int = 0
-    held_out: int = 4
+    sparse_weight: float = bounded(1.0, min=0.0)
+    seed: int = bounded(0, min=0)
+    held_out: int = bounded(4, min=1)
 
     @classmethod
-    def from_profile(cls, profile: str, **given: Any) -> SPNSettings:
-        """Options given (not None) over the profile's defaults (:data:`SPN_PROFILES`)."""
-        return cls(**resolve_profile(SPN_PROFILES, profile, given))
+    def from_profile(cls, profile: str | None, **given: Any) -> SPNSettings:
+        """Options given (not None) over the profile's [fit-spn] table over the defaults."""
+        return settings_from_profile(cls, "fit-spn", profile, given)
 
     def __post_init__(self) -> None:
-        check_positive(steps=self.steps, held_out=self.held_out, lr=self.lr)
-        if self.views < 2:
-            raise ValueError(f"views must be >= 2 (reference + a source), got {self.views}")
-        if self.crop < 0 or self.sparse_weight < 0 or self.seed < 0:
-            raise ValueError("crop, sparse_weight and seed must be >= 0")
+        check_bounds(self)
+        check_positive(lr=self.lr)
         if self.levels is not None and (not self.levels or len(set(self.levels)) != len(self.levels)):
             raise ValueError(f"levels must be distinct, at least one, got {self.levels}")
 

@@ -1,5 +1,5 @@
 """What the stylegen commands (fit-ae, sparse, fit-spn, render) share: their options as read and checked (STM
-levels, the scene list, profile defaults), the dataset as they open it (pair lists, the views a scene's pairs
+levels, the scene list, settings over a profile's table), the dataset as they open it (pair lists, the views a scene's pairs
 name), seeds per purpose, identity records compared as JSON, and the JSON-lines log beside an output file.
 
 Reproducibility and reuse: every random choice comes from ``numpy.random.default_rng([seed, purpose])``
@@ -12,20 +12,23 @@ from __future__ import annotations
 
 import contextlib
 import json
+import typing
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from common.datasets import MVSDataset
 from common.errors import DataError
+from common.profiles import Command, convert_value, profile_table
 from stylegen.vgg import CHANNELS, RGB_LEVEL
 
 # MVSDataset exposes a scene's pair lists only through its samples' sources, num_views - 1 of them: opened with
 # this many views, a sample lists every source of its pair.txt entry (real pair files hold 10).
 ALL_SOURCES_VIEWS = 64
+S = TypeVar("S")
 PURPOSE_HELD_OUT, PURPOSE_POOL, PURPOSE_CROPS, PURPOSE_EVAL, PURPOSE_SAMPLES, PURPOSE_INIT = range(6)
 
 
@@ -62,14 +65,25 @@ def list_option(name: str) -> str | None:
     return None if name == "all" else name
 
 
-def resolve_profile(
-    profiles: Mapping[str, Mapping[str, int]], profile: str, given: Mapping[str, Any]
-) -> dict[str, Any]:
-    """The options ``given`` (those not None) over the defaults of ``profiles[profile]``; ValueError for an
-    unknown profile."""
-    if profile not in profiles:
-        raise ValueError(f"unknown profile {profile!r}; expected one of {', '.join(profiles)}")
-    return {**profiles[profile], **{k: v for k, v in given.items() if v is not None}}
+def settings_converter(cls: type) -> Callable[[str, Any], Any]:
+    """The profile-table converter of settings dataclass ``cls`` (:func:`common.profiles.profile_table`): values
+    typed by its fields' hints, ``levels`` read as :func:`parse_levels` reads them; KeyError for another key."""
+    hints = typing.get_type_hints(cls)
+
+    def convert(key: str, value: Any) -> Any:
+        if key == "levels" and key in hints:
+            return parse_levels(",".join(map(str, value)) if isinstance(value, list) else str(value))
+        return convert_value(hints[key], value)
+
+    return convert
+
+
+def settings_from_profile(cls: type[S], command: Command, profile: str | None, given: Mapping[str, Any]) -> S:
+    """Settings dataclass ``cls`` from the options ``given`` (those not None) over profile ``profile``'s
+    ``[command]`` table (:mod:`common.profiles`; None: no profile) over ``cls``'s defaults. A table's
+    ``levels`` are read as :func:`parse_levels` reads them; DataError naming the profile file for a bad key."""
+    table = {} if profile is None else profile_table(profile, command, settings_converter(cls))
+    return cls(**{**table, **{k: v for k, v in given.items() if v is not None}})
 
 
 def check_positive(**values: float) -> None:

@@ -33,12 +33,12 @@ import torch
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import Camera, to_uint8
-from common.options import parse_size, select_device
+from common.options import Layout, bounded, check_bounds, check_choice, check_device_name, parse_size, select_device
 from common.scene_checks import check_size
 from common.shards import StyleSample, sample_name
 from common.splits import check_split, read_split, split_fingerprint
 from stylegen.decoder import AutoEncoder, load_autoencoder
-from stylegen.options import parse_levels, stm_levels
+from stylegen.options import parse_levels, settings_from_profile, stm_levels
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
 from stylegen.wct import DEFAULT_CONTENT_REG, DEFAULT_EPS, style_taps, stylize
@@ -81,35 +81,36 @@ class RenderOptions:
     device: "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
     """
 
-    variants: int = 1
+    variants: int = bounded(1, min=1)
     levels: tuple[int, ...] | None = None
-    alpha: float = 1.0
+    alpha: float = bounded(1.0, min=0.0, max=1.0)
     size: tuple[int, int] = (640, 512)
-    views: int = 3
-    seed: int = 0
-    samples_per_shard: int = 32
+    views: int = bounded(3, min=2)
+    seed: int = bounded(0, min=0)
+    samples_per_shard: int = bounded(32, min=1)
     gpm: bool = True
-    layout: str = "auto"
+    layout: Layout = "auto"
     list_name: str = "train"
     device: str = "auto"
 
     def __post_init__(self) -> None:
         check_size(self.size)
-        if self.variants < 1 or self.views < 2 or self.samples_per_shard < 1 or self.seed < 0:
-            raise ValueError(
-                f"need variants >= 1, views >= 2, samples per shard >= 1 and seed >= 0, got {self.variants}, "
-                f"{self.views}, {self.samples_per_shard} and {self.seed}"
-            )
-        if not 0.0 <= self.alpha <= 1.0:
-            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
+        check_bounds(self)
+        check_choice("layout", self.layout, Layout)
+        check_device_name(self.device)
         if self.levels is not None and (not self.levels or len(set(self.levels)) != len(self.levels)):
             raise ValueError(f"levels must be distinct, at least one, got {self.levels}")
 
 
-def options_from_text(levels: str | None, size: str, **fields: Any) -> RenderOptions:
-    """RenderOptions from command-line text: ``levels`` as :func:`stylegen.options.parse_levels` reads them
-    (deepest first; None: the AE's), ``size`` as "WxH", the other fields as they are."""
-    return RenderOptions(levels=None if levels is None else parse_levels(levels), size=parse_size(size), **fields)
+def options_from_text(profile: str | None, levels: str | None, size: str | None, **fields: Any) -> RenderOptions:
+    """RenderOptions from command-line text over profile ``profile``'s [render] table (None: no profile) over the
+    defaults: ``levels`` as :func:`stylegen.options.parse_levels` reads them (deepest first; None: not given),
+    ``size`` as "WxH" (None: not given), the other fields as they are (None: not given)."""
+    given = {
+        "levels": None if levels is None else parse_levels(levels),
+        "size": None if size is None else parse_size(size),
+    }
+    return settings_from_profile(RenderOptions, "render", profile, {**given, **fields})
 
 
 # ------------------------------------------------------------------------------------------------ jobs

@@ -15,11 +15,11 @@ from typer.testing import CliRunner
 
 from common.errors import DataError
 from common.io import PairEntry, read_cam, read_image, read_pair, read_pfm, write_cam, write_image, write_pair
+from common.profiles import profile_names, read_profile
 from trainer.cli import app
 from trainer.loop import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from trainer.model import CascadeMVSNet
 from trainer.predict import (
-    PROFILES,
     PredictSettings,
     predict_dataset,
     resolve_checkpoint,
@@ -161,7 +161,7 @@ def test_profiles_and_their_overrides():
     assert resolve_views_and_size("tnt", None, None) == (7, (1920, 1056))
     assert resolve_views_and_size("tnt", 3, (64, 32)) == (3, (64, 32))  # explicit options override
     assert resolve_views_and_size(None, None, None) == (5, None)  # native size
-    assert set(PROFILES) == {"dtu", "blendedmvs", "tnt"}
+    assert {n for n in profile_names() if "predict" in read_profile(n)} == {"demo", "dtu", "blendedmvs", "tnt"}
     with pytest.raises(ValueError):
         resolve_views_and_size("eth3d", None, None)
     with pytest.raises(ValueError):

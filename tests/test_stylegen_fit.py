@@ -17,10 +17,11 @@ import torch
 from typer.testing import CliRunner
 
 from common.errors import DataError
+from common.profiles import profile_names, read_profile
 from stylegen.cli import app
 from stylegen.decoder import load_autoencoder, new_decoder
-from stylegen.fit_ae import AE_PROFILES, AESettings
-from stylegen.fit_spn import SPN_PROFILES, ReconstructionCache, SPNSettings, crop_correspondences, reconstruct
+from stylegen.fit_ae import AESettings
+from stylegen.fit_spn import ReconstructionCache, SPNSettings, crop_correspondences, reconstruct
 from stylegen.options import parse_levels, stm_levels
 from stylegen.sparse import SparseScene
 from stylegen.spn import load_spn
@@ -155,13 +156,14 @@ def test_stm_levels_default_to_the_ae_and_name_it_when_one_is_missing(tmp_path: 
 
 
 def test_help_states_every_default_of_the_settings() -> None:
-    for command, profiles, settings in (("fit-ae", AE_PROFILES, AESettings), ("fit-spn", SPN_PROFILES, SPNSettings)):
+    for command, settings in (("fit-ae", AESettings()), ("fit-spn", SPNSettings())):
         text = " ".join(run(command, "--help").stdout.replace("\u2502", " ").split())  # without the box borders
-        for profile, values in profiles.items():
-            for value in values.values():
-                assert f"{profile} {value}" in text, (command, profile, value)
+        for profile in profile_names():
+            for key, value in read_profile(profile).get(command, {}).items():
+                shown = ",".join(map(str, value)) if isinstance(value, list) else value
+                assert f"{profile} {shown}" in text, (command, profile, key)
         for name in ("lr", "held_out", "seed"):
-            assert f"[default: {getattr(settings, name)}]" in text, (command, name)
+            assert f"(default {getattr(settings, name):g}" in text, (command, name)
 
 
 # ----------------------------------------------------------------------------------------------- sparse

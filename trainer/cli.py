@@ -6,11 +6,27 @@ Each command imports its module lazily so `--help` stays fast.
 from __future__ import annotations
 
 import inspect
+import typing
 from pathlib import Path
+from typing import Literal
 
 import typer
 
+from common.cli_options import (
+    checked,
+    data_option,
+    device_option,
+    force_option,
+    layout_option,
+    list_option,
+    profile_option,
+    size_option,
+)
 from common.errors import refuse_bad_input
+from common.options import Layout, check_device_name
+from common.profiles import profile_values
+from common.splits import SplitMode
+from trainer.choices import AmpMode, Background, EvalProtocol, FusePreset, FusionMethod
 
 app = typer.Typer(
     add_completion=False,
@@ -21,13 +37,13 @@ app = typer.Typer(
 
 @app.command()
 def split(
-    data: Path = typer.Option(..., help="Dataset root (any supported layout)."),
+    data: Path = data_option(),
     out: Path = typer.Option(..., help="Split file to write (JSON)."),
     ratio: float = typer.Option(0.1, help="Share mu of labeled samples, 0 < mu < 1."),
-    mode: str = typer.Option("scenes", help="'scenes' (10%-S: whole scenes labeled) or 'views' (10%-V)."),
-    seed: int = typer.Option(0, help="Seed of the random draw."),
-    layout: str = typer.Option("auto", help="Dataset layout: auto, dtu_train, generic, blendedmvs."),
-    list_name: str = typer.Option("train", "--list", help="Which scene list of the dataset to split."),
+    mode: SplitMode = typer.Option("scenes", help="scenes (10%-S: whole scenes labeled) or views (10%-V)."),
+    seed: int = typer.Option(0, min=0, help="Seed of the random draw."),
+    layout: Layout = layout_option(),
+    list_name: str = list_option("Which scene list of the dataset to split"),
 ) -> None:
     """Draw labeled/unlabeled samples and write one split file that stylegen and trainer both read.
 
@@ -58,12 +74,13 @@ D is the dataset, S.json a split from `trainer split`, SHARDS the output of `sty
 
 100% supervised: trainer fit --data D --out runs/sup100 --labels all
 
-Settings come from the defaults < --profile demo|dtu|blendedmvs (trainer/profiles/*.toml) < --config FILE < options.
+Settings come from the defaults < --profile NAME (common/profiles/NAME.toml, [fit]) < --config FILE < options.
 K GPUs: torchrun --nproc_per_node K -m trainer.cli fit ...; one GPU, same global batch: --accumulate K."""
 
 
 def _fit_options() -> list[inspect.Parameter]:
     """One typer option per FitConfig field (default None = not given, so profiles and files can set it)."""
+    from common.profiles import profile_values, shown_value
     from trainer.config import CONFIG_FIELDS, FitConfig, field_type
 
     defaults = FitConfig()
@@ -74,13 +91,23 @@ def _fit_options() -> list[inspect.Parameter]:
         kind = field_type(name)
         flag = spec.metadata["flag"] or "--" + name.replace("_", "-")
         declared = f"{flag}/--no-{flag[2:]}" if kind is bool else flag
-        annotation = {bool: bool, int: int, float: float}.get(kind, str)
+        literal = typing.get_origin(kind) is Literal
+        annotation = kind if literal else {bool: bool, int: int, float: float}.get(kind, str)
         default = getattr(defaults, name)
-        shown = "x".join(map(str, default)) if name == "size" else default
-        shown = ",".join(f"{v:g}" for v in shown) if isinstance(shown, tuple) else shown
-        shown = f"{shown:g}" if isinstance(shown, float) else shown
-        text = spec.metadata["help"] + ("" if default is None else f" (default {shown})")
-        option = typer.Option(None, declared, help=text, rich_help_panel=spec.metadata["panel"], show_default=False)
+        text = spec.metadata["help"] + ("" if default is None else f" (default {shown_value(name, default)})")
+        in_profiles = profile_values("fit", name)
+        text += f" (profiles: {in_profiles})" if in_profiles else ""
+        limits = {"min": spec.metadata["min"], "max": spec.metadata["max"]} if kind in (int, float) else {}
+        callback = checked(check_device_name) if name == "device" else None
+        option = typer.Option(
+            None,
+            declared,
+            help=text,
+            rich_help_panel=spec.metadata["panel"],
+            show_default=False,
+            callback=callback,
+            **limits,
+        )
         parameters.append(
             inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=annotation | None)
         )
@@ -90,7 +117,7 @@ def _fit_options() -> list[inspect.Parameter]:
 @app.command(epilog=FIT_EXAMPLES)
 def fit(
     config: Path | None = typer.Option(None, "--config", help="TOML file of settings (keys as the options)."),
-    profile: str | None = typer.Option(None, help="Packaged profile: demo, dtu, blendedmvs."),
+    profile: str | None = profile_option("fit"),
     resume: bool = typer.Option(False, help="Continue from the newest checkpoint in --out (fresh if none)."),
     **settings: object,
 ) -> None:
@@ -129,31 +156,39 @@ def _scene_list(text: str | None) -> tuple[str, ...] | None:
 
 @app.command()
 def predict(
-    data: Path = typer.Option(..., help="Dataset root (any supported layout)."),
+    data: Path = data_option(),
     checkpoint: Path = typer.Option(
         ..., help="CasMVSNet checkpoint: ours (trainer fit), an official .ckpt, or a run directory (its newest)."
     ),
     out: Path = typer.Option(..., help="Prediction folder (MVSNet layout: SCENE/depth_est, confidence, cams)."),
-    views: int | None = typer.Option(None, help="Views per sample, reference included (default: profile's, else 5)."),
-    size: str | None = typer.Option(None, help="Input size WxH, multiples of 32 (default: profile's, else native)."),
-    list_name: str = typer.Option("test", "--list", help="Scene list of the dataset; 'all': every scene."),
-    device: str = typer.Option("auto", help="auto (CUDA when available), cpu or cuda."),
-    amp: str = typer.Option("none", help="none, bf16 or fp16 (torch.autocast, CUDA only)."),
-    light: int | None = typer.Option(None, help="Light to predict with (default: each scene's lowest: 0 on DTU)."),
-    scenes: str | None = typer.Option(None, help="Comma-separated scenes (default: all of the list)."),
-    profile: str | None = typer.Option(
-        None, help="Test-time defaults: dtu (5 views, 1152x864), blendedmvs (5, 768x576), tnt (7, 1920x1056)."
+    views: int | None = typer.Option(
+        None,
+        min=2,
+        help=f"Views per sample, reference included (default 5; profiles: {profile_values('predict', 'views')}).",
     ),
-    force: bool = typer.Option(False, help="Predict complete scenes again."),
+    size: str | None = size_option(f"Input size (default: native; profiles: {profile_values('predict', 'size')})"),
+    list_name: str | None = list_option(
+        f"Scene list of the dataset (default test; profiles: {profile_values('predict', 'list_name')})", default=None
+    ),
+    device: str = device_option(),
+    amp: AmpMode = typer.Option("none", help="Mixed precision (torch.autocast, CUDA only)."),
+    light: int | None = typer.Option(
+        None, min=0, help="Light to predict with (default: each scene's lowest: 0 on DTU)."
+    ),
+    scenes: str | None = typer.Option(None, help="Comma-separated scenes (default: all of the list)."),
+    profile: str | None = profile_option("predict"),
+    force: bool = force_option("Predict complete scenes again."),
 ) -> None:
     """Predict depth and confidence per view (batch 1, inference mode); complete scenes are skipped."""
     from common.options import parse_size
-    from trainer.predict import PredictSettings, predict_dataset, resolve_views_and_size
+    from common.profiles import profile_table
+    from trainer.predict import PREDICT_PROFILE_KEYS, PredictSettings, predict_dataset, resolve_views_and_size
 
     with refuse_bad_input():
-        if amp not in ("none", "bf16", "fp16"):
-            raise ValueError(f"--amp must be none, bf16 or fp16, got {amp!r}")
         num_views, input_size = resolve_views_and_size(profile, views, None if size is None else parse_size(size))
+        if list_name is None:
+            table = {} if profile is None else profile_table(profile, "predict", PREDICT_PROFILE_KEYS)
+            list_name = table.get("list_name", "test")
         settings = PredictSettings(
             num_views=num_views,
             size=input_size,
@@ -169,43 +204,69 @@ def predict(
         typer.echo(f"{out / r.scene}: {len(r.views)} views {state}")
 
 
+FUSE_PROFILE_KEYS = {
+    "preset": FusePreset,
+    "method": FusionMethod,
+    "conf": float,
+    "min_views": int,
+    "pixel_threshold": float,
+    "depth_threshold": float,
+}
+
+
 @app.command()
 def fuse(
     depths: Path = typer.Option(..., help="Prediction folder (trainer predict --out)."),
     out: Path = typer.Option(..., help="Folder for the clouds: OUT/SCENE.ply."),
     data: Path | None = typer.Option(None, help="Dataset root, for its pair.txt (default: DEPTHS/SCENE/pair.txt)."),
-    method: str | None = typer.Option(None, help="normal or dynamic (default: the preset's)."),
-    preset: str = typer.Option("casmvsnet", help="casmvsnet (conf 0.9, 5 views), mvsnet (0.8, 3) or dynamic."),
+    method: FusionMethod | None = typer.Option(None, help="Fusion method (default: the preset's)."),
+    preset: FusePreset | None = typer.Option(
+        None,
+        help="casmvsnet (conf 0.9, 5 views), mvsnet (0.8, 3) or dynamic "
+        f"(default casmvsnet; profiles: {profile_values('fuse', 'preset')}).",
+    ),
     conf: float | None = typer.Option(
-        None, help="Confidence threshold (default: the preset's, 0.9 casmvsnet, 0.8 mvsnet)."
+        None, min=0.0, max=1.0, help="Confidence threshold (default: the preset's, 0.9 casmvsnet, 0.8 mvsnet)."
     ),
     min_views: int | None = typer.Option(
-        None, help="Consistent source views needed (default: the preset's, 5 casmvsnet, 3 mvsnet)."
+        None, min=1, help="Consistent source views needed (default: the preset's, 5 casmvsnet, 3 mvsnet)."
     ),
-    pixel_threshold: float | None = typer.Option(None, help="Reprojection error limit, px (default: 1)."),
-    depth_threshold: float | None = typer.Option(None, help="Relative depth error limit (default: 0.01)."),
+    pixel_threshold: float | None = typer.Option(None, min=0.0, help="Reprojection error limit, px (default: 1)."),
+    depth_threshold: float | None = typer.Option(None, min=0.0, help="Relative depth error limit (default: 0.01)."),
     scenes: str | None = typer.Option(None, help="Comma-separated scenes (default: every scene folder)."),
-    force: bool = typer.Option(False, help="Fuse scenes whose PLY exists again."),
-    device: str = typer.Option("cpu", help="Torch device for fusion."),
+    force: bool = force_option("Fuse scenes whose PLY exists again."),
+    device: str = device_option(),
+    profile: str | None = profile_option("fuse"),
 ) -> None:
     """Fuse each scene's depth maps into one binary PLY (geometric-consistency filter, colours from images/)."""
     from dataclasses import replace
 
+    from common.options import select_device
+    from common.profiles import profile_table
     from trainer.fusion import PRESETS
     from trainer.predict import fuse_predictions
 
     with refuse_bad_input():
-        if preset not in PRESETS:
-            raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
-        overrides = {
+        given = {
+            "preset": preset,
             "method": method,
-            "confidence_threshold": conf,
-            "min_consistent_views": min_views,
+            "conf": conf,
+            "min_views": min_views,
             "pixel_threshold": pixel_threshold,
-            "relative_depth_threshold": depth_threshold,
+            "depth_threshold": depth_threshold,
         }
-        config = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
-        counts = fuse_predictions(depths, out, config, data, _scene_list(scenes), force=force, device=device)
+        chosen = {"preset": "casmvsnet", **(profile_table(profile, "fuse", FUSE_PROFILE_KEYS) if profile else {})}
+        chosen.update({k: v for k, v in given.items() if v is not None})
+        overrides = {
+            "method": chosen.get("method"),
+            "confidence_threshold": chosen.get("conf"),
+            "min_consistent_views": chosen.get("min_views"),
+            "pixel_threshold": chosen.get("pixel_threshold"),
+            "relative_depth_threshold": chosen.get("depth_threshold"),
+        }
+        config = replace(PRESETS[chosen["preset"]], **{k: v for k, v in overrides.items() if v is not None})
+        torch_device = select_device(device)
+        counts = fuse_predictions(depths, out, config, data, _scene_list(scenes), force=force, device=torch_device)
     for scene, count in counts.items():
         typer.echo(f"{out / scene}.ply: " + ("exists, skipped" if count is None else f"{count} points"))
 
@@ -216,13 +277,13 @@ def evaluate(
     data: Path = typer.Option(..., help="Dataset root: GT depth maps and, for synthetic data, GT clouds."),
     out: Path = typer.Option(..., help="Metrics file to write (JSON)."),
     clouds: Path | None = typer.Option(None, help="Folder of fused clouds SCENE.ply (default: PRED)."),
-    protocol: str = typer.Option(
-        "auto", help="Clouds: dtu, tnt or auto (DTU where the GT has an ObsMask; T&T with --tau)."
+    protocol: EvalProtocol = typer.Option(
+        "auto", help="Cloud protocol (auto: DTU where the GT has an ObsMask; T&T with --tau)."
     ),
-    tau: float | None = typer.Option(None, help="T&T distance threshold, world units."),
+    tau: float | None = typer.Option(None, min=0.0, help="T&T distance threshold, world units."),
     dtu_gt: Path | None = typer.Option(None, help="Official DTU 'MVS Data' folder (Points/stl, ObsMask)."),
-    spacing: float = typer.Option(0.2, help="DTU thinning of the prediction, world units (mm)."),
-    cap: float = typer.Option(20.0, help="DTU outlier cap, world units (mm)."),
+    spacing: float = typer.Option(0.2, min=0.0, help="DTU thinning of the prediction, world units (mm)."),
+    cap: float = typer.Option(20.0, min=0.0, help="DTU outlier cap, world units (mm)."),
     scenes: str | None = typer.Option(None, help="Comma-separated scenes (default: every scene folder of PRED)."),
 ) -> None:
     """Depth-map metrics (MAE, % within 0.8/1.6/3.2 intervals) and point-cloud metrics; table and JSON."""
@@ -233,8 +294,6 @@ def evaluate(
     from trainer.predict import EvalSettings, evaluate_predictions, table_rows
 
     with refuse_bad_input():
-        if protocol not in ("auto", "dtu", "tnt"):
-            raise ValueError(f"--protocol must be auto, dtu or tnt, got {protocol!r}")
         settings = EvalSettings(clouds, protocol, tau, dtu_gt, spacing, cap, _scene_list(scenes))
         report = evaluate_predictions(pred, data, settings, log=lambda note: typer.echo(note, err=True))
         rows = table_rows(report)
@@ -251,24 +310,22 @@ def evaluate(
 @app.command("render-cloud")
 def render_cloud(
     ply: Path = typer.Option(..., help="Point cloud to render (PLY)."),
-    data: Path = typer.Option(..., help="Dataset root (the cameras)."),
+    data: Path = data_option("Dataset root (the cameras)."),
     scene: str = typer.Option(..., help="Scene whose camera to render from."),
     out: Path = typer.Option(..., help="PNG to write."),
-    view: int | None = typer.Option(None, help="View id (default: the scene's first reference view)."),
-    size: str | None = typer.Option(None, help="Render size WxH, multiples of 32 (default: the scene's image size)."),
+    view: int | None = typer.Option(None, min=0, help="View id (default: the scene's first reference view)."),
+    size: str | None = size_option("Render size (default: the scene's image size)"),
     error_vs: Path | None = typer.Option(None, help="GT cloud: also write OUT_error.ply/.png and OUT_compare.png."),
     error_max: float | None = typer.Option(None, help="Error given the brightest colour (default: 95th percentile)."),
-    point_radius: int = typer.Option(1, help="Splat half-size in px (1: 3x3 squares)."),
-    background: str = typer.Option("white", help="white or black."),
+    point_radius: int = typer.Option(1, min=0, help="Splat half-size in px (1: 3x3 squares)."),
+    background: Background = typer.Option("white", help="Background colour."),
 ) -> None:
     """Render a point cloud from one of the scene's cameras (z-buffered splats), optionally coloured by error."""
     from common.options import parse_size
-    from trainer.pictures import BACKGROUNDS, render_cloud_files
+    from trainer.pictures import render_cloud_files
     from trainer.predict import open_dataset
 
     with refuse_bad_input():
-        if background not in BACKGROUNDS:
-            raise ValueError(f"--background must be one of {sorted(BACKGROUNDS)}, got {background!r}")
         dataset = open_dataset(
             data,
             "pass --size WxH (multiples of 32) to render at another size",

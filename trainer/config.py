@@ -1,9 +1,11 @@
 """Settings of `trainer fit`: one frozen dataclass holding every option, TOML profiles, and their precedence.
 
-Precedence: :class:`FitConfig`'s defaults < a packaged profile (``--profile NAME``, ``trainer/profiles/NAME.toml``)
-< a config file (``--config FILE``) < options given explicitly on the command line. A TOML file holds top-level
-keys named like the fields (``lr = 1e-3``, ``size = [640, 512]``, ``milestones = [10, 12, 14]``) and an optional
+Precedence: :class:`FitConfig`'s defaults < a packaged profile's ``[fit]`` table (``--profile NAME``,
+:mod:`common.profiles`) < a config file (``--config FILE``) < options given explicitly on the command line. A config
+file holds top-level keys named like the fields (``lr = 1e-3``, ``size = [640, 512]``, ``milestones = [10, 12, 14]``) and an optional
 ``[augment]`` table of :class:`trainer.augment.AugmentConfig` fields; unknown keys and wrong types are refused.
+A field's range is declared once, in :func:`option` (``min``/``max``): the option's --help states it, the command
+line refuses values outside it, and :func:`validate` checks it for values from profiles and files.
 
 The defaults are the paper's and CasMVSNet's recipe: Adam lr 1e-3, 16 epochs, lr halved after epochs 10, 12
 and 14, a 500-step linear warm-up from lr/3 (stepped per iteration), 3 views at 640x512, batch 1, smooth-L1
@@ -17,25 +19,30 @@ import types
 import typing
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from common.errors import DataError
-from common.options import parse_size
+from common.options import Layout, check_bounds, check_choice, check_device_name, parse_size
+from common.profiles import profile_table
+from trainer.choices import AmpMode, LabelMode, SupKind
 
 if TYPE_CHECKING:
     from trainer.augment import AugmentConfig
 
-PROFILE_DIR = Path(__file__).parent / "profiles"
-LABEL_MODES = ("split", "none", "all")
-DEVICES = ("auto", "cpu", "cuda")
-AMP_MODES = ("none", "bf16", "fp16")
-SUP_KINDS = ("smooth_l1", "l2")
 
-
-def option(default: Any, panel: str, text: str, flag: str | None = None, cli: bool = True) -> Any:
-    """A FitConfig field: its default, the --help panel and text, the CLI flag (default ``--field-name``);
-    ``cli=False`` for settings only a config file can hold."""
-    metadata = {"panel": panel, "help": text, "flag": flag, "cli": cli}
+def option(
+    default: Any,
+    panel: str,
+    text: str,
+    flag: str | None = None,
+    cli: bool = True,
+    min: float | None = None,
+    max: float | None = None,
+) -> Any:
+    """A FitConfig field: its default, the --help panel and text, the CLI flag (default ``--field-name``),
+    its range (``min``/``max``, None: unbounded; see :func:`common.options.check_bounds`); ``cli=False`` for
+    settings only a config file can hold."""
+    metadata = {"panel": panel, "help": text, "flag": flag, "cli": cli, "min": min, "max": max}
     if isinstance(default, dict):
         return field(default_factory=lambda: dict(default), metadata=metadata)
     return field(default=default, metadata=metadata)
@@ -52,22 +59,22 @@ class FitConfig:
     out: str | None = option(None, DATA, "Run directory: log.jsonl, checkpoints, config.json; required.")
     split: str | None = option(None, DATA, "Split file of `trainer split` (needed by --labels split).")
     shards: str | None = option(None, DATA, "Style-shard directory of `stylegen render` (needed by the style term).")
-    labels: str = option(
+    labels: LabelMode = option(
         "split",
         DATA,
         "split: the split's labeled/unlabeled units; none: every sample unlabeled (0%, no split); "
         "all: every sample labeled (100% supervised).",
     )
-    layout: str = option("auto", DATA, "Layout of --data: auto, dtu_train, generic, blendedmvs.")
+    layout: Layout = option("auto", DATA, "Layout of --data (auto: detected).")
     list_name: str = option("train", DATA, "Scene list of --data to train on.", flag="--list")
     unlabeled_data: str | None = option(
         None, DATA, "Root of a second dataset whose every sample forms the unlabeled stream (domain adaptation)."
     )
-    unlabeled_layout: str = option("auto", DATA, "Layout of --unlabeled-data.")
+    unlabeled_layout: Layout = option("auto", DATA, "Layout of --unlabeled-data (auto: detected).")
     unlabeled_list: str = option("train", DATA, "Scene list of --unlabeled-data.")
-    num_views: int = option(3, DATA, "Views per sample (reference + sources).")
+    num_views: int = option(3, DATA, "Views per sample (reference + sources).", min=2)
     size: tuple[int, int] = option((640, 512), DATA, "Input size WxH, multiples of 32 (DTU 640x512).")
-    num_depths: int = option(192, DATA, "Depth hypotheses of the dataset range (CasMVSNet: 192).")
+    num_depths: int = option(192, DATA, "Depth hypotheses of the dataset range (CasMVSNet: 192).", min=1)
     interval_scale: float | None = option(None, DATA, "Depth interval scale; default the layout's (DTU 1.06).")
     rescale_depth_min: float | None = option(
         None, DATA, "Rescale each scene's units so its depth_min is this (BlendedMVS loaders use 100); off."
@@ -79,7 +86,7 @@ class FitConfig:
         "Loss terms, some of sup,photo,consis,style; default every term the label mode allows "
         "(split: all four; none: photo,consis; all: sup, plus photo,consis with --unlabeled-data).",
     )
-    sup_kind: str = option("smooth_l1", OBJECTIVE, "Supervised loss: smooth_l1 (CasMVSNet) or l2 (paper Eq. 2).")
+    sup_kind: SupKind = option("smooth_l1", OBJECTIVE, "Supervised loss: smooth_l1 (CasMVSNet) or l2 (paper Eq. 2).")
     stage_weights: tuple[float, ...] = option((0.5, 1.0, 2.0), OBJECTIVE, "Stage weights of sup and style.")
     photo_stage_weights: tuple[float, ...] = option(
         (0.5, 1.0, 2.0),
@@ -97,25 +104,25 @@ class FitConfig:
         {}, OBJECTIVE, "AugmentConfig fields (config file [augment] table only).", cli=False
     )
 
-    epochs: int = option(16, OPTIM, "Epochs; an epoch is one pass over the larger stream (see trainer.loop).")
+    epochs: int = option(16, OPTIM, "Epochs; an epoch is one pass over the larger stream (see trainer.loop).", min=1)
     lr: float = option(1e-3, OPTIM, "Adam learning rate.")
     milestones: tuple[float, ...] = option((10, 12, 14), OPTIM, "Epochs after which the lr is multiplied by gamma.")
     lr_gamma: float = option(0.5, OPTIM, "lr factor at each milestone.")
-    warmup_steps: int = option(500, OPTIM, "Linear warm-up steps (from lr * warmup_factor).")
+    warmup_steps: int = option(500, OPTIM, "Linear warm-up steps (from lr * warmup_factor).", min=0)
     warmup_factor: float = option(1.0 / 3.0, OPTIM, "lr factor at step 0 of the warm-up.")
     weight_decay: float = option(0.0, OPTIM, "Adam weight decay.")
-    batch_size: int = option(1, OPTIM, "Samples per stream per micro-batch on each process.")
-    accumulate: int = option(1, OPTIM, "Micro-batches accumulated per optimizer step (emulates more GPUs).")
+    batch_size: int = option(1, OPTIM, "Samples per stream per micro-batch on each process.", min=1)
+    accumulate: int = option(1, OPTIM, "Micro-batches accumulated per optimizer step (emulates more GPUs).", min=1)
     seed: int = option(0, OPTIM, "Seed of the model init, every shuffle, style choice and augmentation.")
     init: str | None = option(None, OPTIM, "Initial weights: a CasMVSNet checkpoint (official or ours).")
-    max_nonfinite: int = option(10, OPTIM, "Stop after this many non-finite steps in a row.")
+    max_nonfinite: int = option(10, OPTIM, "Stop after this many non-finite steps in a row.", min=1)
 
-    max_steps: int | None = option(None, RUN, "Stop after this many optimizer steps in all (smoke runs).")
-    checkpoint_every: int = option(1000, RUN, "Write last.ckpt every this many steps (0: epoch ends only).")
-    device: str = option("auto", RUN, "auto (cuda when available), cpu or cuda.")
-    amp: str = option("none", RUN, "Mixed precision on CUDA: none, bf16 or fp16 (with a GradScaler).")
-    workers: int | None = option(None, RUN, "DataLoader workers per stream; default 0 on CPU, 4 on CUDA.")
-    threads: int | None = option(None, RUN, "torch CPU threads of each process; default torch's.")
+    max_steps: int | None = option(None, RUN, "Stop after this many optimizer steps in all (smoke runs).", min=1)
+    checkpoint_every: int = option(1000, RUN, "Write last.ckpt every this many steps (0: epoch ends only).", min=0)
+    device: str = option("auto", RUN, "Torch device: auto (CUDA when available), cpu, cuda or cuda:N.")
+    amp: AmpMode = option("none", RUN, "Mixed precision on CUDA (fp16 with a GradScaler).")
+    workers: int | None = option(None, RUN, "DataLoader workers per stream; default 0 on CPU, 4 on CUDA.", min=0)
+    threads: int | None = option(None, RUN, "torch CPU threads of each process; default torch's.", min=1)
     tensorboard: bool = option(True, RUN, "Write TensorBoard events too, when tensorboard is installed.")
 
     def augment_config(self) -> AugmentConfig:
@@ -152,7 +159,10 @@ def coerce(name: str, value: Any) -> Any:
     kind = field_type(name)
     if value is None:
         return None
-    if kind is bool:
+    if typing.get_origin(kind) is Literal:
+        if isinstance(value, str):
+            return check_choice(name, value, kind)
+    elif kind is bool:
         if isinstance(value, bool):
             return value
     elif kind is int:
@@ -179,9 +189,18 @@ def coerce(name: str, value: Any) -> Any:
         except ValueError:
             pass
     want = {bool: "true/false", int: "an integer", float: "a number", str: "a string"}.get(kind)
+    if typing.get_origin(kind) is Literal:
+        want = "one of " + ", ".join(typing.get_args(kind))
     if want is None:
         want = "a table" if typing.get_origin(kind) is dict else "WxH or [W, H]" if name == "size" else "numbers"
     raise ValueError(f"{name} must be {want}, got {value!r}")
+
+
+def known_setting(name: str, value: Any) -> Any:
+    """``value`` as setting ``name``'s type; KeyError for a name that is not a setting."""
+    if name not in CONFIG_FIELDS:
+        raise KeyError(name)
+    return coerce(name, value)
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
@@ -204,22 +223,14 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     return settings
 
 
-def profile_path(name: str) -> Path:
-    """The packaged profile ``trainer/profiles/NAME.toml``; ValueError listing the profiles otherwise."""
-    path = PROFILE_DIR / f"{name}.toml"
-    if not path.is_file():
-        raise ValueError(f"no profile {name!r}; packaged: {sorted(p.stem for p in PROFILE_DIR.glob('*.toml'))}")
-    return path
-
-
 def build_config(
     profile: str | None = None, config_file: str | Path | None = None, cli: dict[str, Any] | None = None
 ) -> FitConfig:
-    """Defaults < profile < config file < ``cli`` (explicit options; None values count as not given).
-    The result is checked with :func:`validate`."""
+    """Defaults < profile's [fit] table < config file < ``cli`` (explicit options; None values count as not
+    given). The result is checked with :func:`validate`."""
     settings: dict[str, Any] = {}
     if profile is not None:
-        settings.update(read_config_file(profile_path(profile)))
+        settings.update(profile_table(profile, "fit", known_setting))
     if config_file is not None:
         settings.update(read_config_file(config_file))
     settings.update({name: coerce(name, value) for name, value in (cli or {}).items() if value is not None})
@@ -229,42 +240,27 @@ def build_config(
 
 
 def validate(config: FitConfig) -> None:
-    """ValueError for a setting out of range or inconsistent with the others (data-dependent checks are the
-    loop's)."""
+    """ValueError for a setting out of its declared range or inconsistent with the others (data-dependent
+    checks are the loop's)."""
     from common.scene_checks import check_size
     from trainer.losses import parse_terms
 
-    choices = {"labels": LABEL_MODES, "device": DEVICES, "amp": AMP_MODES, "sup_kind": SUP_KINDS}
-    for name, allowed in choices.items():
-        if getattr(config, name) not in allowed:
-            raise ValueError(f"{name} must be one of {', '.join(allowed)}, not {getattr(config, name)!r}")
+    for name in ("labels", "amp", "sup_kind", "layout", "unlabeled_layout"):
+        check_choice(name, getattr(config, name), field_type(name))
+    check_device_name(config.device)
     for name in ("data", "out"):
         if not getattr(config, name):
             raise ValueError(f"--{name} is required (on the command line or in the config file)")
     check_size(config.size)
     if config.terms is not None:
         parse_terms(config.terms)
-    positive = ("num_views", "num_depths", "epochs", "batch_size", "accumulate", "max_nonfinite")
-    for name in positive:
-        if getattr(config, name) < 1:
-            raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
-    if config.num_views < 2:
-        raise ValueError(f"num_views must be >= 2 (a reference and a source), got {config.num_views}")
-    for name in ("warmup_steps", "checkpoint_every"):
-        if getattr(config, name) < 0:
-            raise ValueError(f"{name} must be >= 0, got {getattr(config, name)}")
-    if config.max_steps is not None and config.max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {config.max_steps}")
+    check_bounds(config)
     for name in ("stage_weights", "photo_stage_weights"):
         weights = getattr(config, name)
         if len(weights) != 3 or min(weights) < 0:
             raise ValueError(f"{name} needs 3 non-negative stage weights, got {weights}")
     if config.amp != "none" and config.device == "cpu":
         raise ValueError(f"amp {config.amp} runs on CUDA only; use --amp none on the CPU")
-    for name in ("workers", "threads"):
-        value = getattr(config, name)
-        if value is not None and value < (0 if name == "workers" else 1):
-            raise ValueError(f"{name} must be >= {0 if name == 'workers' else 1}, got {value}")
     config.augment_config()
 
 

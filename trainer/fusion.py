@@ -42,7 +42,6 @@ import contextlib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import cv2
 import numpy as np
@@ -51,8 +50,8 @@ import torch.nn.functional as F
 
 from common.errors import DataError
 from common.io import Camera, PairEntry, PointCloud, read_cam, read_pfm, read_pfm_header, to_uint8, write_ply
+from trainer.choices import FusionMethod
 
-FusionMethod = Literal["normal", "dynamic"]
 ImageSource = Callable[[int], np.ndarray]
 
 _CHUNK_ELEMENTS = 1 << 18  # source-pixel pairs per chunk: (S, n) float32 tensors of 1 MB, cache-sized

@@ -19,7 +19,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import cv2
 import numpy as np
@@ -27,8 +26,8 @@ from scipy.spatial import cKDTree
 
 from common.errors import DataError
 from common.io import Camera, read_ply, write_image, write_ply
+from trainer.choices import Background
 
-Background = Literal["white", "black"]
 BACKGROUNDS: dict[str, tuple[int, int, int]] = {"white": (255, 255, 255), "black": (0, 0, 0)}
 DEPTH_COLORMAP = cv2.COLORMAP_TURBO
 CONFIDENCE_COLORMAP = cv2.COLORMAP_VIRIDIS

@@ -23,7 +23,7 @@ AMP (``torch.autocast`` bf16 / fp16) on CUDA only. A sample is the reference plu
 of its pair.txt entry (fewer are padded by repeating the best one, as CasMVSNet does); depth hypotheses are
 the dataset's (``MVSDataset`` with its layout's interval_scale: 1.06 generic and DTU, 1.0 BlendedMVS). Scenes
 with several lights are predicted with one light: ``light``, or the scene's lowest light id (0 on DTU).
-Test-time defaults (the paper): :data:`PROFILES`; without a profile, 5 views at each scene's own image size,
+Test-time defaults (the paper): the profiles' [predict] tables (:mod:`common.profiles`); without a profile, 5 views at each scene's own image size,
 which must then be a multiple of 32.
 
 Evaluation: depth maps against the dataset's GT depth, which the dataset resizes to the prediction's size
@@ -66,6 +66,7 @@ from common.io import (
 )
 from common.layouts import LAYOUTS, detect_layout
 from common.options import select_device
+from common.profiles import profile_table
 from common.scene_checks import SIZE_MULTIPLE
 from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
 from trainer.metrics import (
@@ -88,32 +89,19 @@ DEFAULT_VIEWS = 5
 SETTINGS_FILE = "predict.json"
 
 
-@dataclass(frozen=True)
-class Profile:
-    """A dataset's test-time defaults: views per sample (reference included) and input size (W, H)."""
-
-    num_views: int
-    size: tuple[int, int]
-
-
-PROFILES = {
-    "dtu": Profile(5, (1152, 864)),
-    "blendedmvs": Profile(5, (768, 576)),
-    "tnt": Profile(7, (1920, 1056)),
-}
+# The keys of a profile's [predict] table (common.profiles) and their types; list_name is the CLI's (default test).
+PREDICT_PROFILE_KEYS = {"views": int, "size": tuple[int, int], "list_name": str}
 
 
 def resolve_views_and_size(
     profile: str | None, views: int | None, size: tuple[int, int] | None
 ) -> tuple[int, tuple[int, int] | None]:
-    """(num_views, size) from a profile name (or None) and explicit overrides; size None = native."""
-    if profile is not None and profile not in PROFILES:
-        raise ValueError(f"unknown profile {profile!r}; known: {sorted(PROFILES)}")
-    base = PROFILES.get(profile) if profile else None
-    num_views = views if views is not None else base.num_views if base else DEFAULT_VIEWS
+    """(num_views, size) from a profile's [predict] table (or None) and explicit overrides; size None = native."""
+    base = {} if profile is None else profile_table(profile, "predict", PREDICT_PROFILE_KEYS)
+    num_views = views if views is not None else base.get("views", DEFAULT_VIEWS)
     if num_views < 2:
         raise ValueError(f"need at least 2 views (reference + 1 source), got {num_views}")
-    return num_views, size if size is not None else base.size if base else None
+    return num_views, size if size is not None else base.get("size")
 
 
 def _autocast(device: torch.device, amp: Amp) -> contextlib.AbstractContextManager:

@@ -1,0 +1,144 @@
+"""Profiles: one TOML file per dataset setting (``common/profiles/NAME.toml``: demo, dtu, blendedmvs, tnt) with one
+table per command that reads it: ``[fit]``, ``[fit-ae]``, ``[fit-spn]``, ``[render]``, ``[predict]``, ``[fuse]``.
+
+A table's keys are the command's setting names (underscores: ``steps_per_level = 40``); sizes are ``[W, H]`` (or
+``"WxH"``), lists of numbers TOML arrays. A command given ``--profile NAME`` takes its table's values as its
+defaults and the options given on the command line win. A profile holds only the tables that make sense for it
+(tnt: test time only); asking a command for a table the profile lacks is an error. Every check names the file
+and the key: unknown tables, unknown keys and values of the wrong type (:func:`profile_table`); the commands'
+own range checks then run on the values as on any option's.
+"""
+
+from __future__ import annotations
+
+import tomllib
+import types
+import typing
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from common.errors import DataError
+from common.options import check_choice, parse_size
+
+PROFILE_DIR = Path(__file__).parent
+Command = Literal["fit", "fit-ae", "fit-spn", "render", "predict", "fuse"]
+COMMANDS: tuple[str, ...] = typing.get_args(Command)
+
+
+def profile_names(directory: Path = PROFILE_DIR) -> list[str]:
+    """The packaged profiles, sorted."""
+    return sorted(p.stem for p in directory.glob("*.toml"))
+
+
+def profile_path(name: str, directory: Path = PROFILE_DIR) -> Path:
+    """``DIRECTORY/NAME.toml``; ValueError listing the profiles when there is none."""
+    path = directory / f"{name}.toml"
+    if not path.is_file():
+        raise ValueError(f"no profile {name!r}; packaged: {', '.join(profile_names(directory))}")
+    return path
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as error:
+        raise DataError(path, f"cannot read profile: {error}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise DataError(path, f"not valid TOML: {error}") from None
+    for table, body in raw.items():
+        if table not in COMMANDS or not isinstance(body, dict):
+            raise DataError(path, f"{table!r} is not a command table; a profile holds tables of {', '.join(COMMANDS)}")
+    return raw
+
+
+def read_profile(name: str, directory: Path = PROFILE_DIR) -> dict[str, dict[str, Any]]:
+    """Every table of profile ``name`` as TOML gives it (table names checked); DataError naming the file."""
+    return {table: dict(body) for table, body in _read(profile_path(name, directory)).items()}
+
+
+Converter = Callable[[str, Any], Any]
+
+
+def profile_table(
+    name: str, command: Command, convert: Converter | Mapping[str, Any], directory: Path = PROFILE_DIR
+) -> dict[str, Any]:
+    """Table ``[command]`` of profile ``name``, each value converted: ``convert`` is a mapping key -> type hint
+    (see :func:`convert_value`) or a function ``(key, value) -> value`` raising KeyError for an unknown key,
+    ValueError or TypeError for a bad value. DataError naming the file, table and key for anything refused."""
+    path = profile_path(name, directory)
+    tables = read_profile(name, directory)
+    if command not in tables:
+        raise DataError(path, f"has no [{command}] table (it has {', '.join(f'[{t}]' for t in tables) or 'none'})")
+    if isinstance(convert, Mapping):
+        convert = typed_by(convert)
+    settings = {}
+    for key, value in tables[command].items():
+        try:
+            settings[key] = convert(key, value)
+        except KeyError:
+            raise DataError(path, f"[{command}] has an unknown key {key!r}") from None
+        except (TypeError, ValueError) as error:
+            raise DataError(path, f"[{command}] {key}: {error}") from None
+    return settings
+
+
+def typed_by(hints: Mapping[str, Any]) -> Converter:
+    """A converter for :func:`profile_table` from key -> type hint; KeyError for a key not in ``hints``."""
+    return lambda key, value: convert_value(hints[key], value)
+
+
+def convert_value(hint: Any, value: Any) -> Any:
+    """``value`` from TOML as type ``hint``: bool, int, float (ints accepted), str, a Literal of strings (checked
+    by :func:`common.options.check_choice`), ``tuple[int, int]`` (a size: ``[W, H]`` or ``"WxH"``), ``tuple[X, ...]``
+    (an array), dict, or ``X | None``; ValueError saying what was expected."""
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        (hint,) = [arg for arg in typing.get_args(hint) if arg is not type(None)]
+    origin = typing.get_origin(hint)
+    if origin is Literal:
+        if not isinstance(value, str):
+            raise ValueError(f"expected one of {', '.join(typing.get_args(hint))}, got {value!r}")
+        return check_choice("value", value, hint)
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if args == (int, int):
+            items = parse_size(value) if isinstance(value, str) else value
+            if isinstance(items, (list, tuple)) and len(items) == 2 and all(type(v) is int for v in items):
+                return tuple(items)
+            raise ValueError(f"expected a size [W, H] or 'WxH', got {value!r}")
+        if not isinstance(value, list):
+            raise ValueError(f"expected an array, got {value!r}")
+        return tuple(convert_value(args[0], v) for v in value)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ValueError(f"expected a table, got {value!r}")
+        return dict(value)
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if hint in (bool, int, float, str) and type(value) is hint:
+        return value
+    want = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(hint, str(hint))
+    raise ValueError(f"expected {want}, got {value!r}")
+
+
+def profile_values(command: Command, key: str) -> str:
+    """What the packaged profiles set ``[command] key`` to, for --help: ``"demo 40, dtu 2000"`` (profiles that
+    do not set it left out; sizes ``[W, H]`` as WxH, other arrays joined by commas)."""
+    return ", ".join(
+        f"{name} {shown_value(key, tables[command][key])}"
+        for name in profile_names()
+        if key in (tables := read_profile(name)).get(command, {})
+    )
+
+
+def shown_value(key: str, value: Any) -> str:
+    """A setting as --help shows it: sizes (key ``size``) as WxH, arrays joined by commas, floats by %g."""
+    if isinstance(value, (list, tuple)):
+        return ("x" if key == "size" else ",").join(shown_value("", v) for v in value)
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def profiles_help(command: Command) -> str:
+    """The --profile help text of ``command``: the profiles that have its table."""
+    names = [n for n in profile_names() if command in read_profile(n)]
+    return f"Defaults from a packaged profile, common/profiles/NAME.toml [{command}]: {', '.join(names)}."

@@ -1,0 +1,99 @@
+"""common.profiles: every packaged profile's tables read by the command that owns them, and bad files refused
+naming the file and the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from common.errors import DataError
+from common.layouts import LAYOUTS
+from common.options import Layout, check_choice
+from common.profiles import COMMANDS, profile_names, profile_table, profile_values, read_profile
+from stylegen.fit_ae import AESettings
+from stylegen.fit_spn import SPNSettings
+from stylegen.options import settings_converter
+from stylegen.render import RenderOptions, options_from_text
+from trainer.choices import FusePreset
+from trainer.cli import FUSE_PROFILE_KEYS
+from trainer.config import build_config, known_setting
+from trainer.fusion import PRESETS
+from trainer.predict import PREDICT_PROFILE_KEYS, resolve_views_and_size
+
+
+def test_the_packaged_profiles_and_their_tables() -> None:
+    assert profile_names() == ["blendedmvs", "demo", "dtu", "tnt"]
+    for name in ("blendedmvs", "demo", "dtu"):
+        assert set(read_profile(name)) == set(COMMANDS), name
+    assert set(read_profile("tnt")) == {"predict", "fuse"}
+
+
+def test_every_table_is_valid_for_its_command() -> None:
+    for name in profile_names():
+        tables = read_profile(name)
+        if "fit" in tables:
+            build_config(name, cli={"data": "D", "out": "O"})
+        if "fit-ae" in tables:
+            AESettings.from_profile(name)
+        if "fit-spn" in tables:
+            SPNSettings.from_profile(name)
+        if "render" in tables:
+            options_from_text(name, None, None)
+        if "predict" in tables:
+            resolve_views_and_size(name, None, None)
+            profile_table(name, "predict", PREDICT_PROFILE_KEYS)
+        if "fuse" in tables:
+            profile_table(name, "fuse", FUSE_PROFILE_KEYS)
+
+
+def test_profile_values_override_the_defaults_and_options_override_them() -> None:
+    assert AESettings.from_profile("demo").levels == (2, 1)
+    assert AESettings.from_profile("demo", crop=64).crop == 64
+    assert AESettings.from_profile(None) == AESettings()
+    assert options_from_text("demo", None, None).size == (160, 128)
+    assert options_from_text("demo", None, "64x32").size == (64, 32)
+    assert resolve_views_and_size("demo", None, None) == (5, (160, 128))
+
+
+def test_the_literals_match_what_they_name() -> None:
+    assert set(Layout.__args__) == {"auto", *LAYOUTS}
+    assert set(FusePreset.__args__) == set(PRESETS)
+    with pytest.raises(ValueError, match="layout must be one of auto, dtu_train, generic, blendedmvs"):
+        check_choice("layout", "dtu", Layout)
+
+
+def test_help_values_come_from_the_files() -> None:
+    assert profile_values("fit-ae", "steps_per_level") == "blendedmvs 2000, demo 40, dtu 2000"
+    assert profile_values("predict", "size") == "blendedmvs 768x576, demo 160x128, dtu 1152x864, tnt 1920x1056"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[fit-ae]\nsteps = 3\n", r"\[fit-ae\] has an unknown key 'steps'"),
+        ("[fit-ae]\ncrop = '96'\n", r"\[fit-ae\] crop: expected an integer"),
+        ("[fit-ae]\nlevels = [7]\n", r"\[fit-ae\] levels: levels are"),
+        ("[train]\nx = 1\n", r"'train' is not a command table"),
+        ("[fit-ae\n", "not valid TOML"),
+        ("[render]\nsize = [1, 2, 3]\n", r"\[render\] size: expected a size"),
+        ("[render]\nlayout = 'dtu'\n", r"\[render\] layout: value must be one of auto"),
+        ("[fit]\nnum_views = 'x'\n", r"\[fit\] num_views: num_views must be an integer"),
+        ("[fit]\nlerning_rate = 1\n", r"\[fit\] has an unknown key 'lerning_rate'"),
+    ],
+)
+def test_bad_profile_files_name_the_file_and_key(tmp_path: Path, text: str, message: str) -> None:
+    (tmp_path / "bad.toml").write_text(text)
+    command = text.strip("[\n").split("]")[0]
+    converters = {"fit-ae": settings_converter(AESettings), "render": settings_converter(RenderOptions)}
+    convert = known_setting if command == "fit" else converters.get(command, settings_converter(AESettings))
+    with pytest.raises(DataError, match=message) as error:
+        profile_table("bad", command if command in COMMANDS else "fit-ae", convert, tmp_path)
+    assert "bad.toml" in str(error.value)
+
+
+def test_a_missing_table_or_profile_is_refused() -> None:
+    with pytest.raises(DataError, match=r"tnt\.toml.*has no \[fit\] table"):
+        build_config("tnt", cli={"data": "D", "out": "O"})
+    with pytest.raises(ValueError, match="no profile 'fast'; packaged: blendedmvs, demo, dtu, tnt"):
+        AESettings.from_profile("fast")
