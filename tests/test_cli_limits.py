@@ -61,7 +61,11 @@ def test_a_value_outside_the_range_is_refused_before_any_work(
 @pytest.mark.parametrize(
     ("app", "args", "named"),
     [
-        (stylegen_app, ["fit-ae", "--layout", "dtu"], "'dtu' is not one of 'auto', 'dtu_train', 'generic', 'blendedmvs'"),
+        (
+            stylegen_app,
+            ["fit-ae", "--layout", "dtu"],
+            "'dtu' is not one of 'auto', 'dtu_train', 'generic', 'blendedmvs'",
+        ),
         (stylegen_app, ["render", "--device", "gpu"], "device must be auto, cpu, cuda or cuda:N"),
         (trainer_app, ["fit", "--amp", "fp8"], "'fp8' is not one of 'none', 'bf16', 'fp16'"),
         (trainer_app, ["fit", "--device", "cuda:x"], "device must be auto"),
