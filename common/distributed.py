@@ -57,8 +57,7 @@ def start_process(device_choice: str) -> Process:
 @contextlib.contextmanager
 def rank_zero_sync(world: int) -> Iterator[RankZeroSync]:
     """A ``sync(fn)`` that runs ``fn`` on rank 0 and hands its result (or its DataError / ValueError, raised
-    again on every rank; the other ranks get a DataError rebuilt from its path, reason and line) to every
-    rank; with one process (``world <= 1``) it just calls ``fn``.
+    again on every rank) to every rank; with one process (``world <= 1``) it just calls ``fn``.
 
     With several processes it joins a gloo group (env://, a week's timeout: ranks may wait hours for each
     other's work) unless one is already initialised, and ends only the group it started. ``sync`` is a
@@ -77,16 +76,12 @@ def rank_zero_sync(world: int) -> Iterator[RankZeroSync]:
         if dist.get_rank() == 0:
             try:
                 box[0] = ("ok", fn())
-            except DataError as error:  # travels as its parts: its pickle would not load (no default message)
-                refusal, box[0] = error, ("data_error", (error.path, error.reason, error.line))
-            except ValueError as error:
+            except (DataError, ValueError) as error:
                 refusal, box[0] = error, ("error", error)
         dist.broadcast_object_list(box, src=0)
         status, value = box[0]
         if refusal is not None:
             raise refusal
-        if status == "data_error":
-            raise DataError(*value)
         if status == "error":
             raise value
         return value

@@ -25,6 +25,11 @@ class DataError(Exception):
         where = "" if path is None else f"{path}:{line}: " if line is not None else f"{path}: "
         super().__init__(f"{where}{message}")
 
+    def __reduce__(self) -> tuple[type[DataError], tuple[Path | None, str, int | None]]:
+        """Pickled as its constructor's arguments (the default would call it with the message alone), so it
+        crosses process boundaries (multiprocessing, ``broadcast_object_list``) intact."""
+        return (type(self), (self.path, self.reason, self.line))
+
 
 class OutputError(Exception):
     """An output that cannot be written: disk full, read-only location, a file or folder in the way, an
@@ -41,6 +46,10 @@ class OutputError(Exception):
         self.reason = message
         self.errno = errno
         super().__init__(message)
+
+    def __reduce__(self) -> tuple[type[OutputError], tuple[Path, str, int | None]]:
+        """Pickled as its constructor's arguments, like :class:`DataError`."""
+        return (type(self), (self.path, self.reason, self.errno))
 
     @classmethod
     def from_os_error(cls, path: str | Path, error: OSError, doing: str = "writing") -> OutputError:

@@ -21,9 +21,8 @@ import queue
 import sys
 import time
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +30,7 @@ import h5py
 import torch
 from tqdm import tqdm
 
+from common.distributed import rank_zero_sync
 from common.errors import DataError
 from common.io import write_text_atomic
 from common.shards import (
@@ -194,7 +194,7 @@ def run_render(
     if world > 1 and options.device in ("auto", "cuda") and torch.cuda.is_available():
         options = _replace_device(options, f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
     renderer = open_renderer(inputs, options)
-    with _process_group(world) as sync:
+    with rank_zero_sync(world) as sync:
         rendered = sync(lambda: _prepare(renderer, out, force))  # samples to render; None: complete
         if rendered is None:
             if rank == 0:
@@ -240,39 +240,6 @@ def _prepare(renderer: Renderer, out: Path, force: bool) -> int | None:
 
 def _replace_device(options: RenderOptions, device: str) -> RenderOptions:
     return RenderOptions(**{**asdict(options), "device": device})
-
-
-@contextlib.contextmanager
-def _process_group(world: int) -> Iterator[Callable[[Callable[[], Any]], Any]]:
-    """A ``sync(fn)`` that runs ``fn`` on rank 0 and hands its result (or its error) to every rank; with one
-    process it just calls ``fn``. Under torchrun a gloo group (long timeout: ranks wait for each other's shards)."""
-    if world <= 1:
-        yield lambda fn: fn()
-        return
-    import torch.distributed as dist
-
-    owner = not dist.is_initialized()
-    if owner:
-        dist.init_process_group("gloo", timeout=timedelta(days=7))
-
-    def sync(fn: Callable[[], Any]) -> Any:
-        box: list[Any] = [None]
-        if dist.get_rank() == 0:
-            try:
-                box[0] = ("ok", fn())
-            except (DataError, ValueError) as e:
-                box[0] = ("error", e)
-        dist.broadcast_object_list(box, src=0)
-        status, value = box[0]
-        if status == "error":
-            raise value
-        return value
-
-    try:
-        yield sync
-    finally:
-        if owner:
-            dist.destroy_process_group()
 
 
 def _render_here(renderer: Renderer, out: Path, rank: int, world: int, threads: int | None, progress: bool) -> None:
