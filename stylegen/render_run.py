@@ -42,6 +42,7 @@ from common.shards import (
     shard_name,
     write_manifest,
 )
+from common.threads import intra_op_threads
 from stylegen.measure import MEASURE_SAMPLES, measure_all
 from stylegen.preview import write_previews
 from stylegen.render import (
@@ -246,15 +247,12 @@ def _render_here(renderer: Renderer, out: Path, rank: int, world: int, threads: 
     """Render this process's missing shards (rank ``rank`` of ``world``; rank 0 shows its progress)."""
     todo = pending_shards(renderer, out, rank, world)
     count = sum(len(renderer.shards[i]) for i in todo)
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        with tqdm(total=count, desc="render", unit="sample", disable=not progress or rank != 0) as bar:
-            for index in todo:
-                render_shard(renderer, out, index, lambda: bar.update(1))
-    finally:
-        torch.set_num_threads(previous)
+    with (
+        intra_op_threads(threads),
+        tqdm(total=count, desc="render", unit="sample", disable=not progress or rank != 0) as bar,
+    ):
+        for index in todo:
+            render_shard(renderer, out, index, lambda: bar.update(1))
 
 
 def _render_in_workers(

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import torch
 
+from common.threads import intra_op_threads
 from stylegen.decoder import Decoder
 from stylegen.vgg import RGB_LEVEL, Encoder
 
@@ -81,15 +82,8 @@ def _mean_covariance(f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def _one_cpu_thread(device: torch.device) -> Iterator[None]:
     """Run the block with one intra-op thread on CPU. LAPACK's threaded eigh on these small matrices is
     pathological (measured on 2 cores: 128 x 128 float64 in 1.4 s with 2 threads, 2 ms with 1)."""
-    if device.type != "cpu":
+    with intra_op_threads(1 if device.type == "cpu" else None):
         yield
-        return
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _symmetric_power(cov: torch.Tensor, power: float, eps: float) -> torch.Tensor:

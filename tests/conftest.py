@@ -10,6 +10,7 @@ import torch
 
 from common.synth.config import config_for
 from common.synth.generate import generate
+from common.threads import intra_op_threads
 
 
 @pytest.fixture(scope="session")
@@ -36,7 +37,5 @@ def casmvsnet_fixture(reference_dir: Path) -> dict:
 def one_thread():
     """In-process runs use one torch thread (as the subprocess runs do): on the shared 2-core machine two
     OpenMP threads beside other busy processes spin-wait and run several times slower. Restored after."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    with intra_op_threads(1):
+        yield

@@ -56,11 +56,7 @@ def test_two_gloo_ranks_match_one_process_accumulating_two(synth_root, inputs, t
     ddp = build_config(cli=settings(synth_root, tmp_path / "ddp", **common))
     single = build_config(cli=settings(synth_root, tmp_path / "single", accumulate=2, **common))
     context = mp.start_processes(worker, args=(ddp, free_port(), tmp_path), nprocs=2, join=False, start_method="spawn")
-    threads = torch.get_num_threads()
-    try:
-        reference = dict(fit(single).model.named_parameters())  # meanwhile, on the other core
-    finally:
-        torch.set_num_threads(threads)
+    reference = dict(fit(single).model.named_parameters())  # meanwhile, on the other core
     while not context.join():
         pass
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1)]

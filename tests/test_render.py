@@ -23,6 +23,7 @@ from common.datasets import MVSDataset
 from common.io import read_image, to_uint8
 from common.shards import MANIFEST_NAME, ShardReader, read_manifest, shard_name
 from common.splits import Split, make_split, read_split, split_fingerprint, write_split
+from common.threads import intra_op_threads
 from stylegen.cli import app
 from stylegen.decoder import crop_sampler, load_autoencoder, save_autoencoder, train_decoders
 from stylegen.measure import (
@@ -56,21 +57,13 @@ REPO = Path(__file__).resolve().parents[1]
 SIZE = (64, 64)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread in-process (as the subprocesses get): two OpenMP threads beside other busy processes on
-    the shared 2-core machine spin-wait and run several times slower. Restored afterwards."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
 def inputs(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> RenderInputs:
     """A 10%-V-like split (ratio 0.5 of the train list's 10 units), AE.pt with levels 1-2 (random encoder, a few
     decoder steps) and an SPN whose gate head has small random weights (so that the GPM changes the images)."""
-    torch.set_num_threads(1)
     folder = tmp_path_factory.mktemp("render-inputs")
     dataset = MVSDataset(synth_root, load_depth=False, size=SIZE)
     write_split(folder / "split.json", make_split(dataset.units(), dataset.fingerprint(), 0.5, "views", 0))
@@ -78,7 +71,8 @@ def inputs(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Render
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the random-encoder warning
         encoder, info = load_encoder(None, seed=0)
-    decoders = train_decoders(encoder, crop_sampler(images, (32, 32), 4, seed=0), [1, 2], 2)
+    with intra_op_threads(1):
+        decoders = train_decoders(encoder, crop_sampler(images, (32, 32), 4, seed=0), [1, 2], 2)
     ae_id = save_autoencoder(folder / "AE.pt", info, decoders, {}, {})
     spn = SPN()
     with torch.no_grad():
@@ -105,9 +99,9 @@ def hashes(out: Path) -> list[tuple[str, str]]:
 @pytest.fixture(scope="module")
 def rendered(inputs: RenderInputs, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One complete render with the figures (COLMAP included) and one preview sheet."""
-    torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("render") / "shards"
-    run_render(inputs, options(), out, preview=1, progress=False, echo=lambda _: None)
+    with intra_op_threads(1):
+        run_render(inputs, options(), out, preview=1, progress=False, echo=lambda _: None)
     return out
 
 

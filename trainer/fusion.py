@@ -38,8 +38,7 @@ reference's maps and the depth maps of its sources are held; pixels are processe
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -51,6 +50,7 @@ import torch.nn.functional as F
 
 from common.errors import DataError
 from common.io import Camera, PairEntry, PointCloud, read_cam, read_pfm, read_pfm_header, to_uint8, write_ply
+from common.threads import intra_op_threads
 
 FusionMethod = Literal["normal", "dynamic"]
 ImageSource = Callable[[int], np.ndarray]
@@ -342,18 +342,6 @@ def _fuse_view(
     return ViewFusion(view, photo_mask, mask.reshape(h, w), xyz, rgb)
 
 
-@contextlib.contextmanager
-def _intra_op_threads(threads: int | None) -> Iterator[None]:
-    """torch's intra-op thread count set to ``threads`` inside the block (None: left alone), then restored."""
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
 def fuse_scene(
     depth_dir: str | Path,
     scene: str,
@@ -380,7 +368,7 @@ def fuse_scene(
     check_inputs(depth_dir, scene, pair, config)
     cache: dict[int, _View] = {}
     xyz, rgb = [], []
-    with _intra_op_threads(threads):
+    with intra_op_threads(threads):
         for entry in pair:
             srcs = _sources(entry, config)
             if not srcs:

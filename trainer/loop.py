@@ -37,6 +37,7 @@ from tqdm import tqdm
 from common.distributed import Process, start_process
 from common.errors import DataError
 from common.io import write_text_atomic
+from common.threads import intra_op_threads
 from trainer.augment import augment_views
 from trainer.checkpoint import (
     LAST_CHECKPOINT,
@@ -110,14 +111,13 @@ def fit(config: FitConfig, resume: bool = False) -> FitResult:
     """Train as ``config`` says (see the module doc); ``resume`` continues from the newest checkpoint in
     ``config.out`` (or starts fresh when there is none). Raises DataError / ValueError for bad input before
     training, :class:`NonFiniteLoss` when the run diverges."""
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
-    process = start_process(config.device)
-    try:
-        return _fit(config, resume, process)
-    finally:
-        if process.world_size > 1:
-            dist.destroy_process_group()
+    with intra_op_threads(config.threads):
+        process = start_process(config.device)
+        try:
+            return _fit(config, resume, process)
+        finally:
+            if process.world_size > 1:
+                dist.destroy_process_group()
 
 
 def _fit(config: FitConfig, resume: bool, process: Process) -> FitResult:
