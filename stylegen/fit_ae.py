@@ -23,6 +23,7 @@ from tqdm import tqdm
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
+from common.json_values import canonical_json, same_json
 from common.options import select_device
 from stylegen.decoder import crop_sampler, load_autoencoder, reconstruction_psnr, save_autoencoder
 from stylegen.decoder import train_decoders as run_decoder_training
@@ -38,11 +39,9 @@ from stylegen.options import (
     jsonl_log,
     open_dataset,
     pair_lists,
-    plain_json,
     purpose_rng,
     purpose_seed,
     resolve_profile,
-    same_json,
     scene_views,
 )
 from stylegen.vgg import load_encoder
@@ -157,7 +156,7 @@ def fit_autoencoder(
         return FitOutcome(out, True, metrics)
     train, held = _ae_images(dataset, pairs, settings, progress)
     log_path = log or default_log(out)
-    config = plain_json({**asdict(settings), "data": str(data), "vgg_weights": None if vgg_path is None else str(vgg_path),
+    config = canonical_json({**asdict(settings), "data": str(data), "vgg_weights": None if vgg_path is None else str(vgg_path),
                      "device": str(torch_device), "log": str(log_path), "identity": identity})  # fmt: skip
     start = time.perf_counter()
     with jsonl_log(log_path) as write:

@@ -35,6 +35,7 @@ from tqdm import tqdm
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
+from common.json_values import same_json
 from common.options import select_device
 from stylegen.decoder import Decoder, load_autoencoder
 from stylegen.options import (
@@ -50,7 +51,6 @@ from stylegen.options import (
     purpose_rng,
     purpose_seed,
     resolve_profile,
-    same_json,
     stm_levels,
 )
 from stylegen.sparse import SparseScene

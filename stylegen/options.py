@@ -5,7 +5,7 @@ name), seeds per purpose, identity records compared as JSON, and the JSON-lines 
 Reproducibility and reuse: every random choice comes from ``numpy.random.default_rng([seed, purpose])``
 (:func:`purpose_rng`) or a torch generator seeded from the seed (:func:`purpose_seed`), so a CPU run is
 repeated exactly. AE.pt and SPN.pt record every option (``config``) and what the result depends on; when the
-file exists and that matches the request (:func:`same_json`) the stage is skipped (``force`` retrains).
+file exists and that matches the request (:func:`common.json_values.same_json`) the stage is skipped (``force`` retrains).
 """
 
 from __future__ import annotations
@@ -112,16 +112,6 @@ def purpose_seed(seed: int, purpose: int) -> int:
 def purpose_rng(seed: int, purpose: int) -> np.random.Generator:
     """The numpy Generator of one purpose, derived from the run's seed."""
     return np.random.default_rng([seed, purpose])
-
-
-def plain_json(record: Mapping[str, Any]) -> dict[str, Any]:
-    """``record`` as JSON would give it back (tuples become lists), as recorded in AE.pt and SPN.pt."""
-    return json.loads(json.dumps(record))
-
-
-def same_json(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
-    """Equal as JSON (tuples and lists alike)."""
-    return plain_json(a) == plain_json(b)
 
 
 @dataclass(frozen=True)

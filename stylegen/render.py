@@ -33,6 +33,7 @@ import torch
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import Camera, to_uint8
+from common.json_values import canonical_json
 from common.options import parse_size, select_device
 from common.scene_checks import check_size
 from common.shards import StyleSample, sample_name
@@ -281,11 +282,6 @@ def _quantised(images: torch.Tensor) -> torch.Tensor:
 def uint8_views(images: torch.Tensor) -> list[np.ndarray]:
     """uint8 RGB (H, W, 3) arrays of float images (V, 3, H, W) in [0, 1] on the CPU (as a Comparison holds)."""
     return [to_uint8(im.permute(1, 2, 0).numpy()) for im in images]
-
-
-def canonical_json(value: Any) -> Any:
-    """The JSON round trip of ``value`` (tuples -> lists, int keys -> str): what a file read back compares equal to."""
-    return json.loads(json.dumps(value, sort_keys=True))
 
 
 def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:

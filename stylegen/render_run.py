@@ -33,6 +33,7 @@ from tqdm import tqdm
 from common.distributed import rank_zero_sync
 from common.errors import DataError
 from common.io import write_text_atomic
+from common.json_values import canonical_json
 from common.shards import (
     MANIFEST_NAME,
     Manifest,
@@ -52,7 +53,6 @@ from stylegen.render import (
     RenderInputs,
     RenderOptions,
     StyleJob,
-    canonical_json,
     evenly_spaced,
     open_renderer,
 )

@@ -44,6 +44,7 @@ from torch import nn
 from common.errors import DataError
 from common.geometry import normalize_pixels
 from common.io import atomic_path
+from common.json_values import canonical_json
 
 DIRECTIONS = ("LR", "RL", "TB", "BT")
 CHECKPOINT_FORMAT = "sda-mvs/spn"
@@ -445,8 +446,8 @@ def save_spn(path: str | Path, spn: SPN, ae_id: str, config: Mapping[str, Any], 
         "version": CHECKPOINT_VERSION,
         "ae_id": str(ae_id),
         "model": dict(spn.hparams),
-        "config": json.loads(json.dumps(config)),
-        "metrics": json.loads(json.dumps(metrics)),
+        "config": canonical_json(config),
+        "metrics": canonical_json(metrics),
         "state_dict": {k: v.detach().cpu() for k, v in spn.state_dict().items()},
     }
     with atomic_path(path) as tmp:
