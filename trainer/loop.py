@@ -37,6 +37,7 @@ from tqdm import tqdm
 from common.distributed import Process, start_process
 from common.errors import DataError
 from common.io import write_text_atomic
+from common.precision import amp_dtype
 from common.threads import intra_op_threads
 from trainer.augment import augment_views
 from trainer.checkpoint import (
@@ -101,10 +102,6 @@ def build_model(config: FitConfig, load_init: bool = True) -> CascadeMVSNet:
     if config.init is not None and load_init:
         model.load_state_dict(load_checkpoint(config.init), strict=True)
     return model
-
-
-def amp_dtype(amp: str) -> torch.dtype | None:
-    return {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[amp]
 
 
 def fit(config: FitConfig, resume: bool = False) -> FitResult:

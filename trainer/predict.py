@@ -66,6 +66,7 @@ from common.io import (
 )
 from common.layouts import LAYOUTS, detect_layout
 from common.options import select_device
+from common.precision import Amp, amp_dtype
 from common.scene_checks import SIZE_MULTIPLE
 from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
 from trainer.metrics import (
@@ -81,8 +82,6 @@ from trainer.metrics import (
 from trainer.model import CascadeMVSNet, load_checkpoint
 from trainer.pictures import CONFIDENCE_COLORMAP, DEPTH_COLORMAP, colorize
 
-Amp = Literal["none", "bf16", "fp16"]
-AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 NUM_DEPTHS = 192
 DEFAULT_VIEWS = 5
 SETTINGS_FILE = "predict.json"
@@ -117,9 +116,10 @@ def resolve_views_and_size(
 
 
 def _autocast(device: torch.device, amp: Amp) -> contextlib.AbstractContextManager:
-    if amp == "none" or device.type != "cuda":
+    dtype = amp_dtype(amp)
+    if dtype is None or device.type != "cuda":
         return contextlib.nullcontext()
-    return torch.autocast("cuda", dtype=AMP_DTYPES[amp])
+    return torch.autocast("cuda", dtype=dtype)
 
 
 def _sha256(path: Path) -> str:
