@@ -37,6 +37,7 @@ from common.errors import DataError
 from common.io import read_image
 from common.json_values import same_json
 from common.options import select_device
+from common.units import unit_id
 from stylegen.decoder import Decoder, load_autoencoder
 from stylegen.options import (
     PURPOSE_HELD_OUT,
@@ -382,7 +383,7 @@ def _train_spn(
         optimiser.step()
         record = {"step": step, "loss": float(loss.detach()), "dense": parts.dense, "sparse": parts.sparse,
                   "points": parts.num_points, "lr": scheduler.get_last_lr()[0],
-                  "sample": f"{scene}/{views[0]:08d}/{light}", "seconds": round(time.perf_counter() - start, 2)}  # fmt: skip
+                  "sample": f"{unit_id(scene, views[0])}/{light}", "seconds": round(time.perf_counter() - start, 2)}  # fmt: skip
         scheduler.step()
         write({"event": "step", **record})
         history.append(record)

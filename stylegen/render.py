@@ -38,6 +38,7 @@ from common.options import parse_size, select_device
 from common.scene_checks import check_size
 from common.shards import StyleSample, sample_name
 from common.splits import check_split, read_split, split_fingerprint
+from common.units import unit_id
 from stylegen.decoder import AutoEncoder, load_autoencoder
 from stylegen.options import parse_levels, stm_levels
 from stylegen.spn import SPN, load_spn
@@ -297,8 +298,8 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
     check_split(split, samples.fingerprint(), inputs.split)
     keys = sorted({StyleKey(s, r, light) for s, r, _, light in samples.keys})
     labeled_units, unlabeled_units = set(split.labeled), set(split.unlabeled)
-    labeled = [k for k in keys if f"{k[0]}/{k[1]:08d}" in labeled_units]
-    styles = [k for k in keys if f"{k[0]}/{k[1]:08d}" in unlabeled_units]
+    labeled = [k for k in keys if unit_id(k.scene, k.ref_view) in labeled_units]
+    styles = [k for k in keys if unit_id(k.scene, k.ref_view) in unlabeled_units]
     if not labeled:
         raise DataError(inputs.split, f"none of its {len(split.labeled)} labeled units has a sample in {inputs.data}")
     if not styles:

@@ -24,6 +24,7 @@ from common.io import read_image, to_uint8
 from common.shards import MANIFEST_NAME, ShardReader, read_manifest, shard_name
 from common.splits import Split, make_split, read_split, split_fingerprint, write_split
 from common.threads import intra_op_threads
+from common.units import unit_id
 from stylegen.cli import app
 from stylegen.decoder import crop_sampler, load_autoencoder, save_autoencoder, train_decoders
 from stylegen.measure import (
@@ -150,8 +151,8 @@ def test_render_writes_what_the_trainer_reads(inputs: RenderInputs, rendered: Pa
             stored = reader.get(sample["scene"], sample["ref_view"], sample["light"], variant)
             assert style_images(reader, sample, variant).shape == sample["imgs"].shape  # views and size checked
             style_key = (stored.style_scene, stored.style_view, stored.style_light)
-            assert f"{stored.style_scene}/{stored.style_view:08d}" in split.unlabeled
-            pool = sorted(k for k in index if f"{k[0]}/{k[1]:08d}" in split.unlabeled)
+            assert unit_id(stored.style_scene, stored.style_view) in split.unlabeled
+            pool = sorted(k for k in index if unit_id(k[0], k[1]) in split.unlabeled)
             key = (sample["scene"], sample["ref_view"], sample["light"])
             assert style_key == pool[style_choice(0, key, variant, len(pool))]
             style = everything[index[style_key]]["imgs"][:1]
