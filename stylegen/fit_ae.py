@@ -28,7 +28,6 @@ from common.options import select_device
 from stylegen.decoder import crop_sampler, load_autoencoder, reconstruction_psnr, save_autoencoder
 from stylegen.decoder import train_decoders as run_decoder_training
 from stylegen.options import (
-    ALL_SOURCES_VIEWS,
     PURPOSE_CROPS,
     PURPOSE_EVAL,
     PURPOSE_HELD_OUT,
@@ -38,7 +37,6 @@ from stylegen.options import (
     default_log,
     jsonl_log,
     open_dataset,
-    pair_lists,
     purpose_rng,
     purpose_seed,
     resolve_profile,
@@ -147,8 +145,8 @@ def fit_autoencoder(
     dataset and encoder, unless ``force``. DataError / ValueError for bad input before training starts.
     """
     torch_device = select_device(device)
-    dataset = open_dataset(data, settings.list_name, layout, num_views=ALL_SOURCES_VIEWS)
-    pairs = pair_lists(dataset)
+    dataset = open_dataset(data, settings.list_name, layout)
+    pairs = {scene: dataset.pairs(scene) for scene in dataset.scenes}
     vgg_path = None if vgg_weights is None else Path(vgg_weights).resolve()
     encoder, info = load_encoder(vgg_path, settings.seed)
     identity = _identity_ae(settings, dataset.fingerprint(), info.to_dict())

@@ -1,6 +1,6 @@
 """What the stylegen commands (fit-ae, sparse, fit-spn, render) share: their options as read and checked (STM
-levels, the scene list, profile defaults), the dataset as they open it (pair lists, the views a scene's pairs
-name), seeds per purpose, identity records compared as JSON, and the JSON-lines log beside an output file.
+levels, the scene list, profile defaults), the dataset as they open it (and the views a scene's pairs name),
+seeds per purpose, and the JSON-lines log beside an output file.
 
 Reproducibility and reuse: every random choice comes from ``numpy.random.default_rng([seed, purpose])``
 (:func:`purpose_rng`) or a torch generator seeded from the seed (:func:`purpose_seed`), so a CPU run is
@@ -23,9 +23,6 @@ from common.datasets import MVSDataset
 from common.errors import DataError
 from stylegen.vgg import CHANNELS, RGB_LEVEL
 
-# MVSDataset exposes a scene's pair lists only through its samples' sources, num_views - 1 of them: opened with
-# this many views, a sample lists every source of its pair.txt entry (real pair files hold 10).
-ALL_SOURCES_VIEWS = 64
 PURPOSE_HELD_OUT, PURPOSE_POOL, PURPOSE_CROPS, PURPOSE_EVAL, PURPOSE_SAMPLES, PURPOSE_INIT = range(6)
 
 
@@ -85,15 +82,6 @@ def check_positive(**values: float) -> None:
 def open_dataset(data: Path, list_name: str, layout: str = "auto", **options: Any) -> MVSDataset:
     """The dataset without GT (no stage here reads it); DataError for bad data, before any work."""
     return MVSDataset(data, list_name=list_option(list_name), layout=layout, load_depth=False, **options)
-
-
-def pair_lists(dataset: MVSDataset) -> dict[str, dict[int, tuple[int, ...]]]:
-    """Per scene, reference -> its usable pair.txt sources, of a dataset opened with ``num_views`` =
-    :data:`ALL_SOURCES_VIEWS` (so that its samples list every source)."""
-    pairs: dict[str, dict[int, tuple[int, ...]]] = {}
-    for scene, ref, sources, _ in dataset.keys:
-        pairs.setdefault(scene, {})[ref] = tuple(dict.fromkeys(sources))  # drops pick_sources' padding
-    return pairs
 
 
 def scene_views(pairs: Mapping[int, Sequence[int]]) -> list[int]:

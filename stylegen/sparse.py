@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from common.errors import DataError
 from common.io import Camera, PairEntry, atomic_path
-from stylegen.options import ALL_SOURCES_VIEWS, open_dataset, pair_lists, scene_views
+from stylegen.options import open_dataset, scene_views
 
 _WORKER = Path(__file__).with_name("_colmap_worker.py")
 _FEW_VIEWS = 5  # up to this many views, two-view tracks are kept by default (COLMAP drops them otherwise)
@@ -444,8 +444,8 @@ def build_sparse(
     """Triangulate (or reuse the cache of) every scene of the list: ``out_dir/{scene}.npz`` from the images
     of ``light`` at their own size, every view of the scene's pair lists, the cameras at that size and the
     pairs (used when ``options.pair_guided``). A scene lacking the light is a DataError before any work."""
-    dataset = open_dataset(data, list_name, layout, num_views=ALL_SOURCES_VIEWS, lights=light)
-    pairs = pair_lists(dataset)
+    dataset = open_dataset(data, list_name, layout, lights=light)
+    pairs = {scene: dataset.pairs(scene) for scene in dataset.scenes}
     reports = []
     for scene in tqdm(dataset.scenes, desc="sparse scenes", leave=False):
         views = scene_views(pairs[scene])
