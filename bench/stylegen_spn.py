@@ -5,7 +5,7 @@ and the best of the repeats in seconds (after one warm-up run). Cases:
 - infer: SPN (guidance net + 4-direction propagation of 3 channels) on one H x W view (default 640x512),
   torch.inference_mode; also its two parts separately.
 - train: forward + backward of spn_loss on N views of a crop (default 3 views of 128x128, C = 3).
-- scan: forward + backward of the propagation alone for C = 32 at 256x256 (the figure in method.md).
+- scan: forward + backward of the propagation alone for C = 32 at 256x256 (the figure in docs/method.md#scan-speed).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Speed and memory of one FULL semi-supervised training step (trainer.loop.train_step), batch 1, 3 views.
+"""Speed and memory of one FULL semi-supervised training step (trainer.objective.train_step), batch 1, 3 views.
 
 Run: ``.venv/bin/python -m bench.train_semi [--size 160x128|640x512] [--steps 3] [--warmup 1] [--device cpu]``.
 A step is what `trainer fit` runs with all four terms of Eq. 13: the unlabeled sample's clean pass

@@ -12,7 +12,7 @@ means, the feature term divided by the mean square of F(I) so that lambda means 
 (pretrained and random VGGs have features of different scales). lambda = ``FEATURE_WEIGHT`` = 0.1 by
 default: pixel fidelity first (the MVS geometry lives in the pixels); on the demo data 0.1 gave slightly
 higher PSNR than 1 or 0 after short training. Plain Adam on the whole deep decoder is badly conditioned
-(method.md: 15.6 dB for the one-conv relu1_1 decoder), so each level is trained as:
+(docs/method.md#random-encoder-experiment: 15.6 dB for the one-conv relu1_1 decoder), so each level is trained as:
 
 1. level 1: the output conv in closed form (least squares on relu1_1 features, ``fit_output_conv``);
 2. level k >= 2, warm start: stages k-1 .. 1 copied from the trained decoder k-1; then

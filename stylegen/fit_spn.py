@@ -3,7 +3,8 @@
 Its input is the auto-encoder's own distortion, :func:`reconstruct`: the image through the AE's decoders coarse
 to fine (deepest level first), each level encoding the previous level's output and decoding it again, WITHOUT
 the WCT; i.e. what ``wct.stylize`` does with alpha = 0, so the SPN learns to undo what the decoders do to an
-image (method.md: most of the geometry loss comes from the decoders). Guide and target are the original images.
+image (docs/method.md#random-encoder-experiment: most of the geometry loss comes from the decoders). Guide and
+target are the original images.
 One sample (reference + sources of a pair.txt entry, one light) per step, drawn with a seeded generator; one
 random crop offset shared by its views. The sparse term uses the COLMAP points of the sample's scene
 (``stylegen sparse``) seen in the reference and in each source view (:func:`crop_correspondences`); a scene

@@ -49,7 +49,7 @@ from common.json_values import canonical_json
 DIRECTIONS = ("LR", "RL", "TB", "BT")
 CHECKPOINT_FORMAT = "sda-mvs/spn"
 CHECKPOINT_VERSION = 2  # 2: bounded gates (GuidanceNet); version 1 files (tanh gates) are refused
-# Least weight the input keeps in every scan step (bounded_gates); measured on the demo data, see stylegen.fitting.
+# Least weight the input keeps in every scan step (bounded_gates); measured on the demo data, see stylegen.fit_spn.SPN_LR.
 MIN_INPUT_WEIGHT = 0.1
 
 # ---------------------------------------------------------------------------------------------- scan

@@ -1,7 +1,8 @@
 """The STM encoder: VGG19 ``features`` cut at relu5_1, with taps at relu1_1 .. relu5_1.
 
 Levels: 1..5 name relu{k}_1 (64/128/256/512/512 channels, strides 1/2/4/8/16); level 0 (``RGB_LEVEL``) is
-the image itself (3 channels, stride 1), the "WCT on raw RGB" floor of method.md, which needs no network.
+the image itself (3 channels, stride 1), the "WCT on raw RGB" floor (docs/method.md#rgb-wct-floor), which needs
+no network.
 
 The module indices equal torchvision's ``vgg19().features`` (conv ``features.{i}.weight/bias`` for
 i = 0, 2, 5, 7, 10, 12, 14, 16, 19, 21, 23, 25, 28), so torchvision's ``vgg19-dcbb9e9d.pth`` loads directly;

@@ -29,7 +29,7 @@ def reference_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def casmvsnet_fixture(reference_dir: Path) -> dict:
-    """Official CasMVSNet weights, inputs and outputs (formats.md, "Fixture")."""
+    """Official CasMVSNet weights, inputs and outputs (docs/formats.md#fixture)."""
     return torch.load(reference_dir / "casmvsnet-fixture.pt", weights_only=True)
 
 

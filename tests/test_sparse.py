@@ -301,7 +301,7 @@ def test_duplicate_observations_keep_the_best_reprojection():
 
 
 def test_colmap_never_loads_into_the_calling_process(plane, tmp_path):
-    """Regression for pycolmap.md gotcha 1: after importing stylegen.sparse and triangulating a scene, the
+    """Regression for docs/pycolmap.md#import-order-crash: after importing stylegen.sparse and triangulating a scene, the
     process still writes PNGs and gzip data (pycolmap, which breaks both, ran in a child process)."""
     for v in (0, 1):
         write_cam(tmp_path / f"{v}_cam.txt", plane["cameras"][v])

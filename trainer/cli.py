@@ -97,7 +97,7 @@ def fit(
     """Train CasMVSNet with the SDA-MVS objective, L = L_sup + L_photo + 0.1 L_consis + 1.0 L_style.
 
     Each step draws a labeled batch (and its style variant) and an unlabeled batch.
-    An epoch is one pass over the larger stream, the smaller one cycled (see trainer.loop).
+    An epoch is one pass over the larger stream, the smaller one cycled (see trainer.schedule).
     Writes log.jsonl, config.json and checkpoints (model_{epoch:06d}.ckpt, last.ckpt) to --out.
     Exit status 1 for bad input, 3 when the loss stays non-finite; --resume continues a run.
     """

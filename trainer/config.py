@@ -97,7 +97,7 @@ class FitConfig:
         {}, OBJECTIVE, "AugmentConfig fields (config file [augment] table only).", cli=False
     )
 
-    epochs: int = option(16, OPTIM, "Epochs; an epoch is one pass over the larger stream (see trainer.loop).")
+    epochs: int = option(16, OPTIM, "Epochs; an epoch is one pass over the larger stream (see trainer.schedule).")
     lr: float = option(1e-3, OPTIM, "Adam learning rate.")
     milestones: tuple[float, ...] = option((10, 12, 14), OPTIM, "Epochs after which the lr is multiplied by gamma.")
     lr_gamma: float = option(0.5, OPTIM, "lr factor at each milestone.")
