@@ -264,12 +264,12 @@ def render_cloud(
     """Render a point cloud from one of the scene's cameras (z-buffered splats), optionally coloured by error."""
     from common.options import parse_size
     from trainer.pictures import BACKGROUNDS, render_cloud_files
-    from trainer.predict import open_dataset
+    from trainer.predict import open_with_size_hint
 
     with refuse_bad_input():
         if background not in BACKGROUNDS:
             raise ValueError(f"--background must be one of {sorted(BACKGROUNDS)}, got {background!r}")
-        dataset = open_dataset(
+        dataset = open_with_size_hint(
             data,
             "pass --size WxH (multiples of 32) to render at another size",
             list_name=None,

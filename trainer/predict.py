@@ -130,7 +130,7 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def open_dataset(data: str | Path, hint: str, **kwargs) -> MVSDataset:
+def open_with_size_hint(data: str | Path, hint: str, **kwargs) -> MVSDataset:
     """``MVSDataset(data, **kwargs)``; when a scene's image size is no multiple of 32, the DataError gets
     ``hint`` (what option sets the size) appended."""
     try:
@@ -333,7 +333,7 @@ def predict_dataset(
     checkpoint_sha = _sha256(Path(checkpoint))
     layout = detect_layout(data)
     interval_scale = LAYOUTS[layout].interval_scale
-    dataset = open_dataset(
+    dataset = open_with_size_hint(
         data,
         "With no --size and no --profile, predict runs at each scene's own image size: pass --size WxH "
         "(multiples of 32) or --profile dtu|blendedmvs|tnt.",
@@ -452,7 +452,7 @@ def fuse_predictions(
 
 # ----------------------------------------------------------------------------------------- evaluate
 
-Protocol = Literal["auto", "dtu", "tnt"]
+EvalProtocol = Literal["auto", "dtu", "tnt"]
 DEPTH_NOTE = "GT depth resized to the prediction's size by nearest neighbour (as CasMVSNet's per-stage GT)"
 
 
@@ -464,7 +464,7 @@ class EvalSettings:
     scene's cloud metrics, a missing PLY in an explicit ``clouds`` folder is an error."""
 
     clouds: Path | None = None
-    protocol: Protocol = "auto"
+    protocol: EvalProtocol = "auto"
     tau: float | None = None
     dtu_gt: Path | None = None
     spacing: float = 0.2
