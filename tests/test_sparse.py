@@ -8,6 +8,7 @@ K shift and the keypoint shift are left out, a slip that the reprojection check 
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
 import subprocess
 import sys
@@ -301,8 +302,8 @@ def test_duplicate_observations_keep_the_best_reprojection():
 
 
 def test_colmap_never_loads_into_the_calling_process(plane, tmp_path):
-    """Regression for docs/pycolmap.md#import-order-crash: after importing stylegen.sparse and triangulating a scene, the
-    process still writes PNGs and gzip data (pycolmap, which breaks both, ran in a child process)."""
+    """Regression for docs/pycolmap.md#import-order-crash: after importing stylegen.sparse and triangulating a
+    scene, the process still writes PNGs and gzip data (pycolmap, which breaks both, ran in a child process)."""
     for v in (0, 1):
         write_cam(tmp_path / f"{v}_cam.txt", plane["cameras"][v])
     script = f"""
@@ -325,8 +326,13 @@ print("points", scene.num_points)
 
 
 def test_importing_pycolmap_first_breaks_png_writing(tmp_path):
-    """Documents why COLMAP runs in a child process: with pycolmap 4.2.1 here, ``import pycolmap`` before cv2
-    aborts the first PNG write ("free(): invalid pointer" in deflateEnd); Python's gzip after it deadlocks."""
+    """Why COLMAP runs in a child process: with pycolmap 4.1.x and 4.2.x (the builds docs/pycolmap.md names),
+    ``import pycolmap`` before cv2 aborts the first PNG write ("free(): invalid pointer" in deflateEnd) or hangs
+    in the abort handler. Fails when such a build writes the PNG after all (the note is then wrong); skipped
+    for other builds."""
+    version = importlib.metadata.version("pycolmap")
+    if not version.startswith(("4.1.", "4.2.")):
+        pytest.skip(f"pycolmap {version}: docs/pycolmap.md records the crash for 4.1.x and 4.2.x only")
     script = (
         f"import pycolmap, cv2, numpy; cv2.imwrite({str(tmp_path / 'x.png')!r}, numpy.zeros((8, 8, 3), numpy.uint8))"
     )
@@ -334,6 +340,4 @@ def test_importing_pycolmap_first_breaks_png_writing(tmp_path):
         proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     except subprocess.TimeoutExpired:
         return  # hung in the abort handler: crashed all the same
-    if proc.returncode == 0:
-        pytest.xfail("this pycolmap build does not crash on a PNG write after its import")
-    assert proc.returncode != 0
+    assert proc.returncode != 0, f"pycolmap {version} wrote a PNG after its import: {proc.stdout}{proc.stderr}"
