@@ -132,22 +132,42 @@ def test_detect_layout(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------------------- samples
 
 
-def test_generic_sample_shapes_dtypes_and_collate(tmp_path: Path) -> None:
-    write_generic_scene(tmp_path / "sceneA", views=4)
-    ds = MVSDataset(tmp_path, list_name=None, num_views=3)
+def four_view_generic(root: Path) -> MVSDataset:
+    """A generic scene "sceneA" of 4 views at 96x64 (depth 501 everywhere), opened with 3 views per sample."""
+    write_generic_scene(root / "sceneA", views=4)
+    return MVSDataset(root, list_name=None, num_views=3)
+
+
+def test_generic_dataset_lists_one_sample_per_view(tmp_path: Path) -> None:
+    ds = four_view_generic(tmp_path)
     assert (ds.layout, ds.scenes, len(ds), ds.has_depth) == ("generic", ["sceneA"], 4, True)
-    s = ds[1]
+    assert ds.keys[1] == ("sceneA", 1, (2, 3), 0)
+
+
+def test_generic_sample_images_are_float_in_unit_range(tmp_path: Path) -> None:
+    s = four_view_generic(tmp_path)[1]
     assert s["imgs"].shape == (3, 3, 64, 96) and s["imgs"].dtype == torch.float32
     assert s["imgs"].min() >= 0.0 and s["imgs"].max() <= 1.0
+
+
+def test_generic_sample_stage_tensors_have_the_stage_sizes(tmp_path: Path) -> None:
+    s = four_view_generic(tmp_path)[1]
     for stage, (h, w) in zip(("stage1", "stage2", "stage3"), ((16, 24), (32, 48), (64, 96)), strict=True):
         assert s["proj_matrices"][stage].shape == (3, 2, 4, 4) and s["proj_matrices"][stage].dtype == torch.float32
         assert s["depth"][stage].shape == (h, w) and s["mask"][stage].shape == (h, w)
         assert s["depth"][stage].dtype == torch.float32 and s["mask"][stage].dtype == torch.float32
     assert torch.all(s["depth"]["stage3"] == 501.0) and torch.all(s["mask"]["stage1"] == 1.0)
     assert s["depth_values"].shape == (192,) and s["depth_values"].dtype == torch.float32
+
+
+def test_generic_sample_names_its_scene_views_light_and_unit(tmp_path: Path) -> None:
+    s = four_view_generic(tmp_path)[1]
     assert (s["scene"], s["ref_view"], s["light"], s["unit_id"]) == ("sceneA", 1, 0, "sceneA/00000001")
     assert s["src_views"].tolist() == [2, 3] and s["src_views"].dtype == torch.int64
-    assert ds.keys[1] == ("sceneA", 1, (2, 3), 0)
+
+
+def test_generic_samples_collate_into_a_batch(tmp_path: Path) -> None:
+    ds = four_view_generic(tmp_path)
     batch = default_collate([ds[0], ds[1]])
     assert batch["imgs"].shape == (2, 3, 3, 64, 96) and batch["proj_matrices"]["stage2"].shape == (2, 3, 2, 4, 4)
     assert batch["unit_id"] == ["sceneA/00000000", "sceneA/00000001"]
@@ -261,27 +281,46 @@ def test_generic_scene_lists(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------------------------- DTU
 
 
+def dtu_first_sample(root: Path) -> dict:
+    """Sample 0 of a 3-view DTU training layout written under ``root`` (raw depth: 1 + 1000*row + col)."""
+    write_dtu(root, views=3)
+    ds = MVSDataset(root, list_name=None, lights=3)
+    assert ds.layout == "dtu_train" and len(ds) == 3
+    return ds[0]
+
+
 def test_dtu_raw_depth_is_halved_and_centre_cropped(tmp_path: Path) -> None:
-    write_dtu(tmp_path, views=3)
     raw = raw_depth()
     assert np.array_equal(cv2.resize(raw, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_NEAREST), raw[::2, ::2])
-    ds = MVSDataset(tmp_path, list_name=None, lights=3)
-    assert ds.layout == "dtu_train" and len(ds) == 3
-    s = ds[0]
-    depth, mask = s["depth"]["stage3"].numpy(), s["mask"]["stage3"].numpy()
+    s = dtu_first_sample(tmp_path)
+    depth = s["depth"]["stage3"].numpy()
     assert depth.shape == (32, 64)
     # image pixel (row i, col j) <- halved (i + 6, j + 8) <- raw (2i + 12, 2j + 16); value 1 + 1000*row + col
     assert depth[0, 0] == 12017 and depth[31, 51] == 74119 and depth[10, 40] == 32097
+    assert np.array_equal(halve_and_crop(np.zeros((1200, 1600)), 640, 512), np.zeros((512, 640)))
+
+
+def test_dtu_invalid_depth_visual_masks_the_depth_out(tmp_path: Path) -> None:
+    s = dtu_first_sample(tmp_path)
+    depth, mask = s["depth"]["stage3"].numpy(), s["mask"]["stage3"].numpy()
     # depth_visual is 10 (invalid) on raw columns >= 120, i.e. halved columns >= 60, i.e. image columns >= 52
     assert mask[:, 52:].sum() == 0 and mask[:, :52].min() == 1 and np.all(depth[:, 52:] == 0)
+
+
+def test_dtu_coarse_stage_depths_subsample_the_fine_one(tmp_path: Path) -> None:
+    s = dtu_first_sample(tmp_path)
+    depth = s["depth"]["stage3"].numpy()
     assert np.array_equal(s["depth"]["stage1"].numpy(), depth[::4, ::4])
     assert np.array_equal(s["depth"]["stage2"].numpy(), depth[::2, ::2])
-    # the cams hold K at a quarter of the image: stage 1 is the file's K, stage 3 four times it
+
+
+def test_dtu_cams_hold_k_at_a_quarter_of_the_image(tmp_path: Path) -> None:
+    """Stage 1's K is the file's, stage 3's four times it; the hypotheses are the cam's range, interval x 1.06."""
+    s = dtu_first_sample(tmp_path)
     k_file = make_cam(0, 64, 32).scaled(0.25, 0.25).intrinsic
     assert np.allclose(s["proj_matrices"]["stage1"][0, 1, :3, :3].numpy(), k_file)
     assert np.allclose(s["proj_matrices"]["stage3"][0, 1, :3, :3].numpy(), k_file * [[4], [4], [1]])
     assert np.allclose(s["depth_values"].numpy(), 425 + 2.5 * 1.06 * np.arange(192))
-    assert np.array_equal(halve_and_crop(np.zeros((1200, 1600)), 640, 512), np.zeros((512, 640)))
 
 
 def test_dtu_quarter_depth_fallback(tmp_path: Path) -> None:

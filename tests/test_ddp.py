@@ -63,9 +63,7 @@ def test_two_gloo_ranks_match_one_process_accumulating_two(synth_root, inputs, t
     assert ranks[0].keys() == ranks[1].keys() == reference.keys()
     for name in reference:
         assert torch.equal(ranks[0][name], ranks[1][name]), name
-    max_diff = max((ranks[0][name] - reference[name]).abs().max().item() for name in reference)
-    print(f"DDP (2 ranks) vs 1 process x accumulate 2: max parameter difference {max_diff:.3g}")
-    assert max_diff <= 1e-6  # the same bits where gloo sums two ranks as one process sums two micro-batches
+        assert torch.equal(ranks[0][name], reference[name]), name  # gloo's sum of 2 ranks = 2 micro-batches' sum
     assert [r["step"] for r in read_log(tmp_path / "ddp")] == [1, 2, 3]  # rank 0 alone wrote it
     assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["config.json", "last.ckpt", "log.jsonl"]
 

@@ -128,11 +128,17 @@ def test_style_draw_is_a_pure_function_and_variants_differ() -> None:
 # ------------------------------------------------------------------------------------------ the render
 
 
-def test_render_writes_what_the_trainer_reads(inputs: RenderInputs, rendered: Path) -> None:
+def trainer_view(inputs: RenderInputs, rendered: Path) -> tuple[Split, MVSDataset, ShardReader]:
+    """The split, its labeled samples and the shards as the trainer opens them (its checks: size, views, split,
+    every sample)."""
     config = FitConfig(data=str(inputs.data), split=str(inputs.split), shards=str(rendered), size=SIZE, num_views=3)
     split = read_split(inputs.split)
     labeled = MVSDataset(inputs.data, units=split.labeled, size=SIZE, num_views=3)
-    reader = open_shards(config, split, labeled)  # the trainer's checks: size, views, split, every sample
+    return split, labeled, open_shards(config, split, labeled)
+
+
+def test_render_manifest_is_what_the_trainer_reads(inputs: RenderInputs, rendered: Path) -> None:
+    split, labeled, reader = trainer_view(inputs, rendered)
     manifest = reader.manifest
     assert manifest.split_fingerprint == split_fingerprint(split)
     assert manifest.dataset_fingerprint == split.fingerprint and manifest.variants == 2
@@ -140,7 +146,10 @@ def test_render_writes_what_the_trainer_reads(inputs: RenderInputs, rendered: Pa
     assert [len(s["samples"]) for s in manifest.shards] == [3] * 6 + [2]  # 20 samples in chunks of 3
     assert manifest.config["identity"]["levels"] == [2, 1] and manifest.config["identity"]["gpm"] is True
 
-    # one sample against a direct computation of Eq. 9 + 11 from the dataset's images
+
+def test_rendered_samples_equal_a_direct_eq9_eq11_computation(inputs: RenderInputs, rendered: Path) -> None:
+    """Two samples, both variants, against Eq. 9 + 11 computed from the dataset's images, style drawn as planned."""
+    split, labeled, reader = trainer_view(inputs, rendered)
     ae = load_autoencoder(inputs.ae)
     spn = load_spn(inputs.spn, "cpu", expected_ae_id=ae.ae_id).spn
     everything = MVSDataset(inputs.data, size=SIZE, num_views=3, load_depth=False)
@@ -160,7 +169,9 @@ def test_render_writes_what_the_trainer_reads(inputs: RenderInputs, rendered: Pa
                 expected = spn(stylize(ae.encoder, ae.decoders, sample["imgs"], style, (2, 1)), sample["imgs"])
             np.testing.assert_array_equal(stored.images, to_uint8(expected.clamp(0, 1).permute(0, 2, 3, 1).numpy()))
 
-    figures = manifest.figures
+
+def test_render_manifest_holds_the_figures(rendered: Path) -> None:
+    figures = read_manifest(rendered).figures
     assert len(figures["measured_samples"]) == 8 and figures["encoder"] == "random"
     for mode in ("rgb", "stm", "stm+gpm"):
         assert set(figures["style"][mode]) >= {"lab_mean", "lab_cov", "texture_gram", "encoder_gram_relu1_1"}
@@ -169,6 +180,8 @@ def test_render_writes_what_the_trainer_reads(inputs: RenderInputs, rendered: Pa
     assert sift["original"] > 0 and figures["geometry"]["colmap_points"]["counts"]["original"] > 0
     assert len(figures["verdicts"]) == 4 and figures["render_seconds_per_view"] > 0
 
+
+def test_render_preview_sheet_has_four_columns_of_views(rendered: Path) -> None:
     (sheet,) = sorted((rendered / "preview").glob("*.png"))
     image = cv2.imread(str(sheet))
     assert image.shape[1] == 4 * 64 and (image.shape[0] - 3 * 64) in range(8, 40)

@@ -122,26 +122,34 @@ def world_points(depth: np.ndarray, cam) -> np.ndarray:
 # ----------------------------------------------------------------------------------------- the layouts
 
 
-def test_generic_layout_files_and_readback(generic: Path) -> None:
-    v, lights, w, h = TEST.views, TEST.lights, TEST.width, TEST.height
-    names = [f"scene{i:03d}" for i in range(TEST.scenes)]
+SCENE_NAMES = [f"scene{i:03d}" for i in range(TEST.scenes)]
+
+
+def test_generic_layout_writes_exactly_the_expected_files(generic: Path) -> None:
     expected = {"synth.json"} | {f"lists/{s}.txt" for s in ("train", "val", "test")}
-    for s in names:
+    for s in SCENE_NAMES:
         expected |= {f"{s}/pair.txt", f"{s}/gt/points.ply", f"{s}/gt/obs_mask.npz"}
-        for i in range(v):
+        for i in range(TEST.views):
             expected |= {f"{s}/cams/{i:08d}_cam.txt", f"{s}/depths/{i:08d}.pfm", f"{s}/masks/{i:08d}.png"}
-            expected |= {f"{s}/images/{i:08d}_{k}.png" for k in range(lights)}
+            expected |= {f"{s}/images/{i:08d}_{k}.png" for k in range(TEST.lights)}
     assert set(_files(generic)) == expected
 
-    lists = {k: (generic / "lists" / f"{k}.txt").read_text().split() for k in ("train", "val", "test")}
-    assert all(lists.values()) and sorted(sum(lists.values(), [])) == names
 
+def test_generic_lists_hold_every_scene_once(generic: Path) -> None:
+    lists = {k: (generic / "lists" / f"{k}.txt").read_text().split() for k in ("train", "val", "test")}
+    assert all(lists.values()) and sorted(sum(lists.values(), [])) == SCENE_NAMES
+
+
+def test_synth_record_holds_the_config_version_and_distinct_styles(generic: Path) -> None:
     record = json.loads((generic / "synth.json").read_text())
     assert record["config"] == dataclasses.asdict(TEST) and record["version"] == VERSION
     assert len({s["style"]["family"] for s in record["scenes"]}) == TEST.scenes  # styles differ on purpose
-    rig = make_rig(TEST)
-    rng_depth = record["rig"]
-    for s in names:
+
+
+def test_generic_pairs_and_cameras_are_the_rig_with_the_recorded_depth_range(generic: Path) -> None:
+    v, w, h = TEST.views, TEST.width, TEST.height
+    rig, rng_depth = make_rig(TEST), json.loads((generic / "synth.json").read_text())["rig"]
+    for s in SCENE_NAMES:
         pairs = read_pair(generic / s / "pair.txt", num_views=v)
         assert [p.ref for p in pairs] == list(range(v))
         for view in range(v):
@@ -152,14 +160,29 @@ def test_generic_layout_files_and_readback(generic: Path) -> None:
                 rng_depth["depth_min"], rng_depth["depth_interval"], 192
             )  # fmt: skip
             assert cam.depth_max == pytest.approx(cam.depth_end(192, 1.06), abs=1e-6)
-            depth = read_pfm(generic / s / "depths" / f"{view:08d}.pfm", expected_shape=(h, w))
+
+
+def test_generic_depths_fill_the_masks_within_the_depth_range(generic: Path) -> None:
+    for s in SCENE_NAMES:
+        for view in range(TEST.views):
+            cam = read_cam(generic / s / "cams" / f"{view:08d}_cam.txt")
+            depth = read_pfm(generic / s / "depths" / f"{view:08d}.pfm", expected_shape=(TEST.height, TEST.width))
             valid = depth > 0
             assert valid.mean() > 0.5
             np.testing.assert_array_equal(read_mask(generic / s / "masks" / f"{view:08d}.png"), valid)
             assert depth[valid].min() >= cam.depth_min and depth.max() <= cam.depth_max
-            images = [read_image(generic / s / "images" / f"{view:08d}_{k}.png") for k in range(lights)]
-            assert all(im.shape == (h, w, 3) for im in images)
+
+
+def test_generic_images_are_rgb_at_the_size_and_lights_differ(generic: Path) -> None:
+    for s in SCENE_NAMES:
+        for view in range(TEST.views):
+            images = [read_image(generic / s / "images" / f"{view:08d}_{k}.png") for k in range(TEST.lights)]
+            assert all(im.shape == (TEST.height, TEST.width, 3) for im in images)
             assert np.abs(images[0] - images[1]).mean() > 0.01  # the lights differ
+
+
+def test_recorded_depth_range_brackets_the_visible_depths(generic: Path) -> None:
+    rng_depth = json.loads((generic / "synth.json").read_text())["rig"]
     lo, hi = rng_depth["visible_depth_mm"]
     assert rng_depth["depth_min"] == math.floor(rng_depth["depth_min"]) and rng_depth["depth_min"] < lo
     assert hi < rng_depth["depth_max"] < hi + 0.1 * (hi - lo) + 2.5
@@ -236,23 +259,40 @@ def test_reprojection_agrees_between_views(fine: Path, capsys) -> None:
     assert agree >= 0.99 * covisible
 
 
-def test_ground_truth_cloud_and_observation_mask(generic: Path) -> None:
+def test_ground_truth_cloud_lies_on_the_surfaces_one_point_per_cube(generic: Path) -> None:
     for scene in range(TEST.scenes):
-        gt = generic / f"scene{scene:03d}" / "gt"
-        cloud = read_ply(gt / "points.ply")
+        cloud = read_ply(generic / f"scene{scene:03d}" / "gt" / "points.ply")
         assert len(cloud) > 1000 and cloud.rgb is not None and len(np.unique(cloud.rgb, axis=0)) > 100
         assert surface_residual(_objects(generic, scene), cloud.xyz.astype(np.float64)).max() < 1e-3
         grid = VoxelThinner(TEST.gt_spacing)
         cube = np.floor((cloud.xyz - grid.origin) / grid.spacing).astype(np.int64)
         assert len(np.unique(cube, axis=0)) >= 0.995 * len(cube)  # one point per cube (float32 rounding aside)
-        with np.load(gt / "obs_mask.npz") as data:
-            assert sorted(data.files) == ["mask", "origin", "plane", "voxel_size"]
-            origin, voxel, mask, plane = data["origin"], data["voxel_size"], data["mask"], data["plane"]
+
+
+def read_obs_mask(gt: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """origin, voxel_size, mask, plane of ``gt/obs_mask.npz``, which holds exactly these."""
+    with np.load(gt / "obs_mask.npz") as data:
+        assert sorted(data.files) == ["mask", "origin", "plane", "voxel_size"]
+        return data["origin"], data["voxel_size"], data["mask"], data["plane"]
+
+
+def test_observation_mask_covers_the_ground_truth_cloud(generic: Path) -> None:
+    for scene in range(TEST.scenes):
+        gt = generic / f"scene{scene:03d}" / "gt"
+        cloud = read_ply(gt / "points.ply")
+        origin, voxel, mask, _ = read_obs_mask(gt)
         assert origin.shape == (3,) and voxel.shape == () and mask.dtype == bool and mask.ndim == 3
         assert voxel == TEST.voxel_size and 0.01 < mask.mean() < 0.5
         idx = np.floor((cloud.xyz - origin) / voxel).astype(int)
         assert ((idx >= 0) & (idx < mask.shape)).all()
         assert mask[tuple(idx.T)].mean() > 0.95
+
+
+def test_observation_plane_separates_the_ground_from_the_objects(generic: Path) -> None:
+    for scene in range(TEST.scenes):
+        gt = generic / f"scene{scene:03d}" / "gt"
+        cloud = read_ply(gt / "points.ply")
+        plane = read_obs_mask(gt)[3]
         above = cloud.xyz @ plane[:3] + plane[3] > 0
         assert 0.2 < above.mean() < 0.95  # objects and backdrop above, the ground below
         assert cloud.xyz[~above, 2].max() <= GROUND_MARGIN and (above | (cloud.xyz[:, 2] > 1e-3)).any()
