@@ -11,6 +11,7 @@ import torch
 
 from trainer.augment import (
     AugmentConfig,
+    ViewParams,
     adjust_contrast,
     adjust_saturation,
     augment_views,
@@ -139,19 +140,37 @@ def test_contrast_and_saturation_formulas():
             torch.testing.assert_close(saturation[n, v], luma[n, v] + f * (x[n, v] - luma[n, v]))
 
 
-def test_drawn_parameters_respect_the_config():
-    config = AugmentConfig(brightness=0.3, hue=0.1, gamma=(0.7, 1.4), blur_prob=0.25, blur_sigma=(0.2, 1.5))
-    params = draw_params(40, 50, config, torch.Generator().manual_seed(8))
+DRAW_CONFIG = AugmentConfig(brightness=0.3, hue=0.1, gamma=(0.7, 1.4), blur_prob=0.25, blur_sigma=(0.2, 1.5))
+
+
+def drawn() -> ViewParams:
+    """Parameters of 40 x 50 images under :data:`DRAW_CONFIG`, seed 8."""
+    return draw_params(40, 50, DRAW_CONFIG, torch.Generator().manual_seed(8))
+
+
+def test_drawn_colour_jitter_stays_in_its_ranges():
+    params = drawn()
     assert params.brightness.shape == (40, 50)
     assert params.brightness.min() >= 0.7 and params.brightness.max() <= 1.3
     assert params.contrast.min() >= 0.8 and params.contrast.max() <= 1.2
     assert params.hue.abs().max() <= 2 * math.pi * 0.1
+
+
+def test_drawn_gamma_is_log_uniform_in_its_range():
+    params = drawn()
     assert params.gamma.min() >= 0.7 and params.gamma.max() <= 1.4
     assert abs(params.gamma.log().mean() - 0.5 * math.log(0.98)) < 0.015  # log-uniform: centred on sqrt(0.7 * 1.4)
+
+
+def test_drawn_blur_has_its_probability_and_sigma_range():
+    params = drawn()
     blurred = params.blur_sigma > 0
     assert 0.2 < blurred.double().mean() < 0.3
     assert params.blur_sigma[blurred].min() >= 0.2 and params.blur_sigma.max() <= 1.5
-    assert (params.noise_std == 0).all()
+
+
+def test_no_noise_is_drawn_when_the_config_has_none():
+    assert (drawn().noise_std == 0).all()
 
 
 @pytest.mark.parametrize(

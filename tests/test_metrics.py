@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -238,30 +239,43 @@ def test_unit_mismatch_is_detected(tmp_path):
     depth_counts(pred * 3, gt, mask, [2.0], path)  # a bad prediction, not a unit mismatch
 
 
-def test_depth_scene_files_pooling_and_gt_resize(tmp_path):
+def two_scene_results(root: Path) -> tuple[dict, dict]:
+    """Scene "s" (view 0: 4 valid pixels; view 1: 5 pixels, error 2.5 each, GT at twice the size, resized
+    by nearest neighbour; interval 2.5) and scene "t" (one view, error 2.5, interval 5) evaluated from files."""
     pred, gt, mask = _gt_and_pred()
-    write_pfm(prediction_paths(tmp_path, "s", 0).depth, pred)
-    write_pfm(prediction_paths(tmp_path, "s", 1).depth, gt + 2.5)  # 5 valid pixels, error 2.5 each
-    big_gt = np.repeat(np.repeat(gt, 2, axis=0), 2, axis=1)  # view 1's GT at twice the size: nearest resize
+    write_pfm(prediction_paths(root, "s", 0).depth, pred)
+    write_pfm(prediction_paths(root, "s", 1).depth, gt + 2.5)
+    big_gt = np.repeat(np.repeat(gt, 2, axis=0), 2, axis=1)
 
     def ground_truth(view):
         return (gt, mask) if view == 0 else (big_gt, None)
 
-    r = evaluate_depth_scene(tmp_path, "s", [0, 1], ground_truth, depth_interval=2.5)
+    s = evaluate_depth_scene(root, "s", [0, 1], ground_truth, depth_interval=2.5)
+    write_pfm(prediction_paths(root, "t", 0).depth, gt + 2.5)
+    t = evaluate_depth_scene(root, "t", [0], lambda v: (gt, None), depth_interval=5.0)
+    return s, t
+
+
+def test_depth_scene_pools_its_views_with_the_gt_resized(tmp_path):
+    r, _ = two_scene_results(tmp_path)
     assert r["thresholds"] == pytest.approx([2.0, 4.0, 8.0]) and r["threshold_intervals"] == [0.8, 1.6, 3.2]
     assert [v["n_valid"] for v in r["views"]] == [4, 5]
     assert r["views"][1]["within"] == pytest.approx([0.0, 1.0, 1.0])
     assert r["n_valid"] == 9 and r["mae"] == pytest.approx((19 + 12.5) / 9)
     assert r["within"] == pytest.approx([1 / 9, 7 / 9, 8 / 9])
 
-    write_pfm(prediction_paths(tmp_path, "t", 0).depth, gt + 2.5)
-    other = evaluate_depth_scene(tmp_path, "t", [0], lambda v: (gt, None), depth_interval=5.0)
-    overall = merge_depth_results([r, other])
+
+def test_merged_depth_results_pool_scenes_of_different_intervals(tmp_path):
+    overall = merge_depth_results(list(two_scene_results(tmp_path)))
     assert overall["n_valid"] == 14 and overall["thresholds"] is None and overall["depth_interval"] is None
     assert overall["within"][0] == pytest.approx((1 + 5) / 14)  # 2.5 <= 0.8 * 5 in scene t
+
+
+def test_depth_results_print_as_a_table_and_save_as_strict_json(tmp_path):
+    r, other = two_scene_results(tmp_path)
     text = format_table([r, other])
     assert "overall (pooled)" in text and "<= 0.8 int." in text
-    json.dumps([r, other, overall], allow_nan=False)
+    json.dumps([r, other, merge_depth_results([r, other])], allow_nan=False)
 
 
 def test_format_table_for_clouds():

@@ -66,22 +66,36 @@ def predicted(data: Path, checkpoints: dict[str, Path], tmp_path_factory: pytest
     return out
 
 
-def test_every_file_at_the_input_size(predicted: Path, data: Path):
+def test_depth_and_confidence_are_at_the_input_size_and_in_range(predicted: Path):
     for view in VIEWS:
         paths = view_outputs(predicted, SCENE, view)
         depth, confidence = read_pfm(paths.depth), read_pfm(paths.confidence)
         assert depth.shape == confidence.shape == (64, 64)
         assert np.isfinite(depth).all() and (depth > 0).all()
         assert ((confidence >= 0) & (confidence <= 1 + 1e-6)).all()
-        cam, source = read_cam(paths.cam), read_cam(data / SCENE / "cams" / f"{view:08d}_cam.txt")
+
+
+def test_written_cams_are_the_sources_at_the_native_size(predicted: Path, data: Path):
+    for view in VIEWS:
+        cam = read_cam(view_outputs(predicted, SCENE, view).cam)
+        source = read_cam(data / SCENE / "cams" / f"{view:08d}_cam.txt")
         np.testing.assert_allclose(cam.intrinsic, source.intrinsic, rtol=1e-9)  # native size: K unchanged
         np.testing.assert_allclose(cam.extrinsic, source.extrinsic, rtol=1e-9)
         assert (cam.depth_min, cam.depth_interval) == (source.depth_min, source.depth_interval)
+
+
+def test_reference_images_and_pictures_are_written_at_the_input_size(predicted: Path, data: Path):
+    for view in VIEWS:
+        paths = view_outputs(predicted, SCENE, view)
         # the reference image of light 0 (the lowest light), unresized
-        image = read_image(paths.image)
-        np.testing.assert_array_equal(image, read_image(data / SCENE / "images" / f"{view:08d}_0.png"))
+        np.testing.assert_array_equal(
+            read_image(paths.image), read_image(data / SCENE / "images" / f"{view:08d}_0.png")
+        )
         for png in (paths.depth_png, paths.confidence_png):
             assert read_image(png).shape == (64, 64, 3)
+
+
+def test_prediction_folder_holds_the_test_list_samples_and_pair_file(predicted: Path, data: Path):
     assert not view_outputs(predicted, SCENE, 2).depth.exists()  # no sources left: not a sample
     assert (predicted / SCENE / "pair.txt").read_bytes() == (data / SCENE / "pair.txt").read_bytes()
     assert sorted(p.name for p in predicted.iterdir()) == [SCENE]  # the test list only
