@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from common.errors import DataError
 from common.io import atomic_path
+from common.seeding import seeded_generator
 from stylegen.vgg import (
     BLOCK_CONVS,
     CHANNELS,
@@ -127,14 +128,10 @@ class Decoder(nn.Module):
         return self.stages["1"].first
 
 
-def _seed_for(seed: int, level: int) -> int:
-    return int(np.random.SeedSequence([seed, level]).generate_state(1)[0])
-
-
 def new_decoder(level: int, seed: int) -> Decoder:
-    """A decoder with He-normal weights (drawn contiguous, seeded by (seed, level)) and zero biases."""
+    """A decoder with He-normal weights (drawn contiguous, seeded by (seed, "decoder", level)) and zero biases."""
     decoder = Decoder(level)
-    gen = torch.Generator().manual_seed(_seed_for(seed, level))
+    gen = seeded_generator(seed, "decoder", level)
     with torch.no_grad():
         for module in decoder.modules():
             if isinstance(module, nn.Conv2d):

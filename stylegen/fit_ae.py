@@ -25,6 +25,7 @@ from common.errors import DataError
 from common.io import read_image
 from common.json_values import canonical_json, same_json
 from common.options import select_device
+from common.seeding import derive_seed, seeded_rng
 from stylegen.decoder import crop_sampler, load_autoencoder, reconstruction_psnr, save_autoencoder
 from stylegen.decoder import train_decoders as run_decoder_training
 from stylegen.options import (
@@ -37,8 +38,6 @@ from stylegen.options import (
     default_log,
     jsonl_log,
     open_dataset,
-    purpose_rng,
-    purpose_seed,
     resolve_profile,
     scene_views,
 )
@@ -114,10 +113,10 @@ def _ae_images(
     paths = sorted({dataset.image_path(s, v, light) for s, light in scene_lights for v in scene_views(pairs[s])})
     if settings.held_out >= len(paths):
         raise ValueError(f"held_out {settings.held_out} leaves no training image of the {len(paths)} in the list")
-    order = purpose_rng(settings.seed, PURPOSE_HELD_OUT).permutation(len(paths))
+    order = seeded_rng(settings.seed, PURPOSE_HELD_OUT).permutation(len(paths))
     held, pool = sorted(order[: settings.held_out]), order[settings.held_out :]
     if 0 < settings.max_images < len(pool):
-        pool = purpose_rng(settings.seed, PURPOSE_POOL).choice(pool, settings.max_images, replace=False)
+        pool = seeded_rng(settings.seed, PURPOSE_POOL).choice(pool, settings.max_images, replace=False)
     chosen = [paths[i] for i in sorted(pool)]
     train = [read_image(p) for p in tqdm(chosen, desc="reading images", leave=False, disable=not progress)]
     small = [(p, im.shape) for p, im in zip(chosen, train, strict=True) if min(im.shape[:2]) < settings.crop]
@@ -162,7 +161,7 @@ def fit_autoencoder(
         decoders = run_decoder_training(
             encoder,
             crop_sampler(
-                train, (settings.crop, settings.crop), settings.batch, purpose_seed(settings.seed, PURPOSE_CROPS)
+                train, (settings.crop, settings.crop), settings.batch, derive_seed(settings.seed, PURPOSE_CROPS)
             ),
             settings.levels,
             settings.steps_per_level,
@@ -173,7 +172,7 @@ def fit_autoencoder(
             progress=progress,
         )
         sampler = crop_sampler(
-            held, (settings.crop, settings.crop), settings.batch, purpose_seed(settings.seed, PURPOSE_EVAL)
+            held, (settings.crop, settings.crop), settings.batch, derive_seed(settings.seed, PURPOSE_EVAL)
         )
         psnr = reconstruction_psnr(encoder, decoders, [sampler() for _ in range(AE_EVAL_BATCHES)], torch_device)
         metrics = {

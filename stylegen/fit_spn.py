@@ -38,6 +38,7 @@ from common.errors import DataError
 from common.io import read_image
 from common.json_values import same_json
 from common.options import select_device
+from common.seeding import derive_seed, seeded_rng
 from common.units import unit_id
 from stylegen.decoder import Decoder, load_autoencoder
 from stylegen.options import (
@@ -50,8 +51,6 @@ from stylegen.options import (
     default_log,
     jsonl_log,
     open_dataset,
-    purpose_rng,
-    purpose_seed,
     resolve_profile,
     stm_levels,
 )
@@ -216,7 +215,7 @@ def _held_out_samples(dataset: MVSDataset, count: int, seed: int) -> tuple[list[
     sample that shares no image (scene, view, light) with them."""
     if count >= len(dataset):
         raise ValueError(f"held_out {count} leaves no training sample of the {len(dataset)} in the list")
-    held = sorted(int(i) for i in purpose_rng(seed, PURPOSE_HELD_OUT).permutation(len(dataset))[:count])
+    held = sorted(int(i) for i in seeded_rng(seed, PURPOSE_HELD_OUT).permutation(len(dataset))[:count])
     images = {(s, v, light) for s, r, src, light in (dataset.keys[i] for i in held) for v in (r, *src)}
     train = [
         i for i, (s, r, src, light) in enumerate(dataset.keys) if not any((s, v, light) in images for v in (r, *src))
@@ -229,7 +228,7 @@ def _held_out_samples(dataset: MVSDataset, count: int, seed: int) -> tuple[list[
 def new_spn(seed: int) -> SPN:
     """An SPN with PyTorch's default initialisation drawn from ``seed`` (the global RNG is left untouched)."""
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(purpose_seed(seed, PURPOSE_INIT))
+        torch.manual_seed(derive_seed(seed, PURPOSE_INIT))
         return SPN()
 
 
@@ -358,7 +357,7 @@ def _train_spn(
     """The optimisation loop: Adam, cosine decay to lr / 100, gradient norm clipped at 1; returns the log."""
     optimiser = torch.optim.Adam(spn.parameters(), lr=settings.lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, settings.steps, eta_min=settings.lr / 100)
-    rng = purpose_rng(settings.seed, PURPOSE_SAMPLES)
+    rng = seeded_rng(settings.seed, PURPOSE_SAMPLES)
     history = []
     start = time.perf_counter()
     spn.train()

@@ -2,9 +2,8 @@
 levels, the scene list, profile defaults), the dataset as they open it (and the views a scene's pairs name),
 seeds per purpose, and the JSON-lines log beside an output file.
 
-Reproducibility and reuse: every random choice comes from ``numpy.random.default_rng([seed, purpose])``
-(:func:`purpose_rng`) or a torch generator seeded from the seed (:func:`purpose_seed`), so a CPU run is
-repeated exactly. AE.pt and SPN.pt record every option (``config``) and what the result depends on; when the
+Reproducibility and reuse: every random choice is seeded by the run's seed and its purpose (a ``PURPOSE_*``
+name) through :mod:`common.seeding`, so a CPU run is repeated exactly. AE.pt and SPN.pt record every option (``config``) and what the result depends on; when the
 file exists and that matches the request (:func:`common.json_values.same_json`) the stage is skipped (``force`` retrains).
 """
 
@@ -17,13 +16,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from common.datasets import MVSDataset
 from common.errors import DataError
 from stylegen.vgg import CHANNELS, RGB_LEVEL
 
-PURPOSE_HELD_OUT, PURPOSE_POOL, PURPOSE_CROPS, PURPOSE_EVAL, PURPOSE_SAMPLES, PURPOSE_INIT = range(6)
+# The keys (after the run's seed) of stylegen's random draws (common.seeding.derive_seed).
+PURPOSE_HELD_OUT, PURPOSE_POOL, PURPOSE_CROPS, PURPOSE_EVAL = "held-out", "pool", "crops", "eval"
+PURPOSE_SAMPLES, PURPOSE_INIT = "samples", "init"
 
 
 # ---------------------------------------------------------------------------------------------- options
@@ -90,16 +89,6 @@ def scene_views(pairs: Mapping[int, Sequence[int]]) -> list[int]:
 
 
 # ------------------------------------------------------------------------------------- seeds, records, logs
-
-
-def purpose_seed(seed: int, purpose: int) -> int:
-    """An int seed for one purpose, derived from the run's seed."""
-    return int(np.random.SeedSequence([seed, purpose]).generate_state(1)[0])
-
-
-def purpose_rng(seed: int, purpose: int) -> np.random.Generator:
-    """The numpy Generator of one purpose, derived from the run's seed."""
-    return np.random.default_rng([seed, purpose])
 
 
 @dataclass(frozen=True)

@@ -19,8 +19,6 @@ and workers: :mod:`stylegen.render_run`; the figures: :mod:`stylegen.measure`; c
 
 from __future__ import annotations
 
-import hashlib
-import json
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -36,6 +34,7 @@ from common.io import Camera, to_uint8
 from common.json_values import canonical_json
 from common.options import parse_size, select_device
 from common.scene_checks import check_size
+from common.seeding import seeded_rng
 from common.shards import StyleSample, sample_name
 from common.splits import check_split, read_split, split_fingerprint
 from common.units import unit_id
@@ -133,14 +132,13 @@ class StyleJob:
 def style_choice(seed: int, key: StyleKey, variant: int, count: int) -> int:
     """Index (0..count-1) of the style of ``variant`` of sample ``key``: a pure function of its arguments.
 
-    A numpy Generator seeded from sha256 of (seed, key) permutes the ``count`` styles; variant k takes the
-    k-th (cycling when K > count), so a sample's variants use distinct styles where there are enough.
+    A numpy Generator seeded by (seed, "render-style", scene, reference view, light) (:mod:`common.seeding`)
+    permutes the ``count`` styles; variant k takes the k-th (cycling when K > count), so a sample's variants
+    use distinct styles where there are enough.
     """
     if count < 1:
         raise ValueError("no style to choose from")
-    text = json.dumps(["stylegen-render-style", int(seed), key[0], int(key[1]), int(key[2])])
-    digest = hashlib.sha256(text.encode()).digest()
-    order = np.random.default_rng(int.from_bytes(digest[:16], "little")).permutation(count)
+    order = seeded_rng(int(seed), "render-style", key[0], int(key[1]), int(key[2])).permutation(count)
     return int(order[variant % count])
 
 

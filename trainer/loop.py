@@ -38,6 +38,7 @@ from common.distributed import Process, start_process
 from common.errors import DataError
 from common.io import write_text_atomic
 from common.precision import amp_dtype
+from common.seeding import seeded_generator
 from common.threads import intra_op_threads
 from trainer.augment import augment_views
 from trainer.checkpoint import (
@@ -54,7 +55,7 @@ from trainer.losses import TERM_NAMES
 from trainer.model import CascadeMVSNet, load_checkpoint
 from trainer.objective import MicroBatch, SemiSupervisedObjective, train_step
 from trainer.runlog import RunLog, finite_or_none
-from trainer.schedule import BatchPlan, LrSchedule, micro_batches, seeded_generator, steps_per_epoch
+from trainer.schedule import BatchPlan, LrSchedule, micro_batches, steps_per_epoch
 
 CONFIG_NAME = "config.json"
 

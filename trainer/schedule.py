@@ -18,7 +18,7 @@ The lr is CasMVSNet's WarmupMultiStepLR as a pure function of the global step (0
 included), milestones given in epochs and turned into steps.
 
 Randomness: every shuffle, style-variant choice and augmentation is a pure function of (seed, stream,
-epoch/cycle, global step, micro-batch slot) through explicit generators (:func:`seeded_generator`), so a
+epoch/cycle, global step, micro-batch slot) through explicit generators (:func:`common.seeding.seeded_generator`), so a
 resumed run is exact by construction; the global RNG states are saved and restored as well (rank 0's,
 :mod:`trainer.checkpoint`).
 """
@@ -26,8 +26,6 @@ resumed run is exact by construction; the global RNG states are saved and restor
 from __future__ import annotations
 
 import bisect
-import hashlib
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -35,22 +33,8 @@ from typing import Any
 
 import torch
 
+from common.seeding import derive_seed, seeded_generator
 from trainer.config import FitConfig
-
-# ------------------------------------------------------------------------------------------- randomness
-
-
-def derive_seed(seed: int, *keys: object) -> int:
-    """A 63-bit seed that is a pure function of ``seed`` and ``keys`` (JSON-able): sha256, not Python's
-    salted hash, so every process and every run agrees."""
-    digest = hashlib.sha256(json.dumps([seed, *keys]).encode()).digest()
-    return int.from_bytes(digest[:8], "little") >> 1
-
-
-def seeded_generator(seed: int, *keys: object) -> torch.Generator:
-    """A CPU torch.Generator seeded with :func:`derive_seed` (``seed``, ``keys``)."""
-    return torch.Generator().manual_seed(derive_seed(seed, *keys))
-
 
 # ------------------------------------------------------------------------------------- streams, epochs
 
