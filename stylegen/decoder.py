@@ -12,7 +12,7 @@ means, the feature term divided by the mean square of F(I) so that lambda means 
 (pretrained and random VGGs have features of different scales). lambda = ``FEATURE_WEIGHT`` = 0.1 by
 default: pixel fidelity first (the MVS geometry lives in the pixels); on the demo data 0.1 gave slightly
 higher PSNR than 1 or 0 after short training. Plain Adam on the whole deep decoder is badly conditioned
-(method.md: 15.6 dB for the one-conv relu1_1 decoder), so each level is trained as:
+(docs/method.md#random-encoder-experiment: 15.6 dB for the one-conv relu1_1 decoder), so each level is trained as:
 
 1. level 1: the output conv in closed form (least squares on relu1_1 features, ``fit_output_conv``);
 2. level k >= 2, warm start: stages k-1 .. 1 copied from the trained decoder k-1; then
@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from common.errors import DataError
 from common.io import atomic_path
+from common.seeding import seeded_generator
 from stylegen.vgg import (
     BLOCK_CONVS,
     CHANNELS,
@@ -127,14 +128,10 @@ class Decoder(nn.Module):
         return self.stages["1"].first
 
 
-def _seed_for(seed: int, level: int) -> int:
-    return int(np.random.SeedSequence([seed, level]).generate_state(1)[0])
-
-
 def new_decoder(level: int, seed: int) -> Decoder:
-    """A decoder with He-normal weights (drawn contiguous, seeded by (seed, level)) and zero biases."""
+    """A decoder with He-normal weights (drawn contiguous, seeded by (seed, "decoder", level)) and zero biases."""
     decoder = Decoder(level)
-    gen = torch.Generator().manual_seed(_seed_for(seed, level))
+    gen = seeded_generator(seed, "decoder", level)
     with torch.no_grad():
         for module in decoder.modules():
             if isinstance(module, nn.Conv2d):

@@ -23,11 +23,12 @@ from tqdm import tqdm
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
+from common.json_values import canonical_json, same_json
 from common.options import bounded, check_bounds, select_device
+from common.seeding import derive_seed, seeded_rng
 from stylegen.decoder import crop_sampler, load_autoencoder, reconstruction_psnr, save_autoencoder
 from stylegen.decoder import train_decoders as run_decoder_training
 from stylegen.options import (
-    ALL_SOURCES_VIEWS,
     PURPOSE_CROPS,
     PURPOSE_EVAL,
     PURPOSE_HELD_OUT,
@@ -37,11 +38,6 @@ from stylegen.options import (
     default_log,
     jsonl_log,
     open_dataset,
-    pair_lists,
-    plain_json,
-    purpose_rng,
-    purpose_seed,
-    same_json,
     scene_views,
     settings_from_profile,
 )
@@ -106,10 +102,10 @@ def _ae_images(
     paths = sorted({dataset.image_path(s, v, light) for s, light in scene_lights for v in scene_views(pairs[s])})
     if settings.held_out >= len(paths):
         raise ValueError(f"held_out {settings.held_out} leaves no training image of the {len(paths)} in the list")
-    order = purpose_rng(settings.seed, PURPOSE_HELD_OUT).permutation(len(paths))
+    order = seeded_rng(settings.seed, PURPOSE_HELD_OUT).permutation(len(paths))
     held, pool = sorted(order[: settings.held_out]), order[settings.held_out :]
     if 0 < settings.max_images < len(pool):
-        pool = purpose_rng(settings.seed, PURPOSE_POOL).choice(pool, settings.max_images, replace=False)
+        pool = seeded_rng(settings.seed, PURPOSE_POOL).choice(pool, settings.max_images, replace=False)
     chosen = [paths[i] for i in sorted(pool)]
     train = [read_image(p) for p in tqdm(chosen, desc="reading images", leave=False, disable=not progress)]
     small = [(p, im.shape) for p, im in zip(chosen, train, strict=True) if min(im.shape[:2]) < settings.crop]
@@ -137,8 +133,8 @@ def fit_autoencoder(
     dataset and encoder, unless ``force``. DataError / ValueError for bad input before training starts.
     """
     torch_device = select_device(device)
-    dataset = open_dataset(data, settings.list_name, layout, num_views=ALL_SOURCES_VIEWS)
-    pairs = pair_lists(dataset)
+    dataset = open_dataset(data, settings.list_name, layout)
+    pairs = {scene: dataset.pairs(scene) for scene in dataset.scenes}
     vgg_path = None if vgg_weights is None else Path(vgg_weights).resolve()
     encoder, info = load_encoder(vgg_path, settings.seed)
     identity = _identity_ae(settings, dataset.fingerprint(), info.to_dict())
@@ -146,7 +142,7 @@ def fit_autoencoder(
         return FitOutcome(out, True, metrics)
     train, held = _ae_images(dataset, pairs, settings, progress)
     log_path = log or default_log(out)
-    config = plain_json({**asdict(settings), "data": str(data), "vgg_weights": None if vgg_path is None else str(vgg_path),
+    config = canonical_json({**asdict(settings), "data": str(data), "vgg_weights": None if vgg_path is None else str(vgg_path),
                      "device": str(torch_device), "log": str(log_path), "identity": identity})  # fmt: skip
     start = time.perf_counter()
     with jsonl_log(log_path) as write:
@@ -154,7 +150,7 @@ def fit_autoencoder(
         decoders = run_decoder_training(
             encoder,
             crop_sampler(
-                train, (settings.crop, settings.crop), settings.batch, purpose_seed(settings.seed, PURPOSE_CROPS)
+                train, (settings.crop, settings.crop), settings.batch, derive_seed(settings.seed, PURPOSE_CROPS)
             ),
             settings.levels,
             settings.steps_per_level,
@@ -165,7 +161,7 @@ def fit_autoencoder(
             progress=progress,
         )
         sampler = crop_sampler(
-            held, (settings.crop, settings.crop), settings.batch, purpose_seed(settings.seed, PURPOSE_EVAL)
+            held, (settings.crop, settings.crop), settings.batch, derive_seed(settings.seed, PURPOSE_EVAL)
         )
         psnr = reconstruction_psnr(encoder, decoders, [sampler() for _ in range(AE_EVAL_BATCHES)], torch_device)
         metrics = {

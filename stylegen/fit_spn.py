@@ -3,7 +3,8 @@
 Its input is the auto-encoder's own distortion, :func:`reconstruct`: the image through the AE's decoders coarse
 to fine (deepest level first), each level encoding the previous level's output and decoding it again, WITHOUT
 the WCT; i.e. what ``wct.stylize`` does with alpha = 0, so the SPN learns to undo what the decoders do to an
-image (method.md: most of the geometry loss comes from the decoders). Guide and target are the original images.
+image (docs/method.md#random-encoder-experiment: most of the geometry loss comes from the decoders). Guide and
+target are the original images.
 One sample (reference + sources of a pair.txt entry, one light) per step, drawn with a seeded generator; one
 random crop offset shared by its views. The sparse term uses the COLMAP points of the sample's scene
 (``stylegen sparse``) seen in the reference and in each source view (:func:`crop_correspondences`); a scene
@@ -35,7 +36,10 @@ from tqdm import tqdm
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
+from common.json_values import same_json
 from common.options import bounded, check_bounds, select_device
+from common.seeding import derive_seed, seeded_rng
+from common.units import unit_id
 from stylegen.decoder import Decoder, load_autoencoder
 from stylegen.options import (
     PURPOSE_HELD_OUT,
@@ -47,9 +51,6 @@ from stylegen.options import (
     default_log,
     jsonl_log,
     open_dataset,
-    purpose_rng,
-    purpose_seed,
-    same_json,
     settings_from_profile,
     stm_levels,
 )
@@ -204,7 +205,7 @@ def _held_out_samples(dataset: MVSDataset, count: int, seed: int) -> tuple[list[
     sample that shares no image (scene, view, light) with them."""
     if count >= len(dataset):
         raise ValueError(f"held_out {count} leaves no training sample of the {len(dataset)} in the list")
-    held = sorted(int(i) for i in purpose_rng(seed, PURPOSE_HELD_OUT).permutation(len(dataset))[:count])
+    held = sorted(int(i) for i in seeded_rng(seed, PURPOSE_HELD_OUT).permutation(len(dataset))[:count])
     images = {(s, v, light) for s, r, src, light in (dataset.keys[i] for i in held) for v in (r, *src)}
     train = [
         i for i, (s, r, src, light) in enumerate(dataset.keys) if not any((s, v, light) in images for v in (r, *src))
@@ -217,7 +218,7 @@ def _held_out_samples(dataset: MVSDataset, count: int, seed: int) -> tuple[list[
 def new_spn(seed: int) -> SPN:
     """An SPN with PyTorch's default initialisation drawn from ``seed`` (the global RNG is left untouched)."""
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(purpose_seed(seed, PURPOSE_INIT))
+        torch.manual_seed(derive_seed(seed, PURPOSE_INIT))
         return SPN()
 
 
@@ -346,7 +347,7 @@ def _train_spn(
     """The optimisation loop: Adam, cosine decay to lr / 100, gradient norm clipped at 1; returns the log."""
     optimiser = torch.optim.Adam(spn.parameters(), lr=settings.lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, settings.steps, eta_min=settings.lr / 100)
-    rng = purpose_rng(settings.seed, PURPOSE_SAMPLES)
+    rng = seeded_rng(settings.seed, PURPOSE_SAMPLES)
     history = []
     start = time.perf_counter()
     spn.train()
@@ -372,7 +373,7 @@ def _train_spn(
         optimiser.step()
         record = {"step": step, "loss": float(loss.detach()), "dense": parts.dense, "sparse": parts.sparse,
                   "points": parts.num_points, "lr": scheduler.get_last_lr()[0],
-                  "sample": f"{scene}/{views[0]:08d}/{light}", "seconds": round(time.perf_counter() - start, 2)}  # fmt: skip
+                  "sample": f"{unit_id(scene, views[0])}/{light}", "seconds": round(time.perf_counter() - start, 2)}  # fmt: skip
         scheduler.step()
         write({"event": "step", **record})
         history.append(record)

@@ -1,11 +1,10 @@
 """What the stylegen commands (fit-ae, sparse, fit-spn, render) share: their options as read and checked (STM
-levels, the scene list, settings over a profile's table), the dataset as they open it (pair lists, the views a scene's pairs
-name), seeds per purpose, identity records compared as JSON, and the JSON-lines log beside an output file.
+levels, the scene list, settings over a profile's table), the dataset as they open it (and the views a scene's pairs
+name), seeds per purpose, and the JSON-lines log beside an output file.
 
-Reproducibility and reuse: every random choice comes from ``numpy.random.default_rng([seed, purpose])``
-(:func:`purpose_rng`) or a torch generator seeded from the seed (:func:`purpose_seed`), so a CPU run is
-repeated exactly. AE.pt and SPN.pt record every option (``config``) and what the result depends on; when the
-file exists and that matches the request (:func:`same_json`) the stage is skipped (``force`` retrains).
+Reproducibility and reuse: every random choice is seeded by the run's seed and its purpose (a ``PURPOSE_*``
+name) through :mod:`common.seeding`, so a CPU run is repeated exactly. AE.pt and SPN.pt record every option (``config``) and what the result depends on; when the
+file exists and that matches the request (:func:`common.json_values.same_json`) the stage is skipped (``force`` retrains).
 """
 
 from __future__ import annotations
@@ -18,18 +17,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-import numpy as np
-
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.profiles import Command, convert_value, profile_table
 from stylegen.vgg import CHANNELS, RGB_LEVEL
 
-# MVSDataset exposes a scene's pair lists only through its samples' sources, num_views - 1 of them: opened with
-# this many views, a sample lists every source of its pair.txt entry (real pair files hold 10).
-ALL_SOURCES_VIEWS = 64
 S = TypeVar("S")
-PURPOSE_HELD_OUT, PURPOSE_POOL, PURPOSE_CROPS, PURPOSE_EVAL, PURPOSE_SAMPLES, PURPOSE_INIT = range(6)
+# The keys (after the run's seed) of stylegen's random draws (common.seeding.derive_seed).
+PURPOSE_HELD_OUT, PURPOSE_POOL, PURPOSE_CROPS, PURPOSE_EVAL = "held-out", "pool", "crops", "eval"
+PURPOSE_SAMPLES, PURPOSE_INIT = "samples", "init"
 
 
 # ---------------------------------------------------------------------------------------------- options
@@ -101,41 +97,12 @@ def open_dataset(data: Path, list_name: str, layout: str = "auto", **options: An
     return MVSDataset(data, list_name=list_option(list_name), layout=layout, load_depth=False, **options)
 
 
-def pair_lists(dataset: MVSDataset) -> dict[str, dict[int, tuple[int, ...]]]:
-    """Per scene, reference -> its usable pair.txt sources, of a dataset opened with ``num_views`` =
-    :data:`ALL_SOURCES_VIEWS` (so that its samples list every source)."""
-    pairs: dict[str, dict[int, tuple[int, ...]]] = {}
-    for scene, ref, sources, _ in dataset.keys:
-        pairs.setdefault(scene, {})[ref] = tuple(dict.fromkeys(sources))  # drops pick_sources' padding
-    return pairs
-
-
 def scene_views(pairs: Mapping[int, Sequence[int]]) -> list[int]:
     """Every view a scene's pair lists name, sorted."""
     return sorted(set(pairs) | {s for sources in pairs.values() for s in sources})
 
 
 # ------------------------------------------------------------------------------------- seeds, records, logs
-
-
-def purpose_seed(seed: int, purpose: int) -> int:
-    """An int seed for one purpose, derived from the run's seed."""
-    return int(np.random.SeedSequence([seed, purpose]).generate_state(1)[0])
-
-
-def purpose_rng(seed: int, purpose: int) -> np.random.Generator:
-    """The numpy Generator of one purpose, derived from the run's seed."""
-    return np.random.default_rng([seed, purpose])
-
-
-def plain_json(record: Mapping[str, Any]) -> dict[str, Any]:
-    """``record`` as JSON would give it back (tuples become lists), as recorded in AE.pt and SPN.pt."""
-    return json.loads(json.dumps(record))
-
-
-def same_json(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
-    """Equal as JSON (tuples and lists alike)."""
-    return plain_json(a) == plain_json(b)
 
 
 @dataclass(frozen=True)

@@ -19,8 +19,6 @@ and workers: :mod:`stylegen.render_run`; the figures: :mod:`stylegen.measure`; c
 
 from __future__ import annotations
 
-import hashlib
-import json
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -33,10 +31,13 @@ import torch
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import Camera, to_uint8
+from common.json_values import canonical_json
 from common.options import Layout, bounded, check_bounds, check_choice, check_device_name, parse_size, select_device
 from common.scene_checks import check_size
+from common.seeding import seeded_rng
 from common.shards import StyleSample, sample_name
 from common.splits import check_split, read_split, split_fingerprint
+from common.units import unit_id
 from stylegen.decoder import AutoEncoder, load_autoencoder
 from stylegen.options import parse_levels, settings_from_profile, stm_levels
 from stylegen.spn import SPN, load_spn
@@ -132,14 +133,13 @@ class StyleJob:
 def style_choice(seed: int, key: StyleKey, variant: int, count: int) -> int:
     """Index (0..count-1) of the style of ``variant`` of sample ``key``: a pure function of its arguments.
 
-    A numpy Generator seeded from sha256 of (seed, key) permutes the ``count`` styles; variant k takes the
-    k-th (cycling when K > count), so a sample's variants use distinct styles where there are enough.
+    A numpy Generator seeded by (seed, "render-style", scene, reference view, light) (:mod:`common.seeding`)
+    permutes the ``count`` styles; variant k takes the k-th (cycling when K > count), so a sample's variants
+    use distinct styles where there are enough.
     """
     if count < 1:
         raise ValueError("no style to choose from")
-    text = json.dumps(["stylegen-render-style", int(seed), key[0], int(key[1]), int(key[2])])
-    digest = hashlib.sha256(text.encode()).digest()
-    order = np.random.default_rng(int.from_bytes(digest[:16], "little")).permutation(count)
+    order = seeded_rng(int(seed), "render-style", key[0], int(key[1]), int(key[2])).permutation(count)
     return int(order[variant % count])
 
 
@@ -284,11 +284,6 @@ def uint8_views(images: torch.Tensor) -> list[np.ndarray]:
     return [to_uint8(im.permute(1, 2, 0).numpy()) for im in images]
 
 
-def canonical_json(value: Any) -> Any:
-    """The JSON round trip of ``value`` (tuples -> lists, int keys -> str): what a file read back compares equal to."""
-    return json.loads(json.dumps(value, sort_keys=True))
-
-
 def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
     """Read and check everything a render needs before any work; DataError naming the file otherwise.
 
@@ -302,8 +297,8 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
     check_split(split, samples.fingerprint(), inputs.split)
     keys = sorted({StyleKey(s, r, light) for s, r, _, light in samples.keys})
     labeled_units, unlabeled_units = set(split.labeled), set(split.unlabeled)
-    labeled = [k for k in keys if f"{k[0]}/{k[1]:08d}" in labeled_units]
-    styles = [k for k in keys if f"{k[0]}/{k[1]:08d}" in unlabeled_units]
+    labeled = [k for k in keys if unit_id(k.scene, k.ref_view) in labeled_units]
+    styles = [k for k in keys if unit_id(k.scene, k.ref_view) in unlabeled_units]
     if not labeled:
         raise DataError(inputs.split, f"none of its {len(split.labeled)} labeled units has a sample in {inputs.data}")
     if not styles:

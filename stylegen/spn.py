@@ -44,11 +44,12 @@ from torch import nn
 from common.errors import DataError
 from common.geometry import normalize_pixels
 from common.io import atomic_path
+from common.json_values import canonical_json
 
 DIRECTIONS = ("LR", "RL", "TB", "BT")
 CHECKPOINT_FORMAT = "sda-mvs/spn"
 CHECKPOINT_VERSION = 2  # 2: bounded gates (GuidanceNet); version 1 files (tanh gates) are refused
-# Least weight the input keeps in every scan step (bounded_gates); measured on the demo data, see stylegen.fitting.
+# Least weight the input keeps in every scan step (bounded_gates); measured on the demo data, see stylegen.fit_spn.SPN_LR.
 MIN_INPUT_WEIGHT = 0.1
 
 # ---------------------------------------------------------------------------------------------- scan
@@ -445,8 +446,8 @@ def save_spn(path: str | Path, spn: SPN, ae_id: str, config: Mapping[str, Any], 
         "version": CHECKPOINT_VERSION,
         "ae_id": str(ae_id),
         "model": dict(spn.hparams),
-        "config": json.loads(json.dumps(config)),
-        "metrics": json.loads(json.dumps(metrics)),
+        "config": canonical_json(config),
+        "metrics": canonical_json(metrics),
         "state_dict": {k: v.detach().cpu() for k, v in spn.state_dict().items()},
     }
     with atomic_path(path) as tmp:

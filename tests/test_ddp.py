@@ -56,20 +56,14 @@ def test_two_gloo_ranks_match_one_process_accumulating_two(synth_root, inputs, t
     ddp = build_config(cli=settings(synth_root, tmp_path / "ddp", **common))
     single = build_config(cli=settings(synth_root, tmp_path / "single", accumulate=2, **common))
     context = mp.start_processes(worker, args=(ddp, free_port(), tmp_path), nprocs=2, join=False, start_method="spawn")
-    threads = torch.get_num_threads()
-    try:
-        reference = dict(fit(single).model.named_parameters())  # meanwhile, on the other core
-    finally:
-        torch.set_num_threads(threads)
+    reference = dict(fit(single).model.named_parameters())  # meanwhile, on the other core
     while not context.join():
         pass
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1)]
     assert ranks[0].keys() == ranks[1].keys() == reference.keys()
     for name in reference:
         assert torch.equal(ranks[0][name], ranks[1][name]), name
-    max_diff = max((ranks[0][name] - reference[name]).abs().max().item() for name in reference)
-    print(f"DDP (2 ranks) vs 1 process x accumulate 2: max parameter difference {max_diff:.3g}")
-    assert max_diff <= 1e-6  # the same bits where gloo sums two ranks as one process sums two micro-batches
+        assert torch.equal(ranks[0][name], reference[name]), name  # gloo's sum of 2 ranks = 2 micro-batches' sum
     assert [r["step"] for r in read_log(tmp_path / "ddp")] == [1, 2, 3]  # rank 0 alone wrote it
     assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["config.json", "last.ckpt", "log.jsonl"]
 

@@ -23,6 +23,8 @@ from common.datasets import MVSDataset
 from common.io import read_image, to_uint8
 from common.shards import MANIFEST_NAME, ShardReader, read_manifest, shard_name
 from common.splits import Split, make_split, read_split, split_fingerprint, write_split
+from common.threads import intra_op_threads
+from common.units import unit_id
 from stylegen.cli import app
 from stylegen.decoder import crop_sampler, load_autoencoder, save_autoencoder, train_decoders
 from stylegen.measure import (
@@ -56,21 +58,13 @@ REPO = Path(__file__).resolve().parents[1]
 SIZE = (64, 64)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread in-process (as the subprocesses get): two OpenMP threads beside other busy processes on
-    the shared 2-core machine spin-wait and run several times slower. Restored afterwards."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
 def inputs(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> RenderInputs:
     """A 10%-V-like split (ratio 0.5 of the train list's 10 units), AE.pt with levels 1-2 (random encoder, a few
     decoder steps) and an SPN whose gate head has small random weights (so that the GPM changes the images)."""
-    torch.set_num_threads(1)
     folder = tmp_path_factory.mktemp("render-inputs")
     dataset = MVSDataset(synth_root, load_depth=False, size=SIZE)
     write_split(folder / "split.json", make_split(dataset.units(), dataset.fingerprint(), 0.5, "views", 0))
@@ -78,7 +72,8 @@ def inputs(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Render
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the random-encoder warning
         encoder, info = load_encoder(None, seed=0)
-    decoders = train_decoders(encoder, crop_sampler(images, (32, 32), 4, seed=0), [1, 2], 2)
+    with intra_op_threads(1):
+        decoders = train_decoders(encoder, crop_sampler(images, (32, 32), 4, seed=0), [1, 2], 2)
     ae_id = save_autoencoder(folder / "AE.pt", info, decoders, {}, {})
     spn = SPN()
     with torch.no_grad():
@@ -105,9 +100,9 @@ def hashes(out: Path) -> list[tuple[str, str]]:
 @pytest.fixture(scope="module")
 def rendered(inputs: RenderInputs, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One complete render with the figures (COLMAP included) and one preview sheet."""
-    torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("render") / "shards"
-    run_render(inputs, options(), out, preview=1, progress=False, echo=lambda _: None)
+    with intra_op_threads(1):
+        run_render(inputs, options(), out, preview=1, progress=False, echo=lambda _: None)
     return out
 
 
@@ -133,11 +128,17 @@ def test_style_draw_is_a_pure_function_and_variants_differ() -> None:
 # ------------------------------------------------------------------------------------------ the render
 
 
-def test_render_writes_what_the_trainer_reads(inputs: RenderInputs, rendered: Path) -> None:
+def trainer_view(inputs: RenderInputs, rendered: Path) -> tuple[Split, MVSDataset, ShardReader]:
+    """The split, its labeled samples and the shards as the trainer opens them (its checks: size, views, split,
+    every sample)."""
     config = FitConfig(data=str(inputs.data), split=str(inputs.split), shards=str(rendered), size=SIZE, num_views=3)
     split = read_split(inputs.split)
     labeled = MVSDataset(inputs.data, units=split.labeled, size=SIZE, num_views=3)
-    reader = open_shards(config, split, labeled)  # the trainer's checks: size, views, split, every sample
+    return split, labeled, open_shards(config, split, labeled)
+
+
+def test_render_manifest_is_what_the_trainer_reads(inputs: RenderInputs, rendered: Path) -> None:
+    split, labeled, reader = trainer_view(inputs, rendered)
     manifest = reader.manifest
     assert manifest.split_fingerprint == split_fingerprint(split)
     assert manifest.dataset_fingerprint == split.fingerprint and manifest.variants == 2
@@ -145,7 +146,10 @@ def test_render_writes_what_the_trainer_reads(inputs: RenderInputs, rendered: Pa
     assert [len(s["samples"]) for s in manifest.shards] == [3] * 6 + [2]  # 20 samples in chunks of 3
     assert manifest.config["identity"]["levels"] == [2, 1] and manifest.config["identity"]["gpm"] is True
 
-    # one sample against a direct computation of Eq. 9 + 11 from the dataset's images
+
+def test_rendered_samples_equal_a_direct_eq9_eq11_computation(inputs: RenderInputs, rendered: Path) -> None:
+    """Two samples, both variants, against Eq. 9 + 11 computed from the dataset's images, style drawn as planned."""
+    split, labeled, reader = trainer_view(inputs, rendered)
     ae = load_autoencoder(inputs.ae)
     spn = load_spn(inputs.spn, "cpu", expected_ae_id=ae.ae_id).spn
     everything = MVSDataset(inputs.data, size=SIZE, num_views=3, load_depth=False)
@@ -156,8 +160,8 @@ def test_render_writes_what_the_trainer_reads(inputs: RenderInputs, rendered: Pa
             stored = reader.get(sample["scene"], sample["ref_view"], sample["light"], variant)
             assert style_images(reader, sample, variant).shape == sample["imgs"].shape  # views and size checked
             style_key = (stored.style_scene, stored.style_view, stored.style_light)
-            assert f"{stored.style_scene}/{stored.style_view:08d}" in split.unlabeled
-            pool = sorted(k for k in index if f"{k[0]}/{k[1]:08d}" in split.unlabeled)
+            assert unit_id(stored.style_scene, stored.style_view) in split.unlabeled
+            pool = sorted(k for k in index if unit_id(k[0], k[1]) in split.unlabeled)
             key = (sample["scene"], sample["ref_view"], sample["light"])
             assert style_key == pool[style_choice(0, key, variant, len(pool))]
             style = everything[index[style_key]]["imgs"][:1]
@@ -165,7 +169,9 @@ def test_render_writes_what_the_trainer_reads(inputs: RenderInputs, rendered: Pa
                 expected = spn(stylize(ae.encoder, ae.decoders, sample["imgs"], style, (2, 1)), sample["imgs"])
             np.testing.assert_array_equal(stored.images, to_uint8(expected.clamp(0, 1).permute(0, 2, 3, 1).numpy()))
 
-    figures = manifest.figures
+
+def test_render_manifest_holds_the_figures(rendered: Path) -> None:
+    figures = read_manifest(rendered).figures
     assert len(figures["measured_samples"]) == 8 and figures["encoder"] == "random"
     for mode in ("rgb", "stm", "stm+gpm"):
         assert set(figures["style"][mode]) >= {"lab_mean", "lab_cov", "texture_gram", "encoder_gram_relu1_1"}
@@ -174,6 +180,8 @@ def test_render_writes_what_the_trainer_reads(inputs: RenderInputs, rendered: Pa
     assert sift["original"] > 0 and figures["geometry"]["colmap_points"]["counts"]["original"] > 0
     assert len(figures["verdicts"]) == 4 and figures["render_seconds_per_view"] > 0
 
+
+def test_render_preview_sheet_has_four_columns_of_views(rendered: Path) -> None:
     (sheet,) = sorted((rendered / "preview").glob("*.png"))
     image = cv2.imread(str(sheet))
     assert image.shape[1] == 4 * 64 and (image.shape[0] - 3 * 64) in range(8, 40)

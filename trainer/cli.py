@@ -124,7 +124,7 @@ def fit(
     """Train CasMVSNet with the SDA-MVS objective, L = L_sup + L_photo + 0.1 L_consis + 1.0 L_style.
 
     Each step draws a labeled batch (and its style variant) and an unlabeled batch.
-    An epoch is one pass over the larger stream, the smaller one cycled (see trainer.loop).
+    An epoch is one pass over the larger stream, the smaller one cycled (see trainer.schedule).
     Writes log.jsonl, config.json and checkpoints (model_{epoch:06d}.ckpt, last.ckpt) to --out.
     Exit status 1 for bad input, 3 when the loss stays non-finite; --resume continues a run.
     """
@@ -323,10 +323,10 @@ def render_cloud(
     """Render a point cloud from one of the scene's cameras (z-buffered splats), optionally coloured by error."""
     from common.options import parse_size
     from trainer.pictures import render_cloud_files
-    from trainer.predict import open_dataset
+    from trainer.predict import open_with_size_hint
 
     with refuse_bad_input():
-        dataset = open_dataset(
+        dataset = open_with_size_hint(
             data,
             "pass --size WxH (multiples of 32) to render at another size",
             list_name=None,

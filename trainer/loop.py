@@ -37,6 +37,9 @@ from tqdm import tqdm
 from common.distributed import Process, start_process
 from common.errors import DataError
 from common.io import write_text_atomic
+from common.precision import amp_dtype
+from common.seeding import seeded_generator
+from common.threads import intra_op_threads
 from trainer.augment import augment_views
 from trainer.checkpoint import (
     LAST_CHECKPOINT,
@@ -52,7 +55,7 @@ from trainer.losses import TERM_NAMES
 from trainer.model import CascadeMVSNet, load_checkpoint
 from trainer.objective import MicroBatch, SemiSupervisedObjective, train_step
 from trainer.runlog import RunLog, finite_or_none
-from trainer.schedule import BatchPlan, LrSchedule, micro_batches, seeded_generator, steps_per_epoch
+from trainer.schedule import BatchPlan, LrSchedule, micro_batches, steps_per_epoch
 
 CONFIG_NAME = "config.json"
 
@@ -102,22 +105,17 @@ def build_model(config: FitConfig, load_init: bool = True) -> CascadeMVSNet:
     return model
 
 
-def amp_dtype(amp: str) -> torch.dtype | None:
-    return {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[amp]
-
-
 def fit(config: FitConfig, resume: bool = False) -> FitResult:
     """Train as ``config`` says (see the module doc); ``resume`` continues from the newest checkpoint in
     ``config.out`` (or starts fresh when there is none). Raises DataError / ValueError for bad input before
     training, :class:`NonFiniteLoss` when the run diverges."""
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
-    process = start_process(config.device)
-    try:
-        return _fit(config, resume, process)
-    finally:
-        if process.world_size > 1:
-            dist.destroy_process_group()
+    with intra_op_threads(config.threads):
+        process = start_process(config.device)
+        try:
+            return _fit(config, resume, process)
+        finally:
+            if process.world_size > 1:
+                dist.destroy_process_group()
 
 
 def _fit(config: FitConfig, resume: bool, process: Process) -> FitResult:

@@ -66,6 +66,7 @@ from common.io import (
 )
 from common.layouts import LAYOUTS, detect_layout
 from common.options import select_device
+from common.precision import Amp, amp_dtype
 from common.profiles import profile_table
 from common.scene_checks import SIZE_MULTIPLE
 from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
@@ -82,8 +83,6 @@ from trainer.metrics import (
 from trainer.model import CascadeMVSNet, load_checkpoint
 from trainer.pictures import CONFIDENCE_COLORMAP, DEPTH_COLORMAP, colorize
 
-Amp = Literal["none", "bf16", "fp16"]
-AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 NUM_DEPTHS = 192
 DEFAULT_VIEWS = 5
 SETTINGS_FILE = "predict.json"
@@ -105,9 +104,10 @@ def resolve_views_and_size(
 
 
 def _autocast(device: torch.device, amp: Amp) -> contextlib.AbstractContextManager:
-    if amp == "none" or device.type != "cuda":
+    dtype = amp_dtype(amp)
+    if dtype is None or device.type != "cuda":
         return contextlib.nullcontext()
-    return torch.autocast("cuda", dtype=AMP_DTYPES[amp])
+    return torch.autocast("cuda", dtype=dtype)
 
 
 def _sha256(path: Path) -> str:
@@ -118,7 +118,7 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def open_dataset(data: str | Path, hint: str, **kwargs) -> MVSDataset:
+def open_with_size_hint(data: str | Path, hint: str, **kwargs) -> MVSDataset:
     """``MVSDataset(data, **kwargs)``; when a scene's image size is no multiple of 32, the DataError gets
     ``hint`` (what option sets the size) appended."""
     try:
@@ -321,7 +321,7 @@ def predict_dataset(
     checkpoint_sha = _sha256(Path(checkpoint))
     layout = detect_layout(data)
     interval_scale = LAYOUTS[layout].interval_scale
-    dataset = open_dataset(
+    dataset = open_with_size_hint(
         data,
         "With no --size and no --profile, predict runs at each scene's own image size: pass --size WxH "
         "(multiples of 32) or --profile dtu|blendedmvs|tnt.",
@@ -440,7 +440,7 @@ def fuse_predictions(
 
 # ----------------------------------------------------------------------------------------- evaluate
 
-Protocol = Literal["auto", "dtu", "tnt"]
+EvalProtocol = Literal["auto", "dtu", "tnt"]
 DEPTH_NOTE = "GT depth resized to the prediction's size by nearest neighbour (as CasMVSNet's per-stage GT)"
 
 
@@ -452,7 +452,7 @@ class EvalSettings:
     scene's cloud metrics, a missing PLY in an explicit ``clouds`` folder is an error."""
 
     clouds: Path | None = None
-    protocol: Protocol = "auto"
+    protocol: EvalProtocol = "auto"
     tau: float | None = None
     dtu_gt: Path | None = None
     spacing: float = 0.2
