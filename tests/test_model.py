@@ -17,11 +17,14 @@ from trainer.model import (
     ConvBnReLU3d,
     DeconvBnReLU3d,
     VarianceVolume,
+    conv3d_by_halves,
+    conv_transpose3d_by_halves,
     count_parameters,
     full_range_hypotheses,
     load_checkpoint,
     local_hypotheses,
     photometric_confidence,
+    takes_native_conv3d,
     variance_volume,
 )
 
@@ -248,6 +251,30 @@ def test_depth_last_deconv_block_is_the_plain_conv_transpose3d():
     torch.testing.assert_close(ours, depth_last(plain))
     grad_ours, grad_plain = (torch.autograd.grad(y.square().sum(), block.conv.weight)[0] for y in (ours, plain))
     torch.testing.assert_close(grad_ours, grad_plain)
+
+
+@pytest.mark.parametrize(("stride", "rows"), [(1, 2), (1, 6), (2, 4), (2, 8), ("transposed", 2), ("transposed", 6)])
+def test_convolution_by_halves_equals_the_plain_one_with_its_gradients(stride, rows):
+    gen = torch.Generator().manual_seed(7)
+    x = torch.randn(1, 3, rows, 5, 6, generator=gen, dtype=torch.float64, requires_grad=True)
+    if stride == "transposed":
+        weight = torch.randn(3, 4, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+        ours = conv_transpose3d_by_halves(x, weight)
+        plain = F.conv_transpose3d(x, weight, stride=2, padding=1, output_padding=1)
+    else:
+        weight = torch.randn(4, 3, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+        ours, plain = conv3d_by_halves(x, weight, stride), F.conv3d(x, weight, stride=stride, padding=1)
+    torch.testing.assert_close(ours, plain)
+    upstream = torch.randn(plain.shape, generator=gen, dtype=torch.float64)
+    grads = [torch.autograd.grad((y * upstream).sum(), (x, weight)) for y in (ours, plain)]
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_small_batch_one_volumes_avoid_the_native_cpu_kernel():
+    assert takes_native_conv3d(torch.zeros(1, 8, 32, 40, 48))  # 8 * 32 * 40 = 10240 <= 20480
+    assert not takes_native_conv3d(torch.zeros(1, 8, 128, 160, 8))
+    assert not takes_native_conv3d(torch.zeros(2, 8, 32, 40, 48))  # batches > 1 take oneDNN anyway
 
 
 # ---------------------------------------------------------------------------------- hypotheses, heads

@@ -44,6 +44,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.profiler import record_function
 
 from common.errors import DataError
 from common.geometry import homography_warp, intrinsic_projection
@@ -74,6 +75,60 @@ def depth_last_kernel(weight: torch.Tensor) -> torch.Tensor:
     return weight.permute(0, 1, 3, 4, 2)
 
 
+NATIVE_CONV3D_LIMIT = 20480  # PyTorch's CPU dispatch: batch 1 and N*C*size(2)*size(3) <= this -> native kernel
+
+
+def takes_native_conv3d(volume: torch.Tensor) -> bool:
+    """Whether PyTorch's CPU dispatch would send a 3x3x3 convolution of ``volume`` (B, C, S2, S3, S4) to its
+    slow native kernel instead of oneDNN (forward and backward): CPU, batch 1 and B*C*S2*S3 at most 20480.
+    Measured on this project's CPU at 1x8x32x40x48, forward + backward 205 ms native vs 12 ms through oneDNN."""
+    b, c, s2, s3 = volume.shape[:4]
+    return volume.device.type == "cpu" and b == 1 and b * c * s2 * s3 <= NATIVE_CONV3D_LIMIT
+
+
+def conv3d_by_halves(volume: torch.Tensor, weight: torch.Tensor, stride: int) -> torch.Tensor:
+    """``F.conv3d(volume, weight, stride=stride, padding=1)`` (3x3x3 kernel, stride 1 or 2, even size(2)) as
+    one convolution of a batch twice as large: the two halves of ``volume`` along dim 2, each with the rows
+    of its neighbour (or zero padding) it needs, so that PyTorch's CPU dispatch takes oneDNN. Same result;
+    size(2) must be a multiple of 2 * stride."""
+    rows = volume.shape[2]
+    padded = F.pad(volume, (0, 0, 0, 0, 1, 1))  # (B, C, S2 + 2, S3, S4)
+    extra = 2 if stride == 1 else 1  # halo rows a half's outputs read beyond their own
+    halves = torch.cat((padded[:, :, : rows // 2 + extra], padded[:, :, rows // 2 : rows + extra]))
+    out = F.conv3d(halves, weight, stride=stride, padding=(0, 1, 1))
+    return torch.cat(out.chunk(2), dim=2)
+
+
+def conv_transpose3d_by_halves(volume: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``F.conv_transpose3d(volume, weight, stride=2, padding=1, output_padding=1)`` (3x3x3 kernel, even
+    size(2)) as one transposed convolution of a batch twice as large (see :func:`conv3d_by_halves`): output row
+    o reads input rows (o + 1 - k) / 2, so each half needs one row past its end (the second half: zeros)."""
+    rows = volume.shape[2]
+    padded = F.pad(volume, (0, 0, 0, 0, 0, 1))  # (B, C, S2 + 1, S3, S4)
+    halves = torch.cat((padded[:, :, : rows // 2 + 1], padded[:, :, rows // 2 :]))
+    out = F.conv_transpose3d(halves, weight, stride=2, padding=(0, 1, 1), output_padding=(0, 1, 1))
+    return torch.cat(out[:, :, 1 : rows + 1].chunk(2), dim=2)
+
+
+def conv3d_depth_last(volume: torch.Tensor, weight: torch.Tensor, stride: int = 1) -> torch.Tensor:
+    """A 3x3x3 convolution (padding 1) of a depth-last volume (B, C, H, W, D) with an official-layout kernel
+    (O, I, kD, kH, kW), through oneDNN on the CPU (see :func:`takes_native_conv3d`)."""
+    kernel = depth_last_kernel(weight)
+    if takes_native_conv3d(volume) and volume.shape[2] % (2 * stride) == 0:
+        return conv3d_by_halves(volume, kernel, stride)
+    return F.conv3d(volume, kernel, stride=stride, padding=1)
+
+
+def conv_transpose3d_depth_last(volume: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """A 3x3x3 transposed convolution (stride 2, padding 1, output padding 1: doubles each size) of a
+    depth-last volume (B, C, H, W, D) with an official-layout kernel (I, O, kD, kH, kW), through oneDNN on
+    the CPU (see :func:`takes_native_conv3d`)."""
+    kernel = depth_last_kernel(weight)
+    if takes_native_conv3d(volume) and volume.shape[2] % 2 == 0:
+        return conv_transpose3d_by_halves(volume, kernel)
+    return F.conv_transpose3d(volume, kernel, stride=2, padding=1, output_padding=1)
+
+
 class ConvBnReLU3d(nn.Module):
     """3x3x3 Conv3d (no bias, padding 1) + BatchNorm3d + ReLU on depth-last volumes (B, C, H, W, D)."""
 
@@ -83,8 +138,7 @@ class ConvBnReLU3d(nn.Module):
         self.bn = nn.BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.conv3d(x, depth_last_kernel(self.conv.weight), stride=self.conv.stride, padding=1)
-        return F.relu(self.bn(x), inplace=True)
+        return F.relu(self.bn(conv3d_depth_last(x, self.conv.weight, self.conv.stride[0])), inplace=True)
 
 
 class DeconvBnReLU3d(nn.Module):
@@ -97,8 +151,7 @@ class DeconvBnReLU3d(nn.Module):
         self.bn = nn.BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.conv_transpose3d(x, depth_last_kernel(self.conv.weight), stride=2, padding=1, output_padding=1)
-        return F.relu(self.bn(x), inplace=True)
+        return F.relu(self.bn(conv_transpose3d_depth_last(x, self.conv.weight)), inplace=True)
 
 
 # ------------------------------------------------------------------------------------------ feature net
@@ -170,7 +223,7 @@ class CostRegularization(nn.Module):
         x = conv4 + self.conv7(x)
         x = conv2 + self.conv9(x)
         x = conv0 + self.conv11(x)
-        logits = F.conv3d(x, depth_last_kernel(self.prob.weight), padding=1)  # (B, 1, H, W, D)
+        logits = conv3d_depth_last(x, self.prob.weight)  # (B, 1, H, W, D)
         return logits.squeeze(1).permute(0, 3, 1, 2).contiguous()
 
 
@@ -362,28 +415,33 @@ class CascadeMVSNet(nn.Module):
         num_views, height, width = imgs.shape[1], imgs.shape[3], imgs.shape[4]
         if height % 32 or width % 32:
             raise ValueError(f"image size {width}x{height} is not a multiple of 32")
-        per_view = [self.feature(imgs[:, v]) for v in range(num_views)]
+        with record_function("feature"):
+            per_view = [self.feature(imgs[:, v]) for v in range(num_views)]
         interval = base_interval(depth_values)
         outputs: dict = {}
         depth = None
         for index, stage in enumerate(STAGES):
             scale, num_depth = STAGE_SCALES[index], NUM_DEPTHS[index]
             size = (height // scale, width // scale)
-            if depth is None:
-                hypotheses = full_range_hypotheses(depth_values, num_depth, size)
-            else:
-                stage_interval = INTERVAL_RATIOS[index] * interval
-                hypotheses = local_hypotheses(depth, stage_interval, num_depth, (height, width), size)
+            with record_function(f"{stage}.hypotheses"):
+                if depth is None:
+                    hypotheses = full_range_hypotheses(depth_values, num_depth, size)
+                else:
+                    stage_interval = INTERVAL_RATIOS[index] * interval
+                    hypotheses = local_hypotheses(depth, stage_interval, num_depth, (height, width), size)
             features = [view[index] for view in per_view]
             projections = stage_projections(proj_matrices[stage])
-            volume = variance_volume(features[0], features[1:], projections[0], projections[1:], hypotheses)
-            logits = self.cost_regularization[index](volume)
+            with record_function(f"{stage}.variance"):
+                volume = variance_volume(features[0], features[1:], projections[0], projections[1:], hypotheses)
+            with record_function(f"{stage}.regularization"):
+                logits = self.cost_regularization[index](volume)
             del volume
-            logits = logits.float()
-            prob_volume = F.softmax(logits, dim=1)
-            depth = depth_regression(prob_volume, hypotheses)
-            with torch.no_grad():
-                confidence = photometric_confidence(prob_volume)
+            with record_function(f"{stage}.regression"):
+                logits = logits.float()
+                prob_volume = F.softmax(logits, dim=1)
+                depth = depth_regression(prob_volume, hypotheses)
+                with torch.no_grad():
+                    confidence = photometric_confidence(prob_volume)
             outputs[stage] = {"depth": depth, "photometric_confidence": confidence, "depth_values": hypotheses}
             if keep_prob_volumes:
                 outputs[stage]["prob_volume"] = prob_volume
