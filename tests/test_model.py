@@ -16,6 +16,7 @@ from trainer.model import (
     CascadeMVSNet,
     ConvBnReLU3d,
     DeconvBnReLU3d,
+    SampleBatchNorm,
     VarianceVolume,
     conv3d_by_halves,
     conv_transpose3d_by_halves,
@@ -23,6 +24,7 @@ from trainer.model import (
     full_range_hypotheses,
     load_checkpoint,
     local_hypotheses,
+    per_sample_batch_norm,
     photometric_confidence,
     takes_native_conv3d,
     variance_volume,
@@ -348,6 +350,49 @@ def test_training_is_deterministic(casmvsnet_fixture):
         runs.append((out["depth"].detach(), [p.grad.clone() for p in model.parameters()]))
     assert torch.equal(runs[0][0], runs[1][0])
     assert all(torch.equal(a, b) for a, b in zip(runs[0][1], runs[1][1], strict=True))
+
+
+@pytest.mark.parametrize("batch", [2, 3])
+def test_per_sample_batch_norm_equals_sequential_batch_one_passes(casmvsnet_fixture, batch):
+    # float64: the fixture's sharpened probabilities turn float32 round-off of batched convolutions into
+    # visible gradient differences (2-7 %); in float64 both agree to ~1e-14
+    imgs, proj, depth_values = cropped_inputs(casmvsnet_fixture)
+    imgs, depth_values = imgs.double(), depth_values.double()
+    proj = {stage: value.double() for stage, value in proj.items()}
+    gen = torch.Generator().manual_seed(12)
+    samples = [(imgs + 0.1 * i * torch.rand(imgs.shape, generator=gen)).clamp(0, 1) for i in range(batch)]
+
+    def per_sample_depth_means(out: dict) -> torch.Tensor:
+        return sum(out[stage]["depth"].mean(dim=(1, 2)).sum() for stage in STAGES)
+
+    sequential = official_model(casmvsnet_fixture, train=True).double()
+    seq_depth = []
+    for sample in samples:
+        out = sequential(sample, proj, depth_values)
+        per_sample_depth_means(out).backward()
+        seq_depth.append(out["depth"].detach())
+    batched = official_model(casmvsnet_fixture, train=True).double()
+    batch_proj = {stage: value.expand(batch, *value.shape[1:]) for stage, value in proj.items()}
+    with per_sample_batch_norm(batched):
+        out = batched(torch.cat(samples), batch_proj, depth_values.expand(batch, -1))
+        per_sample_depth_means(out).backward()
+    assert not any(layer.per_sample for layer in batched.modules() if isinstance(layer, SampleBatchNorm))
+    torch.testing.assert_close(out["depth"].detach(), torch.cat(seq_depth))
+    for (name, a), b in zip(batched.named_parameters(), sequential.parameters(), strict=True):
+        torch.testing.assert_close(a.grad, b.grad, msg=name)
+    for (name, a), b in zip(batched.named_buffers(), sequential.buffers(), strict=True):
+        torch.testing.assert_close(a, b, msg=name)  # running statistics; num_batches_tracked grew by batch
+
+
+def test_batch_norm_pools_the_batch_without_per_sample_mode(casmvsnet_fixture):
+    imgs, proj, depth_values = cropped_inputs(casmvsnet_fixture)
+    model = official_model(casmvsnet_fixture, train=True)
+    batch_proj = {stage: value.expand(2, *value.shape[1:]) for stage, value in proj.items()}
+    pair = torch.cat((imgs, imgs.flip(-1)))
+    pooled = model(pair, batch_proj, depth_values.expand(2, -1))["depth"]
+    with per_sample_batch_norm(model):
+        alone = model(pair, batch_proj, depth_values.expand(2, -1))["depth"]
+    assert not torch.allclose(pooled, alone, atol=1e-3)
 
 
 def test_autocast_bfloat16_keeps_the_heads_in_float32(casmvsnet_fixture):

@@ -23,6 +23,10 @@ in scene units, confidence in [0, 1], depth_values (B, D_s, H_s, W_s); prob_volu
 softmax over D_s of the logits (as the official code) and log_prob_volume their log-softmax (for the
 consistency KL), both left out with ``keep_prob_volumes=False``.
 
+Batches: BatchNorm pools a batch's statistics (the official behaviour); within
+:func:`per_sample_batch_norm` each sample is normalised as it would be alone at batch 1 (the paper's 8 GPUs
+with batch 1 each), with the running statistics of sequential batch-1 passes.
+
 Precision: under ``torch.autocast`` (bf16 / fp16) the convolutions run in low precision while the warping,
 the variance cost volume, softmax, soft-argmin and confidence are computed in float32.
 
@@ -30,7 +34,9 @@ Speed (same arithmetic as the official model, other memory layouts)
 - The 3D U-Nets run on depth-last volumes (B, C, H, W, D) with their kernels permuted to match: the same
   operation, since kernels, strides and paddings are equal along all three axes. PyTorch's CPU dispatch
   sends a batch-1 3x3x3 conv3d to its slow native kernel when B*C*size(2)*size(3) <= 20480 and to oneDNN
-  otherwise; depth last makes that product B*C*H*W, so the high-resolution, few-channel layers take oneDNN.
+  otherwise; depth last makes that product B*C*H*W, so the high-resolution, few-channel layers take oneDNN,
+  and the remaining small batch-1 volumes are convolved as a batch of their two halves along H (with halo
+  rows), which takes oneDNN too (:func:`conv3d_by_halves`; same result, CPU only).
 - The volumes are stored channels-last ((B, H, W, D, C) in memory), which spares oneDNN its reorders.
 - The variance cost volume is one autograd Function with a fused backward, computed in the warped volumes'
   own (contiguous) layout and converted to depth-last once (:func:`to_depth_last`).
@@ -38,7 +44,8 @@ Speed (same arithmetic as the official model, other memory layouts)
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import contextlib
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import torch
@@ -58,13 +65,63 @@ STAGE_SCALES = (4, 2, 1)  # image size / stage size
 # ----------------------------------------------------------------------------------------------- blocks
 
 
+class SampleBatchNorm:
+    """BatchNorm that can normalise each sample of a batch by its own statistics (a mixin for
+    nn.BatchNorm2d / 3d; parameter and buffer names unchanged).
+
+    With ``per_sample`` set (see :func:`per_sample_batch_norm`) and in training mode, a batch of B samples is
+    normalised one sample at a time, each with the batch statistics it would get alone at batch 1 (the
+    paper's setting, 8 GPUs with batch 1 each), and the running statistics take the B updates in sample order,
+    exactly as B sequential batch-1 passes would leave them. Off (the default) or in eval mode it is the plain
+    BatchNorm."""
+
+    per_sample: bool = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not (self.per_sample and self.training and x.shape[0] > 1):
+            return super().forward(x)
+        return torch.cat([super(SampleBatchNorm, self).forward(x[i : i + 1]) for i in range(x.shape[0])])
+
+
+class BatchNorm2d(SampleBatchNorm, nn.BatchNorm2d):
+    """nn.BatchNorm2d with the per-sample mode of :class:`SampleBatchNorm`."""
+
+
+class BatchNorm3d(SampleBatchNorm, nn.BatchNorm3d):
+    """nn.BatchNorm3d with the per-sample mode of :class:`SampleBatchNorm`."""
+
+
+def uses_per_sample_batch_norm(module: nn.Module) -> bool:
+    """Whether the BatchNorm layers of ``module`` are in per-sample mode (see :func:`per_sample_batch_norm`)."""
+    return any(layer.per_sample for layer in module.modules() if isinstance(layer, SampleBatchNorm))
+
+
+@contextlib.contextmanager
+def per_sample_batch_norm(model: nn.Module) -> Iterator[None]:
+    """Within the block, every :class:`SampleBatchNorm` of ``model`` in training mode normalises each sample of
+    a batch by its own statistics, so a training forward (and backward) of B samples gives the same outputs,
+    gradients and running statistics as B batch-1 passes in turn (float round-off apart: batched
+    convolutions may sum in another order). The feature pyramid then runs once on all B x V images, sample by
+    sample, so that its running statistics take their updates in the sequential order too. Restores the
+    previous mode afterwards."""
+    layers = [module for module in model.modules() if isinstance(module, SampleBatchNorm)]
+    previous = [layer.per_sample for layer in layers]
+    for layer in layers:
+        layer.per_sample = True
+    try:
+        yield
+    finally:
+        for layer, mode in zip(layers, previous, strict=True):
+            layer.per_sample = mode
+
+
 class ConvBnReLU2d(nn.Module):
     """Conv2d (no bias) + BatchNorm2d + ReLU; the official ``Conv2d`` block (attributes ``conv``, ``bn``)."""
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1) -> None:
         super().__init__()
         self.conv = nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding=kernel_size // 2, bias=False)
-        self.bn = nn.BatchNorm2d(out_channels)
+        self.bn = BatchNorm2d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.relu(self.bn(self.conv(x)), inplace=True)
@@ -135,7 +192,7 @@ class ConvBnReLU3d(nn.Module):
     def __init__(self, in_channels: int, out_channels: int, stride: int = 1) -> None:
         super().__init__()
         self.conv = nn.Conv3d(in_channels, out_channels, 3, stride, padding=1, bias=False)
-        self.bn = nn.BatchNorm3d(out_channels)
+        self.bn = BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.relu(self.bn(conv3d_depth_last(x, self.conv.weight, self.conv.stride[0])), inplace=True)
@@ -148,7 +205,7 @@ class DeconvBnReLU3d(nn.Module):
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
         self.conv = nn.ConvTranspose3d(in_channels, out_channels, 3, 2, padding=1, output_padding=1, bias=False)
-        self.bn = nn.BatchNorm3d(out_channels)
+        self.bn = BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.relu(self.bn(conv_transpose3d_depth_last(x, self.conv.weight)), inplace=True)
@@ -233,8 +290,10 @@ class CostRegularization(nn.Module):
 def to_depth_last(volume: torch.Tensor) -> torch.Tensor:
     """A contiguous volume (B, C, D, H, W) -> the depth-last volume (B, C, H, W, D) in channels_last_3d
     memory, i.e. stored as (B, H, W, D, C), the layout oneDNN's 3D convolutions run fastest on. Two simple
-    transposes (C last, then D after W) cost less than one general permutation copy."""
+    transposes (C last, then D after W) cost less than one general permutation copy. The input is released
+    after the first copy (when the caller holds no other reference), so two volumes are alive at most."""
     channels_last = volume.permute(0, 2, 3, 4, 1).contiguous()  # (B, D, H, W, C)
+    del volume
     return channels_last.permute(0, 2, 3, 1, 4).contiguous().permute(0, 4, 1, 2, 3)
 
 
@@ -416,7 +475,12 @@ class CascadeMVSNet(nn.Module):
         if height % 32 or width % 32:
             raise ValueError(f"image size {width}x{height} is not a multiple of 32")
         with record_function("feature"):
-            per_view = [self.feature(imgs[:, v]) for v in range(num_views)]
+            if uses_per_sample_batch_norm(self.feature):
+                # every image alone, in the order of sequential batch-1 passes (sample by sample, view by view)
+                levels = [level.unflatten(0, imgs.shape[:2]) for level in self.feature(imgs.flatten(0, 1))]
+                per_view = [tuple(level[:, v] for level in levels) for v in range(num_views)]
+            else:
+                per_view = [self.feature(imgs[:, v]) for v in range(num_views)]
         interval = base_interval(depth_values)
         outputs: dict = {}
         depth = None
