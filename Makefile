@@ -62,7 +62,7 @@ TRAINER  := $(BIN)/trainer
 
 ABLATION := $(WORK)/ablation
 
-.PHONY: all ablation venv demo-data check-data test test-all lint format clean bench-synth bench-train bench-stylegen bench-eval
+.PHONY: all ablation venv demo-data check-data test test-all lint format clean bench-synth bench-train bench-stylegen bench-eval bench-predict
 
 all: $(METRICS)
 	@cat $(WORK)/metrics.md
@@ -163,10 +163,7 @@ bench-synth: $(STAMP)
 	$(PY) -m bench.synth
 
 bench-train: $(STAMP)
-	$(PY) -m bench.train_step --size 160x128
-	$(PY) -m bench.train_step --size 640x512
-	$(PY) -m bench.train_semi --size 160x128
-	$(PY) -m bench.train_semi --size 640x512
+	$(PY) -m bench.train --sizes 160x128,640x512
 
 bench-stylegen: $(STAMP)
 	$(PY) -m bench.stylegen --level-sets "3,2,1;2,1;rgb"
@@ -175,6 +172,9 @@ bench-stylegen: $(STAMP)
 
 bench-eval: $(STAMP)
 	$(PY) -m bench.eval
+
+bench-predict: $(STAMP)
+	$(PY) -m bench.predict --size 1152x864
 
 clean:
 	rm -rf work

@@ -1,12 +1,13 @@
 """Speed and memory of one CasMVSNet training step (trainer.model), batch 1, 3 views.
 
-Run: ``.venv/bin/python -m bench.train_step [--size 160x128|640x512] [--steps 5] [--warmup 2] [--device cpu]``.
+Run: ``.venv/bin/python -m bench.train_step [--size 160x128|640x512] [--steps 5] [--warmup 2] [--device cpu]
+[--threads N]``.
 A supervised step is forward + the official smooth-L1 loss (trainer.losses.supervised_loss, stage weights
 0.5 / 1 / 2) + backward + Adam step on a synthetic scene (random images, three cameras 5 degrees apart around a point 650 mm away, DTU-like
 hypotheses 425 + 2.65 k mm). Prints median, best and worst seconds per step after the warm-up steps, and the
 process's peak RSS (``ru_maxrss``, so run one size per process) and, on CUDA, the peak allocated memory.
 Reference on the project's 2-core CPU: the official CasMVSNet takes about 1.5 s (160x128) and 17 s with
-5.4 GB peak RSS (640x512). The semi-supervised step is benchmarked by bench.train_semi.
+5.4 GB peak RSS (640x512). The semi-supervised step is benchmarked by bench.train_semi; bench.train runs both.
 """
 
 from __future__ import annotations
@@ -80,7 +81,10 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default torch's)")
     args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     width, height = parse_size(args.size)
     device = torch.device(args.device)
     torch.manual_seed(args.seed)
