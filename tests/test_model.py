@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 from common.errors import DataError
 from common.geometry import homography_warp
+from trainer import model as model_module
 from trainer.model import (
     STAGES,
     CascadeMVSNet,
@@ -215,6 +216,19 @@ def test_variance_volume_equals_the_stacked_variance_with_its_gradients():
         grads.append([leaf.grad for leaf in leaves])
     for ours, reference in zip(*grads, strict=True):
         torch.testing.assert_close(ours, reference, rtol=1e-4, atol=1e-5)
+
+
+def test_inference_variance_by_depth_chunks_equals_the_whole_volume(monkeypatch):
+    gen = torch.Generator().manual_seed(4)
+    feats, projs, hypotheses = small_views(gen)
+    with torch.no_grad():
+        whole = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
+        b, c, h, w = feats[0].shape
+        monkeypatch.setattr(model_module, "INFERENCE_CHUNK_ELEMENTS", 3 * b * c * h * w)  # chunks of 3 depths
+        chunked = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
+    assert hypotheses.shape[1] % 3 != 0  # a last, shorter chunk too
+    assert chunked.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(chunked, whole, rtol=0, atol=0)
 
 
 def test_variance_backward_passes_gradcheck():

@@ -356,6 +356,9 @@ class VarianceVolume(torch.autograd.Function):
         return (None if grad_ref is None else grad_ref.to(ref_feature.dtype), *grads)
 
 
+INFERENCE_CHUNK_ELEMENTS = 2**24  # elements of one depth chunk's volume without autograd (64 MiB in float32)
+
+
 def variance_volume(
     ref_feature: torch.Tensor,
     src_features: list[torch.Tensor],
@@ -368,16 +371,29 @@ def variance_volume(
     ref_feature, src_features[i] (B, C, h, w); ref_proj, src_projs[i] (B, 4, 4) projections at (h, w);
     hypotheses (B, D, h, w). Returns the depth-last volume (B, C, h, w, D) (see :func:`to_depth_last`),
     float32 at least, accumulated view by view with a running sum and squared sum, never a stacked N-view
-    volume. Without autograd (inference) only one warped volume is alive at a time.
+    volume. Without autograd (inference) the hypotheses are taken a chunk of depths at a time (about
+    ``INFERENCE_CHUNK_ELEMENTS`` per chunk volume), each chunk's variance written into the output, so the
+    working memory beside the output is a few chunk volumes (the same values: every element is computed
+    alone).
     """
     dtype = volume_dtype(ref_feature.dtype)
-    warps = (
-        homography_warp(src_feature.to(dtype), src_proj, ref_proj, hypotheses)
-        for src_feature, src_proj in zip(src_features, src_projs, strict=True)
-    )
-    if not torch.is_grad_enabled():
-        return to_depth_last(accumulate_variance(ref_feature, warps))
-    return VarianceVolume.apply(ref_feature, *warps)
+
+    def warps(planes: torch.Tensor) -> Iterator[torch.Tensor]:
+        for src_feature, src_proj in zip(src_features, src_projs, strict=True):
+            yield homography_warp(src_feature.to(dtype), src_proj, ref_proj, planes)
+
+    if torch.is_grad_enabled():
+        return VarianceVolume.apply(ref_feature, *warps(hypotheses))
+    b, c, h, w = ref_feature.shape
+    num_depth = hypotheses.shape[1]
+    chunk = max(1, INFERENCE_CHUNK_ELEMENTS // (b * c * h * w))
+    volume = torch.empty((b, h, w, num_depth, c), dtype=dtype, device=ref_feature.device).permute(0, 4, 1, 2, 3)
+    for first in range(0, num_depth, chunk):
+        planes = hypotheses[:, first : first + chunk]
+        variance = accumulate_variance(ref_feature, warps(planes))  # (B, C, d, h, w)
+        volume[..., first : first + chunk] = variance.permute(0, 1, 3, 4, 2)
+        del variance
+    return volume
 
 
 def depth_regression(prob_volume: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
