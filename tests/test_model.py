@@ -11,17 +11,23 @@ import torch.nn.functional as F
 
 from common.errors import DataError
 from common.geometry import homography_warp
+from trainer import model as model_module
 from trainer.model import (
     STAGES,
     CascadeMVSNet,
     ConvBnReLU3d,
     DeconvBnReLU3d,
+    SampleBatchNorm,
     VarianceVolume,
+    conv3d_by_halves,
+    conv_transpose3d_by_halves,
     count_parameters,
     full_range_hypotheses,
     load_checkpoint,
     local_hypotheses,
+    per_sample_batch_norm,
     photometric_confidence,
+    takes_native_conv3d,
     variance_volume,
 )
 
@@ -212,6 +218,19 @@ def test_variance_volume_equals_the_stacked_variance_with_its_gradients():
         torch.testing.assert_close(ours, reference, rtol=1e-4, atol=1e-5)
 
 
+def test_inference_variance_by_depth_chunks_equals_the_whole_volume(monkeypatch):
+    gen = torch.Generator().manual_seed(4)
+    feats, projs, hypotheses = small_views(gen)
+    with torch.no_grad():
+        whole = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
+        b, c, h, w = feats[0].shape
+        monkeypatch.setattr(model_module, "INFERENCE_CHUNK_ELEMENTS", 3 * b * c * h * w)  # chunks of 3 depths
+        chunked = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
+    assert hypotheses.shape[1] % 3 != 0  # a last, shorter chunk too
+    assert chunked.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(chunked, whole, rtol=0, atol=0)
+
+
 def test_variance_backward_passes_gradcheck():
     gen = torch.Generator().manual_seed(4)
     ref = torch.randn(1, 2, 2, 3, generator=gen, dtype=torch.float64, requires_grad=True)
@@ -248,6 +267,30 @@ def test_depth_last_deconv_block_is_the_plain_conv_transpose3d():
     torch.testing.assert_close(ours, depth_last(plain))
     grad_ours, grad_plain = (torch.autograd.grad(y.square().sum(), block.conv.weight)[0] for y in (ours, plain))
     torch.testing.assert_close(grad_ours, grad_plain)
+
+
+@pytest.mark.parametrize(("stride", "rows"), [(1, 2), (1, 6), (2, 4), (2, 8), ("transposed", 2), ("transposed", 6)])
+def test_convolution_by_halves_equals_the_plain_one_with_its_gradients(stride, rows):
+    gen = torch.Generator().manual_seed(7)
+    x = torch.randn(1, 3, rows, 5, 6, generator=gen, dtype=torch.float64, requires_grad=True)
+    if stride == "transposed":
+        weight = torch.randn(3, 4, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+        ours = conv_transpose3d_by_halves(x, weight)
+        plain = F.conv_transpose3d(x, weight, stride=2, padding=1, output_padding=1)
+    else:
+        weight = torch.randn(4, 3, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+        ours, plain = conv3d_by_halves(x, weight, stride), F.conv3d(x, weight, stride=stride, padding=1)
+    torch.testing.assert_close(ours, plain)
+    upstream = torch.randn(plain.shape, generator=gen, dtype=torch.float64)
+    grads = [torch.autograd.grad((y * upstream).sum(), (x, weight)) for y in (ours, plain)]
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_small_batch_one_volumes_avoid_the_native_cpu_kernel():
+    assert takes_native_conv3d(torch.zeros(1, 8, 32, 40, 48))  # 8 * 32 * 40 = 10240 <= 20480
+    assert not takes_native_conv3d(torch.zeros(1, 8, 128, 160, 8))
+    assert not takes_native_conv3d(torch.zeros(2, 8, 32, 40, 48))  # batches > 1 take oneDNN anyway
 
 
 # ---------------------------------------------------------------------------------- hypotheses, heads
@@ -321,6 +364,49 @@ def test_training_is_deterministic(casmvsnet_fixture):
         runs.append((out["depth"].detach(), [p.grad.clone() for p in model.parameters()]))
     assert torch.equal(runs[0][0], runs[1][0])
     assert all(torch.equal(a, b) for a, b in zip(runs[0][1], runs[1][1], strict=True))
+
+
+@pytest.mark.parametrize("batch", [2, 3])
+def test_per_sample_batch_norm_equals_sequential_batch_one_passes(casmvsnet_fixture, batch):
+    # float64: the fixture's sharpened probabilities turn float32 round-off of batched convolutions into
+    # visible gradient differences (2-7 %); in float64 both agree to ~1e-14
+    imgs, proj, depth_values = cropped_inputs(casmvsnet_fixture)
+    imgs, depth_values = imgs.double(), depth_values.double()
+    proj = {stage: value.double() for stage, value in proj.items()}
+    gen = torch.Generator().manual_seed(12)
+    samples = [(imgs + 0.1 * i * torch.rand(imgs.shape, generator=gen)).clamp(0, 1) for i in range(batch)]
+
+    def per_sample_depth_means(out: dict) -> torch.Tensor:
+        return sum(out[stage]["depth"].mean(dim=(1, 2)).sum() for stage in STAGES)
+
+    sequential = official_model(casmvsnet_fixture, train=True).double()
+    seq_depth = []
+    for sample in samples:
+        out = sequential(sample, proj, depth_values)
+        per_sample_depth_means(out).backward()
+        seq_depth.append(out["depth"].detach())
+    batched = official_model(casmvsnet_fixture, train=True).double()
+    batch_proj = {stage: value.expand(batch, *value.shape[1:]) for stage, value in proj.items()}
+    with per_sample_batch_norm(batched):
+        out = batched(torch.cat(samples), batch_proj, depth_values.expand(batch, -1))
+        per_sample_depth_means(out).backward()
+    assert not any(layer.per_sample for layer in batched.modules() if isinstance(layer, SampleBatchNorm))
+    torch.testing.assert_close(out["depth"].detach(), torch.cat(seq_depth))
+    for (name, a), b in zip(batched.named_parameters(), sequential.parameters(), strict=True):
+        torch.testing.assert_close(a.grad, b.grad, msg=name)
+    for (name, a), b in zip(batched.named_buffers(), sequential.buffers(), strict=True):
+        torch.testing.assert_close(a, b, msg=name)  # running statistics; num_batches_tracked grew by batch
+
+
+def test_batch_norm_pools_the_batch_without_per_sample_mode(casmvsnet_fixture):
+    imgs, proj, depth_values = cropped_inputs(casmvsnet_fixture)
+    model = official_model(casmvsnet_fixture, train=True)
+    batch_proj = {stage: value.expand(2, *value.shape[1:]) for stage, value in proj.items()}
+    pair = torch.cat((imgs, imgs.flip(-1)))
+    pooled = model(pair, batch_proj, depth_values.expand(2, -1))["depth"]
+    with per_sample_batch_norm(model):
+        alone = model(pair, batch_proj, depth_values.expand(2, -1))["depth"]
+    assert not torch.allclose(pooled, alone, atol=1e-3)
 
 
 def test_autocast_bfloat16_keeps_the_heads_in_float32(casmvsnet_fixture):

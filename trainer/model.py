@@ -23,6 +23,10 @@ in scene units, confidence in [0, 1], depth_values (B, D_s, H_s, W_s); prob_volu
 softmax over D_s of the logits (as the official code) and log_prob_volume their log-softmax (for the
 consistency KL), both left out with ``keep_prob_volumes=False``.
 
+Batches: BatchNorm pools a batch's statistics (the official behaviour); within
+:func:`per_sample_batch_norm` each sample is normalised as it would be alone at batch 1 (the paper's 8 GPUs
+with batch 1 each), with the running statistics of sequential batch-1 passes.
+
 Precision: under ``torch.autocast`` (bf16 / fp16) the convolutions run in low precision while the warping,
 the variance cost volume, softmax, soft-argmin and confidence are computed in float32.
 
@@ -30,7 +34,9 @@ Speed (same arithmetic as the official model, other memory layouts)
 - The 3D U-Nets run on depth-last volumes (B, C, H, W, D) with their kernels permuted to match: the same
   operation, since kernels, strides and paddings are equal along all three axes. PyTorch's CPU dispatch
   sends a batch-1 3x3x3 conv3d to its slow native kernel when B*C*size(2)*size(3) <= 20480 and to oneDNN
-  otherwise; depth last makes that product B*C*H*W, so the high-resolution, few-channel layers take oneDNN.
+  otherwise; depth last makes that product B*C*H*W, so the high-resolution, few-channel layers take oneDNN,
+  and the remaining small batch-1 volumes are convolved as a batch of their two halves along H (with halo
+  rows), which takes oneDNN too (:func:`conv3d_by_halves`; same result, CPU only).
 - The volumes are stored channels-last ((B, H, W, D, C) in memory), which spares oneDNN its reorders.
 - The variance cost volume is one autograd Function with a fused backward, computed in the warped volumes'
   own (contiguous) layout and converted to depth-last once (:func:`to_depth_last`).
@@ -38,12 +44,14 @@ Speed (same arithmetic as the official model, other memory layouts)
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import contextlib
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.profiler import record_function
 
 from common.errors import DataError
 from common.geometry import homography_warp, intrinsic_projection
@@ -57,13 +65,63 @@ STAGE_SCALES = (4, 2, 1)  # image size / stage size
 # ----------------------------------------------------------------------------------------------- blocks
 
 
+class SampleBatchNorm:
+    """BatchNorm that can normalise each sample of a batch by its own statistics (a mixin for
+    nn.BatchNorm2d / 3d; parameter and buffer names unchanged).
+
+    With ``per_sample`` set (see :func:`per_sample_batch_norm`) and in training mode, a batch of B samples is
+    normalised one sample at a time, each with the batch statistics it would get alone at batch 1 (the
+    paper's setting, 8 GPUs with batch 1 each), and the running statistics take the B updates in sample order,
+    exactly as B sequential batch-1 passes would leave them. Off (the default) or in eval mode it is the plain
+    BatchNorm."""
+
+    per_sample: bool = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not (self.per_sample and self.training and x.shape[0] > 1):
+            return super().forward(x)
+        return torch.cat([super(SampleBatchNorm, self).forward(x[i : i + 1]) for i in range(x.shape[0])])
+
+
+class BatchNorm2d(SampleBatchNorm, nn.BatchNorm2d):
+    """nn.BatchNorm2d with the per-sample mode of :class:`SampleBatchNorm`."""
+
+
+class BatchNorm3d(SampleBatchNorm, nn.BatchNorm3d):
+    """nn.BatchNorm3d with the per-sample mode of :class:`SampleBatchNorm`."""
+
+
+def uses_per_sample_batch_norm(module: nn.Module) -> bool:
+    """Whether the BatchNorm layers of ``module`` are in per-sample mode (see :func:`per_sample_batch_norm`)."""
+    return any(layer.per_sample for layer in module.modules() if isinstance(layer, SampleBatchNorm))
+
+
+@contextlib.contextmanager
+def per_sample_batch_norm(model: nn.Module) -> Iterator[None]:
+    """Within the block, every :class:`SampleBatchNorm` of ``model`` in training mode normalises each sample of
+    a batch by its own statistics, so a training forward (and backward) of B samples gives the same outputs,
+    gradients and running statistics as B batch-1 passes in turn (float round-off apart: batched
+    convolutions may sum in another order). The feature pyramid then runs once on all B x V images, sample by
+    sample, so that its running statistics take their updates in the sequential order too. Restores the
+    previous mode afterwards."""
+    layers = [module for module in model.modules() if isinstance(module, SampleBatchNorm)]
+    previous = [layer.per_sample for layer in layers]
+    for layer in layers:
+        layer.per_sample = True
+    try:
+        yield
+    finally:
+        for layer, mode in zip(layers, previous, strict=True):
+            layer.per_sample = mode
+
+
 class ConvBnReLU2d(nn.Module):
     """Conv2d (no bias) + BatchNorm2d + ReLU; the official ``Conv2d`` block (attributes ``conv``, ``bn``)."""
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1) -> None:
         super().__init__()
         self.conv = nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding=kernel_size // 2, bias=False)
-        self.bn = nn.BatchNorm2d(out_channels)
+        self.bn = BatchNorm2d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.relu(self.bn(self.conv(x)), inplace=True)
@@ -74,17 +132,70 @@ def depth_last_kernel(weight: torch.Tensor) -> torch.Tensor:
     return weight.permute(0, 1, 3, 4, 2)
 
 
+NATIVE_CONV3D_LIMIT = 20480  # PyTorch's CPU dispatch: batch 1 and N*C*size(2)*size(3) <= this -> native kernel
+
+
+def takes_native_conv3d(volume: torch.Tensor) -> bool:
+    """Whether PyTorch's CPU dispatch would send a 3x3x3 convolution of ``volume`` (B, C, S2, S3, S4) to its
+    slow native kernel instead of oneDNN (forward and backward): CPU, batch 1 and B*C*S2*S3 at most 20480.
+    Measured on this project's CPU at 1x8x32x40x48, forward + backward 205 ms native vs 12 ms through oneDNN."""
+    b, c, s2, s3 = volume.shape[:4]
+    return volume.device.type == "cpu" and b == 1 and b * c * s2 * s3 <= NATIVE_CONV3D_LIMIT
+
+
+def conv3d_by_halves(volume: torch.Tensor, weight: torch.Tensor, stride: int) -> torch.Tensor:
+    """``F.conv3d(volume, weight, stride=stride, padding=1)`` (3x3x3 kernel, stride 1 or 2, even size(2)) as
+    one convolution of a batch twice as large: the two halves of ``volume`` along dim 2, each with the rows
+    of its neighbour (or zero padding) it needs, so that PyTorch's CPU dispatch takes oneDNN. Same result;
+    size(2) must be a multiple of 2 * stride."""
+    rows = volume.shape[2]
+    padded = F.pad(volume, (0, 0, 0, 0, 1, 1))  # (B, C, S2 + 2, S3, S4)
+    extra = 2 if stride == 1 else 1  # halo rows a half's outputs read beyond their own
+    halves = torch.cat((padded[:, :, : rows // 2 + extra], padded[:, :, rows // 2 : rows + extra]))
+    out = F.conv3d(halves, weight, stride=stride, padding=(0, 1, 1))
+    return torch.cat(out.chunk(2), dim=2)
+
+
+def conv_transpose3d_by_halves(volume: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``F.conv_transpose3d(volume, weight, stride=2, padding=1, output_padding=1)`` (3x3x3 kernel, even
+    size(2)) as one transposed convolution of a batch twice as large (see :func:`conv3d_by_halves`): output row
+    o reads input rows (o + 1 - k) / 2, so each half needs one row past its end (the second half: zeros)."""
+    rows = volume.shape[2]
+    padded = F.pad(volume, (0, 0, 0, 0, 0, 1))  # (B, C, S2 + 1, S3, S4)
+    halves = torch.cat((padded[:, :, : rows // 2 + 1], padded[:, :, rows // 2 :]))
+    out = F.conv_transpose3d(halves, weight, stride=2, padding=(0, 1, 1), output_padding=(0, 1, 1))
+    return torch.cat(out[:, :, 1 : rows + 1].chunk(2), dim=2)
+
+
+def conv3d_depth_last(volume: torch.Tensor, weight: torch.Tensor, stride: int = 1) -> torch.Tensor:
+    """A 3x3x3 convolution (padding 1) of a depth-last volume (B, C, H, W, D) with an official-layout kernel
+    (O, I, kD, kH, kW), through oneDNN on the CPU (see :func:`takes_native_conv3d`)."""
+    kernel = depth_last_kernel(weight)
+    if takes_native_conv3d(volume) and volume.shape[2] % (2 * stride) == 0:
+        return conv3d_by_halves(volume, kernel, stride)
+    return F.conv3d(volume, kernel, stride=stride, padding=1)
+
+
+def conv_transpose3d_depth_last(volume: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """A 3x3x3 transposed convolution (stride 2, padding 1, output padding 1: doubles each size) of a
+    depth-last volume (B, C, H, W, D) with an official-layout kernel (I, O, kD, kH, kW), through oneDNN on
+    the CPU (see :func:`takes_native_conv3d`)."""
+    kernel = depth_last_kernel(weight)
+    if takes_native_conv3d(volume) and volume.shape[2] % 2 == 0:
+        return conv_transpose3d_by_halves(volume, kernel)
+    return F.conv_transpose3d(volume, kernel, stride=2, padding=1, output_padding=1)
+
+
 class ConvBnReLU3d(nn.Module):
     """3x3x3 Conv3d (no bias, padding 1) + BatchNorm3d + ReLU on depth-last volumes (B, C, H, W, D)."""
 
     def __init__(self, in_channels: int, out_channels: int, stride: int = 1) -> None:
         super().__init__()
         self.conv = nn.Conv3d(in_channels, out_channels, 3, stride, padding=1, bias=False)
-        self.bn = nn.BatchNorm3d(out_channels)
+        self.bn = BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.conv3d(x, depth_last_kernel(self.conv.weight), stride=self.conv.stride, padding=1)
-        return F.relu(self.bn(x), inplace=True)
+        return F.relu(self.bn(conv3d_depth_last(x, self.conv.weight, self.conv.stride[0])), inplace=True)
 
 
 class DeconvBnReLU3d(nn.Module):
@@ -94,11 +205,10 @@ class DeconvBnReLU3d(nn.Module):
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
         self.conv = nn.ConvTranspose3d(in_channels, out_channels, 3, 2, padding=1, output_padding=1, bias=False)
-        self.bn = nn.BatchNorm3d(out_channels)
+        self.bn = BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.conv_transpose3d(x, depth_last_kernel(self.conv.weight), stride=2, padding=1, output_padding=1)
-        return F.relu(self.bn(x), inplace=True)
+        return F.relu(self.bn(conv_transpose3d_depth_last(x, self.conv.weight)), inplace=True)
 
 
 # ------------------------------------------------------------------------------------------ feature net
@@ -170,7 +280,7 @@ class CostRegularization(nn.Module):
         x = conv4 + self.conv7(x)
         x = conv2 + self.conv9(x)
         x = conv0 + self.conv11(x)
-        logits = F.conv3d(x, depth_last_kernel(self.prob.weight), padding=1)  # (B, 1, H, W, D)
+        logits = conv3d_depth_last(x, self.prob.weight)  # (B, 1, H, W, D)
         return logits.squeeze(1).permute(0, 3, 1, 2).contiguous()
 
 
@@ -180,8 +290,10 @@ class CostRegularization(nn.Module):
 def to_depth_last(volume: torch.Tensor) -> torch.Tensor:
     """A contiguous volume (B, C, D, H, W) -> the depth-last volume (B, C, H, W, D) in channels_last_3d
     memory, i.e. stored as (B, H, W, D, C), the layout oneDNN's 3D convolutions run fastest on. Two simple
-    transposes (C last, then D after W) cost less than one general permutation copy."""
+    transposes (C last, then D after W) cost less than one general permutation copy. The input is released
+    after the first copy (when the caller holds no other reference), so two volumes are alive at most."""
     channels_last = volume.permute(0, 2, 3, 4, 1).contiguous()  # (B, D, H, W, C)
+    del volume
     return channels_last.permute(0, 2, 3, 1, 4).contiguous().permute(0, 4, 1, 2, 3)
 
 
@@ -244,6 +356,9 @@ class VarianceVolume(torch.autograd.Function):
         return (None if grad_ref is None else grad_ref.to(ref_feature.dtype), *grads)
 
 
+INFERENCE_CHUNK_ELEMENTS = 2**24  # elements of one depth chunk's volume without autograd (64 MiB in float32)
+
+
 def variance_volume(
     ref_feature: torch.Tensor,
     src_features: list[torch.Tensor],
@@ -256,16 +371,29 @@ def variance_volume(
     ref_feature, src_features[i] (B, C, h, w); ref_proj, src_projs[i] (B, 4, 4) projections at (h, w);
     hypotheses (B, D, h, w). Returns the depth-last volume (B, C, h, w, D) (see :func:`to_depth_last`),
     float32 at least, accumulated view by view with a running sum and squared sum, never a stacked N-view
-    volume. Without autograd (inference) only one warped volume is alive at a time.
+    volume. Without autograd (inference) the hypotheses are taken a chunk of depths at a time (about
+    ``INFERENCE_CHUNK_ELEMENTS`` per chunk volume), each chunk's variance written into the output, so the
+    working memory beside the output is a few chunk volumes (the same values: every element is computed
+    alone).
     """
     dtype = volume_dtype(ref_feature.dtype)
-    warps = (
-        homography_warp(src_feature.to(dtype), src_proj, ref_proj, hypotheses)
-        for src_feature, src_proj in zip(src_features, src_projs, strict=True)
-    )
-    if not torch.is_grad_enabled():
-        return to_depth_last(accumulate_variance(ref_feature, warps))
-    return VarianceVolume.apply(ref_feature, *warps)
+
+    def warps(planes: torch.Tensor) -> Iterator[torch.Tensor]:
+        for src_feature, src_proj in zip(src_features, src_projs, strict=True):
+            yield homography_warp(src_feature.to(dtype), src_proj, ref_proj, planes)
+
+    if torch.is_grad_enabled():
+        return VarianceVolume.apply(ref_feature, *warps(hypotheses))
+    b, c, h, w = ref_feature.shape
+    num_depth = hypotheses.shape[1]
+    chunk = max(1, INFERENCE_CHUNK_ELEMENTS // (b * c * h * w))
+    volume = torch.empty((b, h, w, num_depth, c), dtype=dtype, device=ref_feature.device).permute(0, 4, 1, 2, 3)
+    for first in range(0, num_depth, chunk):
+        planes = hypotheses[:, first : first + chunk]
+        variance = accumulate_variance(ref_feature, warps(planes))  # (B, C, d, h, w)
+        volume[..., first : first + chunk] = variance.permute(0, 1, 3, 4, 2)
+        del variance
+    return volume
 
 
 def depth_regression(prob_volume: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
@@ -362,28 +490,38 @@ class CascadeMVSNet(nn.Module):
         num_views, height, width = imgs.shape[1], imgs.shape[3], imgs.shape[4]
         if height % 32 or width % 32:
             raise ValueError(f"image size {width}x{height} is not a multiple of 32")
-        per_view = [self.feature(imgs[:, v]) for v in range(num_views)]
+        with record_function("feature"):
+            if uses_per_sample_batch_norm(self.feature):
+                # every image alone, in the order of sequential batch-1 passes (sample by sample, view by view)
+                levels = [level.unflatten(0, imgs.shape[:2]) for level in self.feature(imgs.flatten(0, 1))]
+                per_view = [tuple(level[:, v] for level in levels) for v in range(num_views)]
+            else:
+                per_view = [self.feature(imgs[:, v]) for v in range(num_views)]
         interval = base_interval(depth_values)
         outputs: dict = {}
         depth = None
         for index, stage in enumerate(STAGES):
             scale, num_depth = STAGE_SCALES[index], NUM_DEPTHS[index]
             size = (height // scale, width // scale)
-            if depth is None:
-                hypotheses = full_range_hypotheses(depth_values, num_depth, size)
-            else:
-                stage_interval = INTERVAL_RATIOS[index] * interval
-                hypotheses = local_hypotheses(depth, stage_interval, num_depth, (height, width), size)
+            with record_function(f"{stage}.hypotheses"):
+                if depth is None:
+                    hypotheses = full_range_hypotheses(depth_values, num_depth, size)
+                else:
+                    stage_interval = INTERVAL_RATIOS[index] * interval
+                    hypotheses = local_hypotheses(depth, stage_interval, num_depth, (height, width), size)
             features = [view[index] for view in per_view]
             projections = stage_projections(proj_matrices[stage])
-            volume = variance_volume(features[0], features[1:], projections[0], projections[1:], hypotheses)
-            logits = self.cost_regularization[index](volume)
+            with record_function(f"{stage}.variance"):
+                volume = variance_volume(features[0], features[1:], projections[0], projections[1:], hypotheses)
+            with record_function(f"{stage}.regularization"):
+                logits = self.cost_regularization[index](volume)
             del volume
-            logits = logits.float()
-            prob_volume = F.softmax(logits, dim=1)
-            depth = depth_regression(prob_volume, hypotheses)
-            with torch.no_grad():
-                confidence = photometric_confidence(prob_volume)
+            with record_function(f"{stage}.regression"):
+                logits = logits.float()
+                prob_volume = F.softmax(logits, dim=1)
+                depth = depth_regression(prob_volume, hypotheses)
+                with torch.no_grad():
+                    confidence = photometric_confidence(prob_volume)
             outputs[stage] = {"depth": depth, "photometric_confidence": confidence, "depth_values": hypotheses}
             if keep_prob_volumes:
                 outputs[stage]["prob_volume"] = prob_volume
