@@ -302,5 +302,30 @@ def render_cloud(
         )
 
 
+@app.command()
+def prepare(
+    images: Path = typer.Option(..., help="Folder of photos of one scene (.jpg, .jpeg, .png)."),
+    out: Path = typer.Option(..., help="Dataset root to write the scene into (generic layout)."),
+    scene: str | None = typer.Option(None, help="Scene name (default: the images folder's name)."),
+    matcher: str = typer.Option("exhaustive", help="'exhaustive' (every pair) or 'sequential' (video frames)."),
+    max_size: int | None = typer.Option(None, help="Longest side of the written images, px (default: the photos')."),
+    colmap_model: Path | None = typer.Option(None, help="Start from this COLMAP model of the photos (no SfM)."),
+    quiet: bool = typer.Option(False, help="No progress bars."),
+) -> None:
+    """Photos -> cameras, depth ranges and pairs by COLMAP structure from motion (CPU), as one scene of the
+    generic layout (images/, cams/, pair.txt, sparse/, lists/). Rerunning redoes only what changed."""
+    from trainer.prepare import PrepareOptions, prepare_scene
+
+    with refuse_bad_input():
+        options = PrepareOptions(matcher=matcher, max_size=max_size)
+        report = prepare_scene(images, out, scene, options, colmap_model, progress=not quiet)
+    w, h = report.size
+    typer.echo(
+        f"{report.scene_dir}: {report.views} views at {w}x{h}, {report.points} sparse points"
+        + (f", {len(report.left_out)} images left out" if report.left_out else "")
+        + f" ({', '.join(report.steps_run) or 'nothing'} run, {report.seconds:.1f} s)"
+    )
+
+
 if __name__ == "__main__":
     app()
