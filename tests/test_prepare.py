@@ -3,6 +3,7 @@ recovered cameras compared with the generator's after a similarity (Umeyama) ali
 
 from __future__ import annotations
 
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -109,6 +110,7 @@ def test_rerun_redoes_nothing_and_a_model_is_reused(rendered, prepared, tmp_path
         assert again.steps_run == ()
         from_model = prepare_scene(folder, tmp_path, "from_model", colmap_model=out / ".prepare" / "statue" / "mapping" / "model", progress=False)  # fmt: skip
     assert from_model.steps_run == ("undistort", "scene")
+    assert "pycolmap" not in sys.modules  # the crash guard: COLMAP runs in child processes only
     assert (tmp_path / "from_model" / "cams" / "00000003_cam.txt").read_text() == (
         out / "statue" / "cams" / "00000003_cam.txt"
     ).read_text()

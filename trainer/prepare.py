@@ -23,13 +23,8 @@ Written (generic layout, docs/formats.md#generic-layout)::
     ROOT/SCENE/sparse/                    the COLMAP model (binary) of exactly these images and cameras
     ROOT/SCENE/prepare.json               source images, registered and left out, the stamp
 
-Depth range per view, as colmap2mvsnet: the camera-frame depths z of the sparse points the view sees,
-sorted; DEPTH_MIN = 0.75 z[floor(0.01 n)], DEPTH_MAX = 1.25 z[floor(0.99 n)]; the interval spreads 192
-hypotheses over them at the generic layout's interval scale 1.06. Pair score, as colmap2mvsnet: over the
-points both views see, the sum of G(theta), theta the angle (degrees) at the point between the rays to the
-two camera centres, G = exp(-(theta - 5)^2 / (2 sigma^2)), sigma 1 below 5 degrees and 10 above
-(:func:`common.synth.pairs.angle_weight`); sources with score 0 are left out. Units are COLMAP's
-(arbitrary scale).
+Depth ranges and pairs: colmap2mvsnet's rules (:mod:`common.view_selection`) on the sparse points each view
+sees. Units are COLMAP's (arbitrary scale).
 """
 
 from __future__ import annotations
@@ -60,15 +55,12 @@ from common.io import (
     write_pair,
     write_text_atomic,
 )
-from common.synth.pairs import angle_weight
+from common.view_selection import angle_score, best_sources, range_camera
 
 _WORKER = Path(__file__).with_name("_sfm_worker.py")
 _VERSION = 1  # of the stamps: bump when a step's output changes for the same inputs
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MIN_REGISTERED = 3  # a scene needs views with two sources each (CasMVSNet trains on 3 views)
-NUM_DEPTHS = 192
-INTERVAL_SCALE = 1.06  # the generic layout's default (common.layouts)
-MAX_SOURCES = 10
 SIZE_MULTIPLE = 32
 LISTS = ("train", "val", "test")
 MODEL_FILES = ("cameras", "images", "points3D")
@@ -326,47 +318,30 @@ def _points_of_views(model: _Model) -> list[np.ndarray]:
     return [np.unique(model.track_point[model.track_view == v]) for v in range(len(model.names))]
 
 
-def depth_range(extrinsic: np.ndarray, xyz: np.ndarray) -> tuple[float, float]:
-    """colmap2mvsnet's depth range of a view from the points it sees: (0.75 z[1%], 1.25 z[99%])."""
-    z = np.sort(xyz @ extrinsic[2, :3] + extrinsic[2, 3])
-    return 0.75 * float(z[int(len(z) * 0.01)]), 1.25 * float(z[int(len(z) * 0.99)])
-
-
-def view_scores(extrinsics: np.ndarray, xyz: np.ndarray, seen: list[np.ndarray]) -> np.ndarray:
-    """(V, V) colmap2mvsnet scores: sum over the points both views see of G(angle at the point); diagonal 0."""
-    centres = np.stack([-e[:3, :3].T @ e[:3, 3] for e in extrinsics])
-    v = len(extrinsics)
-    score = np.zeros((v, v))
-    for i in range(v):
-        for j in range(i + 1, v):
-            common = xyz[np.intersect1d(seen[i], seen[j], assume_unique=True)]
-            ri, rj = centres[i] - common, centres[j] - common
-            cos = np.einsum("nk,nk->n", ri, rj) / (np.linalg.norm(ri, axis=1) * np.linalg.norm(rj, axis=1))
-            score[i, j] = score[j, i] = float(angle_weight(np.degrees(np.arccos(np.clip(cos, -1, 1)))).sum())
-    return score
-
-
-def pair_entries(score: np.ndarray) -> list[PairEntry]:
-    """Each view's best ``MAX_SOURCES`` sources by score (ties by id), those with score 0 left out."""
-    entries = []
-    for i in range(len(score)):
-        order = [j for j in np.argsort(-score[i], kind="stable") if j != i and score[i, j] > 0][:MAX_SOURCES]
-        entries.append(PairEntry(i, tuple(int(j) for j in order), tuple(float(score[i, j]) for j in order)))
-    return entries
-
-
 def _cameras(model: _Model, seen: list[np.ndarray]) -> list[Camera]:
+    """Each view's camera with the depth range of the sparse points it sees."""
     cams = []
     for v, points in enumerate(seen):
-        lo, hi = depth_range(model.extrinsics[v], model.xyz[points])
-        interval = (hi - lo) / ((NUM_DEPTHS - 1) * INTERVAL_SCALE)
-        cams.append(Camera(model.extrinsics[v], model.intrinsics[v], lo, interval, NUM_DEPTHS, hi))
+        depths = model.xyz[points] @ model.extrinsics[v][2, :3] + model.extrinsics[v][2, 3]
+        cams.append(range_camera(model.extrinsics[v], model.intrinsics[v], depths))
     return cams
+
+
+def _pairs(model: _Model, seen: list[np.ndarray]) -> list[PairEntry]:
+    """colmap2mvsnet's view selection over the sparse points both views see."""
+    centres = np.stack([-e[:3, :3].T @ e[:3, 3] for e in model.extrinsics])
+    score = np.zeros((len(seen), len(seen)))
+    for i in range(len(seen)):
+        for j in range(i + 1, len(seen)):
+            common = model.xyz[np.intersect1d(seen[i], seen[j], assume_unique=True)]
+            score[i, j] = score[j, i] = angle_score(common, centres[i], centres[j])
+    return best_sources(score)
 
 
 def _check_registered(images: Path, names: list[str], registered: list[str]) -> tuple[str, ...]:
     """The images left out (warned about); too few registered is a DataError naming them."""
-    left_out = tuple(n for n in names if n not in set(registered))
+    done = set(registered)
+    left_out = tuple(n for n in names if n not in done)
     if len(registered) < MIN_REGISTERED:
         raise DataError(
             images,
@@ -396,7 +371,7 @@ def _write_scene(out: Path, scene: str, model: _Model, sparse: Path, record: dic
         image = read_image(model.undistorted[v])[oy : oy + h, ox : ox + w]
         write_image(staging / "images" / model.names[v], image)
         write_cam(staging / "cams" / f"{v:08d}_cam.txt", cams[v])
-    write_pair(staging / "pair.txt", pair_entries(view_scores(model.extrinsics, model.xyz, seen)))
+    write_pair(staging / "pair.txt", _pairs(model, seen))
     shutil.copytree(sparse, staging / "sparse")
     write_text_atomic(staging / "prepare.json", json.dumps(record, indent=1) + "\n")
     old = out / ".prepare" / scene / ".scene.old"
@@ -410,6 +385,14 @@ def _write_scene(out: Path, scene: str, model: _Model, sparse: Path, record: dic
         scenes = path.read_text().split() if path.is_file() else []
         if scene not in scenes:
             write_text_atomic(path, "".join(f"{s}\n" for s in [*scenes, scene]))
+
+
+def _recorded_key(record: Path) -> str | None:
+    """The stamp in a scene's prepare.json, None when it is absent or unreadable."""
+    try:
+        return json.loads(record.read_text()).get("key")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def prepare_scene(
@@ -462,8 +445,7 @@ def prepare_scene(
         "views": {name: source for name, source in zip(model.names, model.sources, strict=True)},
         "left_out": list(left_out),
     }
-    stamp = out / scene / "prepare.json"
-    if not (stamp.is_file() and json.loads(stamp.read_text()).get("key") == scene_key):
+    if _recorded_key(out / scene / "prepare.json") != scene_key:
         _write_scene(out, scene, model, done / "sparse", record, progress)
         steps_run.append("scene")
     return PrepareReport(
