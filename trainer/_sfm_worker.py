@@ -8,9 +8,13 @@ project: pycolmap 4.1/4.2 corrupts the process that imports it (its static zlib 
 writes unless the system zlib was loaded first; its glog signal handlers can hang a dying process), so it
 runs here, with Python's ``zlib`` imported before it. See docs/pycolmap.md.
 
-Coordinates here are COLMAP's (the top-left pixel's centre is (0.5, 0.5)); poses are world -> camera. The
-request (JSON) and the export are described in ``trainer.prepare``. Every image is looked up by name (the
-database's ids follow no fixed order). Progress: ``registered NAME`` lines on stdout while mapping.
+Coordinates here are COLMAP's (the top-left pixel's centre is (0.5, 0.5)); poses are world -> camera. Every
+image is looked up by name (the database's ids follow no fixed order). Progress: one ``registered`` line on
+stdout per image registered after the initial pair. The request's keys are the paths and options each step
+reads (``trainer.prepare`` builds them). The export (.npz), one row per registered image in source-name
+order: ``name`` (written name), ``source``, ``undistorted`` (path), ``params`` (V, 4) PINHOLE fx, fy, cx, cy
+after the crop, ``crop`` (V, 2) offsets (x, y), ``cam_from_world`` (V, 3, 4), ``size`` (W, H); ``xyz`` (P, 3)
+points; ``track_point``, ``track_image`` (N,) one row per observation (a view may observe a point twice).
 """
 
 from __future__ import annotations
