@@ -40,14 +40,14 @@ from stylegen.decoder import new_decoder, save_autoencoder
 from stylegen.fitting import parse_levels
 from stylegen.render import RenderInputs, RenderOptions, run_render
 from stylegen.spn import SPN, save_spn
-from stylegen.vgg import VGG_LEVELS, EncoderInfo, random_encoder, weights_sha256
+from stylegen.vgg import VGG_LEVELS, EncoderInfo, random_encoder
 from stylegen.wct import style_taps, stylize
 
 
 def _networks(folder: Path, device: torch.device) -> tuple[RenderInputs, torch.nn.Module, dict, SPN]:
     """AE.pt (random encoder seed 0, fresh decoders 1-5) and SPN.pt (gate head ~ N(0, 0.05)) in ``folder``."""
     encoder = random_encoder(0)
-    info = EncoderInfo("random", None, 0, weights_sha256(encoder.state_dict()))
+    info = EncoderInfo.of(encoder, "random", None, 0)
     decoders = {k: new_decoder(k, 0).eval().requires_grad_(False) for k in VGG_LEVELS}
     ae_id = save_autoencoder(folder / "AE.pt", info, decoders, {"bench": True}, {})
     spn = SPN()

@@ -5,7 +5,8 @@ channels swapped, nearest upsampling where the encoder pools, ReLU after every c
 RGB out, roughly [0, 1]: clamp at use). Zero padding, as in the encoder. It is built of *stages*: stage j
 (j >= 2) inverts encoder block j's entry, relu{j-1}_1 -> relu{j}_1 (mirror conv of conv{j}_1, upsample, the
 mirrors of conv{j-1}_n .. conv{j-1}_2); stage 1 is the output conv (64 -> 3). So decoder k = stage k +
-decoder k-1, with identical parameter names (``stages.{j}.*``), which is what warm starts use.
+decoder k-1, with identical parameter names (``stages.{j}.*``), which is what warm starts use. The mirror
+follows the encoder's family (VGG16 blocks 3-4 have 3 convolutions, VGG19's 4), recorded in AE.pt.
 
 Training (Eq. 8, encoder frozen): loss = ||Dec(F(I)) - I||^2 + lambda ||F(Dec(F(I))) - F(I)||^2, both as
 means, the feature term divided by the mean square of F(I) so that lambda means the same for any encoder
@@ -47,22 +48,23 @@ from tqdm import tqdm
 from common.errors import DataError
 from common.io import atomic_path
 from stylegen.vgg import (
-    BLOCK_CONVS,
     CHANNELS,
     RGB_LEVEL,
     VGG_LEVELS,
     Encoder,
     EncoderInfo,
+    Family,
+    default_weights,
+    encoder_block_convs,
+    encoder_from_file,
     feature_size,
-    hub_vgg19_weights,
-    load_encoder,
     load_state,
     random_encoder,
     weights_sha256,
 )
 
 AE_FORMAT = "sda-mvs/stm-autoencoder"
-AE_VERSION = 1
+AE_VERSION = 2  # 2: the encoder record names its VGG family and input normalisation
 STAGE_FRACTION = 0.8
 FEATURE_WEIGHT = 0.1
 JOINT_LR_FACTOR = 0.1
@@ -78,16 +80,17 @@ Log = Callable[[dict[str, Any]], None]
 
 class MirrorStage(nn.Module):
     """Stage ``level`` of a decoder: relu{level}_1 features -> relu{level-1}_1 features (level >= 2),
-    or, for level 1, relu1_1 features -> RGB (one linear conv)."""
+    or, for level 1, relu1_1 features -> RGB (one linear conv). ``family``: the encoder's VGG family,
+    whose block {level-1} convolutions this stage mirrors."""
 
-    def __init__(self, level: int) -> None:
+    def __init__(self, level: int, family: Family = "vgg19") -> None:
         super().__init__()
         self.level = level
         c_in, c_out = CHANNELS[level], CHANNELS[level - 1]
         self.first = nn.Conv2d(c_in, c_out, 3, padding=1)
         rest: list[nn.Module] = []
         if level > 1:
-            for _ in range(BLOCK_CONVS[level - 1] - 1):
+            for _ in range(encoder_block_convs(family)[level - 1] - 1):
                 rest += [nn.Conv2d(c_out, c_out, 3, padding=1), nn.ReLU(inplace=True)]
         self.rest = nn.Sequential(*rest)
 
@@ -101,14 +104,16 @@ class MirrorStage(nn.Module):
 
 
 class Decoder(nn.Module):
-    """relu{level}_1 features (B, C, h, w) -> RGB (B, 3, H, W), roughly [0, 1] (unclamped)."""
+    """relu{level}_1 features (B, C, h, w) of a ``family`` encoder -> RGB (B, 3, H, W), roughly [0, 1]
+    (unclamped)."""
 
-    def __init__(self, level: int) -> None:
+    def __init__(self, level: int, family: Family = "vgg19") -> None:
         super().__init__()
         if level not in VGG_LEVELS:
             raise ValueError(f"decoders exist for levels 1..5, got {level}")
         self.level = level
-        self.stages = nn.ModuleDict({str(j): MirrorStage(j) for j in range(level, 0, -1)})
+        self.family = family
+        self.stages = nn.ModuleDict({str(j): MirrorStage(j, family) for j in range(level, 0, -1)})
         self.to(memory_format=torch.channels_last)
 
     def forward(self, features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -131,9 +136,9 @@ def _seed_for(seed: int, level: int) -> int:
     return int(np.random.SeedSequence([seed, level]).generate_state(1)[0])
 
 
-def new_decoder(level: int, seed: int) -> Decoder:
+def new_decoder(level: int, seed: int, family: Family = "vgg19") -> Decoder:
     """A decoder with He-normal weights (drawn contiguous, seeded by (seed, level)) and zero biases."""
-    decoder = Decoder(level)
+    decoder = Decoder(level, family)
     gen = torch.Generator().manual_seed(_seed_for(seed, level))
     with torch.no_grad():
         for module in decoder.modules():
@@ -322,7 +327,7 @@ def train_decoders(
     decoders: dict[int, Decoder] = {}
     for level in sorted(set(levels) - {RGB_LEVEL}):
         steps = steps_per_level[level] if isinstance(steps_per_level, Mapping) else steps_per_level
-        decoder = new_decoder(level, seed).to(cfg.device)
+        decoder = new_decoder(level, seed, encoder.family).to(cfg.device)
         decoders[level] = _train_level(encoder, decoder, decoders.get(level - 1), stream, steps, cfg)
     return decoders
 
@@ -447,7 +452,7 @@ def save_autoencoder(
         "ae_id": autoencoder_id(encoder_info.sha256, decoders),
     }  # fmt: skip
     if encoder_info.source == "random":
-        state = random_encoder(encoder_info.seed).state_dict()
+        state = random_encoder(encoder_info.seed, encoder_info.family).state_dict()
         if weights_sha256(state) != encoder_info.sha256:
             raise ValueError(f"encoder_info says random seed {encoder_info.seed}, but its sha256 does not match")
         record["encoder_state"] = {n: t.contiguous() for n, t in state.items()}
@@ -457,13 +462,18 @@ def save_autoencoder(
 
 
 def _pretrained_encoder(path: Path, info: EncoderInfo, vgg_weights: Path | None) -> Encoder:
+    """The recorded pretrained encoder, from ``vgg_weights``, else the recorded path, else the family's
+    default place (:func:`stylegen.vgg.default_weights`); its sha256 and normalisation must match."""
     recorded = Path(info.path) if info.path else None
-    candidates = [p for p in (vgg_weights, recorded, hub_vgg19_weights()) if p is not None and p.exists()]
+    candidates = [p for p in (vgg_weights, recorded, default_weights(info.family)) if p is not None and p.exists()]
     if not candidates:
-        raise DataError(path, f"its encoder weights {info.path} are not there (and none in the torch hub cache)")
-    encoder, found = load_encoder(candidates[0], info.seed)
-    if found.sha256 != info.sha256:
+        raise DataError(path, f"its encoder weights {info.path} are not there (nor {info.family}'s default place)")
+    encoder = encoder_from_file(candidates[0])
+    if weights_sha256(encoder.state_dict()) != info.sha256:
         raise DataError(path, f"encoder weights {candidates[0]} differ from those the decoders were trained with")
+    if encoder.normalisation.name != info.normalisation:
+        raise DataError(path, f"encoder weights {candidates[0]} expect {encoder.normalisation.name} input "
+                        f"normalisation, the decoders were trained with {info.normalisation}")  # fmt: skip
     return encoder
 
 
@@ -471,7 +481,8 @@ def load_autoencoder(
     path: str | Path, device: torch.device | str = "cpu", vgg_weights: Path | None = None
 ) -> AutoEncoder:
     """Read AE.pt (see :func:`save_autoencoder`) onto ``device``. A pretrained encoder is loaded from
-    ``vgg_weights``, else the recorded path, else the torch hub cache, and must match the recorded sha256.
+    ``vgg_weights``, else the recorded path, else its family's default place, and must match the recorded
+    sha256 and normalisation.
     DataError names the file if it is unreadable, of another format/version, or inconsistent."""
     path = Path(path)
     try:
@@ -491,7 +502,7 @@ def load_autoencoder(
     if info.source == "random":
         if "encoder_state" not in record:
             raise DataError(path, "random encoder recorded without its weights (encoder_state)")
-        encoder = Encoder()
+        encoder = Encoder(info.family, info.normalisation)
         load_state(encoder, record["encoder_state"], path)
         if weights_sha256(encoder.state_dict()) != info.sha256:
             raise DataError(path, "stored encoder weights do not match their recorded sha256")
@@ -501,7 +512,7 @@ def load_autoencoder(
     for level in levels:
         if level not in VGG_LEVELS or level not in states:
             raise DataError(path, f"level {level!r} has no decoder weights or is not a VGG level (1..5)")
-        decoder = Decoder(level)
+        decoder = Decoder(level, info.family)
         try:
             decoder.load_state_dict(states[level])
         except RuntimeError as e:

@@ -23,7 +23,7 @@ from stylegen.decoder import (
     save_autoencoder,
     train_decoders,
 )
-from stylegen.vgg import CHANNELS, Encoder, load_encoder, random_encoder, weights_sha256
+from stylegen.vgg import CHANNELS, Encoder, choose_encoder, load_encoder, random_encoder, weights_sha256
 from stylegen.wct import stylize
 
 # torchvision vgg19().features conv layers: index -> (out, in) channels
@@ -274,3 +274,95 @@ def test_pretrained_encoder_is_found_again_and_checked(tmp_path: Path, hub_dir: 
     with pytest.raises(DataError, match="not there"):
         load_autoencoder(path)
     assert isinstance(encoder, Encoder)
+
+
+# ------------------------------------------------------------------------------------ VGG16 family
+
+# torchvision vgg16().features conv layers: index -> (out, in) channels
+VGG16_CONVS = {0: (64, 3), 2: (64, 64), 5: (128, 64), 7: (128, 128), 10: (256, 128), 12: (256, 256),
+               14: (256, 256), 17: (512, 256), 19: (512, 512), 21: (512, 512), 24: (512, 512), 26: (512, 512),
+               28: (512, 512)}  # fmt: skip
+
+
+def _vgg16_state(seed: int, normalisation: str | None = None) -> dict[str, object]:
+    gen = torch.Generator().manual_seed(seed)
+    state: dict[str, object] = {}
+    for i, (c_out, c_in) in VGG16_CONVS.items():
+        state[f"features.{i}.weight"] = torch.randn(c_out, c_in, 3, 3, generator=gen) * (2 / (9 * c_in)) ** 0.5
+        state[f"features.{i}.bias"] = torch.randn(c_out, generator=gen) * 0.01
+    if normalisation is not None:
+        state["input_normalisation"] = normalisation
+    return state
+
+
+def test_vgg16_files_are_detected_and_tap_relu5_1_after_eleven_convs(tmp_path: Path) -> None:
+    state = _vgg16_state(1, "caffe")
+    path = tmp_path / "vgg16.pth"
+    torch.save(state, path)
+    encoder, info = load_encoder(path, seed=0)
+    assert (info.family, info.normalisation, encoder.family) == ("vgg16", "caffe", "vgg16")
+    assert encoder.tap_index == {1: 1, 2: 6, 3: 11, 4: 18, 5: 25}  # torchvision vgg16's relu{k}_1
+    assert sum(isinstance(m, torch.nn.Conv2d) for m in encoder.features) == 11  # 2+2+3+3+1
+    image = torch.rand(1, 3, 32, 48, generator=torch.Generator().manual_seed(3))
+    # by hand: BGR, 0..255, minus the caffe mean, then the convs up to relu5_1
+    x = image.flip(1) * 255 - torch.tensor([104.00699, 116.66877, 122.67892]).view(1, 3, 1, 1)
+    for i in sorted(VGG16_CONVS)[:11]:
+        if i in (5, 10, 17, 24):
+            x = F.max_pool2d(x, 2)
+        x = F.relu(F.conv2d(x, state[f"features.{i}.weight"], state[f"features.{i}.bias"], padding=1))
+    torch.testing.assert_close(encoder.encode(image, 5), x, atol=1e-3, rtol=1e-4)
+    torch.save(_vgg16_state(1), path)  # a plain torchvision file: ImageNet normalisation
+    assert load_encoder(path, 0)[1].normalisation == "imagenet"
+    torch.save({**_torchvision_like_state(1), **_vgg16_state(1)}, tmp_path / "both.pth")
+    with pytest.raises(DataError, match=r"both\.pth.*VGG16/VGG19"):
+        load_encoder(tmp_path / "both.pth", 0)
+    torch.save(_vgg16_state(1, "sRGB"), tmp_path / "norm.pth")
+    with pytest.raises(DataError, match=r"norm\.pth.*input_normalisation"):
+        load_encoder(tmp_path / "norm.pth", 0)
+
+
+def test_vgg16_autoencoder_mirrors_its_encoder_and_records_family_and_normalisation(tmp_path: Path) -> None:
+    path = tmp_path / "vgg16.pth"
+    torch.save(_vgg16_state(2, "caffe"), path)
+    encoder, info = load_encoder(path, seed=0)
+    image = torch.rand(2, 3, 24, 40)
+    decoders = train_decoders(encoder, [image], [1, 4], 2)
+    convs = [m for m in decoders[4].modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convs) == 2 + 2 + 3 + 1 == sum(isinstance(m, torch.nn.Conv2d) for m in encoder.features[:19])
+    assert decoders[4](encoder.encode(image, 4), (24, 40)).shape == image.shape
+    ae_path = tmp_path / "AE.pt"
+    save_autoencoder(ae_path, info, decoders, {}, {})
+    record = torch.load(ae_path, weights_only=True)
+    assert (record["encoder_info"]["family"], record["encoder_info"]["normalisation"]) == ("vgg16", "caffe")
+    ae = load_autoencoder(ae_path)
+    assert (ae.encoder.family, ae.encoder.normalisation.name) == ("vgg16", "caffe")
+    torch.testing.assert_close(ae.decoders[4](ae.encoder.encode(image, 4), (24, 40)),
+                               decoders[4](encoder.encode(image, 4), (24, 40)))  # fmt: skip
+    state = _vgg16_state(2)  # same weights, but the file now says ImageNet input
+    torch.save(state, path)
+    with pytest.raises(DataError, match="normalisation"):
+        load_autoencoder(ae_path)
+
+
+def test_explicit_encoder_choices(tmp_path: Path, hub_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SDA_MVS_WEIGHTS", str(tmp_path / "weights"))
+    encoder, info = choose_encoder("random", None, seed=3)  # no warning: asked for
+    assert (info.source, info.family) == ("random", "vgg19")
+    assert info.sha256 == weights_sha256(random_encoder(3).state_dict())
+    for choice in ("auto", "vgg16", "vgg19"):
+        with pytest.raises(DataError, match="make weights"):
+            choose_encoder(choice, None, 0)  # type: ignore[arg-type]
+    (tmp_path / "weights").mkdir()
+    torch.save(_vgg16_state(4, "caffe"), tmp_path / "weights" / "vgg16-hed.pth")
+    _, info = choose_encoder("auto", None, 0)
+    assert (info.family, info.path) == ("vgg16", str(tmp_path / "weights" / "vgg16-hed.pth"))
+    (hub_dir / "checkpoints").mkdir(parents=True)
+    torch.save(_torchvision_like_state(5), hub_dir / "checkpoints" / "vgg19-dcbb9e9d.pth")
+    assert choose_encoder("auto", None, 0)[1].family == "vgg19"  # the hub's VGG19 first
+    assert choose_encoder("vgg16", None, 0)[1].family == "vgg16"
+    with pytest.raises(DataError, match="holds vgg19 weights"):
+        choose_encoder("vgg16", hub_dir / "checkpoints" / "vgg19-dcbb9e9d.pth", 0)
+    with pytest.raises(ValueError, match="random"):
+        choose_encoder("random", tmp_path / "weights" / "vgg16-hed.pth", 0)
+    with pytest.raises(ValueError, match="encoder must be"):
+        choose_encoder("resnet", None, 0)  # type: ignore[arg-type]
