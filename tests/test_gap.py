@@ -1,0 +1,88 @@
+"""The distribution gap (stylegen.gap): MMD against a per-pair loop, its behaviour, and `stylegen gap`."""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from stylegen.cli import app
+from stylegen.gap import median_bandwidth, mmd, view_embedding
+from stylegen.vgg import random_encoder
+
+
+def _loop_mmd(a: np.ndarray, b: np.ndarray, sigma: float) -> float:
+    """The biased MMD^2's definition, pair by pair, then its square root."""
+
+    def k(x: np.ndarray, y: np.ndarray) -> float:
+        return math.exp(-sum((float(p) - float(q)) ** 2 for p, q in zip(x, y, strict=True)) / (2 * sigma**2))
+
+    kaa = sum(k(x, y) for x in a for y in a) / len(a) ** 2
+    kbb = sum(k(x, y) for x in b for y in b) / len(b) ** 2
+    kab = sum(k(x, y) for x in a for y in b) / (len(a) * len(b))
+    return math.sqrt(max(kaa + kbb - 2 * kab, 0.0))
+
+
+def test_mmd_and_bandwidth_match_a_per_pair_loop() -> None:
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(7, 5)), rng.normal(0.5, 1.3, size=(4, 5))
+    pooled = np.concatenate([a, b])
+    distances = [math.dist(pooled[i], pooled[j]) for i in range(11) for j in range(i + 1, 11)]
+    sigma = statistics.median(distances)
+    assert median_bandwidth(pooled) == pytest.approx(sigma, rel=1e-9)
+    assert mmd(a, b) == pytest.approx(_loop_mmd(a, b, sigma), rel=1e-9)
+    assert mmd(a, b, 0.7) == pytest.approx(_loop_mmd(a, b, 0.7), rel=1e-9)
+    assert mmd(torch.from_numpy(a), b) == pytest.approx(mmd(a, b))
+    assert mmd(a, b) == pytest.approx(mmd(b, a))
+
+
+def test_identical_sets_give_zero_and_shifted_sets_clearly_more() -> None:
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(100, 8))
+    sigma = median_bandwidth(a)
+    assert mmd(a, a.copy(), sigma) < 1e-6
+    assert mmd(a, a[::-1], sigma) < 1e-6  # a set: the order does not matter
+    same = mmd(a[:50], a[50:], sigma)  # two samples of one distribution
+    shifted = [mmd(a, a + shift, sigma) for shift in (0.5, 1.0, 3.0)]
+    assert shifted[0] > 2 * same and shifted == sorted(shifted) and shifted[-1] > 0.5
+    with pytest.raises(ValueError):
+        mmd(a, rng.normal(size=(3, 4)))
+    with pytest.raises(ValueError):
+        median_bandwidth(np.ones((4, 3)))
+
+
+def test_view_embedding_is_per_channel_mean_and_std_of_relu3_1_and_relu4_1() -> None:
+    encoder = random_encoder(0)
+    image = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(0))
+    emb = view_embedding(encoder, image)
+    assert emb.shape == (2, 2 * (256 + 512))
+    r31 = encoder.encode(image, 3)
+    torch.testing.assert_close(emb[:, :256], r31.mean((2, 3)))
+    torch.testing.assert_close(emb[:, 256:512], r31.std((2, 3), correction=0))
+
+
+def test_gap_command_writes_a_symmetric_matrix_and_a_heatmap(synth_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "gap"
+    args = ["gap", "--data", synth_root, "--out", out, "--encoder", "random", "--size", "64x48", "--no-progress"]
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    assert result.exit_code == 0, result.stdout + result.stderr
+    record = json.loads((out / "gap.json").read_text())
+    matrix = np.array(record["mmd"])
+    n = len(record["rows"])
+    assert n >= 2 and record["rows"] == record["cols"] and matrix.shape == (n, n)
+    np.testing.assert_allclose(matrix, matrix.T, atol=1e-6)
+    np.testing.assert_allclose(np.diag(matrix), 0, atol=1e-5)
+    assert matrix[~np.eye(n, dtype=bool)].min() > 0
+    assert record["encoder"]["source"] == "random" and record["bandwidth"] > 0
+    picture = cv2.imread(str(out / "gap.png"))
+    assert picture is not None and picture.shape[0] > 28 * n and picture.shape[1] > 28 * n
+    assert "RANDOM" in result.stdout
+    bad = CliRunner().invoke(app, ["gap", "--data", str(tmp_path / "none"), "--out", str(out), "--encoder", "random"])
+    assert bad.exit_code == 1 and "none" in bad.stderr and "Traceback" not in bad.stdout + bad.stderr
