@@ -301,6 +301,17 @@ class MVSDataset(Dataset):
         ]
         return hashlib.sha256(json.dumps([self.layout, content]).encode()).hexdigest()
 
+    def imaging_fingerprint(self) -> str:
+        """sha256 hex over :meth:`fingerprint` and the bytes of the first sample's reference image (first light)
+        of each scene: tells apart sample sets of the same structure imaged differently (two domains of one
+        geometry, as the synthetic generator makes), at the cost of reading one file per scene."""
+        digest = hashlib.sha256(self.fingerprint().encode())
+        firsts = {scene: (ref, light) for scene, ref, _, light in reversed(self.keys)}
+        for scene in sorted(firsts):
+            digest.update(scene.encode())
+            digest.update(hashlib.sha256(self.image_path(scene, *firsts[scene]).read_bytes()).digest())
+        return digest.hexdigest()
+
     def pairs(self, scene: str) -> dict[int, tuple[int, ...]]:
         """Reference view -> all its usable sources, for each reference view of ``scene`` with a sample here.
 

@@ -15,13 +15,13 @@ holding
 - dataset ``images``: uint8 (V, H, W, 3) RGB, view 0 the reference then the sources, chunked per view;
 - attributes: ``scene`` (str), ``ref_view`` (int), ``view_ids`` (int64 (V,)), ``light`` (int) naming the
   labeled sample whose cameras and GT depth the images keep; ``style_scene`` (str), ``style_view`` (int),
-  ``style_light`` (int) naming the unlabeled sample whose reference image gave the style; ``variant`` (int,
+  ``style_light`` (int) naming the style sample whose reference image gave the style; ``variant`` (int,
   0..K-1).
 
 ``manifest.json``::
 
     {"format": "sda-mvs-shards", "version": 1,
-     "split_fingerprint": str, "dataset_fingerprint": str,
+     "split_fingerprint": str | null, "dataset_fingerprint": str,
      "image_size": [W, H], "num_views": V, "variants": K,
      "config": {... the stylegen render configuration, seeds included ...},
      "figures": {... measurements the renderer made of itself ...},
@@ -158,7 +158,7 @@ class ShardWriter:
 class Manifest:
     """The shard directory's table of contents (see the module docstring)."""
 
-    split_fingerprint: str
+    split_fingerprint: str | None  # None: every sample of the dataset was rendered (`stylegen render --labels all`)
     dataset_fingerprint: str
     image_size: tuple[int, int]
     num_views: int

@@ -230,7 +230,19 @@ def fit_spn(
 @app.command()
 def render(
     data: Path = data_option("Dataset root (the one the split was made of)."),
-    split: Path = _SPLIT,
+    split: Path | None = typer.Option(
+        None, help="Split file of `trainer split` (--labels split): its labeled units are rendered."
+    ),
+    labels: str = typer.Option(
+        "split", help="split: render the split's labeled units; all: every sample of --data (no split)."
+    ),
+    style_data: Path | None = typer.Option(
+        None,
+        help="Root of another dataset (the target domain) whose every sample's reference image is a style "
+        "(default: the split's unlabeled units).",
+    ),
+    style_layout: Layout = typer.Option("auto", help="Layout of --style-data (auto: detected)."),
+    style_list: str = typer.Option("train", help="Scene list of --style-data ('all': every scene)."),
     ae: Path = _AE,
     spn: Path = _SPN,
     out: Path = typer.Option(..., help="Shard directory to write (manifest.json + shard-*.h5)."),
@@ -264,8 +276,9 @@ def render(
 ) -> None:
     """Render K style-augmented copies of every labeled sample into HDF5 shards (Eq. 9, 11).
 
-    Each view of a labeled sample takes the style of an unlabeled sample's reference image (WCT in the AE's
-    feature space), then the SPN, guided by the original view, filters it. Re-running resumes an interrupted
+    Each view of a labeled sample takes the style of an unlabeled sample's reference image (or, with
+    --style-data, of any sample of that dataset; WCT in the AE's feature space), then the SPN, guided by the
+    original view, filters it. Re-running resumes an interrupted
     render and returns at once for a finished one. Under torchrun each rank writes its own shards.
     """
     from stylegen.render import RenderInputs, options_from_text
@@ -275,9 +288,10 @@ def render(
         options = options_from_text(
             profile, levels, size, alpha=alpha, views=views, seed=seed, layout=layout, list_name=list_name,
             device=device, variants=variants, samples_per_shard=samples_per_shard, gpm=False if no_gpm else None,
+            labels=labels, style_layout=style_layout, style_list=style_list,
         )  # fmt: skip
         run_render(
-            RenderInputs(data, split, ae, spn), options, out, workers=workers, threads=threads, force=force, measure=measure, colmap=colmap,
+            RenderInputs(data, split, ae, spn, style_data), options, out, workers=workers, threads=threads, force=force, measure=measure, colmap=colmap,
             preview=preview, progress=progress, echo=typer.echo,
         )  # fmt: skip
 

@@ -1,13 +1,21 @@
 """The render's jobs and its renderer: what `stylegen render` computes for one sample (SDA-MVS Eq. 9, 11).
 
 For each labeled sample (scene, reference view, light), exactly as :class:`common.datasets.MVSDataset` gives it
-at ``size`` with ``views`` views, and each variant k = 0..K-1: the style is the REFERENCE image of one unlabeled
+at ``size`` with ``views`` views, and each variant k = 0..K-1: the style is the REFERENCE image of one style
 sample, drawn by :func:`style_choice` (a pure function of the seed, the sample key and k); every view v becomes
 
     I^g_v = SPN(Dec(WCT(F(I^l_v), F(I^u_1))), guide = I^l_v)          (STM then GPM; ``gpm=False``: STM only)
 
 with the style's statistics computed once per (sample, variant) and the V views stylised as one batch. Outputs
 are clamped to [0, 1] and rounded to uint8.
+
+Which samples (``labels``): ``split``: the labeled units of a ``trainer split`` file are rendered; ``all``: every
+sample of the dataset (no split). Where the styles come from: the split's unlabeled units of the same dataset,
+or (``style_data``) every sample of another dataset root, the target domain (SDA-MVS Table 5), its reference
+images resized to the render size as the content is. ``labels="all"`` needs ``style_data``. The run's identity
+records the label mode, the split's fingerprint (None for ``all``) and the style dataset's
+:meth:`~common.datasets.MVSDataset.imaging_fingerprint` (None: the split's unlabeled units; it tells apart two
+domains of one geometry), so that the trainer and a resume can tell shard sets apart.
 
 Jobs are in sorted (scene, ref, light) order, variants inner, cut into fixed chunks of ``samples_per_shard``
 (one chunk per shard). :class:`Renderer` holds the checked inputs (:func:`open_renderer`), the jobs, their
@@ -23,7 +31,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -39,7 +47,7 @@ from common.shards import StyleSample, sample_name
 from common.splits import check_split, read_split, split_fingerprint
 from common.units import unit_id
 from stylegen.decoder import AutoEncoder, load_autoencoder
-from stylegen.options import parse_levels, settings_from_profile, stm_levels
+from stylegen.options import list_option, parse_levels, settings_from_profile, stm_levels
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
 from stylegen.wct import DEFAULT_CONTENT_REG, DEFAULT_EPS, style_taps, stylize
@@ -47,10 +55,11 @@ from stylegen.wct import DEFAULT_CONTENT_REG, DEFAULT_EPS, style_taps, stylize
 RENDER_VERSION = 1
 MODES = ("rgb", "stm", "stm+gpm")  # what the self-measurement compares with the original images
 Echo = Callable[[str], None]  # where a command prints its lines (print, typer.echo)
+RenderLabels = Literal["split", "all"]  # which samples are rendered: a split's labeled units, or every sample
 
 
 class StyleKey(NamedTuple):
-    """A labeled sample, or the unlabeled sample whose reference image is a style: (scene, reference view, light)."""
+    """A labeled sample, or the style sample whose reference image is a style: (scene, reference view, light)."""
 
     scene: str
     ref_view: int
@@ -62,12 +71,14 @@ class StyleKey(NamedTuple):
 
 @dataclass(frozen=True)
 class RenderInputs:
-    """The files a render reads: dataset root, split (``trainer split``), AE.pt (``fit-ae``), SPN.pt (``fit-spn``)."""
+    """The files a render reads: dataset root, split (``trainer split``; None with ``labels="all"``), AE.pt
+    (``fit-ae``), SPN.pt (``fit-spn``), and the root of the style dataset (None: the split's unlabeled units)."""
 
     data: Path
-    split: Path
+    split: Path | None
     ae: Path
     spn: Path
+    style_data: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -79,7 +90,8 @@ class RenderOptions:
     of 32 (the training size); views: reference + sources per sample (the training ``num_views`` or more);
     seed: of the style draws; samples_per_shard: samples per shard file; gpm: filter the STM output with the
     SPN (False: the STM-only ablation); layout, list_name: how to read ``data`` (as ``trainer split`` did);
-    device: "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
+    labels: which samples are rendered (module doc); style_layout, style_list: how to read the style dataset
+    (``RenderInputs.style_data``); device: "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
     """
 
     variants: int = bounded(1, min=1)
@@ -92,12 +104,17 @@ class RenderOptions:
     gpm: bool = True
     layout: Layout = "auto"
     list_name: str = "train"
+    labels: RenderLabels = "split"
+    style_layout: Layout = "auto"
+    style_list: str = "train"
     device: str = "auto"
 
     def __post_init__(self) -> None:
         check_size(self.size)
         check_bounds(self)
         check_choice("layout", self.layout, Layout)
+        check_choice("style_layout", self.style_layout, Layout)
+        check_choice("labels", self.labels, RenderLabels)
         check_device_name(self.device)
         if self.levels is not None and (not self.levels or len(set(self.levels)) != len(self.levels)):
             raise ValueError(f"levels must be distinct, at least one, got {self.levels}")
@@ -183,7 +200,8 @@ class Comparison:
 
 
 class Renderer:
-    """The loaded, checked inputs of a render: datasets, the AE and SPN on ``device``, the jobs and shards.
+    """The loaded, checked inputs of a render: the labeled dataset and the style dataset (the same object when
+    the styles are the split's unlabeled units), the AE and SPN on ``device``, the jobs and shards.
 
     Use :func:`open_renderer`, which refuses bad input (DataError naming the file) before any work.
     """
@@ -193,18 +211,21 @@ class Renderer:
         inputs: RenderInputs,
         options: RenderOptions,
         samples: MVSDataset,
+        style_samples: MVSDataset,
         labeled: Sequence[StyleKey],
         styles: Sequence[StyleKey],
         ae: AutoEncoder,
         spn: SPN,
         spn_id: str,
         levels: tuple[int, ...],
-        split_id: str,
+        split_id: str | None,
         device: torch.device,
     ) -> None:
         self.inputs, self.options = inputs, options
-        self.samples, self.ae, self.spn, self.levels, self.device = samples, ae, spn, levels, device
-        self._index = {(s, r, light): i for i, (s, r, _, light) in enumerate(samples.keys)}
+        self.samples, self.style_samples = samples, style_samples
+        self.ae, self.spn, self.levels, self.device = ae, spn, levels, device
+        self._index = _key_index(samples)
+        self._style_index = _key_index(style_samples)
         self.jobs = plan_jobs(labeled, styles, options.variants, options.seed)
         self.shards = chunk_jobs(self.jobs, options.samples_per_shard)
         self.config: dict[str, Any] = canonical_json(
@@ -212,10 +233,14 @@ class Renderer:
                 "render_version": RENDER_VERSION,
                 "ae_id": ae.ae_id,
                 "spn_id": spn_id,
+                "labels": options.labels,
                 "split_fingerprint": split_id,
                 "dataset_fingerprint": samples.fingerprint(),
                 "layout": samples.layout,
                 "list": options.list_name,
+                "style_dataset_fingerprint": None if inputs.style_data is None else style_samples.imaging_fingerprint(),
+                "style_layout": None if inputs.style_data is None else style_samples.layout,
+                "style_list": None if inputs.style_data is None else options.style_list,
                 "image_size": list(options.size),
                 "num_views": options.views,
                 "variants": options.variants,
@@ -235,6 +260,10 @@ class Renderer:
         """The dataset sample (scene, ref, light) at the render size (see :class:`MVSDataset`)."""
         return self.samples[self._index[key]]
 
+    def style_image(self, key: StyleKey) -> torch.Tensor:
+        """The reference image (1, 3, H, W) in [0, 1] of style sample ``key``, at the render size."""
+        return self.style_samples[self._style_index[key]]["imgs"][:1]
+
     @torch.inference_mode()
     def stylize(self, content: torch.Tensor, style: torch.Tensor, levels: Sequence[int], gpm: bool) -> torch.Tensor:
         """STM (+ GPM) of ``content`` (V, 3, H, W) towards ``style`` (1, 3, H, W), both in [0, 1] on the
@@ -247,7 +276,7 @@ class Renderer:
         """The style-augmented sample of ``job`` as uint8 images (V, H, W, 3)."""
         sample = self.sample(job.key)
         content = sample["imgs"].to(self.device)
-        style = self.sample(job.style)["imgs"][:1].to(self.device)
+        style = self.style_image(job.style).to(self.device)
         images = self.stylize(content, style, self.levels, self.options.gpm)
         views = (sample["ref_view"], *sample["src_views"].tolist())
         (scene, ref, light), (style_scene, style_view, style_light) = job.key, job.style
@@ -267,12 +296,16 @@ class Renderer:
         """``job``'s sample rendered as RGB-WCT, STM only and STM + GPM (all uint8-quantised)."""
         sample = self.sample(job.key)
         content = sample["imgs"].to(self.device)
-        style = self.sample(job.style)["imgs"][:1].to(self.device)
+        style = self.style_image(job.style).to(self.device)
         runs = {"rgb": ((RGB_LEVEL,), False), "stm": (self.levels, False), "stm+gpm": (self.levels, True)}
         outputs = {mode: _quantised(self.stylize(content, style, lv, gpm)) for mode, (lv, gpm) in runs.items()}
         views = (sample["ref_view"], *sample["src_views"].tolist())
         cameras = tuple(self.samples.camera(job.key[0], v) for v in views)
         return Comparison(job, views, cameras, sample["imgs"], style[0].cpu(), outputs)
+
+
+def _key_index(samples: MVSDataset) -> dict[StyleKey, int]:
+    return {StyleKey(s, r, light): i for i, (s, r, _, light) in enumerate(samples.keys)}
 
 
 def _quantised(images: torch.Tensor) -> torch.Tensor:
@@ -288,24 +321,45 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
     """Read and check everything a render needs before any work; DataError naming the file otherwise.
 
     The split must be of this dataset (list and layout as ``trainer split`` used); the SPN must have been
-    trained on this AE; the AE needs a decoder for every level asked for; the split's unlabeled units need
-    samples here (the styles). ValueError for bad options.
+    trained on this AE; the AE needs a decoder for every level asked for; the labeled set and the styles
+    (the split's unlabeled units, or every sample of ``style_data``) must have samples. ValueError for
+    options that do not go together (a split with ``labels="all"``, none with ``split``, ``all`` without
+    ``style_data``).
     """
-    split = read_split(inputs.split)
-    samples = MVSDataset(inputs.data, list_name=options.list_name, layout=options.layout, num_views=options.views,
-                         size=options.size, load_depth=False)  # fmt: skip
-    check_split(split, samples.fingerprint(), inputs.split)
+    if options.labels == "split" and inputs.split is None:
+        raise ValueError("--labels split renders a split's labeled units: pass --split SPLIT.json (`trainer split`)")
+    if options.labels == "all" and inputs.split is not None:
+        raise ValueError("--labels all renders every sample of --data; drop --split")
+    if options.labels == "all" and inputs.style_data is None:
+        raise ValueError(
+            "--labels all leaves no unlabeled units to take styles from: pass --style-data ROOT (the target "
+            "domain; --style-data set to --data takes the styles from the dataset itself)"
+        )
+    samples = MVSDataset(inputs.data, list_name=list_option(options.list_name), layout=options.layout,
+                         num_views=options.views, size=options.size, load_depth=False)  # fmt: skip
     keys = sorted({StyleKey(s, r, light) for s, r, _, light in samples.keys})
-    labeled_units, unlabeled_units = set(split.labeled), set(split.unlabeled)
-    labeled = [k for k in keys if unit_id(k.scene, k.ref_view) in labeled_units]
-    styles = [k for k in keys if unit_id(k.scene, k.ref_view) in unlabeled_units]
-    if not labeled:
-        raise DataError(inputs.split, f"none of its {len(split.labeled)} labeled units has a sample in {inputs.data}")
-    if not styles:
-        raise DataError(
-            inputs.split, f"none of its {len(split.unlabeled)} unlabeled units has a sample in {inputs.data} "
-            f"(list {options.list_name!r}): there is no style to transfer"
-        )  # fmt: skip
+    split = None if inputs.split is None else read_split(inputs.split)
+    if split is None:
+        labeled, styles = keys, []
+    else:
+        check_split(split, samples.fingerprint(), inputs.split)
+        labeled_units, unlabeled_units = set(split.labeled), set(split.unlabeled)
+        labeled = [k for k in keys if unit_id(k.scene, k.ref_view) in labeled_units]
+        styles = [k for k in keys if unit_id(k.scene, k.ref_view) in unlabeled_units]
+        if not labeled:
+            raise DataError(
+                inputs.split, f"none of its {len(split.labeled)} labeled units has a sample in {inputs.data}"
+            )
+        if not styles and inputs.style_data is None:
+            raise DataError(
+                inputs.split, f"none of its {len(split.unlabeled)} unlabeled units has a sample in {inputs.data} "
+                f"(list {options.list_name!r}): there is no style to transfer; pass --style-data ROOT"
+            )  # fmt: skip
+    style_samples = samples
+    if inputs.style_data is not None:  # every sample of the style dataset; only reference images are read
+        style_samples = MVSDataset(inputs.style_data, list_name=list_option(options.style_list),
+                                   layout=options.style_layout, num_views=2, size=options.size, load_depth=False)  # fmt: skip
+        styles = sorted({StyleKey(s, r, light) for s, r, _, light in style_samples.keys})
     device = select_device(options.device)
     ae = load_autoencoder(inputs.ae, device)
     checkpoint = load_spn(inputs.spn, device, expected_ae_id=ae.ae_id)
@@ -319,6 +373,7 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
             stacklevel=2,
         )
     spn_id = weights_sha256(checkpoint.spn.state_dict())
+    split_id = None if split is None else split_fingerprint(split)
     return Renderer(
-        inputs, options, samples, labeled, styles, ae, checkpoint.spn, spn_id, levels, split_fingerprint(split), device
+        inputs, options, samples, style_samples, labeled, styles, ae, checkpoint.spn, spn_id, levels, split_id, device
     )

@@ -322,7 +322,7 @@ def _write_manifest(renderer: Renderer, out: Path, figures: dict[str, Any]) -> M
         if not shard_done(path, jobs):
             raise RuntimeError(f"{path} is missing or incomplete after rendering")
         shards.append({"name": path.name, "sha256": sha256_file(path), "samples": [job.name for job in jobs]})
-    inputs = {name: str(value) for name, value in asdict(renderer.inputs).items()}
+    inputs = {name: None if value is None else str(value) for name, value in asdict(renderer.inputs).items()}
     config = {"identity": renderer.config, "inputs": inputs}
     manifest = Manifest(
         split_fingerprint=renderer.config["split_fingerprint"],

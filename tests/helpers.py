@@ -1,17 +1,24 @@
-"""Helpers shared by the `trainer fit` tests (test_loop, test_ddp, test_resume): a split of the synthetic
-dataset with real style shards, tiny-run settings, the run log."""
+"""Helpers shared by the `trainer fit` and `stylegen render` tests (test_loop, test_ddp, test_resume,
+test_render, test_style_data): a split of the synthetic dataset with real style shards, a tiny AE and SPN,
+tiny-run settings, the run log."""
 
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from common.datasets import MVSDataset
-from common.io import to_uint8
+from common.io import read_image, to_uint8
 from common.shards import Manifest, ShardWriter, StyleSample, sha256_file, shard_name, write_manifest
 from common.splits import Split, make_split, split_fingerprint, write_split
+from common.threads import intra_op_threads
+from stylegen.decoder import crop_sampler, save_autoencoder, train_decoders
+from stylegen.spn import SPN, save_spn
+from stylegen.vgg import load_encoder
 
 SIZE = (32, 32)  # the synthetic 64x64 images at half size: a 4-term step takes about a second on one core
 TINTS = ((0.8, 1.0, 1.2), (1.2, 0.9, 0.7))  # the "style" of the test shards: a colour change per variant
@@ -36,6 +43,23 @@ def write_style_shards(root: Path, split: Split, out: Path, size: tuple[int, int
     manifest = Manifest(split_fingerprint(split), split.fingerprint, size, 3, len(TINTS), {"test": True}, [entry])
     write_manifest(out, manifest)
     return out
+
+
+def write_render_models(dataset: MVSDataset, folder: Path) -> tuple[Path, Path]:
+    """AE.pt with levels 1-2 (random encoder, a few decoder steps on the dataset's first images) and an SPN.pt
+    whose gate head has small random weights (so that the GPM changes the images), under ``folder``."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the random-encoder warning
+        encoder, info = load_encoder(None, seed=0)
+    images = [read_image(dataset.image_path(s, r, light)) for s, r, _, light in dataset.keys[:6]]
+    with intra_op_threads(1):
+        decoders = train_decoders(encoder, crop_sampler(images, (32, 32), 4, seed=0), [1, 2], 2)
+    ae_id = save_autoencoder(folder / "AE.pt", info, decoders, {}, {})
+    spn = SPN()
+    with torch.no_grad():
+        spn.guidance.head.weight.normal_(0.0, 0.05, generator=torch.Generator().manual_seed(0))
+    save_spn(folder / "SPN.pt", spn, ae_id, {}, {})
+    return folder / "AE.pt", folder / "SPN.pt"
 
 
 def write_test_split(root: Path, path: Path) -> Split:

@@ -10,23 +10,23 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import write_render_models
 from typer.testing import CliRunner
 
 from common.datasets import MVSDataset
-from common.io import read_image, to_uint8
+from common.io import to_uint8
 from common.shards import MANIFEST_NAME, ShardReader, read_manifest, shard_name
 from common.splits import Split, make_split, read_split, split_fingerprint, write_split
 from common.threads import intra_op_threads
 from common.units import unit_id
 from stylegen.cli import app
-from stylegen.decoder import crop_sampler, load_autoencoder, save_autoencoder, train_decoders
+from stylegen.decoder import load_autoencoder
 from stylegen.measure import (
     GABOR_BANK,
     lab_statistics,
@@ -49,7 +49,7 @@ from stylegen.render import (
 )
 from stylegen.render_run import CONFIG_NAME, run_render
 from stylegen.spn import SPN, load_spn, save_spn
-from stylegen.vgg import load_encoder, random_encoder
+from stylegen.vgg import random_encoder
 from stylegen.wct import stylize
 from trainer.config import FitConfig
 from trainer.data import open_shards, style_images
@@ -68,17 +68,7 @@ def inputs(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Render
     folder = tmp_path_factory.mktemp("render-inputs")
     dataset = MVSDataset(synth_root, load_depth=False, size=SIZE)
     write_split(folder / "split.json", make_split(dataset.units(), dataset.fingerprint(), 0.5, "views", 0))
-    images = [read_image(dataset.image_path(s, r, light)) for s, r, _, light in dataset.keys[:6]]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the random-encoder warning
-        encoder, info = load_encoder(None, seed=0)
-    with intra_op_threads(1):
-        decoders = train_decoders(encoder, crop_sampler(images, (32, 32), 4, seed=0), [1, 2], 2)
-    ae_id = save_autoencoder(folder / "AE.pt", info, decoders, {}, {})
-    spn = SPN()
-    with torch.no_grad():
-        spn.guidance.head.weight.normal_(0.0, 0.05, generator=torch.Generator().manual_seed(0))
-    save_spn(folder / "SPN.pt", spn, ae_id, {}, {})
+    write_render_models(dataset, folder)
     return RenderInputs(synth_root, folder / "split.json", folder / "AE.pt", folder / "SPN.pt")
 
 
@@ -134,7 +124,7 @@ def trainer_view(inputs: RenderInputs, rendered: Path) -> tuple[Split, MVSDatase
     config = FitConfig(data=str(inputs.data), split=str(inputs.split), shards=str(rendered), size=SIZE, num_views=3)
     split = read_split(inputs.split)
     labeled = MVSDataset(inputs.data, units=split.labeled, size=SIZE, num_views=3)
-    return split, labeled, open_shards(config, split, labeled)
+    return split, labeled, open_shards(config, split, labeled, split.fingerprint, None)
 
 
 def test_render_manifest_is_what_the_trainer_reads(inputs: RenderInputs, rendered: Path) -> None:

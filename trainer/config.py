@@ -68,7 +68,10 @@ class FitConfig:
     layout: Layout = option("auto", DATA, "Layout of --data (auto: detected).")
     list_name: str = option("train", DATA, "Scene list of --data to train on.", flag="--list")
     unlabeled_data: str | None = option(
-        None, DATA, "Root of a second dataset whose every sample forms the unlabeled stream (domain adaptation)."
+        None,
+        DATA,
+        "Root of a second dataset whose every sample forms the unlabeled stream (domain adaptation; with "
+        "--labels all). The style term then needs shards rendered with --style-data this root.",
     )
     unlabeled_layout: Layout = option("auto", DATA, "Layout of --unlabeled-data (auto: detected).")
     unlabeled_list: str = option("train", DATA, "Scene list of --unlabeled-data.")
@@ -84,7 +87,8 @@ class FitConfig:
         None,
         OBJECTIVE,
         "Loss terms, some of sup,photo,consis,style; default every term the label mode allows "
-        "(split: all four; none: photo,consis; all: sup, plus photo,consis with --unlabeled-data).",
+        "(split: all four; none: photo,consis; all: sup, plus photo,consis with --unlabeled-data, plus style "
+        "with --shards).",
     )
     sup_kind: SupKind = option("smooth_l1", OBJECTIVE, "Supervised loss: smooth_l1 (CasMVSNet) or l2 (paper Eq. 2).")
     stage_weights: tuple[float, ...] = option((0.5, 1.0, 2.0), OBJECTIVE, "Stage weights of sup and style.")

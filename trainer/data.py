@@ -3,9 +3,14 @@
 The labeled stream (GT depth; with the style term, each sample also carries a style variant's images from
 the shards) and the unlabeled stream (GT not loaded) follow the label mode: ``split`` (a `trainer split`
 file: its labeled and unlabeled units), ``all`` (every sample labeled) or ``none`` (every sample
-unlabeled); ``unlabeled_data`` adds or replaces the unlabeled stream. Bad input (a split of another
-dataset, labeled samples without GT, shards that do not fit the run) is refused here, before any training,
-with a DataError naming the file; a setting the streams cannot serve with a ValueError. The fingerprints
+unlabeled); ``unlabeled_data`` adds the unlabeled stream to ``all`` (domain adaptation; refused with
+``split``, whose unlabeled units are the stream, and with ``none``). Bad input (a split of another dataset,
+labeled samples without GT, shards that do not fit the run) is refused here, before any training, with a
+DataError naming the file; a setting the streams cannot serve with a ValueError.
+
+Shards fit a run when they were rendered for its labeled set (the same split; or, for ``all``, every sample
+of the same dataset, ``stylegen render --labels all``) at its size and views, and, when the run has
+``unlabeled_data``, with their styles taken from that dataset (``stylegen render --style-data``). The fingerprints
 returned identify the data a checkpoint was trained on (:mod:`trainer.checkpoint`).
 """
 
@@ -83,6 +88,7 @@ def open_training_data(config: FitConfig) -> TrainingData:
     )
     source = dict(list_name=config.list_name, layout=config.layout, **options)
     split, labeled, unlabeled = None, None, None
+    check_label_mode(config)
     if config.labels == "split":
         if config.split is None:
             raise ValueError("--labels split needs --split SPLIT.json (made by `trainer split`)")
@@ -101,8 +107,6 @@ def open_training_data(config: FitConfig) -> TrainingData:
     if labeled is not None and not labeled.has_depth:
         raise DataError(config.data, "labeled samples need GT depth, but their scenes have none (depths/ folders)")
     if config.unlabeled_data is not None:
-        if config.labels == "none":
-            raise ValueError("--labels none already makes every sample of --data unlabeled; drop --unlabeled-data")
         unlabeled = MVSDataset(
             config.unlabeled_data,
             list_name=config.unlabeled_list,
@@ -111,33 +115,43 @@ def open_training_data(config: FitConfig) -> TrainingData:
             **options,
         )
     terms = resolve_terms(config, labeled is not None, unlabeled is not None)
-    shards = open_shards(config, split, labeled) if terms.style else None
+    unlabeled_fingerprint = None if config.unlabeled_data is None else unlabeled.fingerprint()
+    styles_wanted = None if config.unlabeled_data is None or not terms.style else unlabeled.imaging_fingerprint()
+    shards = open_shards(config, split, labeled, dataset_fingerprint, styles_wanted) if terms.style else None
     if config.shards is not None and not terms.style:
         raise ValueError("--shards is only read by the style term; add style to --terms or drop --shards")
     fingerprints = {
         "dataset": dataset_fingerprint,
-        "unlabeled_dataset": None if config.unlabeled_data is None else unlabeled.fingerprint(),
+        "unlabeled_dataset": unlabeled_fingerprint,
         "split": None if split is None else split_fingerprint(split),
         "shards": None if shards is None else shards.manifest.digest,
     }
     return TrainingData(None if labeled is None else LabeledSamples(labeled, shards), unlabeled, terms, fingerprints)
 
 
+def check_label_mode(config: FitConfig) -> None:
+    """ValueError for data options the label mode cannot use (before any dataset is read)."""
+    if config.unlabeled_data is not None and config.labels == "none":
+        raise ValueError("--labels none already makes every sample of --data unlabeled; drop --unlabeled-data")
+    if config.unlabeled_data is not None and config.labels == "split":
+        raise ValueError(
+            "--labels split takes its unlabeled stream from the split's unlabeled units; --unlabeled-data would "
+            "replace it: use --labels all --unlabeled-data ROOT (domain adaptation) or drop --unlabeled-data"
+        )
+
+
 def resolve_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> Terms:
-    """The terms to train with: ``config.terms``, or every term the label mode allows; ValueError for a term
-    the streams cannot feed."""
+    """The terms to train with: ``config.terms``, or every term the label mode allows (style: with --labels
+    split, or with --shards); ValueError for a term the streams cannot feed."""
     why_not = {
         "sup": None if has_labeled else f"--labels {config.labels} has no labeled samples",
-        "style": (
-            None
-            if config.labels == "split"
-            else "style-augmented samples belong to a split's labeled samples (--labels split)"
-        ),
+        "style": None if has_labeled else f"--labels {config.labels} has no labeled samples to style",
         "photo": None if has_unlabeled else "there is no unlabeled stream (use --labels split or --unlabeled-data)",
         "consis": None if has_unlabeled else "there is no unlabeled stream (use --labels split or --unlabeled-data)",
     }
     if config.terms is None:
-        terms = Terms(**{name: why_not[name] is None for name in TERM_NAMES})
+        default_style = config.labels == "split" or config.shards is not None
+        terms = Terms(**{name: why_not[name] is None and (name != "style" or default_style) for name in TERM_NAMES})
         if terms.style and config.shards is None:
             raise ValueError(
                 "the default terms include style, which needs --shards DIR (`stylegen render`); "
@@ -153,11 +167,20 @@ def resolve_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> 
     return terms
 
 
-def open_shards(config: FitConfig, split: Split | None, labeled: MVSDataset) -> ShardReader:
-    """The shard directory, checked against the run: image size, views, split, a variant for every labeled
-    sample. DataError naming its manifest otherwise."""
+def open_shards(
+    config: FitConfig,
+    split: Split | None,
+    labeled: MVSDataset,
+    dataset_fingerprint: str,
+    styles_wanted: str | None,
+) -> ShardReader:
+    """The shard directory, checked against the run (module doc): image size, views, the labeled set they
+    were rendered for (``dataset_fingerprint``: :meth:`MVSDataset.fingerprint` of --data), the style source
+    (``styles_wanted``: the unlabeled dataset's :meth:`MVSDataset.imaging_fingerprint`, None: any), a variant
+    for every labeled sample. DataError naming its manifest otherwise."""
     reader = ShardReader(config.shards)
     manifest, path = reader.manifest, Path(config.shards) / MANIFEST_NAME
+    identity = manifest.config.get("identity", {})
     if tuple(manifest.image_size) != tuple(config.size):
         raise DataError(
             path, f"style images are {'x'.join(map(str, manifest.image_size))} but --size is "
@@ -165,8 +188,29 @@ def open_shards(config: FitConfig, split: Split | None, labeled: MVSDataset) -> 
         )  # fmt: skip
     if manifest.num_views < config.num_views:
         raise DataError(path, f"style samples have {manifest.num_views} views, training uses {config.num_views}")
+    if manifest.dataset_fingerprint != dataset_fingerprint:
+        raise DataError(
+            path, f"shards were rendered for another dataset than {config.data} (list {config.list_name!r})"
+        )
+    if split is not None and manifest.split_fingerprint is None:
+        raise DataError(
+            path, f"shards were rendered for every sample (stylegen render --labels all), not for the split "
+            f"{config.split}; render them with --split"
+        )  # fmt: skip
     if split is not None and manifest.split_fingerprint != split_fingerprint(split):
         raise DataError(path, f"shards were rendered for another split than {config.split}; render them for it")
+    if split is None and manifest.split_fingerprint is not None:
+        raise DataError(
+            path, f"shards were rendered for a split's labeled units, but --labels {config.labels} labels every "
+            "sample; render them with --labels all"
+        )  # fmt: skip
+    style_fingerprint = identity.get("style_dataset_fingerprint")
+    if styles_wanted is not None and style_fingerprint != styles_wanted:
+        source = "the split's unlabeled units" if style_fingerprint is None else "another dataset"
+        raise DataError(
+            path, f"the shards' styles come from {source}, not from --unlabeled-data {config.unlabeled_data} "
+            f"(list {config.unlabeled_list!r}); render them with --style-data {config.unlabeled_data}"
+        )  # fmt: skip
     wanted = sorted({(scene, ref, light) for scene, ref, _, light in labeled.keys})
     missing = reader.missing(wanted)
     if missing:

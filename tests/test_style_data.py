@@ -1,0 +1,224 @@
+"""Styles from another dataset (SDA-MVS Table 5, domain adaptation): `stylegen render --labels all --style-data T`
+on the synthetic `test` profile with a `dusk` target of the same geometry, what its manifest records, and
+`trainer fit --labels all --unlabeled-data T --shards S` training with all four terms; every combination of
+options and shards that cannot work is refused before any work."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from helpers import SIZE, read_log, settings, split_and_shards, write_render_models
+from typer.testing import CliRunner
+
+from common.datasets import MVSDataset
+from common.errors import DataError
+from common.shards import MANIFEST_NAME, ShardReader, read_manifest, shard_name
+from common.synth.config import config_for
+from common.synth.generate import generate
+from stylegen.cli import app
+from stylegen.render import RenderInputs, RenderOptions, StyleKey, open_renderer
+from stylegen.render_run import prepare_out_dir
+from trainer.config import build_config
+from trainer.loop import fit
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def target_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The `test` profile imaged in the `dusk` domain: the target domain (same scene names and geometry)."""
+    root = tmp_path_factory.mktemp("target") / "dusk"
+    generate(root, dataclasses.replace(config_for("test"), domain="dusk"), progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def models(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    return write_render_models(MVSDataset(synth_root, load_depth=False, size=SIZE), tmp_path_factory.mktemp("models"))
+
+
+def render_args(data: Path, models: tuple[Path, Path], out: Path, *extra: str) -> list[str]:
+    return [
+        "render", "--data", str(data), "--ae", str(models[0]), "--spn", str(models[1]), "--out", str(out),
+        "--size", "x".join(map(str, SIZE)), "--variants", "1", "--samples-per-shard", "8", "--threads", "1",
+        "--no-measure", "--no-progress", *extra,
+    ]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def uda_shards(synth_root, target_root, models, tmp_path_factory) -> Path:
+    """Every sample of the source rendered in the styles of the target (`--labels all --style-data`)."""
+    out = tmp_path_factory.mktemp("uda") / "shards"
+    args = render_args(synth_root, models, out, "--labels", "all", "--style-data", str(target_root))
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def split_inputs(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A split of the source and shards rendered for its labeled units (styles: its unlabeled units)."""
+    return split_and_shards(synth_root, tmp_path_factory.mktemp("split"))
+
+
+# ------------------------------------------------------------------------------------------------ render
+
+
+def test_render_takes_every_source_sample_and_styles_from_every_target_sample(
+    synth_root, target_root, models, uda_shards
+):
+    source = MVSDataset(synth_root, load_depth=False, size=SIZE)
+    target = MVSDataset(target_root, load_depth=False, size=SIZE, num_views=2)
+    manifest = read_manifest(uda_shards)
+    identity = manifest.config["identity"]
+    assert manifest.split_fingerprint is None and identity["labels"] == "all"
+    assert manifest.dataset_fingerprint == source.fingerprint()
+    assert source.fingerprint() == target.fingerprint()  # one geometry, two domains
+    assert identity["style_dataset_fingerprint"] == target.imaging_fingerprint() != source.imaging_fingerprint()
+    reader = ShardReader(uda_shards)
+    assert reader.keys() == sorted({(s, r, light) for s, r, _, light in source.keys})
+    target_keys = {(s, r, light) for s, r, _, light in target.keys}
+    styles = {(x.style_scene, x.style_view, x.style_light) for x in reader}
+    assert styles <= target_keys and len(styles) > 1
+
+    inputs = RenderInputs(synth_root, None, *models, style_data=target_root)
+    renderer = open_renderer(inputs, RenderOptions(size=SIZE, variants=1, samples_per_shard=8, labels="all"))
+    assert renderer.config == identity
+    job = renderer.jobs[0]
+    style = renderer.style_image(job.style)
+    index = [(s, r, light) for s, r, _, light in target.keys].index(tuple(job.style))
+    own = source[[(s, r, light) for s, r, _, light in source.keys].index(tuple(job.style))]["imgs"][:1]
+    assert torch.equal(style, target[index]["imgs"][:1]) and not torch.equal(style, own)  # dusk, not the source
+    stored = reader.get(*job.key, job.variant)
+    assert np.array_equal(renderer.render(job).images, stored.images)
+
+
+def test_render_identity_tells_style_sources_apart(synth_root, target_root, models, uda_shards, tmp_path):
+    options = RenderOptions(size=SIZE, variants=1, samples_per_shard=8, labels="all")
+    itself = open_renderer(RenderInputs(synth_root, None, *models, style_data=synth_root), options)
+    assert itself.config["style_dataset_fingerprint"] == MVSDataset(synth_root).imaging_fingerprint()
+    with pytest.raises(DataError, match="another render configuration"):
+        prepare_out_dir(uda_shards, itself.config, force=False)
+    target_list = dataclasses.replace(options, style_list="all")
+    other = open_renderer(RenderInputs(synth_root, None, *models, style_data=target_root), target_list)
+    assert (
+        other.config["style_dataset_fingerprint"]
+        != read_manifest(uda_shards).config["identity"]["style_dataset_fingerprint"]
+    )
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        (("--labels", "all"), "--labels all leaves no unlabeled units to take styles from"),
+        (("--labels", "all", "--split", "SPLIT", "--style-data", "TARGET"), "--labels all renders every sample"),
+        (("--style-data", "TARGET"), "--labels split renders a split's labeled units: pass --split"),
+        (("--labels", "some", "--style-data", "TARGET"), "labels"),
+    ],
+)
+def test_render_refuses_options_that_do_not_go_together(
+    synth_root, target_root, models, split_inputs, tmp_path, extra, match
+):
+    names = {"SPLIT": str(split_inputs[0]), "TARGET": str(target_root)}
+    out = tmp_path / "shards"
+    result = CliRunner().invoke(app, render_args(synth_root, models, out, *(names.get(x, x) for x in extra)))
+    assert result.exit_code != 0 and match in result.output, result.output
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_render_style_data_with_a_split_keeps_the_split_and_records_the_target(
+    synth_root, target_root, models, split_inputs
+):
+    inputs = RenderInputs(synth_root, split_inputs[0], *models, style_data=target_root)
+    renderer = open_renderer(inputs, RenderOptions(size=SIZE, variants=1))
+    target = MVSDataset(target_root, load_depth=False, num_views=2)
+    assert renderer.config["split_fingerprint"] is not None and renderer.config["labels"] == "split"
+    assert renderer.config["style_dataset_fingerprint"] == target.imaging_fingerprint()
+    assert {job.style for job in renderer.jobs} <= {StyleKey(s, r, light) for s, r, _, light in target.keys}
+
+
+# ------------------------------------------------------------------------------------------------- train
+
+
+def test_labels_all_with_unlabeled_target_and_target_styled_shards_trains_all_four_terms(
+    synth_root, target_root, uda_shards, tmp_path
+):
+    run = settings(synth_root, tmp_path, labels="all", unlabeled_data=str(target_root), shards=str(uda_shards))
+    result = fit(build_config(cli={**run, "max_steps": 2}))
+    assert result.global_step == 2 and result.skipped_steps == 0
+    for record in read_log(tmp_path):
+        assert {"sup", "photo", "consis", "style"} <= set(record)
+        assert all(np.isfinite(record[name]) for name in ("sup", "photo", "consis", "style", "total"))
+        assert record["style"] > 0
+
+
+def expect_refusal(config_settings: dict, error: type[Exception], match: str, path: Path | None = None) -> None:
+    """fit refuses (``error`` matching ``match``; a DataError naming ``path``) before anything is written."""
+    config = build_config(cli=config_settings)
+    with pytest.raises(error, match=match) as caught:
+        fit(config)
+    if path is not None:
+        assert caught.value.path == path
+    assert not Path(config.out, "log.jsonl").exists() and not list(Path(config.out).glob("*.ckpt"))
+
+
+def test_refuses_a_split_with_unlabeled_data(synth_root, target_root, split_inputs, tmp_path):
+    run = settings(synth_root, tmp_path, split=str(split_inputs[0]), unlabeled_data=str(target_root), terms="sup")
+    expect_refusal(run, ValueError, "--labels split takes its unlabeled stream from the split's unlabeled units")
+
+
+def test_refuses_the_style_term_without_shards(synth_root, target_root, tmp_path):
+    run = settings(synth_root, tmp_path, labels="all", unlabeled_data=str(target_root), terms="sup,style")
+    expect_refusal(run, ValueError, "the style term needs --shards")
+
+
+def test_refuses_the_style_term_without_labeled_samples(synth_root, uda_shards, tmp_path):
+    run = settings(synth_root, tmp_path, labels="none", terms="photo,style", shards=str(uda_shards))
+    expect_refusal(run, ValueError, "'style' cannot be trained: --labels none has no labeled samples")
+
+
+def test_refuses_split_shards_for_labels_all(synth_root, split_inputs, tmp_path):
+    shards = split_inputs[1]
+    run = settings(synth_root, tmp_path, labels="all", shards=str(shards))
+    expect_refusal(run, DataError, "rendered for a split's labeled units", shards / MANIFEST_NAME)
+
+
+def test_refuses_labels_all_shards_for_a_split(synth_root, split_inputs, uda_shards, tmp_path):
+    run = settings(synth_root, tmp_path, split=str(split_inputs[0]), shards=str(uda_shards), terms="sup,style")
+    expect_refusal(run, DataError, "rendered for every sample", uda_shards / MANIFEST_NAME)
+
+
+def test_refuses_shards_whose_styles_are_not_the_unlabeled_data(synth_root, target_root, uda_shards, tmp_path):
+    run = settings(synth_root, tmp_path, labels="all", unlabeled_data=str(synth_root), shards=str(uda_shards))
+    expect_refusal(run, DataError, "styles come from another dataset", uda_shards / MANIFEST_NAME)
+
+
+def test_refuses_split_styled_shards_with_unlabeled_data(synth_root, target_root, uda_shards, tmp_path):
+    """Shards whose styles are a split's unlabeled units (no style dataset recorded) cannot serve a target."""
+    shards = copy_manifest(uda_shards, tmp_path / "no-style", identity={"style_dataset_fingerprint": None})
+    run = settings(synth_root, tmp_path / "run", labels="all", unlabeled_data=str(target_root), shards=str(shards))
+    expect_refusal(run, DataError, "styles come from the split's unlabeled units", shards / MANIFEST_NAME)
+
+
+def test_refuses_shards_of_another_dataset(synth_root, uda_shards, tmp_path):
+    shards = copy_manifest(uda_shards, tmp_path / "other", dataset_fingerprint="0" * 64)
+    run = settings(synth_root, tmp_path / "run", labels="all", shards=str(shards))
+    expect_refusal(run, DataError, "rendered for another dataset than", shards / MANIFEST_NAME)
+
+
+def copy_manifest(shards: Path, folder: Path, identity: dict | None = None, **changes: object) -> Path:
+    """A shard folder linking ``shards``' files, whose manifest has ``changes`` and its render identity
+    ``identity``'s."""
+    folder.mkdir()
+    body = {**json.loads((shards / MANIFEST_NAME).read_text()), **changes}
+    body["config"]["identity"].update(identity or {})
+    for entry in body["shards"]:
+        (folder / entry["name"]).symlink_to(shards / entry["name"])
+    (folder / MANIFEST_NAME).write_text(json.dumps(body))
+    assert (folder / shard_name(0)).exists()
+    return folder
