@@ -175,7 +175,7 @@ def test_profiles_and_their_overrides():
     assert resolve_views_and_size("tnt", None, None) == (7, (1920, 1056))
     assert resolve_views_and_size("tnt", 3, (64, 32)) == (3, (64, 32))  # explicit options override
     assert resolve_views_and_size(None, None, None) == (5, None)  # native size
-    assert {n for n in profile_names() if "predict" in read_profile(n)} == {"demo", "dtu", "blendedmvs", "tnt"}
+    assert {n for n in profile_names() if "predict" in read_profile(n)} == {"demo", "dtu", "blendedmvs", "gta", "tnt"}
     with pytest.raises(ValueError):
         resolve_views_and_size("eth3d", None, None)
     with pytest.raises(ValueError):

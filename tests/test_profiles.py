@@ -23,8 +23,8 @@ from trainer.predict import PREDICT_PROFILE_KEYS, resolve_views_and_size
 
 
 def test_the_packaged_profiles_and_their_tables() -> None:
-    assert profile_names() == ["blendedmvs", "demo", "dtu", "tnt"]
-    for name in ("blendedmvs", "demo", "dtu"):
+    assert profile_names() == ["blendedmvs", "demo", "dtu", "gta", "tnt"]
+    for name in ("blendedmvs", "demo", "dtu", "gta"):
         assert set(read_profile(name)) == set(COMMANDS), name
     assert set(read_profile("tnt")) == {"predict", "fuse"}
 
@@ -56,6 +56,14 @@ def test_profile_values_override_the_defaults_and_options_override_them() -> Non
     assert resolve_views_and_size("demo", None, None) == (5, (160, 128))
 
 
+def test_the_gta_profile_is_native_640x480_with_3_training_and_5_test_views() -> None:
+    config = build_config("gta", cli={"data": "D", "out": "O"})
+    assert (config.layout, config.list_name, config.num_views, config.size) == ("generic", "train", 3, (640, 480))
+    assert resolve_views_and_size("gta", None, None) == (5, (640, 480))
+    assert profile_table("gta", "predict", PREDICT_PROFILE_KEYS)["list_name"] == "test"
+    assert options_from_text("gta", None, None).size == (640, 480)
+
+
 def test_the_literals_match_what_they_name() -> None:
     assert set(Layout.__args__) == {"auto", *LAYOUTS}
     assert set(FusePreset.__args__) == set(PRESETS)
@@ -64,8 +72,10 @@ def test_the_literals_match_what_they_name() -> None:
 
 
 def test_help_values_come_from_the_files() -> None:
-    assert profile_values("fit-ae", "steps_per_level") == "blendedmvs 2000, demo 40, dtu 2000"
-    assert profile_values("predict", "size") == "blendedmvs 768x576, demo 160x128, dtu 1152x864, tnt 1920x1056"
+    assert profile_values("fit-ae", "steps_per_level") == "blendedmvs 2000, demo 40, dtu 2000, gta 2000"
+    assert profile_values("predict", "size") == (
+        "blendedmvs 768x576, demo 160x128, dtu 1152x864, gta 640x480, tnt 1920x1056"
+    )
 
 
 @pytest.mark.parametrize(
@@ -95,5 +105,5 @@ def test_bad_profile_files_name_the_file_and_key(tmp_path: Path, text: str, mess
 def test_a_missing_table_or_profile_is_refused() -> None:
     with pytest.raises(DataError, match=r"tnt\.toml.*has no \[fit\] table"):
         build_config("tnt", cli={"data": "D", "out": "O"})
-    with pytest.raises(ValueError, match="no profile 'fast'; packaged: blendedmvs, demo, dtu, tnt"):
+    with pytest.raises(ValueError, match="no profile 'fast'; packaged: blendedmvs, demo, dtu, gta, tnt"):
         AESettings.from_profile("fast")
