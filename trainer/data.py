@@ -10,8 +10,8 @@ DataError naming the file; a setting the streams cannot serve with a ValueError.
 
 Shards fit a run when they were rendered for its labeled set (the same split; or, for ``all``, every sample
 of the same dataset, ``stylegen render --labels all``) at its size and views, and, when the run has
-``unlabeled_data``, with their styles taken from that dataset (``stylegen render --style-data``). The fingerprints
-returned identify the data a checkpoint was trained on (:mod:`trainer.checkpoint`).
+``unlabeled_data``, with their styles taken from that dataset (``stylegen render --style-data``). The
+fingerprints returned identify the data a checkpoint was trained on (:mod:`trainer.checkpoint`).
 """
 
 from __future__ import annotations
