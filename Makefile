@@ -1,5 +1,5 @@
 # SDA-MVS. Quick start: `make all` (venv + demo dataset + every stage) and `make test`.
-# `make all DATA=<root> [PROFILE=demo|dtu|blendedmvs]` runs the pipeline on your data. Every stage skips
+# `make all DATA=<root> [PROFILE=demo|dtu|blendedmvs|gta]` runs the pipeline on your data. Every stage skips
 # what is already complete (its output exists), so a second `make all` takes seconds; a failing stage
 # stops the chain with its own message. Intermediate outputs go to $(WORK).
 
