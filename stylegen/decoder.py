@@ -44,8 +44,8 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
+from common.checkpoints import load_torch_safely, save_torch_atomic
 from common.errors import DataError
-from common.io import atomic_path
 from stylegen.vgg import (
     BLOCK_CONVS,
     CHANNELS,
@@ -451,8 +451,7 @@ def save_autoencoder(
         if weights_sha256(state) != encoder_info.sha256:
             raise ValueError(f"encoder_info says random seed {encoder_info.seed}, but its sha256 does not match")
         record["encoder_state"] = {n: t.contiguous() for n, t in state.items()}
-    with atomic_path(path) as tmp:
-        torch.save(record, tmp)
+    save_torch_atomic(record, path)
     return record["ae_id"]
 
 
@@ -474,10 +473,7 @@ def load_autoencoder(
     ``vgg_weights``, else the recorded path, else the torch hub cache, and must match the recorded sha256.
     DataError names the file if it is unreadable, of another format/version, or inconsistent."""
     path = Path(path)
-    try:
-        record = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for unreadable / non-torch files
-        raise DataError(path, f"cannot read the auto-encoder file: {e}") from None
+    record = load_torch_safely(path, what="auto-encoder file")
     if not isinstance(record, dict) or record.get("format") != AE_FORMAT:
         raise DataError(path, f"not an STM auto-encoder file (expected format {AE_FORMAT!r})")
     if record.get("version") != AE_VERSION:

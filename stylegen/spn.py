@@ -41,9 +41,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.checkpoints import load_torch_safely, save_torch_atomic
 from common.errors import DataError
 from common.geometry import normalize_pixels
-from common.io import atomic_path
 
 DIRECTIONS = ("LR", "RL", "TB", "BT")
 CHECKPOINT_FORMAT = "sda-mvs/spn"
@@ -449,8 +449,7 @@ def save_spn(path: str | Path, spn: SPN, ae_id: str, config: Mapping[str, Any], 
         "metrics": json.loads(json.dumps(metrics)),
         "state_dict": {k: v.detach().cpu() for k, v in spn.state_dict().items()},
     }
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    save_torch_atomic(payload, path)
 
 
 def _field(path: Path, payload: Mapping[str, Any], key: str, kind: type) -> Any:
@@ -467,10 +466,7 @@ def load_spn(path: str | Path, device: torch.device | str, expected_ae_id: str |
     auto-encoder.
     """
     path = Path(path)
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for missing, truncated or foreign files
-        raise DataError(path, f"cannot read SPN checkpoint: {e}") from None
+    payload = load_torch_safely(path, what="SPN checkpoint")
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise DataError(path, f"not an SPN checkpoint (expected format tag {CHECKPOINT_FORMAT!r})")
     version = _field(path, payload, "version", int)

@@ -156,7 +156,7 @@ def test_load_refuses_files_that_are_not_complete_checkpoints_of_ours(checkpoint
     partial = tmp_path / "partial.ckpt"
     torch.save({k: v for k, v in checkpoint.to_record().items() if k not in ("scheduler", "nonfinite")}, partial)
     for path, match in [
-        (garbage, "not a readable checkpoint"),
+        (garbage, "is not a checkpoint of ours"),
         (official, "not a `trainer fit` checkpoint"),
         (newer, f"checkpoint version {CHECKPOINT_VERSION + 1}, this code reads {CHECKPOINT_VERSION}"),
         (partial, "checkpoint lacks scheduler, nonfinite"),

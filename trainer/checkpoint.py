@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.checkpoints import load_torch_safely, save_torch_atomic
 from common.errors import DataError
-from common.io import atomic_path
 from trainer.config import FitConfig, changed_settings
 from trainer.schedule import LrSchedule
 
@@ -76,8 +76,7 @@ class Checkpoint:
 
     def save(self, path: Path) -> None:
         """torch.save through a temporary file and a rename."""
-        with atomic_path(path) as tmp:
-            torch.save(self.to_record(), tmp)
+        save_torch_atomic(self.to_record(), path)
 
     @classmethod
     def load(cls, path: Path, map_location: str | torch.device = "cpu") -> Checkpoint:
@@ -130,10 +129,7 @@ class Checkpoint:
 def read_checkpoint_record(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """The raw dict of a checkpoint of ours (weights_only load; format and version checked); DataError
     naming it when it is not one."""
-    try:
-        record = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as error:  # unpickling failures come as several exception types
-        raise DataError(path, f"not a readable checkpoint ({error})") from error
+    record = load_torch_safely(path, map_location)
     if not isinstance(record, dict) or record.get("format") != CHECKPOINT_FORMAT:
         raise DataError(path, f"not a `trainer fit` checkpoint (format {CHECKPOINT_FORMAT!r})")
     if record.get("version") != CHECKPOINT_VERSION:

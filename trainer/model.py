@@ -45,6 +45,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.checkpoints import load_torch_safely
 from common.errors import DataError
 from common.geometry import homography_warp, intrinsic_projection
 
@@ -408,10 +409,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "checkpoint file not found")
-    try:
-        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as error:  # unpickling failures come as several exception types
-        raise DataError(path, f"not a readable torch checkpoint ({error})") from error
+    checkpoint = load_torch_safely(path, map_location)
     state = checkpoint.get("model", checkpoint) if isinstance(checkpoint, dict) else None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise DataError(path, "expected a state_dict or a dict with a 'model' state_dict")
