@@ -5,7 +5,8 @@ one). Open-time checks and ``skip_bad``: :mod:`common.scene_checks`. Unit ids: :
 
 A sample is (scene, reference view, light): the reference plus the first ``num_views - 1`` sources of its
 pair.txt entry. An entry with fewer sources is padded by repeating its best (first) source, as CasMVSNet's
-loaders do; a view with no sources is not a sample. Samples come scene by scene (the list's order), then in
+loaders do, and one warning per process names the scenes padded for a ``num_views`` (a pair.txt entry with
+no source is refused, :mod:`common.scene_checks`). Samples come scene by scene (the list's order), then in
 pair.txt order, then by light.
 ``MVSDataset.keys`` lists them as :class:`SampleKey` (scene, ref, sources, light); :meth:`MVSDataset.pairs`
 lists each sampled reference's usable sources in full (not cut to ``num_views - 1``, not padded).
@@ -44,10 +45,11 @@ Conventions and choices
   depths are multiplied by the same factor, so geometry stays consistent. Off by default so predictions and
   fused clouds stay in the dataset's own units.
 
-Bad data is reported when the dataset is opened (:func:`common.scene_checks.check_scenes`).
-A reference view whose cam depth range is unusable (depth_min <= 0, interval <= 0, max <= min; BlendedMVS
-has such cams) is always dropped as a reference with a warning. A GT map without one valid pixel (BlendedMVS
-has empty renders) can only be seen when read: that sample is returned with an all-zero mask and a warning.
+Bad data is reported when the dataset is opened (:func:`common.scene_checks.check_scenes`): bad cams (their
+depth range included), pair.txt content, file headers and sizes. ``size`` is refused when one sample's
+image buffers alone cannot fit in the available memory (:func:`common.resources.check_memory`). A GT map
+without one valid pixel (BlendedMVS has empty renders) can only be seen when read: that sample is returned
+with an all-zero mask and a warning.
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ from torch.utils.data import Dataset
 from common.errors import DataError
 from common.io import Camera, DepthFormat, read_image, read_mask, read_pfm
 from common.layouts import LAYOUTS, DepthSource, detect_layout
+from common.resources import check_memory, image_buffer_bytes
 from common.scene_checks import (
     CheckedScene,
     CheckSettings,
@@ -82,6 +85,7 @@ from common.units import parse_unit, unit_id
 ResizeFilter = Literal["area", "linear"]
 
 STAGE_FRACTIONS = {"stage1": 0.25, "stage2": 0.5, "stage3": 1.0}  # stage size / input size
+_PADDING_REPORTED: set[tuple[Path, int, str]] = set()  # (root, num_views, scene) already warned about
 
 
 class SampleKey(NamedTuple):
@@ -210,6 +214,10 @@ class MVSDataset(Dataset):
             raise ValueError(f"need num_views >= 2 and num_depths >= 2, got {num_views} and {num_depths}")
         if depth_source != "auto" and name != "dtu_train":
             raise ValueError(f"depth_source={depth_source!r} applies to the dtu_train layout only, not {name}")
+        if size is not None:
+            width, height = check_size(size)
+            what = f"input size {width}x{height} with {num_views} views"
+            check_memory(image_buffer_bytes(width, height, views=num_views, copies=2), what)
         self._layout = LAYOUTS[name]
         self._opts = _Options(
             num_views=num_views,
@@ -242,6 +250,27 @@ class MVSDataset(Dataset):
             self.keys = self._restricted(wanted, dropped_ok=skip_bad)
         if not self.keys:
             raise DataError(self.root, f"no samples (layout {name}, list {list_name!r})")
+        self._report_padding()
+
+    def _report_padding(self) -> None:
+        """One warning per process naming the scenes (not yet named for this root and ``num_views``) whose
+        sampled references have fewer than ``num_views - 1`` sources, so their best source is repeated."""
+        wanted = self._opts.num_views - 1
+        short: dict[str, int] = {}
+        for scene, ref, _, _ in self.keys:
+            have = len(self._scenes[scene].pairs[ref])
+            if have < wanted and (self.root, wanted + 1, scene) not in _PADDING_REPORTED:
+                short[scene] = min(have, short.get(scene, have))
+        if short:
+            _PADDING_REPORTED.update((self.root, wanted + 1, scene) for scene in short)
+            named = ", ".join(f"{scene} ({have})" for scene, have in list(short.items())[:10])
+            more = f" and {len(short) - 10} more" if len(short) > 10 else ""
+            warnings.warn(
+                f"{self.root}: {wanted + 1} views per sample need {wanted} source views, but some reference views "
+                f"of {len(short)} scene(s) have fewer (fewest in brackets): {named}{more}; their best source is "
+                "repeated to fill the sample, as CasMVSNet does",
+                stacklevel=3,
+            )
 
     def _open_scenes(self, scenes: list[str], skip_bad: bool) -> tuple[dict[str, CheckedScene], bool]:
         """Index and check every scene; returns the usable ones and whether their samples carry GT."""
@@ -367,7 +396,10 @@ class MVSDataset(Dataset):
         meta = self._scenes[scene]
         files = meta.files
         path = files.depths[ref]
-        depth = read_pfm(path)
+        depth = read_pfm(path, channels=1)
+        why = depth_size_problem(files.depth_grid, depth.shape[::-1], meta.native_size)
+        if why is not None:
+            raise DataError(path, why)
         valid = np.isfinite(depth) & (depth > 0)
         if ref in files.masks:
             mask = read_mask(files.masks[ref], files.mask_threshold)
@@ -376,9 +408,6 @@ class MVSDataset(Dataset):
                     files.masks[ref], f"is {mask.shape[::-1]} (WxH) but its depth map is {depth.shape[::-1]}"
                 )
             valid &= mask
-        why = depth_size_problem(files.depth_grid, depth.shape[::-1], meta.native_size)
-        if why is not None:
-            raise DataError(path, why)
         depth = np.where(valid, depth * meta.depth_factor, 0.0).astype(np.float32)
         if files.depth_grid == "halve_crop":
             depth, valid = (halve_and_crop(a, *meta.native_size) for a in (depth, valid))

@@ -1,12 +1,16 @@
 """Open-time checks of an MVS dataset's scenes: every problem found cheaply, reported at once, or skipped.
 
-:func:`check_scenes` runs the cheap checks (folders, cam and pair parsing, file existence, the size of one
-image and one depth header per scene) on every scene before any sample is read. Every fatal problem is
-collected and raised as one :class:`DataError`; with ``skip_bad`` the scenes and views concerned are dropped
-with a warning per scene instead. ``SDA_MVS_SKIP_BAD`` (:data:`SKIP_BAD_ENV`, "1" = skip) sets ``skip_bad``
-for every command of both stages (the Makefile's ``SKIP_BAD=1``), so they all see the same scenes.
-A reference view whose cam depth range is unusable (depth_min <= 0, interval <= 0, max <= min; BlendedMVS
-has such cams) is always dropped as a reference with a warning (a known quirk, never fatal).
+:func:`check_scenes` runs the cheap checks on every scene before any sample is read: folders; pair.txt
+layout and content (a second entry for a view, a view among its own sources, an entry without sources:
+:func:`common.io.read_pair` with ``require_sources``); every cam file, its depth range included
+(DEPTH_MIN <= 0, DEPTH_INTERVAL <= 0, DEPTH_MAX <= DEPTH_MIN: :func:`common.io.depth_range_problem`); the
+existence, header and size of every image, GT depth map and mask (:mod:`common.headers`, no decoding).
+Every problem is collected and raised as one :class:`DataError` naming each file (and line); with
+``skip_bad`` the pair.txt entries, views and scenes concerned are dropped with a warning instead.
+``SDA_MVS_SKIP_BAD`` (:data:`SKIP_BAD_ENV`, "1" = skip) sets ``skip_bad`` for every command of both stages
+(the Makefile's ``SKIP_BAD=1``), so they all see the same scenes. A view whose cam is bad is dropped as a
+reference and as a source. (Earlier versions let a view with an unusable range serve as a source, calling it
+a BlendedMVS quirk; we found no published account of BlendedMVS shipping such cams, so it is refused too.)
 
 The input size rule lives here too: (W, H) multiples of :data:`SIZE_MULTIPLE` (CasMVSNet's three stages).
 """
@@ -18,10 +22,9 @@ import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import cv2
-
 from common.errors import DataError
-from common.io import Camera, DepthFormat, PairEntry, read_cam, read_pair, read_pfm_header
+from common.headers import check_image_header, check_pfm_file, read_image_header
+from common.io import Camera, DepthFormat, PairEntry, read_cam, read_pair
 from common.layouts import DatasetLayout, DepthGrid, SceneFiles
 
 SIZE_MULTIPLE = 32
@@ -59,17 +62,6 @@ def depth_size_problem(grid: DepthGrid, depth_wh: tuple[int, int], image_wh: tup
     return None
 
 
-def _depth_range_problem(cam: Camera) -> str | None:
-    """Why a reference camera's depth range cannot give hypotheses, or None."""
-    if not cam.depth_min > 0:
-        return f"depth_min {cam.depth_min} <= 0"
-    if cam.depth_interval is not None and not cam.depth_interval > 0:
-        return f"depth interval {cam.depth_interval} <= 0"
-    if cam.depth_interval is None and not cam.depth_max > cam.depth_min:
-        return f"depth_max {cam.depth_max} <= depth_min {cam.depth_min}"
-    return None
-
-
 def _rescaled(cam: Camera, factor: float) -> Camera:
     """The camera with scene units multiplied by ``factor`` (translation and depth fields; K unchanged)."""
     extrinsic = cam.extrinsic.copy()
@@ -103,13 +95,12 @@ class CheckSettings:
 @dataclass(frozen=True)
 class _Problem:
     """A problem found at open. ``view`` None: the whole scene; ``reference_only``: the view can still be a
-    source; ``fatal`` False: a known data quirk, always dropped with a warning."""
+    source (its GT is bad, its cam and images are fine)."""
 
     scene: str
     error: DataError
     view: int | None = None
     reference_only: bool = False
-    fatal: bool = True
 
 
 @dataclass(frozen=True)
@@ -141,15 +132,17 @@ def _check_scene(
     files: SceneFiles,
     settings: CheckSettings,
     cam_cache: dict[Path, Camera | DataError],
+    skip_bad: bool,
 ) -> tuple[CheckedScene | None, list[_Problem]]:
-    """Cheap checks of one scene; returns the scene with its bad views dropped (None if unusable) and problems."""
+    """Cheap checks of one scene; returns the scene with its bad views dropped (None if unusable) and problems.
+    With ``skip_bad`` bad pair.txt entries are dropped (warned about by :func:`common.io.read_pair`)."""
     absent = [_Problem(scene, DataError(p, "missing")) for p in files.required if not p.exists()]
     if settings.expects_depth and not files.depth_dir.is_dir():
         absent.append(_Problem(scene, DataError(files.depth_dir, "missing GT depth folder")))
     if absent:
         return None, absent
     try:
-        entries = read_pair(files.pair)
+        entries = read_pair(files.pair, skip_bad=skip_bad, require_sources=True)
     except DataError as e:
         return None, [_Problem(scene, e)]
     if not any(e.sources for e in entries):
@@ -162,15 +155,10 @@ def _check_scene(
     cams: dict[int, Camera] = {}
     for view in sorted({e.ref for e in entries} | {s for e in entries for s in e.sources}):
         problems += _check_view(layout, scene, files, view, lights, settings, cams, cam_cache)
-    refs = [e for e in entries if e.sources]
-    for e in refs:
+    for e in entries:
         if settings.expects_depth and e.ref not in files.depths:
             what = f"no GT depth ({layout.depth_pattern}) for view {e.ref}"
             problems.append(_Problem(scene, DataError(files.depth_dir, what), e.ref, reference_only=True))
-        why = _depth_range_problem(cams[e.ref]) if e.ref in cams else None
-        if why is not None:
-            what = f"unusable depth range for a reference view: {why}"
-            problems.append(_Problem(scene, DataError(files.cams[e.ref], what), e.ref, True, fatal=False))
     pairs = _usable_pairs(entries, problems)
     if not pairs:
         return None, problems
@@ -178,9 +166,10 @@ def _check_scene(
     native, size_problem = _native_size(files.images[(next(iter(pairs)), lights[0])], settings.size)
     if size_problem is not None:
         return None, [*problems, _Problem(scene, size_problem)]
-    depth_problem = _depth_header_problem(files, pairs, native) if settings.expects_depth else None
-    if depth_problem is not None:
-        return None, [*problems, _Problem(scene, depth_problem)]
+    problems += _file_problems(scene, files, pairs, lights, native, settings.expects_depth)
+    pairs = _usable_pairs(entries, problems)
+    if not pairs:
+        return None, problems
 
     factor = 1.0
     if settings.rescale_depth_min is not None:
@@ -209,7 +198,8 @@ def _check_view(
         path = files.cams[view]
         if path not in cam_cache:
             try:
-                cam_cache[path] = _native_cam(read_cam(path, settings.depth_format), layout.cam_scale)
+                cam = read_cam(path, settings.depth_format, check_depth=True)
+                cam_cache[path] = _native_cam(cam, layout.cam_scale)
             except DataError as e:
                 cam_cache[path] = e
         cam = cam_cache[path]
@@ -237,38 +227,57 @@ def _usable_pairs(entries: list[PairEntry], problems: list[_Problem]) -> dict[in
 
 
 def _native_size(path: Path, size: tuple[int, int] | None) -> tuple[tuple[int, int], DataError | None]:
-    """The scene's image size (W, H) from one of its images, and a problem when it is unreadable or, with
-    ``size=None``, not usable as the input size."""
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        return (0, 0), DataError(path, "cannot read image (missing, empty or not an image)")
-    native = (image.shape[1], image.shape[0])
+    """The scene's image size (W, H) from the header of one of its images, and a problem when it is
+    unreadable or, with ``size=None``, not usable as the input size."""
+    try:
+        header = read_image_header(path)
+    except DataError as e:
+        return (0, 0), e
+    native = (header.width, header.height)
     if size is None and (native[0] % SIZE_MULTIPLE or native[1] % SIZE_MULTIPLE):
         return native, DataError(path, f"image size {_size_advice(*native)}; pass size=(W, H)")
     return native, None
 
 
-def _depth_header_problem(
-    files: SceneFiles, pairs: dict[int, tuple[int, ...]], native: tuple[int, int]
-) -> DataError | None:
-    """Checks the PFM header of one reference view's GT against the image size."""
-    path = files.depths[next(iter(pairs))]
-    try:
-        why = depth_size_problem(files.depth_grid, read_pfm_header(path)[1::-1], native)
-    except DataError as e:
-        return e
-    return None if why is None else DataError(path, why)
+def _file_problems(
+    scene: str,
+    files: SceneFiles,
+    pairs: dict[int, tuple[int, ...]],
+    lights: tuple[int, ...],
+    native: tuple[int, int],
+    expects_depth: bool,
+) -> list[_Problem]:
+    """Header and size of every image of the usable views (the scene's size), and of every reference's GT
+    depth map (1 channel, on the layout's grid) and mask (the depth map's size). No file is decoded."""
+    problems = []
+    for view in sorted(set(pairs) | {s for sources in pairs.values() for s in sources}):
+        for light in lights:
+            try:
+                check_image_header(files.images[(view, light)], native)
+            except DataError as e:
+                problems.append(_Problem(scene, e, view))
+    for ref in pairs if expects_depth else ():
+        path = files.depths[ref]
+        try:
+            height, width, _ = check_pfm_file(path, channels=1)
+            why = depth_size_problem(files.depth_grid, (width, height), native)
+            if why is not None:
+                raise DataError(path, why)
+            if ref in files.masks:
+                check_image_header(files.masks[ref], (width, height))
+        except DataError as e:
+            problems.append(_Problem(scene, e, ref, reference_only=True))
+    return problems
 
 
 def _report(root: Path, problems: list[_Problem], skip_bad: bool) -> None:
-    """Raise one DataError listing every fatal problem (unless ``skip_bad``); warn per scene about drops."""
-    fatal = [p for p in problems if p.fatal]
-    if fatal and not skip_bad:
-        scenes = sorted({p.scene for p in fatal})
-        lines = "\n".join(f"  [{p.scene}] {p.error}" for p in fatal)
+    """Raise one DataError listing every problem (unless ``skip_bad``); warn per scene about drops."""
+    if problems and not skip_bad:
+        scenes = sorted({p.scene for p in problems})
+        lines = "\n".join(f"  [{p.scene}] {p.error}" for p in problems)
         raise DataError(
             root,
-            f"{len(fatal)} problem(s) in {len(scenes)} scene(s) (SDA_MVS_SKIP_BAD=1, make SKIP_BAD=1, drops them with a warning):\n{lines}",
+            f"{len(problems)} problem(s) in {len(scenes)} scene(s) (SDA_MVS_SKIP_BAD=1, make SKIP_BAD=1, drops them with a warning):\n{lines}",
         )
     for scene in dict.fromkeys(p.scene for p in problems):
         lines = "\n".join(f"  {p.error} -> {_consequence(p)}" for p in problems if p.scene == scene)
@@ -286,14 +295,14 @@ def check_scenes(
 ) -> dict[str, CheckedScene]:
     """Check every scene (in ``files`` order) and return the usable ones with their bad views dropped.
 
-    Every fatal problem is raised as one DataError naming ``root`` unless ``skip_bad``; dropped scenes and views
+    Every problem is raised as one DataError naming ``root`` unless ``skip_bad``; dropped scenes and views
     are warned about per scene. A cam file shared by several scenes (DTU's) is read once.
     """
     problems: list[_Problem] = []
     checked: dict[str, CheckedScene] = {}
     cam_cache: dict[Path, Camera | DataError] = {}
     for scene, scene_files in files.items():
-        meta, found = _check_scene(layout, scene, scene_files, settings, cam_cache)
+        meta, found = _check_scene(layout, scene, scene_files, settings, cam_cache, skip_bad)
         problems += found
         if meta is not None:
             checked[scene] = meta

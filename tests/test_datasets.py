@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 import cv2
@@ -196,17 +197,28 @@ def test_depth_values_interval_and_min_max(tmp_path: Path) -> None:
     assert np.allclose(ds[0]["depth_values"].numpy(), [400, 525, 650, 775, 900])
 
 
-def test_sources_padded_by_repeating_the_best_and_sourceless_views_skipped(tmp_path: Path) -> None:
+def test_sources_padded_by_repeating_the_best_with_one_warning_and_sourceless_views_refused(tmp_path: Path) -> None:
     pair = [
         PairEntry(0, (2,), (1.0,)),
         PairEntry(1, (), ()),
         PairEntry(2, (0, 1), (1.0, 0.5)),
     ]
     write_generic_scene(tmp_path / "s", views=3, pair=pair)
-    ds = MVSDataset(tmp_path, None, num_views=4)
+    with pytest.raises(DataError, match=r"pair\.txt:5: view 1 has no source views"):
+        MVSDataset(tmp_path, None, num_views=4)
+    with pytest.warns(UserWarning) as caught:
+        ds = MVSDataset(tmp_path, None, num_views=4, skip_bad=True)
+    messages = [str(w.message) for w in caught]
+    assert any("pair.txt:5: view 1 has no source views; entry dropped" in m for m in messages)
+    padded = [m for m in messages if "best source is repeated" in m]
+    assert len(padded) == 1 and "4 views per sample need 3 source views" in padded[0] and "s (1)" in padded[0]
     assert ds.keys == [("s", 0, (2, 2, 2), 0), ("s", 2, (0, 1, 0), 0)]
     assert ds[0]["src_views"].tolist() == [2, 2, 2] and ds[0]["imgs"].shape[0] == 4
     assert torch.equal(ds[0]["imgs"][1], ds[0]["imgs"][3])
+    with warnings.catch_warnings(record=True) as again:
+        warnings.simplefilter("always")
+        MVSDataset(tmp_path, None, num_views=4, skip_bad=True)
+    assert not [w for w in again if "best source is repeated" in str(w.message)]  # said once per process
 
 
 def test_pairs_list_every_usable_source_whatever_num_views(tmp_path: Path) -> None:
@@ -308,7 +320,7 @@ def test_dtu_lists_official_and_lists_folder(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------------------- BlendedMVS
 
 
-def test_blendedmvs_lists_masked_images_and_bad_ranges(tmp_path: Path) -> None:
+def test_blendedmvs_lists_masked_images_and_refuses_bad_ranges(tmp_path: Path) -> None:
     write_blended(tmp_path)
     train = MVSDataset(tmp_path, "train")
     assert train.layout == "blendedmvs" and train.scenes == ["5a0001"] and len(train) == 3
@@ -320,9 +332,11 @@ def test_blendedmvs_lists_masked_images_and_bad_ranges(tmp_path: Path) -> None:
 
     write_cam(tmp_path / "5a0001" / "cams" / "00000001_cam.txt", make_cam(1, 96, 64, (-1.0, 0.05, 128, 8.0)))
     write_pfm(tmp_path / "5a0001" / "rendered_depth_maps" / "00000002.pfm", np.zeros((64, 96), np.float32))
-    with pytest.warns(UserWarning, match=r"00000001_cam\.txt.*depth_min -1\.0 <= 0"):
-        ds = MVSDataset(tmp_path, "train")  # no skip_bad needed: a known BlendedMVS quirk
-    assert [k[1] for k in ds.keys] == [0, 2] and ds.keys[0][2] == (1, 2)  # view 1 still serves as a source
+    with pytest.raises(DataError, match=r"00000001_cam\.txt:12: DEPTH_MIN must be positive .* found -1\.0"):
+        MVSDataset(tmp_path, "train")  # refused like any bad cam: no published BlendedMVS cam is known to need this
+    with pytest.warns(UserWarning, match=r"00000001_cam\.txt:12: DEPTH_MIN .* -> view 1 dropped"):
+        ds = MVSDataset(tmp_path, "train", skip_bad=True)
+    assert [k[1] for k in ds.keys] == [0, 2] and 1 not in ds.keys[0][2]  # nor a source any more
     with pytest.warns(UserWarning, match=r"00000002\.pfm: no valid GT depth"):
         s = ds[1]
     assert s["mask"]["stage3"].sum() == 0
@@ -400,7 +414,7 @@ def test_every_bad_scene_reported_in_one_error(tmp_path: Path) -> None:
         "no_image": r"no_image/images: no image .* for view 1",
         "no_cam": r"no_cam/cams: no cam file \(00000002_cam\.txt\) for view 2",
         "bad_depth": r"bad_depth/depths/00000000\.pfm: is 48x32 but the images are 96x64",
-        "empty_pair": r"empty_pair/pair\.txt: lists no view with source views",
+        "empty_pair": r"empty_pair/pair\.txt:3: view 0 has no source views",
         "ghost_view": r"ghost_view/cams: no cam file \(00000003_cam\.txt\) for view 3",
         "no_gt": r"no_gt/depths: no GT depth .* for view 0",
     }
