@@ -18,6 +18,7 @@ from common.cli_options import (
 )
 from common.errors import refuse_bad_input
 from common.options import Layout, bounds_of
+from common.outputs import check_output_dir, check_output_file
 from common.profiles import Command, profile_values, shown_value
 from stylegen.fit_ae import AESettings
 from stylegen.fit_spn import SPNSettings
@@ -117,9 +118,11 @@ def fit_ae(
     AE.pt. Returns at once when --out is complete for the same settings, dataset and encoder.
     """
     from stylegen.fit_ae import fit_autoencoder
-    from stylegen.options import parse_levels
+    from stylegen.options import default_log, parse_levels
 
     with refuse_bad_input():
+        check_output_file(out)
+        check_output_file(log or default_log(out))
         settings = AESettings.from_profile(
             profile, list_name=list_name, levels=None if levels is None else parse_levels(levels),
             steps_per_level=steps_per_level, crop=crop, batch=batch, max_images=max_images, held_out=held_out,
@@ -159,6 +162,7 @@ def sparse(
     from stylegen.sparse import SparseOptions, build_sparse, sparse_table
 
     with refuse_bad_input():
+        check_output_dir(out)
         options = SparseOptions(max_image_size=max_image_size, pair_guided=pair_guided)
         reports = build_sparse(data, out, list_name, light, options, layout)
     typer.echo(sparse_table(reports))
@@ -205,9 +209,11 @@ def fit_spn(
     """
     from common.options import parse_size
     from stylegen.fit_spn import fit_spn as run_fit_spn
-    from stylegen.options import parse_levels
+    from stylegen.options import default_log, parse_levels
 
     with refuse_bad_input():
+        check_output_file(out)
+        check_output_file(log or default_log(out))
         settings = SPNSettings.from_profile(
             profile, list_name=list_name, steps=steps, crop=crop, views=views,
             levels=None if levels is None else parse_levels(levels),
@@ -272,6 +278,7 @@ def render(
     from stylegen.render_run import run_render
 
     with refuse_bad_input():
+        check_output_dir(out)
         options = options_from_text(
             profile, levels, size, alpha=alpha, views=views, seed=seed, layout=layout, list_name=list_name,
             device=device, variants=variants, samples_per_shard=samples_per_shard, gpm=False if no_gpm else None,
@@ -305,6 +312,7 @@ def preview(
     from stylegen.render import RenderInputs, options_from_text
 
     with refuse_bad_input():
+        check_output_dir(out)
         options = options_from_text(
             profile, levels, size, alpha=alpha, views=views, seed=seed, layout=layout, list_name=list_name,
             device=device,

@@ -473,7 +473,7 @@ def load_autoencoder(
     ``vgg_weights``, else the recorded path, else the torch hub cache, and must match the recorded sha256.
     DataError names the file if it is unreadable, of another format/version, or inconsistent."""
     path = Path(path)
-    record = load_torch_safely(path, what="auto-encoder file")
+    record = load_torch_safely(path, what="STM auto-encoder file")
     if not isinstance(record, dict) or record.get("format") != AE_FORMAT:
         raise DataError(path, f"not an STM auto-encoder file (expected format {AE_FORMAT!r})")
     if record.get("version") != AE_VERSION:

@@ -24,6 +24,7 @@ from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
 from common.options import bounded, check_bounds, select_device
+from common.outputs import lock_output_file
 from stylegen.decoder import crop_sampler, load_autoencoder, reconstruction_psnr, save_autoencoder
 from stylegen.decoder import train_decoders as run_decoder_training
 from stylegen.options import (
@@ -134,7 +135,8 @@ def fit_autoencoder(
 
     The encoder: ``vgg_weights``, else the torch hub cache's VGG19, else a random one from the seed
     (:func:`stylegen.vgg.load_encoder`, which warns). Skipped when ``out`` is complete for the same settings,
-    dataset and encoder, unless ``force``. DataError / ValueError for bad input before training starts.
+    dataset and encoder, unless ``force``. DataError / ValueError for bad input before training starts;
+    OutputError when another process is writing ``out`` (:func:`common.outputs.lock_output_file`).
     """
     torch_device = select_device(device)
     dataset = open_dataset(data, settings.list_name, layout, num_views=ALL_SOURCES_VIEWS)
@@ -149,7 +151,7 @@ def fit_autoencoder(
     config = plain_json({**asdict(settings), "data": str(data), "vgg_weights": None if vgg_path is None else str(vgg_path),
                      "device": str(torch_device), "log": str(log_path), "identity": identity})  # fmt: skip
     start = time.perf_counter()
-    with jsonl_log(log_path) as write:
+    with lock_output_file(out), jsonl_log(log_path) as write:  # one writer of out (and its log)
         write({"event": "config", **config})
         decoders = run_decoder_training(
             encoder,
@@ -176,5 +178,5 @@ def fit_autoencoder(
             "seconds": round(time.perf_counter() - start, 1),
         }
         write({"event": "metrics", **metrics})
-    save_autoencoder(out, info, decoders, config, metrics)
+        save_autoencoder(out, info, decoders, config, metrics)
     return FitOutcome(out, False, metrics)

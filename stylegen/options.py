@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from common.datasets import MVSDataset
-from common.errors import DataError
+from common.errors import DataError, OutputError
 from common.profiles import Command, convert_value, profile_table
 from stylegen.vgg import CHANNELS, RGB_LEVEL
 
@@ -152,15 +152,26 @@ LogWriter = Callable[[Mapping[str, Any]], None]
 
 @contextlib.contextmanager
 def jsonl_log(path: Path) -> Iterator[LogWriter]:
-    """A fresh JSON-lines log at ``path``; yields ``write(record)`` (one line, flushed)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
+    """A fresh JSON-lines log at ``path``; yields ``write(record)`` (one line, flushed). A failed write (a
+    full disk) is an OutputError naming the log."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(path, "w")  # noqa: SIM115 (closed below, whatever the block raises)
+    except OSError as e:
+        raise OutputError.from_os_error(path, e) from None
 
-        def write(record: Mapping[str, Any]) -> None:
+    def write(record: Mapping[str, Any]) -> None:
+        try:
             f.write(json.dumps(record) + "\n")
             f.flush()
+        except OSError as e:
+            raise OutputError.from_os_error(path, e) from None
 
+    try:
         yield write
+    finally:
+        with contextlib.suppress(OSError):  # a failed flush was reported by write()
+            f.close()
 
 
 def default_log(out: Path) -> Path:

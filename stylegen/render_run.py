@@ -33,13 +33,16 @@ from tqdm import tqdm
 
 from common.errors import DataError
 from common.io import write_text_atomic
+from common.outputs import LOCK_NAME, lock_output_dir
 from common.shards import (
     MANIFEST_NAME,
+    VERIFIED_NAME,
     Manifest,
     ShardWriter,
     read_manifest,
     sha256_file,
     shard_name,
+    shard_problems,
     write_manifest,
 )
 from stylegen.measure import MEASURE_SAMPLES, measure_all
@@ -65,7 +68,7 @@ PREVIEW_DIR = "preview"
 
 def _our_files(out: Path) -> list[Path]:
     """Files and folders in ``out`` that a render writes (and ``--force`` removes)."""
-    names = [MANIFEST_NAME, CONFIG_NAME, PREVIEW_DIR]
+    names = [MANIFEST_NAME, VERIFIED_NAME, CONFIG_NAME, PREVIEW_DIR]
     found = [out / n for n in names if (out / n).exists()]
     return found + sorted(out.glob("shard-*.h5")) + sorted(out.glob(".shard-*.tmp*.h5"))
 
@@ -84,11 +87,19 @@ def _recorded_config(out: Path) -> dict[str, Any] | None:
 
 
 def is_complete(out: Path, config: dict[str, Any]) -> bool:
-    """Whether ``out`` holds a finished render of ``config``: its manifest records it and every shard exists."""
+    """Whether ``out`` holds a finished render of ``config``: its manifest records it and every shard matches
+    the manifest's sha256 (:func:`common.shards.shard_problems`). A shard that does not (missing, truncated,
+    modified) is removed with a warning naming it, so that the render goes on and renders it again."""
     if not (out / MANIFEST_NAME).exists():
         return False
     manifest = read_manifest(out)
-    return manifest.config.get("identity") == config and all((out / s["name"]).is_file() for s in manifest.shards)
+    if manifest.config.get("identity") != config:
+        return False
+    problems = shard_problems(out, manifest)
+    for name, why in problems.items():
+        warnings.warn(f"{out / name}: {why}; rendering it again", stacklevel=2)
+        (out / name).unlink(missing_ok=True)
+    return not problems
 
 
 def prepare_out_dir(out: Path, config: dict[str, Any], force: bool) -> bool:
@@ -108,7 +119,7 @@ def prepare_out_dir(out: Path, config: dict[str, Any], force: bool) -> bool:
     if recorded == config and not force:
         if is_complete(out, config):
             return True
-    elif any(out.iterdir()):
+    elif any(p.name not in (LOCK_NAME, VERIFIED_NAME) for p in out.iterdir()):
         if not force:
             what = "another render configuration" if recorded is not None else "files that no render wrote"
             raise DataError(out, f"holds {what}; pass --force to replace it, or choose another --out")
@@ -194,7 +205,7 @@ def run_render(
     if world > 1 and options.device in ("auto", "cuda") and torch.cuda.is_available():
         options = _replace_device(options, f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
     renderer = open_renderer(inputs, options)
-    with _process_group(world) as sync:
+    with lock_output_dir(out) if rank == 0 else contextlib.nullcontext(), _process_group(world) as sync:
         rendered = sync(lambda: _prepare(renderer, out, force))  # samples to render; None: complete
         if rendered is None:
             if rank == 0:

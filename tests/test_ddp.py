@@ -22,6 +22,7 @@ from helpers import read_log, settings, split_and_shards
 
 from common.distributed import rank_zero_sync
 from common.errors import DataError
+from common.outputs import LOCK_NAME
 from trainer.config import FitConfig, build_config
 from trainer.loop import fit
 
@@ -71,7 +72,7 @@ def test_two_gloo_ranks_match_one_process_accumulating_two(synth_root, inputs, t
     print(f"DDP (2 ranks) vs 1 process x accumulate 2: max parameter difference {max_diff:.3g}")
     assert max_diff <= 1e-6  # the same bits where gloo sums two ranks as one process sums two micro-batches
     assert [r["step"] for r in read_log(tmp_path / "ddp")] == [1, 2, 3]  # rank 0 alone wrote it
-    assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["config.json", "last.ckpt", "log.jsonl"]
+    assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == [LOCK_NAME, "config.json", "last.ckpt", "log.jsonl"]
 
 
 def sync_worker(rank: int, port: int, out: Path) -> None:

@@ -155,7 +155,11 @@ def test_load_checkpoint_rejects_files_that_are_no_checkpoint(tmp_path):
     text.write_text("not a checkpoint")
     numbers = tmp_path / "numbers.ckpt"
     torch.save({"model": {"epoch": 1}}, numbers)
-    for path, reason in ((tmp_path / "absent.ckpt", "not found"), (text, "not a checkpoint of ours"), (numbers, "expected")):
+    for path, reason in (
+        (tmp_path / "absent.ckpt", "not found"),
+        (text, "not a checkpoint of ours"),
+        (numbers, "expected"),
+    ):
         with pytest.raises(DataError, match=reason):
             load_checkpoint(path)
 

@@ -24,6 +24,7 @@ from common.cli_options import (
 )
 from common.errors import refuse_bad_input
 from common.options import Layout, check_device_name
+from common.outputs import check_output_dir, check_output_file
 from common.profiles import profile_values
 from common.splits import SplitMode
 from trainer.choices import AmpMode, Background, EvalProtocol, FusePreset, FusionMethod
@@ -54,9 +55,10 @@ def split(
     from common.splits import make_split, write_split
 
     with refuse_bad_input():
+        check_output_file(out)
         dataset = MVSDataset(data, list_name=list_name, layout=layout, load_depth=False)
         result = make_split(dataset.units(), dataset.fingerprint(), ratio, mode, seed, dataset=str(data))
-    write_split(out, result)
+        write_split(out, result)
     typer.echo(
         f"{out}: {len(result.labeled)} labeled and {len(result.unlabeled)} unlabeled (scene, reference view) units, "
         f"every light alike (mode {mode}, ratio {ratio}, seed {seed}) of {len(dataset.scenes)} scenes in {data}"
@@ -126,7 +128,8 @@ def fit(
     Each step draws a labeled batch (and its style variant) and an unlabeled batch.
     An epoch is one pass over the larger stream, the smaller one cycled (see trainer.loop).
     Writes log.jsonl, config.json and checkpoints (model_{epoch:06d}.ckpt, last.ckpt) to --out.
-    Exit status 1 for bad input, 3 when the loss stays non-finite; --resume continues a run.
+    Exit status 1 for bad input or an output that cannot be written, 3 when the loss stays non-finite;
+    --resume continues a run. A second process writing into the same --out is refused (a lock in it).
     """
     from trainer.config import build_config
     from trainer.loop import NonFiniteLoss
@@ -134,6 +137,7 @@ def fit(
 
     with refuse_bad_input():
         run_config = build_config(profile, config, settings)
+        check_output_dir(run_config.out)
         try:
             result = run_fit(run_config, resume=resume)
         except NonFiniteLoss as error:
@@ -164,7 +168,8 @@ def predict(
     views: int | None = typer.Option(
         None,
         min=2,
-        help=f"Views per sample, reference included (default 5; profiles: {profile_values('predict', 'views')}).",
+        help="Views per sample, reference included; fewer sources repeat the best one (CasMVSNet), with one "
+        f"warning (default 5; profiles: {profile_values('predict', 'views')}).",
     ),
     size: str | None = size_option(f"Input size (default: native; profiles: {profile_values('predict', 'size')})"),
     list_name: str | None = list_option(
@@ -179,12 +184,16 @@ def predict(
     profile: str | None = profile_option("predict"),
     force: bool = force_option("Predict complete scenes again."),
 ) -> None:
-    """Predict depth and confidence per view (batch 1, inference mode); complete scenes are skipped."""
+    """Predict depth and confidence per view (batch 1, inference mode); complete scenes are skipped.
+
+    A reference view with fewer sources than --views - 1 repeats its best source (CasMVSNet's padding),
+    said once in a warning naming the scenes. A second process writing into the same --out is refused."""
     from common.options import parse_size
     from common.profiles import profile_table
     from trainer.predict import PREDICT_PROFILE_KEYS, PredictSettings, predict_dataset, resolve_views_and_size
 
     with refuse_bad_input():
+        check_output_dir(out)
         num_views, input_size = resolve_views_and_size(profile, views, None if size is None else parse_size(size))
         if list_name is None:
             table = {} if profile is None else profile_table(profile, "predict", PREDICT_PROFILE_KEYS)
@@ -247,6 +256,7 @@ def fuse(
     from trainer.predict import fuse_predictions
 
     with refuse_bad_input():
+        check_output_dir(out)
         given = {
             "preset": preset,
             "method": method,
@@ -294,6 +304,7 @@ def evaluate(
     from trainer.predict import EvalSettings, evaluate_predictions, table_rows
 
     with refuse_bad_input():
+        check_output_file(out)
         settings = EvalSettings(clouds, protocol, tau, dtu_gt, spacing, cap, _scene_list(scenes))
         report = evaluate_predictions(pred, data, settings, log=lambda note: typer.echo(note, err=True))
         rows = table_rows(report)
@@ -326,6 +337,7 @@ def render_cloud(
     from trainer.predict import open_dataset
 
     with refuse_bad_input():
+        check_output_file(out)
         dataset = open_dataset(
             data,
             "pass --size WxH (multiples of 32) to render at another size",

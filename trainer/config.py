@@ -72,7 +72,12 @@ class FitConfig:
     )
     unlabeled_layout: Layout = option("auto", DATA, "Layout of --unlabeled-data (auto: detected).")
     unlabeled_list: str = option("train", DATA, "Scene list of --unlabeled-data.")
-    num_views: int = option(3, DATA, "Views per sample (reference + sources).", min=2)
+    num_views: int = option(
+        3,
+        DATA,
+        "Views per sample (reference + sources); fewer sources repeat the best one (CasMVSNet), with one warning.",
+        min=2,
+    )
     size: tuple[int, int] = option((640, 512), DATA, "Input size WxH, multiples of 32 (DTU 640x512).")
     num_depths: int = option(192, DATA, "Depth hypotheses of the dataset range (CasMVSNet: 192).", min=1)
     interval_scale: float | None = option(None, DATA, "Depth interval scale; default the layout's (DTU 1.06).")

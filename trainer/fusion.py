@@ -49,7 +49,8 @@ import torch
 import torch.nn.functional as F
 
 from common.errors import DataError
-from common.io import Camera, PairEntry, PointCloud, read_cam, read_pfm, read_pfm_header, to_uint8, write_ply
+from common.headers import check_pfm_file
+from common.io import Camera, PairEntry, PointCloud, read_cam, read_pfm, to_uint8, write_ply
 from trainer.choices import FusionMethod
 
 ImageSource = Callable[[int], np.ndarray]
@@ -139,8 +140,9 @@ def _sources(entry: PairEntry, config: FusionConfig) -> tuple[int, ...]:
 
 
 def check_inputs(depth_dir: str | Path, scene: str, pair: Sequence[PairEntry], config: FusionConfig) -> None:
-    """Before any work: every depth map and cam file that fusion will read exists, and every reference
-    view's confidence map exists and has its depth map's size. Raises DataError naming the file."""
+    """Before any work: every depth map and cam file that fusion will read exists, each cam parses with a
+    usable depth range, each depth map's header and file size agree (1 channel), and every reference view's
+    confidence map exists, is whole and has its depth map's size. Raises DataError naming the file."""
     refs = {e.ref: e for e in pair if _sources(e, config)}
     if not refs:
         raise DataError(None, f"scene {scene!r}: no view of pair.txt has a source view; nothing to fuse")
@@ -155,8 +157,10 @@ def check_inputs(depth_dir: str | Path, scene: str, pair: Sequence[PairEntry], c
         for path in (paths.depth, paths.cam) + ((paths.confidence,) if view in refs else ()):
             if not path.is_file():
                 raise DataError(path, f"missing; view {view} is {role} in pair.txt")
+        read_cam(paths.cam, check_depth=True)
+        depth_shape = check_pfm_file(paths.depth, channels=1)[:2]
         if view in refs:
-            depth_shape, conf_shape = read_pfm_header(paths.depth)[:2], read_pfm_header(paths.confidence)[:2]
+            conf_shape = check_pfm_file(paths.confidence, channels=1)[:2]
             if depth_shape != conf_shape:
                 conf_size, depth_size = "x".join(map(str, conf_shape)), "x".join(map(str, depth_shape))
                 raise DataError(

@@ -20,6 +20,7 @@ The run is assembled here from its parts: the streams (:mod:`trainer.data`), the
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Iterator
@@ -37,6 +38,7 @@ from tqdm import tqdm
 from common.distributed import Process, start_process
 from common.errors import DataError
 from common.io import write_text_atomic
+from common.outputs import lock_output_dir
 from trainer.augment import augment_views
 from trainer.checkpoint import (
     LAST_CHECKPOINT,
@@ -150,15 +152,15 @@ def _fit(config: FitConfig, resume: bool, process: Process) -> FitResult:
             device_ids=[process.device.index] if process.device.type == "cuda" else None,
             find_unused_parameters=not objective.last_group_uses_every_parameter(),
         )
-    if process.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(run_dir / CONFIG_NAME, json.dumps(to_record(config), indent=1) + "\n")
-    log = RunLog(run_dir, state.global_step, process.is_main, config.tensorboard)
-    loop = TrainingLoop(config, data, plan, process, module, objective, optimizer, scaler, epoch_steps, schedule)
-    try:
-        checkpoint = loop.run(state, total_steps, log) or checkpoint
-    finally:
-        log.close()
+    with lock_output_dir(run_dir) if process.is_main else contextlib.nullcontext():  # one writer per run dir
+        if process.is_main:
+            write_text_atomic(run_dir / CONFIG_NAME, json.dumps(to_record(config), indent=1) + "\n")
+        log = RunLog(run_dir, state.global_step, process.is_main, config.tensorboard)
+        loop = TrainingLoop(config, data, plan, process, module, objective, optimizer, scaler, epoch_steps, schedule)
+        try:
+            checkpoint = loop.run(state, total_steps, log) or checkpoint
+        finally:
+            log.close()
     return FitResult(model, state.global_step, state.global_step // epoch_steps, state.skipped_total, checkpoint)
 
 

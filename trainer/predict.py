@@ -66,8 +66,9 @@ from common.io import (
 )
 from common.layouts import LAYOUTS, detect_layout
 from common.options import select_device
+from common.outputs import lock_output_dir
 from common.profiles import profile_table
-from common.scene_checks import SIZE_MULTIPLE
+from common.scene_checks import SIZE_MULTIPLE, skip_bad_from_env
 from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
 from trainer.metrics import (
     GroundTruth,
@@ -311,7 +312,8 @@ def predict_dataset(
 ) -> list[SceneResult]:
     """Predict depth and confidence for every reference view of the dataset's scenes into ``out`` (the
     layout of the module doc). The checkpoint is checked first, then the dataset, before anything is
-    written. Returns one result per scene, in list order."""
+    written; meanwhile a second process writing into ``out`` is refused (a lock in it). Returns one result
+    per scene, in list order."""
     out = Path(out)
     checkpoint = resolve_checkpoint(checkpoint)
     device = select_device(settings.device)
@@ -336,23 +338,24 @@ def predict_dataset(
     )
     scenes = _chosen(dataset.scenes, settings.scenes, Path(data), f"dataset list {settings.list_name!r}")
     results = []
-    for scene in scenes:
-        light = settings.light if settings.light is not None else min(k[3] for k in dataset.keys if k[0] == scene)
-        indices = [i for i, k in enumerate(dataset.keys) if k[0] == scene and k[3] == light]
-        views = tuple(dataset.keys[i][1] for i in indices)
-        record = _scene_record(settings, checkpoint_sha, dataset.input_size(scene), light, views)
-        if not force and _scene_is_complete(out, scene, record):
-            results.append(SceneResult(scene, views, skipped=True))
-            continue
-        (out / scene / SETTINGS_FILE).unlink(missing_ok=True)
-        depth_range = _scene_depth_range(dataset, scene, views, interval_scale)
-        for index in tqdm(indices, desc=scene, unit="view", disable=not progress):
-            _predict_view(model, dataset, index, device, settings.amp, out, depth_range)
-        with atomic_path(out / scene / "pair.txt") as tmp:
-            shutil.copyfile(dataset_pair_path(data, scene), tmp)
-        payload = {"record": record, "checkpoint": str(checkpoint), "data": str(data), "device": str(device)}
-        write_text_atomic(out / scene / SETTINGS_FILE, json.dumps(payload, indent=2) + "\n")
-        results.append(SceneResult(scene, views, skipped=False))
+    with lock_output_dir(out):  # one writer per prediction folder
+        for scene in scenes:
+            light = settings.light if settings.light is not None else min(k[3] for k in dataset.keys if k[0] == scene)
+            indices = [i for i, k in enumerate(dataset.keys) if k[0] == scene and k[3] == light]
+            views = tuple(dataset.keys[i][1] for i in indices)
+            record = _scene_record(settings, checkpoint_sha, dataset.input_size(scene), light, views)
+            if not force and _scene_is_complete(out, scene, record):
+                results.append(SceneResult(scene, views, skipped=True))
+                continue
+            (out / scene / SETTINGS_FILE).unlink(missing_ok=True)
+            depth_range = _scene_depth_range(dataset, scene, views, interval_scale)
+            for index in tqdm(indices, desc=scene, unit="view", disable=not progress):
+                _predict_view(model, dataset, index, device, settings.amp, out, depth_range)
+            with atomic_path(out / scene / "pair.txt") as tmp:
+                shutil.copyfile(dataset_pair_path(data, scene), tmp)
+            payload = {"record": record, "checkpoint": str(checkpoint), "data": str(data), "device": str(device)}
+            write_text_atomic(out / scene / SETTINGS_FILE, json.dumps(payload, indent=2) + "\n")
+            results.append(SceneResult(scene, views, skipped=False))
     return results
 
 
@@ -412,7 +415,7 @@ def fuse_predictions(
     skipped = {s for s in chosen if (out / f"{s}.ply").is_file() and not force}
     todo = {}
     for scene in (s for s in chosen if s not in skipped):
-        entries = read_pair(fusion_pair_path(depths, scene, data))
+        entries = read_pair(fusion_pair_path(depths, scene, data), skip_bad=skip_bad_from_env())
         check_inputs(depths, scene, entries, config)
         refs = [e.ref for e in entries if e.sources[: config.num_src]]
         for ref in refs:

@@ -8,11 +8,13 @@ loading, checkpoint writes excluded), "skipped" (no update: a term or the gradie
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from pathlib import Path
 from typing import Any
 
+from common.errors import OutputError
 from common.io import write_text_atomic
 
 LOG_NAME = "log.jsonl"
@@ -48,8 +50,11 @@ class RunLog:
     def write(self, record: dict[str, Any]) -> None:
         if not self.enabled:
             return
-        self.file.write(json.dumps(record) + "\n")
-        self.file.flush()
+        try:
+            self.file.write(json.dumps(record) + "\n")
+            self.file.flush()
+        except OSError as e:
+            raise OutputError.from_os_error(self.file.name, e) from None
         if self.events is not None:
             for key, value in record.items():
                 if isinstance(value, float) and key != "seconds":
@@ -57,7 +62,8 @@ class RunLog:
 
     def close(self) -> None:
         if self.file is not None:
-            self.file.close()
+            with contextlib.suppress(OSError):  # a full disk was reported by write()
+                self.file.close()
         if self.events is not None:
             self.events.close()
 
