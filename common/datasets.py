@@ -88,6 +88,10 @@ STAGE_FRACTIONS = {"stage1": 0.25, "stage2": 0.5, "stage3": 1.0}  # stage size /
 _PADDING_REPORTED: set[tuple[Path, int, str]] = set()  # (root, num_views, scene) already warned about
 
 
+class SourcePaddingWarning(UserWarning):
+    """Some reference views have fewer sources than ``num_views - 1``; their best source is repeated."""
+
+
 class SampleKey(NamedTuple):
     """One sample: the reference view of a scene, its chosen sources (pair.txt order, padded) and the light."""
 
@@ -269,6 +273,7 @@ class MVSDataset(Dataset):
                 f"{self.root}: {wanted + 1} views per sample need {wanted} source views, but some reference views "
                 f"of {len(short)} scene(s) have fewer (fewest in brackets): {named}{more}; their best source is "
                 "repeated to fill the sample, as CasMVSNet does",
+                SourcePaddingWarning,
                 stacklevel=3,
             )
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import typing
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +21,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from common.datasets import MVSDataset
+from common.datasets import MVSDataset, SourcePaddingWarning
 from common.errors import DataError, OutputError
 from common.profiles import Command, convert_value, profile_table
 from stylegen.vgg import CHANNELS, RGB_LEVEL
@@ -97,8 +98,12 @@ def check_positive(**values: float) -> None:
 
 
 def open_dataset(data: Path, list_name: str, layout: str = "auto", **options: Any) -> MVSDataset:
-    """The dataset without GT (no stage here reads it); DataError for bad data, before any work."""
-    return MVSDataset(data, list_name=list_option(list_name), layout=layout, load_depth=False, **options)
+    """The dataset without GT (no stage here reads it); DataError for bad data, before any work. Asked for
+    :data:`ALL_SOURCES_VIEWS`, its padded samples are no news: not warned about."""
+    with warnings.catch_warnings():
+        if options.get("num_views") == ALL_SOURCES_VIEWS:
+            warnings.simplefilter("ignore", SourcePaddingWarning)
+        return MVSDataset(data, list_name=list_option(list_name), layout=layout, load_depth=False, **options)
 
 
 def pair_lists(dataset: MVSDataset) -> dict[str, dict[int, tuple[int, ...]]]:

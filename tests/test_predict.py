@@ -5,6 +5,7 @@ settings are refused before any work, profiles and sizes resolve as documented."
 from __future__ import annotations
 
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -15,6 +16,7 @@ from typer.testing import CliRunner
 
 from common.errors import DataError
 from common.io import PairEntry, read_cam, read_image, read_pair, read_pfm, write_cam, write_image, write_pair
+from common.outputs import LOCK_NAME
 from common.profiles import profile_names, read_profile
 from trainer.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from trainer.cli import app
@@ -33,12 +35,20 @@ VIEWS = (0,)  # the reference views left in the copy's pair.txt: one forward per
 
 @pytest.fixture(scope="module")
 def data(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A copy of the synthetic data whose test scene keeps sources for the VIEWS only."""
+    """A copy of the synthetic data whose test scene keeps sources for the VIEWS only (the other entries have
+    none: bad data, dropped under SDA_MVS_SKIP_BAD=1, which :func:`skip_bad` sets for this module)."""
     root = tmp_path_factory.mktemp("predict") / "data"
     shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns("gt"))
     pair = read_pair(root / SCENE / "pair.txt")
     write_pair(root / SCENE / "pair.txt", [e if e.ref in VIEWS else PairEntry(e.ref, (), ()) for e in pair])
     return root
+
+
+@pytest.fixture(scope="module", autouse=True)
+def skip_bad() -> Iterator[None]:
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("SDA_MVS_SKIP_BAD", "1")
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +94,7 @@ def test_every_file_at_the_input_size(predicted: Path, data: Path):
             assert read_image(png).shape == (64, 64, 3)
     assert not view_outputs(predicted, SCENE, 2).depth.exists()  # no sources left: not a sample
     assert (predicted / SCENE / "pair.txt").read_bytes() == (data / SCENE / "pair.txt").read_bytes()
-    assert sorted(p.name for p in predicted.iterdir()) == [SCENE]  # the test list only
+    assert sorted(p.name for p in predicted.iterdir()) == [LOCK_NAME, SCENE]  # the test list only
 
 
 def test_both_checkpoint_layouts_predict_the_same(predicted: Path, data: Path, checkpoints, tmp_path: Path):
@@ -98,12 +108,12 @@ def test_both_checkpoint_layouts_predict_the_same(predicted: Path, data: Path, c
 
 
 def test_rerun_skips_a_complete_scene(predicted: Path, data: Path, checkpoints):
-    files = sorted(p for p in predicted.rglob("*") if p.is_file())
+    files = sorted(p for p in predicted.rglob("*") if p.is_file() and p.name != LOCK_NAME)
     before = {p: p.stat().st_mtime_ns for p in files}
     result = _predict_cli(data, checkpoints["ours"], predicted)
     assert result.exit_code == 0 and "complete, skipped" in result.stdout
     assert {p: p.stat().st_mtime_ns for p in files} == before
-    assert sorted(p for p in predicted.rglob("*") if p.is_file()) == files  # no temporary file left
+    assert sorted(p for p in predicted.rglob("*") if p.is_file() and p.name != LOCK_NAME) == files  # no temp file
 
 
 def test_other_settings_are_refused(predicted: Path, data: Path, checkpoints):
@@ -149,8 +159,12 @@ def test_a_foreign_checkpoint_is_refused_before_any_work(data: Path, tmp_path: P
     assert not out.exists()
 
 
-def test_native_size_must_be_a_multiple_of_32(data: Path, checkpoints, tmp_path: Path):
+def test_native_size_must_be_a_multiple_of_32(
+    synth_root: Path, data: Path, checkpoints, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
     root = _resized_copy(data, tmp_path / "odd", (48, 40), scale_cams=False)
+    shutil.copyfile(synth_root / SCENE / "pair.txt", root / SCENE / "pair.txt")  # no entry to drop
+    monkeypatch.delenv("SDA_MVS_SKIP_BAD")
     result = _predict_cli(root, checkpoints["ours"], tmp_path / "out")
     assert result.exit_code == 1 and "48x40" in result.stderr and "--size" in result.stderr
 

@@ -21,7 +21,8 @@ from typer.testing import CliRunner
 
 from common.datasets import MVSDataset
 from common.io import read_image, to_uint8
-from common.shards import MANIFEST_NAME, ShardReader, read_manifest, shard_name
+from common.outputs import LOCK_NAME
+from common.shards import MANIFEST_NAME, VERIFIED_NAME, ShardReader, read_manifest, shard_name
 from common.splits import Split, make_split, read_split, split_fingerprint, write_split
 from stylegen.cli import app
 from stylegen.decoder import crop_sampler, load_autoencoder, save_autoencoder, train_decoders
@@ -186,14 +187,18 @@ def test_rerun_does_nothing_other_configs_are_refused_and_force_renders_stm_only
     runner = CliRunner()
     args = cli_args(inputs, out, "--variants", "1", "--samples-per-shard", "4", "--no-measure")
     assert runner.invoke(app, args).exit_code == 0
-    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+
+    def stamps() -> dict[str, int]:  # the lock file gets each run's pid; the hash cache appears at the rerun
+        return {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name not in (LOCK_NAME, VERIFIED_NAME)}
+
+    before = stamps()
     again = runner.invoke(app, args)
     assert again.exit_code == 0 and "already complete" in again.output
-    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    assert stamps() == before and (out / VERIFIED_NAME).is_file()  # nothing rewritten; the hashes checked
 
     refused = runner.invoke(app, [*args, "--no-gpm"])
     assert refused.exit_code == 1 and "error:" in refused.output and "--force" in refused.output
-    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    assert stamps() == before
     forced = runner.invoke(app, [*args, "--no-gpm", "--force"])
     assert forced.exit_code == 0, forced.output
     manifest = read_manifest(out)

@@ -271,7 +271,7 @@ def test_checkpoint_refusals(tmp_path):
     assert "ae-B" in str(err.value) and err.value.path == path
     bad = tmp_path / "garbage.pt"
     bad.write_bytes(b"not a checkpoint")
-    with pytest.raises(DataError, match="cannot read"):
+    with pytest.raises(DataError, match="is not a SPN checkpoint of ours"):
         load_spn(bad, "cpu")
     foreign = tmp_path / "foreign.pt"
     torch.save({"state_dict": spn.state_dict()}, foreign)

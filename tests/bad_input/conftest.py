@@ -1,7 +1,8 @@
-"""Small tmpfs mounts the fault tests make themselves: a full disk (``size=64k``) and a read-only location.
+"""Small tmpfs mounts the fault tests make themselves: a full disk (``size=64k``) and a read-only location;
+the CLI probe's shared inputs; the probe's count ("N cases tried, M handled") in the terminal summary.
 
 Mounting needs root in a mount-capable environment; where it is refused, the tests that need it skip and
-say why."""
+say why. A case is one test of this folder (one malformed input or fault, by parameter)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from cli_runs import Probe, make_probe
 
 
 @pytest.fixture
@@ -36,6 +38,12 @@ def mount_tmpfs(tmp_path: Path) -> Iterator[Callable[..., Path]]:
         subprocess.run(["umount", str(where)], check=True)
 
 
+@pytest.fixture(scope="session")
+def probe(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Probe]:
+    """The CLI probe's shared inputs (cli_runs.Probe), built once; cases break copies, never these."""
+    yield from make_probe(synth_root, tmp_path_factory.mktemp("probe"))
+
+
 def fill(folder: Path) -> Path:
     """Fill the file system holding ``folder`` to its last byte with a file ``ballast``; returns its path."""
     ballast = folder / "ballast"
@@ -48,3 +56,25 @@ def fill(folder: Path) -> Path:
     finally:
         os.close(fd)
     return ballast
+
+
+_OUTCOMES: dict[str, str] = {}
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """Record each case's outcome: failed if any phase failed, skipped if skipped, else passed."""
+    if Path(report.fspath).parent != Path(__file__).parent:
+        return
+    if report.failed or (report.skipped and _OUTCOMES.get(report.nodeid) != "failed"):
+        _OUTCOMES[report.nodeid] = report.outcome
+    elif report.when == "call":
+        _OUTCOMES.setdefault(report.nodeid, "passed")
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    if _OUTCOMES:
+        handled = sum(outcome == "passed" for outcome in _OUTCOMES.values())
+        skipped = sum(outcome == "skipped" for outcome in _OUTCOMES.values())
+        terminalreporter.write_line(
+            f"bad-input probe: {len(_OUTCOMES)} cases tried, {handled} handled ({skipped} skipped)"
+        )

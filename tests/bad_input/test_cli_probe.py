@@ -7,87 +7,27 @@ process (the lock) or a small tmpfs (a read-only location, a full disk); those l
 from __future__ import annotations
 
 import shutil
-import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
-from typer.testing import CliRunner
+from cli_runs import (
+    SCENE,
+    Probe,
+    ae_args,
+    copy_data,
+    fit_args,
+    predict_args,
+    render_args,
+    run,
+    split_args,
+    spn_args,
+)
 
-from common.datasets import MVSDataset
 from common.io import read_cam, write_cam, write_pfm
 from common.shards import shard_name
-from common.splits import make_split, write_split
-from stylegen.cli import app as stylegen_app
-from stylegen.decoder import crop_sampler, save_autoencoder, train_decoders
-from stylegen.spn import SPN, save_spn
-from stylegen.vgg import load_encoder
-from trainer.cli import app as trainer_app
-from trainer.model import CascadeMVSNet
-
-SCENE = "scene001"  # of the synthetic test profile's train list; 5 views, 2 lights
-APPS = {"trainer": trainer_app, "stylegen": stylegen_app}
-
-
-@dataclass(frozen=True)
-class Probe:
-    """Shared inputs (never modified by a case): the dataset, a split, a CasMVSNet checkpoint, AE and SPN
-    files, style shards, random bytes."""
-
-    data: Path
-    split: Path
-    checkpoint: Path
-    ae: Path
-    spn: Path
-    shards: Path
-    junk: Path
-
-
-@pytest.fixture(scope="module")
-def probe(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Probe]:
-    from helpers import write_style_shards
-
-    folder = tmp_path_factory.mktemp("probe")
-    hub = torch.hub.get_dir()
-    torch.hub.set_dir(str(folder / "empty-hub"))  # no VGG19 anywhere: the seeded random encoder
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    dataset = MVSDataset(synth_root, load_depth=False)
-    split = make_split(dataset.units(), dataset.fingerprint(), 0.5, "scenes", 0)
-    write_split(folder / "split.json", split)
-    torch.save({"model": CascadeMVSNet().state_dict()}, folder / "casmvsnet.ckpt")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the random-encoder warning
-        encoder, info = load_encoder(None, seed=0)
-    images = [np.random.default_rng(0).random((64, 64, 3), dtype=np.float32) for _ in range(2)]
-    ae_id = save_autoencoder(
-        folder / "AE.pt", info, train_decoders(encoder, crop_sampler(images, (32, 32), 2, 0), [1], 1), {}, {}
-    )
-    save_spn(folder / "SPN.pt", SPN(), ae_id, {}, {})
-    shards = write_style_shards(synth_root, split, folder / "shards", (32, 32))
-    (folder / "junk.pt").write_bytes(np.random.default_rng(1).bytes(4096))
-    yield Probe(synth_root, folder / "split.json", folder / "casmvsnet.ckpt", folder / "AE.pt", folder / "SPN.pt",
-                shards, folder / "junk.pt")  # fmt: skip
-    torch.hub.set_dir(hub)
-    torch.set_num_threads(threads)
-
-
-def run(cli: str, *args: object) -> tuple[int, str]:
-    """Exit code and stdout + stderr of one CLI call in this process (warnings recorded, not printed)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        result = CliRunner().invoke(APPS[cli], [str(a) for a in args])
-    if result.exception is not None and not isinstance(result.exception, SystemExit):
-        raise result.exception
-    return result.exit_code, result.output + "".join(f"\nwarning: {w.message}" for w in caught)
-
-
-def copy_data(probe: Probe, tmp: Path) -> Path:
-    """A private copy of the dataset that a case may break."""
-    return Path(shutil.copytree(probe.data, tmp / "D"))
 
 
 def cam_path(data: Path, view: int) -> Path:
@@ -108,20 +48,6 @@ def edit_pair(data: Path, edit: Callable[[list[str]], None]) -> Path:
     edit(lines)
     path.write_text("\n".join(lines) + "\n")
     return path
-
-
-def fit_args(data: Path, out: Path, *extra: object) -> list[object]:
-    return ["fit", "--data", data, "--out", out, "--labels", "all", "--terms", "sup", "--size", "32x32",
-            "--max-steps", "1", "--threads", "1", "--workers", "0", "--no-tensorboard", *extra]  # fmt: skip
-
-
-def predict_args(probe: Probe, data: Path, out: Path, *extra: object, checkpoint: Path | None = None) -> list[object]:
-    return ["predict", "--data", data, "--checkpoint", checkpoint or probe.checkpoint, "--out", out, "--size",
-            "64x64", "--list", "all", "--scenes", SCENE, "--device", "cpu", *(extra or ("--views", "3"))]  # fmt: skip
-
-
-def split_args(data: Path, out: Path) -> list[object]:
-    return ["split", "--data", data, "--out", out, "--ratio", "0.5"]
 
 
 # ------------------------------------------------------------------------------------------- the cases
@@ -226,11 +152,6 @@ def junk_resume(probe: Probe, tmp: Path) -> tuple:
     )
 
 
-def render_args(probe: Probe, out: Path, *extra: object, spn: Path | None = None) -> list[object]:
-    return ["render", "--data", probe.data, "--split", probe.split, "--ae", probe.ae, "--spn", spn or probe.spn,
-            "--out", out, "--threads", "1", "--no-progress", "--no-measure", *(extra or ("--size", "64x64"))]  # fmt: skip
-
-
 def absurd_size(cli: str, args: Callable[[Probe, Path], list[object]], made: str) -> Callable[[Probe, Path], tuple]:
     def make(probe: Probe, tmp: Path) -> tuple:
         return cli, args(probe, tmp), Path("320000x320000"), tmp / made
@@ -273,16 +194,6 @@ def fuse_bad_cam(probe: Probe, tmp: Path) -> tuple:
     return "trainer", ["fuse", "--depths", tmp / "pred", "--out", tmp / "out"], path, tmp / "out"
 
 
-def _ae_args(probe: Probe, out: Path) -> list[object]:
-    return ["fit-ae", "--data", probe.data, "--out", out, "--levels", "1", "--steps-per-level", "2", "--crop", "32",
-            "--batch", "1", "--held-out", "1", "--max-images", "3", "--device", "cpu", "--no-progress"]  # fmt: skip
-
-
-def _spn_args(probe: Probe, ae: Path, out: Path, *extra: object) -> list[object]:
-    return ["fit-spn", "--data", probe.data, "--ae", ae, "--sparse", out.parent / "sparse", "--out", out, "--steps",
-            "2", "--crop", "32", "--views", "2", "--held-out", "1", "--device", "cpu", "--no-progress", *extra]  # fmt: skip
-
-
 OUTPUT_COMMANDS: dict[str, tuple[str, Callable[[Probe, Path], list[object]]]] = {
     "split": ("trainer", lambda p, t: split_args(p.data, t / "split.json")),
     "fit": ("trainer", lambda p, t: fit_args(p.data, t / "run")),
@@ -303,9 +214,9 @@ OUTPUT_COMMANDS: dict[str, tuple[str, Callable[[Probe, Path], list[object]]]] = 
             t / "render.png",
         ],
     ),  # fmt: skip
-    "fit-ae": ("stylegen", lambda p, t: _ae_args(p, t / "AE.pt")),
+    "fit-ae": ("stylegen", lambda p, t: ae_args(p, t / "AE.pt")),
     "sparse": ("stylegen", lambda p, t: ["sparse", "--data", p.data, "--out", t / "sparse"]),
-    "fit-spn": ("stylegen", lambda p, t: _spn_args(p, p.ae, t / "SPN.pt")),
+    "fit-spn": ("stylegen", lambda p, t: spn_args(p, p.ae, t / "SPN.pt")),
     "render": ("stylegen", lambda p, t: render_args(p, t / "shards")),
     "preview": (
         "stylegen",
@@ -352,7 +263,7 @@ CASES: dict[str, Case] = {
     ),
     "junk-last-ckpt-resume": Case(junk_resume, says="is not a checkpoint of ours"),
     "junk-ae-fit-spn": Case(
-        junk_checkpoint("stylegen", lambda p, t: _spn_args(p, p.junk, t / "out" / "SPN.pt")),
+        junk_checkpoint("stylegen", lambda p, t: spn_args(p, p.junk, t / "out" / "SPN.pt")),
         says="is not a STM auto-encoder file of ours",
     ),
     "junk-spn-render": Case(
