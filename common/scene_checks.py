@@ -145,7 +145,7 @@ def _check_scene(
         entries = read_pair(files.pair, skip_bad=skip_bad, require_sources=True)
     except DataError as e:
         return None, [_Problem(scene, e)]
-    if not any(e.sources for e in entries):
+    if not entries:  # every entry kept has sources (require_sources)
         return None, [_Problem(scene, DataError(files.pair, "lists no view with source views"))]
     lights = _requested_lights(files, settings.lights)
     if isinstance(lights, str):

@@ -63,7 +63,7 @@ _OUTCOMES: dict[str, str] = {}
 
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:
     """Record each case's outcome: failed if any phase failed, skipped if skipped, else passed."""
-    if Path(report.fspath).parent != Path(__file__).parent:
+    if not report.nodeid.startswith(f"{Path(__file__).parent.parent.name}/{Path(__file__).parent.name}/"):
         return
     if report.failed or (report.skipped and _OUTCOMES.get(report.nodeid) != "failed"):
         _OUTCOMES[report.nodeid] = report.outcome
