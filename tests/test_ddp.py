@@ -22,6 +22,7 @@ from helpers import read_log, settings, split_and_shards
 
 from common.distributed import rank_zero_sync
 from common.errors import DataError
+from common.outputs import LOCK_NAME
 from trainer.config import FitConfig, build_config
 from trainer.loop import fit
 
@@ -65,7 +66,7 @@ def test_two_gloo_ranks_match_one_process_accumulating_two(synth_root, inputs, t
         assert torch.equal(ranks[0][name], ranks[1][name]), name
         assert torch.equal(ranks[0][name], reference[name]), name  # gloo's sum of 2 ranks = 2 micro-batches' sum
     assert [r["step"] for r in read_log(tmp_path / "ddp")] == [1, 2, 3]  # rank 0 alone wrote it
-    assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["config.json", "last.ckpt", "log.jsonl"]
+    assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == [LOCK_NAME, "config.json", "last.ckpt", "log.jsonl"]
 
 
 def sync_worker(rank: int, port: int, out: Path) -> None:
