@@ -85,33 +85,32 @@ def test_each_pass_group_runs_only_the_passes_its_terms_need(synth_root, split_p
     labeled = LabeledSamples(MVSDataset(synth_root, units=split.labeled, size=SIZE), None)
     unlabeled = MVSDataset(synth_root, units=split.unlabeled, size=SIZE, load_depth=False)
     model = CascadeMVSNet()
-    calls: list[bool] = []
-    model.register_forward_hook(lambda module, args, out: calls.append(torch.is_grad_enabled()))
+    calls: list[tuple[bool, int]] = []  # per model call: grad enabled, batch size
+    model.register_forward_hook(lambda module, args, out: calls.append((torch.is_grad_enabled(), len(args[0]))))
     config = build_config(cli=settings(synth_root, Path("unused")))
+    undetached = build_config(cli=settings(synth_root, Path("unused"), consis_detach=False))
     lab = torch.utils.data.default_collate([labeled[(0, 0)]])
     lab["style_imgs"] = lab["imgs"].flip(2)
     unl = torch.utils.data.default_collate([unlabeled[0]])
     micro = MicroBatch(lab, unl, unl["imgs"] * 0.9)
-    cases = {
-        "sup": (["sup"], [True]),
-        "photo": (["photo"], [True]),
-        "consis": (["consis"], [False, True]),  # a no-grad clean pass (the target), then the augmented one
-        "photo,consis": (["photo", "consis"], [True, True]),  # the photo pass doubles as the clean target
-        "sup,photo,consis,style": (["photo", "consis", "style", "sup"], [True, True, True, True]),
-    }
-    for text, (groups, grads) in cases.items():
-        objective = SemiSupervisedObjective(model, parse_terms(text), config, None)
+    cases = [
+        ("sup", config, ["labeled"], [(True, 1)]),
+        ("photo", config, ["unlabeled"], [(True, 1)]),
+        ("consis", config, ["unlabeled"], [(False, 1), (True, 1)]),  # a no-grad clean pass (the target)
+        ("consis", undetached, ["unlabeled"], [(True, 2)]),  # the gradient goes through the clean pass too
+        ("photo,consis", config, ["unlabeled"], [(True, 2)]),  # the photo pass doubles as the clean target
+        ("sup,photo,consis,style", config, ["unlabeled", "labeled"], [(True, 2), (True, 2)]),
+    ]
+    for text, fit_config, groups, passes in cases:
+        objective = SemiSupervisedObjective(model, parse_terms(text), fit_config, None)
         assert objective.groups() == groups
         calls.clear()
-        target = None
+        names: set[str] = set()
         for group in groups:
-            batch = micro.labeled if group in ("style", "sup") else micro.unlabeled
-            result = objective(group, batch, micro.augmented, target)
-            target = result.get("target")
-            assert set(result) - {"loss", "target"} == set(group.split("+"))
-        assert calls == grads, text
-    undetached = build_config(cli=settings(synth_root, Path("unused"), consis_detach=False))
-    assert SemiSupervisedObjective(model, parse_terms("photo,consis"), undetached, None).groups() == ["photo+consis"]
+            result = objective(group, micro.labeled if group == "labeled" else micro.unlabeled, micro.augmented)
+            names |= set(result) - {"loss"}
+        assert names == set(text.split(","))
+        assert calls == passes, text
 
 
 def test_checkpoints_official_layout_epochs_and_lr_schedule(synth_root, tmp_path):

@@ -6,12 +6,17 @@ L = sup L_sup + photo L_photo + consis L_consis + style L_style
   box-filtered to the stage size, weights ``photo_stage_weights``; stage 1/2 would never learn from a
   stage-3-only term, their hypotheses being detached); its augmented copy -> model -> consistency_loss vs
   the clean stage-1 volume. Switched-off terms cost nothing.
-- Memory: each pass group is backpropagated right after its forward (gradients accumulate), so one pass's
-  graph is alive at a time (two in "photo+consis"): the same gradient as one backward of the sum, at the
-  memory of a supervised step (measured: 4.3 GB peak RSS at 640x512 on the CPU). Groups: "photo" (the clean pass;
-  it hands its detached stage-1 log-probabilities to "consis"), "consis" (the augmented pass, plus a no-grad
-  clean pass when photo is off), "photo+consis" (one group when the clean target is not detached), "style",
-  "sup". Each micro-batch's losses are divided by ``accumulate``; DDP averages over ranks. One process
+- Pass groups: "unlabeled" (the clean and the augmented pass: photo, consis) then "labeled" (the style
+  variant and the labeled sample: style, sup), each one backward of its weighted loss right after its
+  forward (gradients accumulate), so one group's graphs are alive at a time. The passes of a group share
+  cameras and hypotheses and run as one batch when each is a single sample, under
+  :func:`trainer.model.per_sample_batch_norm`: every sample gets the BatchNorm statistics it would get alone
+  at batch 1 (the paper's setting), and the running statistics take the updates of sequential passes in
+  the order clean, augmented, style, labeled; losses are taken per sample. The result equals four batch-1
+  passes with a backward each, float round-off apart. Passes of larger batches run one after the other
+  (BatchNorm pools each pass's own batch) within their group's one backward. The clean pass is a target
+  that needs no gradient when photo is off and the target is detached: it then runs alone under no_grad.
+- Each micro-batch's losses are divided by ``accumulate``; DDP averages over ranks. One process
   sums whole micro-batch gradients (:func:`stash_gradients`), as DDP's all-reduce sums ranks, so (world 2,
   accumulate 1) and (world 1, accumulate 2) reach the same parameter bits on the CPU.
 - A step is skipped (no update) when a term or the gradient norm is not finite on any rank (the flag is
@@ -33,7 +38,6 @@ from torch import nn
 
 from trainer.config import FitConfig
 from trainer.losses import (
-    TERM_NAMES,
     LossWeights,
     Terms,
     consistency_loss,
@@ -43,7 +47,7 @@ from trainer.losses import (
     supervised_loss,
     total_loss,
 )
-from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet
+from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet, per_sample_batch_norm
 
 
 def stage_images(imgs: torch.Tensor, scale: int) -> torch.Tensor:
@@ -57,9 +61,8 @@ def stage_images(imgs: torch.Tensor, scale: int) -> torch.Tensor:
 
 
 class SemiSupervisedObjective(nn.Module):
-    """The model and the enabled terms of Eq. 13; ``forward(group, batch, augmented, target)`` runs one pass
-    group (see the module doc) and returns {"loss": weighted group loss, term: unweighted value, and for the
-    "photo" group with consis on, "target": the detached clean stage-1 log-probabilities}."""
+    """The model and the enabled terms of Eq. 13; ``forward(group, batch, augmented)`` runs one pass group
+    (see the module doc) and returns {"loss": weighted group loss, term: unweighted value}."""
 
     def __init__(self, model: CascadeMVSNet, terms: Terms, config: FitConfig, amp_dtype: torch.dtype | None) -> None:
         super().__init__()
@@ -76,22 +79,36 @@ class SemiSupervisedObjective(nn.Module):
     def groups(self) -> list[str]:
         """The pass groups of one micro-batch, in order (the last one's backward synchronises DDP)."""
         terms = self.terms
-        if terms.photo and terms.consis and not self.consis_detach:
-            groups = ["photo+consis"]
-        else:
-            groups = [name for name in ("photo", "consis") if getattr(terms, name)]
-        return groups + [name for name in ("style", "sup") if getattr(terms, name)]
+        streams = (("unlabeled", terms.photo or terms.consis), ("labeled", terms.style or terms.sup))
+        return [name for name, used in streams if used]
 
     def last_group_uses_every_parameter(self) -> bool:
         """Whether the last group's loss reaches every parameter (else DDP must look for unused ones):
         sup and style do through all stages, photo when every stage weighs, consis never (stage 1 only)."""
-        last = self.groups()[-1]
-        return last in ("sup", "style") or (last == "photo" and min(self.photo_stage_weights) > 0)
+        if self.groups()[-1] == "labeled":
+            return True
+        return self.terms.photo and min(self.photo_stage_weights) > 0
 
     def run_model(self, imgs: torch.Tensor, batch: dict) -> dict:
         """The model on ``imgs`` with the batch's cameras and hypotheses (under autocast when AMP is on)."""
         with torch.autocast(imgs.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
             return self.model(imgs, batch["proj_matrices"], batch["depth_values"])
+
+    def run_passes(self, images: Sequence[torch.Tensor], batch: dict) -> list[dict]:
+        """The outputs of the model on each of ``images`` (B, V, 3, H, W) with the batch's cameras and
+        hypotheses, in order. Single samples run as one batch under per-sample BatchNorm (the outputs,
+        gradients and running statistics of batch-1 passes in turn, round-off apart); larger batches one
+        pass each, their BatchNorm pooling each pass's own batch."""
+        if len(images) == 1 or images[0].shape[0] > 1:
+            return [self.run_model(imgs, batch) for imgs in images]
+        count = len(images)
+        shared = {
+            "proj_matrices": {stage: m.expand(count, *m.shape[1:]) for stage, m in batch["proj_matrices"].items()},
+            "depth_values": batch["depth_values"].expand(count, -1),
+        }
+        with per_sample_batch_norm(self.model):
+            outputs = self.run_model(torch.cat(tuple(images)), shared)
+        return [sample_outputs(outputs, index) for index in range(count)]
 
     def photometric(self, outputs: dict, batch: dict) -> torch.Tensor:
         """Sum over stages of photo_stage_weight x L_photo of the stage's depth (images box-filtered to it)."""
@@ -102,7 +119,7 @@ class SemiSupervisedObjective(nn.Module):
                 loss, _ = photometric_loss(
                     imgs[:, 0],
                     imgs[:, 1:],
-                    outputs[stage]["depth"].float(),
+                    outputs[stage]["depth"].to(imgs.dtype),  # float32 under AMP too
                     *split_cameras(batch["proj_matrices"][stage]),
                     ssim_weight=self.ssim_weight,
                     smooth_weight=self.smooth_weight,
@@ -110,36 +127,39 @@ class SemiSupervisedObjective(nn.Module):
                 total = total + weight * loss
         return total
 
-    def forward(
-        self, group: str, batch: dict, augmented: torch.Tensor | None = None, target: torch.Tensor | None = None
-    ) -> dict[str, torch.Tensor]:
-        parts = set(group.split("+"))
+    def forward(self, group: str, batch: dict, augmented: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        terms = self.terms
         result: dict[str, torch.Tensor] = {}
-        if parts & {"photo", "consis"}:
-            clean = None
-            if "photo" in parts or target is None:
-                with torch.set_grad_enabled("photo" in parts or not self.consis_detach):
+        if group == "unlabeled":
+            if terms.photo or not self.consis_detach:
+                clean, *others = self.run_passes([batch["imgs"]] + ([augmented] if terms.consis else []), batch)
+            else:  # consis alone with a detached target: the clean pass needs no graph
+                with torch.no_grad():
                     clean = self.run_model(batch["imgs"], batch)
-            if "photo" in parts:
+                others = [self.run_model(augmented, batch)]
+            if terms.photo:
                 result["photo"] = self.photometric(clean, batch)
-                if self.terms.consis and "consis" not in parts:
-                    result["target"] = clean["stage1"]["log_prob_volume"].detach()
-            if "consis" in parts:
-                reference = clean if clean is not None else {"stage1": {"log_prob_volume": target}}
-                augmented_outputs = self.run_model(augmented, batch)
-                result["consis"] = consistency_loss(reference, augmented_outputs, detach_clean=self.consis_detach)
-        elif group == "style":
-            outputs = self.run_model(batch["style_imgs"], batch)
-            result["style"], _ = style_loss(outputs, batch["depth"], batch["mask"], self.stage_weights, self.sup_kind)
-        elif group == "sup":
-            outputs = self.run_model(batch["imgs"], batch)
-            result["sup"], _ = supervised_loss(
-                outputs, batch["depth"], batch["mask"], self.stage_weights, self.sup_kind
-            )
+            if terms.consis:
+                result["consis"] = consistency_loss(clean, others[0], detach_clean=self.consis_detach)
+        elif group == "labeled":
+            # the style variant first: the running statistics' order of the sequential passes
+            names = [name for name in ("style", "sup") if getattr(terms, name)]
+            images = [batch["style_imgs" if name == "style" else "imgs"] for name in names]
+            for name, outputs in zip(names, self.run_passes(images, batch), strict=True):
+                loss = style_loss if name == "style" else supervised_loss
+                result[name], _ = loss(outputs, batch["depth"], batch["mask"], self.stage_weights, self.sup_kind)
         else:
             raise ValueError(f"unknown pass group {group!r}")
-        result["loss"] = total_loss({k: v for k, v in result.items() if k in TERM_NAMES}, self.weights)
+        result["loss"] = total_loss(result, self.weights)
         return result
+
+
+def sample_outputs(outputs: dict, index: int) -> dict:
+    """Sample ``index`` of the model's (nested) outputs, as a batch of one."""
+    return {
+        key: sample_outputs(value, index) if isinstance(value, dict) else value[index : index + 1]
+        for key, value in outputs.items()
+    }
 
 
 @dataclass
@@ -181,15 +201,13 @@ def train_step(
     stash: list[torch.Tensor | None] = [None] * len(parameters)
     sums = torch.zeros(len(names), dtype=torch.float64)
     for index, micro in enumerate(batches):
-        target = None
         for position, group in enumerate(groups):
             last = index == len(batches) - 1 and position == len(groups) - 1
             synced = contextlib.nullcontext() if last or world_size == 1 else module.no_sync()
-            batch = micro.labeled if group in ("style", "sup") else micro.unlabeled
+            batch = micro.labeled if group == "labeled" else micro.unlabeled
             with synced:
-                result = module(group, batch, micro.augmented, target)
+                result = module(group, batch, micro.augmented)
                 scaler.scale(result["loss"] / len(batches)).backward()
-            target = result.get("target")
             for k, name in enumerate(names):
                 if name in result:
                     sums[k] += result[name].detach().double().cpu() / len(batches)

@@ -1,0 +1,151 @@
+"""trainer.objective's step against an independent reference: the four batch-1 passes of Eq. 13 in turn (clean,
+augmented, style variant, labeled sample), each with its own backward, computed here from the model and the
+loss functions. The step batches them (trainer.model.per_sample_batch_norm) and must give the same terms,
+parameter gradients and BatchNorm running statistics, float round-off apart (float64: float32 round-off of
+batched convolutions is visible in the gradients); and training must stay bit-deterministic on the CPU."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import pytest
+import torch
+from helpers import SIZE
+
+from common.datasets import MVSDataset
+from trainer.augment import AugmentConfig, augment_views
+from trainer.config import FitConfig
+from trainer.losses import (
+    Terms,
+    consistency_loss,
+    parse_terms,
+    photometric_loss,
+    split_cameras,
+    style_loss,
+    supervised_loss,
+)
+from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet
+from trainer.objective import MicroBatch, SemiSupervisedObjective, stage_images, train_step
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def cast(value: object, dtype: torch.dtype) -> object:
+    """Floating tensors of a (nested) sample dict in ``dtype``."""
+    if isinstance(value, dict):
+        return {key: cast(item, dtype) for key, item in value.items()}
+    return value.to(dtype) if isinstance(value, torch.Tensor) and value.is_floating_point() else value
+
+
+def micro_batches(synth_root, count: int, dtype: torch.dtype) -> list[MicroBatch]:
+    """``count`` micro-batches of batch 1 from the synthetic dataset: a labeled sample with a tinted style
+    variant, another sample as the unlabeled one (no GT) and its augmented images."""
+    dataset = MVSDataset(synth_root, size=SIZE)
+    batches = []
+    for index in range(count):
+        labeled = torch.utils.data.default_collate([dataset[2 * index]])
+        labeled["style_imgs"] = (labeled["imgs"] * torch.tensor([0.8, 1.0, 1.2])[:, None, None]).clamp(0, 1)
+        unlabeled = torch.utils.data.default_collate([dataset[2 * index + 1]])
+        del unlabeled["depth"], unlabeled["mask"]
+        augmented = augment_views(unlabeled["imgs"], AugmentConfig(), torch.Generator().manual_seed(index))
+        batches.append(MicroBatch(cast(labeled, dtype), cast(unlabeled, dtype), augmented.to(dtype)))
+    return batches
+
+
+def sequential_reference(
+    model: CascadeMVSNet, terms: Terms, config: FitConfig, batches: list[MicroBatch]
+) -> dict[str, float]:
+    """Mean terms over ``batches``; leaves in ``model``'s .grad the gradient of the Eq. 13 loss divided by the
+    number of micro-batches, from four batch-1 passes per micro-batch, each with its own backward."""
+
+    def run(imgs: torch.Tensor, batch: dict) -> dict:
+        return model(imgs, batch["proj_matrices"], batch["depth_values"])
+
+    def backward(name: str, value: torch.Tensor) -> None:
+        sums[name] = sums.get(name, 0.0) + value.item() / len(batches)
+        (getattr(config, f"{name}_weight") * value / len(batches)).backward(retain_graph=True)
+
+    sums: dict[str, float] = {}
+    model.zero_grad(set_to_none=True)
+    for micro in batches:
+        lab, unl = micro.labeled, micro.unlabeled
+        if terms.photo or terms.consis:
+            with torch.set_grad_enabled(terms.photo or not config.consis_detach):
+                clean = run(unl["imgs"], unl)
+            if terms.photo:
+                photo = 0.0
+                for stage, scale, weight in zip(STAGES, STAGE_SCALES, config.photo_stage_weights, strict=True):
+                    imgs = stage_images(unl["imgs"], scale)
+                    cameras = split_cameras(unl["proj_matrices"][stage])
+                    depth = clean[stage]["depth"]
+                    loss, _ = photometric_loss(
+                        imgs[:, 0], imgs[:, 1:], depth, *cameras, config.ssim_weight, config.smooth_weight
+                    )
+                    photo = photo + weight * loss
+                backward("photo", photo)
+            if terms.consis:
+                augmented = run(micro.augmented, unl)
+                backward("consis", consistency_loss(clean, augmented, detach_clean=config.consis_detach))
+        if terms.style:
+            styled = run(lab["style_imgs"], lab)
+            backward("style", style_loss(styled, lab["depth"], lab["mask"], config.stage_weights, config.sup_kind)[0])
+        if terms.sup:
+            outputs = run(lab["imgs"], lab)
+            backward(
+                "sup", supervised_loss(outputs, lab["depth"], lab["mask"], config.stage_weights, config.sup_kind)[0]
+            )
+    return sums
+
+
+@pytest.mark.parametrize(
+    ("text", "detach", "count"),
+    [
+        ("sup,photo,consis,style", True, 2),  # every term, two micro-batches accumulated
+        ("photo,consis", False, 1),  # the gradient through the clean pass too
+        ("consis", True, 1),  # the clean pass only a no-grad target
+        ("sup,style", True, 1),
+    ],
+)
+def test_batched_step_equals_four_sequential_batch_one_passes(synth_root, text, detach, count):
+    terms = parse_terms(text)
+    config = dataclasses.replace(FitConfig(), consis_detach=detach)
+    batches = micro_batches(synth_root, count, torch.float64)
+    torch.manual_seed(3)
+    reference = CascadeMVSNet().double().train()
+    batched = copy.deepcopy(reference)
+    expected = sequential_reference(reference, terms, config, batches)
+
+    objective = SemiSupervisedObjective(batched, terms, config, None)
+    optimizer = torch.optim.SGD(batched.parameters(), lr=0.0)  # leaves the parameters and their .grad as they are
+    result = train_step(objective, objective, optimizer, torch.amp.GradScaler("cpu", enabled=False), batches)
+
+    assert not result.skipped and set(result.terms) == set(expected)
+    for name, value in expected.items():
+        assert result.terms[name] == pytest.approx(value, rel=1e-6, abs=1e-12), name
+    for (name, a), b in zip(batched.named_parameters(), reference.parameters(), strict=True):
+        if b.grad is None:  # a parameter no enabled term reaches (consis: stage 1 only)
+            assert a.grad is None or not a.grad.any(), name
+        else:
+            torch.testing.assert_close(a.grad, b.grad, rtol=1e-6, atol=1e-9, msg=name)
+    for (name, a), b in zip(batched.named_buffers(), reference.buffers(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12, msg=name)  # running statistics, in pass order
+
+
+def test_training_is_bit_deterministic_on_the_cpu(synth_root):
+    terms, config = parse_terms("sup,photo,consis,style"), FitConfig()
+    batches = micro_batches(synth_root, 1, torch.float32)
+    states = []
+    for _ in range(2):
+        torch.manual_seed(5)
+        model = CascadeMVSNet().train()
+        start = copy.deepcopy(model.state_dict())
+        objective = SemiSupervisedObjective(model, terms, config, None)
+        optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+        scaler = torch.amp.GradScaler("cpu", enabled=False)
+        for _ in range(3):
+            assert not train_step(objective, objective, optimizer, scaler, batches).skipped
+        states.append(model.state_dict())
+    assert any(not torch.equal(start[key], value) for key, value in states[0].items())  # it trained
+    for key, value in states[0].items():
+        assert torch.equal(value, states[1][key]), key
