@@ -2,12 +2,13 @@
 
 Run: ``.venv/bin/python -m bench.train_semi [--size 160x128|640x512] [--steps 3] [--warmup 1] [--device cpu]``.
 A step is what `trainer fit` runs with all four terms of Eq. 13: the unlabeled sample's clean pass
-(L_photo on every stage) and its augmented pass (L_consis), the labeled sample's style variant (L_style) and
-the labeled sample itself (L_sup), each group backpropagated after its forward, then Adam. The samples are
-bench.train_step's synthetic scene (random images, three cameras 5 degrees apart, DTU-like hypotheses);
-the style images are a tinted copy and the augmentation is trainer.augment's default. Prints median, best and
-worst seconds per step after the warm-up steps and the process's peak RSS (``ru_maxrss``: run one size per
-process) and, on CUDA, the peak allocated memory. ``--threads`` sets torch's CPU threads.
+(L_photo on every stage) with its augmented pass (L_consis) as one batch of two, then the labeled sample's
+style variant (L_style) with the labeled sample itself (L_sup) as another (per-sample BatchNorm), each group
+backpropagated after its forward, then Adam. The samples are bench.train_step's synthetic scene (random
+images, three cameras 5 degrees apart, DTU-like hypotheses); the style images are a tinted copy and the
+augmentation is trainer.augment's default. Prints median, best and worst seconds per step after the warm-up
+steps and the process's peak RSS (``ru_maxrss``: run one size per process) and, on CUDA, the peak allocated
+memory. ``--threads`` sets torch's CPU threads.
 """
 
 from __future__ import annotations

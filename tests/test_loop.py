@@ -95,20 +95,24 @@ def test_each_pass_group_runs_only_the_passes_its_terms_need(synth_root, split_p
     micro = MicroBatch(lab, unl, unl["imgs"] * 0.9)
     cases = [
         ("sup", config, ["labeled"], [(True, 1)]),
-        ("photo", config, ["unlabeled"], [(True, 1)]),
-        ("consis", config, ["unlabeled"], [(False, 1), (True, 1)]),  # a no-grad clean pass (the target)
-        ("consis", undetached, ["unlabeled"], [(True, 2)]),  # the gradient goes through the clean pass too
-        ("photo,consis", config, ["unlabeled"], [(True, 2)]),  # the photo pass doubles as the clean target
-        ("sup,photo,consis,style", config, ["unlabeled", "labeled"], [(True, 2), (True, 2)]),
+        ("sup,style", config, ["labeled"], [(True, 2)]),  # one batch of two: the style variant and the sample
+        ("photo", config, ["photo"], [(True, 1)]),
+        ("consis", config, ["consis"], [(False, 1), (True, 1)]),  # a no-grad clean pass (the target)
+        ("photo,consis", config, ["photo", "consis"], [(True, 1), (True, 1)]),  # photo's pass is the target
+        ("photo,consis", undetached, ["photo+consis"], [(True, 1), (True, 1)]),
+        ("sup,photo,consis,style", config, ["photo", "consis", "labeled"], [(True, 1), (True, 1), (True, 2)]),
     ]
     for text, fit_config, groups, passes in cases:
         objective = SemiSupervisedObjective(model, parse_terms(text), fit_config, None)
         assert objective.groups() == groups
         calls.clear()
         names: set[str] = set()
+        target = None
         for group in groups:
-            result = objective(group, micro.labeled if group == "labeled" else micro.unlabeled, micro.augmented)
-            names |= set(result) - {"loss"}
+            batch = micro.labeled if group == "labeled" else micro.unlabeled
+            result = objective(group, batch, micro.augmented, target)
+            target = result.get("target")
+            names |= set(result) - {"loss", "target"}
         assert names == set(text.split(","))
         assert calls == passes, text
 

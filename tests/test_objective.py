@@ -1,8 +1,9 @@
-"""trainer.objective's step against an independent reference: the four batch-1 passes of Eq. 13 in turn (clean,
+"""trainer.objective's step against an independent reference: the four passes of Eq. 13 in turn (clean,
 augmented, style variant, labeled sample), each with its own backward, computed here from the model and the
-loss functions. The step batches them (trainer.model.per_sample_batch_norm) and must give the same terms,
-parameter gradients and BatchNorm running statistics, float round-off apart (float64: float32 round-off of
-batched convolutions is visible in the gradients); and training must stay bit-deterministic on the CPU."""
+loss functions. At batch 1 the step batches them (trainer.model.per_sample_batch_norm); either way it must give
+the same terms, parameter gradients and BatchNorm running statistics, float round-off apart (float64: float32
+round-off of batched convolutions is visible in the gradients); and training must stay bit-deterministic on
+the CPU."""
 
 from __future__ import annotations
 
@@ -38,15 +39,16 @@ def cast(value: object, dtype: torch.dtype) -> object:
     return value.to(dtype) if isinstance(value, torch.Tensor) and value.is_floating_point() else value
 
 
-def micro_batches(synth_root, count: int, dtype: torch.dtype) -> list[MicroBatch]:
-    """``count`` micro-batches of batch 1 from the synthetic dataset: a labeled sample with a tinted style
-    variant, another sample as the unlabeled one (no GT) and its augmented images."""
+def micro_batches(synth_root, count: int, dtype: torch.dtype, batch: int = 1) -> list[MicroBatch]:
+    """``count`` micro-batches of ``batch`` samples per stream from the synthetic dataset: labeled samples
+    with a tinted style variant, others as the unlabeled ones (no GT) and their augmented images."""
     dataset = MVSDataset(synth_root, size=SIZE)
     batches = []
     for index in range(count):
-        labeled = torch.utils.data.default_collate([dataset[2 * index]])
+        first = 2 * batch * index
+        labeled = torch.utils.data.default_collate([dataset[first + k] for k in range(batch)])
         labeled["style_imgs"] = (labeled["imgs"] * torch.tensor([0.8, 1.0, 1.2])[:, None, None]).clamp(0, 1)
-        unlabeled = torch.utils.data.default_collate([dataset[2 * index + 1]])
+        unlabeled = torch.utils.data.default_collate([dataset[first + batch + k] for k in range(batch)])
         del unlabeled["depth"], unlabeled["mask"]
         augmented = augment_views(unlabeled["imgs"], AugmentConfig(), torch.Generator().manual_seed(index))
         batches.append(MicroBatch(cast(labeled, dtype), cast(unlabeled, dtype), augmented.to(dtype)))
@@ -57,7 +59,7 @@ def sequential_reference(
     model: CascadeMVSNet, terms: Terms, config: FitConfig, batches: list[MicroBatch]
 ) -> dict[str, float]:
     """Mean terms over ``batches``; leaves in ``model``'s .grad the gradient of the Eq. 13 loss divided by the
-    number of micro-batches, from four batch-1 passes per micro-batch, each with its own backward."""
+    number of micro-batches, from four passes per micro-batch (of its batch size), each with its own backward."""
 
     def run(imgs: torch.Tensor, batch: dict) -> dict:
         return model(imgs, batch["proj_matrices"], batch["depth_values"])
@@ -99,18 +101,19 @@ def sequential_reference(
 
 
 @pytest.mark.parametrize(
-    ("text", "detach", "count"),
+    ("text", "detach", "count", "batch"),
     [
-        ("sup,photo,consis,style", True, 2),  # every term, two micro-batches accumulated
-        ("photo,consis", False, 1),  # the gradient through the clean pass too
-        ("consis", True, 1),  # the clean pass only a no-grad target
-        ("sup,style", True, 1),
+        ("sup,photo,consis,style", True, 2, 1),  # every term, two micro-batches accumulated
+        ("photo,consis", False, 1, 1),  # the gradient through the clean pass too
+        ("consis", True, 1, 1),  # the clean pass only a no-grad target
+        ("sup,style", True, 1, 1),
+        ("sup,photo,consis,style", True, 1, 2),  # batch 2 per stream: BatchNorm pools each pass's batch
     ],
 )
-def test_batched_step_equals_four_sequential_batch_one_passes(synth_root, text, detach, count):
+def test_batched_step_equals_four_sequential_passes(synth_root, text, detach, count, batch):
     terms = parse_terms(text)
     config = dataclasses.replace(FitConfig(), consis_detach=detach)
-    batches = micro_batches(synth_root, count, torch.float64)
+    batches = micro_batches(synth_root, count, torch.float64, batch)
     torch.manual_seed(3)
     reference = CascadeMVSNet().double().train()
     batched = copy.deepcopy(reference)

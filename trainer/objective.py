@@ -6,16 +6,18 @@ L = sup L_sup + photo L_photo + consis L_consis + style L_style
   box-filtered to the stage size, weights ``photo_stage_weights``; stage 1/2 would never learn from a
   stage-3-only term, their hypotheses being detached); its augmented copy -> model -> consistency_loss vs
   the clean stage-1 volume. Switched-off terms cost nothing.
-- Pass groups: "unlabeled" (the clean and the augmented pass: photo, consis) then "labeled" (the style
-  variant and the labeled sample: style, sup), each one backward of its weighted loss right after its
-  forward (gradients accumulate), so one group's graphs are alive at a time. The passes of a group share
-  cameras and hypotheses and run as one batch when each is a single sample, under
-  :func:`trainer.model.per_sample_batch_norm`: every sample gets the BatchNorm statistics it would get alone
-  at batch 1 (the paper's setting), and the running statistics take the updates of sequential passes in
-  the order clean, augmented, style, labeled; losses are taken per sample. The result equals four batch-1
-  passes with a backward each, float round-off apart. Passes of larger batches run one after the other
-  (BatchNorm pools each pass's own batch) within their group's one backward. The clean pass is a target
-  that needs no gradient when photo is off and the target is detached: it then runs alone under no_grad.
+- Memory: each pass group is backpropagated right after its forward (gradients accumulate): the same gradient
+  as one backward of the sum. Groups: "photo" (the clean pass; it hands its detached stage-1 log-probabilities
+  to "consis"), "consis" (the augmented pass, plus a no-grad clean pass when photo is off), "photo+consis"
+  (one group when the clean target is not detached), "labeled" (the style variant, then the labeled sample).
+  "labeled" runs its two passes (same cameras, hypotheses and GT) as one batch when each is a single
+  sample, under :func:`trainer.model.per_sample_batch_norm`: each sample gets the BatchNorm statistics it
+  would get alone at batch 1 (the paper's setting) and the running statistics the updates of the
+  sequential passes, in the order clean, augmented, style, labeled; losses are taken per sample, so the
+  result is that of batch-1 passes in turn, float round-off apart. Larger micro-batches run its passes one
+  after the other (BatchNorm pools each pass's own batch). Peak memory: the "labeled" group's two graphs.
+  The clean and augmented passes are not batched: L_consis reaches stage 1 only, and a batch would pay the
+  augmented sample's stage 2-3 backward (measured on the CPU: the step 27 % slower).
 - Each micro-batch's losses are divided by ``accumulate``; DDP averages over ranks. One process
   sums whole micro-batch gradients (:func:`stash_gradients`), as DDP's all-reduce sums ranks, so (world 2,
   accumulate 1) and (world 1, accumulate 2) reach the same parameter bits on the CPU.
@@ -38,6 +40,7 @@ from torch import nn
 
 from trainer.config import FitConfig
 from trainer.losses import (
+    TERM_NAMES,
     LossWeights,
     Terms,
     consistency_loss,
@@ -61,8 +64,9 @@ def stage_images(imgs: torch.Tensor, scale: int) -> torch.Tensor:
 
 
 class SemiSupervisedObjective(nn.Module):
-    """The model and the enabled terms of Eq. 13; ``forward(group, batch, augmented)`` runs one pass group
-    (see the module doc) and returns {"loss": weighted group loss, term: unweighted value}."""
+    """The model and the enabled terms of Eq. 13; ``forward(group, batch, augmented, target)`` runs one pass
+    group (see the module doc) and returns {"loss": weighted group loss, term: unweighted value, and for the
+    "photo" group with consis on, "target": the detached clean stage-1 log-probabilities}."""
 
     def __init__(self, model: CascadeMVSNet, terms: Terms, config: FitConfig, amp_dtype: torch.dtype | None) -> None:
         super().__init__()
@@ -79,15 +83,17 @@ class SemiSupervisedObjective(nn.Module):
     def groups(self) -> list[str]:
         """The pass groups of one micro-batch, in order (the last one's backward synchronises DDP)."""
         terms = self.terms
-        streams = (("unlabeled", terms.photo or terms.consis), ("labeled", terms.style or terms.sup))
-        return [name for name, used in streams if used]
+        if terms.photo and terms.consis and not self.consis_detach:
+            groups = ["photo+consis"]
+        else:
+            groups = [name for name in ("photo", "consis") if getattr(terms, name)]
+        return groups + (["labeled"] if terms.style or terms.sup else [])
 
     def last_group_uses_every_parameter(self) -> bool:
         """Whether the last group's loss reaches every parameter (else DDP must look for unused ones):
         sup and style do through all stages, photo when every stage weighs, consis never (stage 1 only)."""
-        if self.groups()[-1] == "labeled":
-            return True
-        return self.terms.photo and min(self.photo_stage_weights) > 0
+        last = self.groups()[-1]
+        return last == "labeled" or (last == "photo" and min(self.photo_stage_weights) > 0)
 
     def run_model(self, imgs: torch.Tensor, batch: dict) -> dict:
         """The model on ``imgs`` with the batch's cameras and hypotheses (under autocast when AMP is on)."""
@@ -127,30 +133,34 @@ class SemiSupervisedObjective(nn.Module):
                 total = total + weight * loss
         return total
 
-    def forward(self, group: str, batch: dict, augmented: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        terms = self.terms
+    def forward(
+        self, group: str, batch: dict, augmented: torch.Tensor | None = None, target: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        parts = set(group.split("+"))
         result: dict[str, torch.Tensor] = {}
-        if group == "unlabeled":
-            if terms.photo or not self.consis_detach:
-                clean, *others = self.run_passes([batch["imgs"]] + ([augmented] if terms.consis else []), batch)
-            else:  # consis alone with a detached target: the clean pass needs no graph
-                with torch.no_grad():
+        if parts & {"photo", "consis"}:
+            clean = None
+            if "photo" in parts or target is None:
+                with torch.set_grad_enabled("photo" in parts or not self.consis_detach):
                     clean = self.run_model(batch["imgs"], batch)
-                others = [self.run_model(augmented, batch)]
-            if terms.photo:
+            if "photo" in parts:
                 result["photo"] = self.photometric(clean, batch)
-            if terms.consis:
-                result["consis"] = consistency_loss(clean, others[0], detach_clean=self.consis_detach)
+                if self.terms.consis and "consis" not in parts:
+                    result["target"] = clean["stage1"]["log_prob_volume"].detach()
+            if "consis" in parts:
+                reference = clean if clean is not None else {"stage1": {"log_prob_volume": target}}
+                augmented_outputs = self.run_model(augmented, batch)
+                result["consis"] = consistency_loss(reference, augmented_outputs, detach_clean=self.consis_detach)
         elif group == "labeled":
             # the style variant first: the running statistics' order of the sequential passes
-            names = [name for name in ("style", "sup") if getattr(terms, name)]
+            names = [name for name in ("style", "sup") if getattr(self.terms, name)]
             images = [batch["style_imgs" if name == "style" else "imgs"] for name in names]
             for name, outputs in zip(names, self.run_passes(images, batch), strict=True):
                 loss = style_loss if name == "style" else supervised_loss
                 result[name], _ = loss(outputs, batch["depth"], batch["mask"], self.stage_weights, self.sup_kind)
         else:
             raise ValueError(f"unknown pass group {group!r}")
-        result["loss"] = total_loss(result, self.weights)
+        result["loss"] = total_loss({k: v for k, v in result.items() if k in TERM_NAMES}, self.weights)
         return result
 
 
@@ -201,13 +211,15 @@ def train_step(
     stash: list[torch.Tensor | None] = [None] * len(parameters)
     sums = torch.zeros(len(names), dtype=torch.float64)
     for index, micro in enumerate(batches):
+        target = None
         for position, group in enumerate(groups):
             last = index == len(batches) - 1 and position == len(groups) - 1
             synced = contextlib.nullcontext() if last or world_size == 1 else module.no_sync()
             batch = micro.labeled if group == "labeled" else micro.unlabeled
             with synced:
-                result = module(group, batch, micro.augmented)
+                result = module(group, batch, micro.augmented, target)
                 scaler.scale(result["loss"] / len(batches)).backward()
+            target = result.get("target")
             for k, name in enumerate(names):
                 if name in result:
                     sums[k] += result[name].detach().double().cpu() / len(batches)
