@@ -6,12 +6,19 @@ L = sup L_sup + photo L_photo + consis L_consis + style L_style
   box-filtered to the stage size, weights ``photo_stage_weights``; stage 1/2 would never learn from a
   stage-3-only term, their hypotheses being detached); its augmented copy -> model -> consistency_loss vs
   the clean stage-1 volume. Switched-off terms cost nothing.
-- Memory: each pass group is backpropagated right after its forward (gradients accumulate), so one pass's
-  graph is alive at a time (two in "photo+consis"): the same gradient as one backward of the sum, at the
-  memory of a supervised step (measured: 4.3 GB peak RSS at 640x512 on the CPU). Groups: "photo" (the clean pass;
-  it hands its detached stage-1 log-probabilities to "consis"), "consis" (the augmented pass, plus a no-grad
-  clean pass when photo is off), "photo+consis" (one group when the clean target is not detached), "style",
-  "sup". Each micro-batch's losses are divided by ``accumulate``; DDP averages over ranks. One process
+- Memory: each pass group is backpropagated right after its forward (gradients accumulate): the same gradient
+  as one backward of the sum. Groups: "photo" (the clean pass; it hands its detached stage-1 log-probabilities
+  to "consis"), "consis" (the augmented pass, plus a no-grad clean pass when photo is off), "photo+consis"
+  (one group when the clean target is not detached), "labeled" (the style variant, then the labeled sample).
+  "labeled" runs its two passes (same cameras, hypotheses and GT) as one batch when each is a single
+  sample, under :func:`trainer.model.per_sample_batch_norm`: each sample gets the BatchNorm statistics it
+  would get alone at batch 1 (the paper's setting) and the running statistics the updates of the
+  sequential passes, in the order clean, augmented, style, labeled; losses are taken per sample, so the
+  result is that of batch-1 passes in turn, float round-off apart. Larger micro-batches run its passes one
+  after the other (BatchNorm pools each pass's own batch). Peak memory: the "labeled" group's two graphs.
+  The clean and augmented passes are not batched: L_consis reaches stage 1 only, and a batch would pay the
+  augmented sample's stage 2-3 backward (measured on the CPU: the step 27 % slower).
+- Each micro-batch's losses are divided by ``accumulate``; DDP averages over ranks. One process
   sums whole micro-batch gradients (:func:`stash_gradients`), as DDP's all-reduce sums ranks, so (world 2,
   accumulate 1) and (world 1, accumulate 2) reach the same parameter bits on the CPU.
 - A step is skipped (no update) when a term or the gradient norm is not finite on any rank (the flag is
@@ -43,7 +50,7 @@ from trainer.losses import (
     supervised_loss,
     total_loss,
 )
-from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet
+from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet, per_sample_batch_norm
 
 
 def stage_images(imgs: torch.Tensor, scale: int) -> torch.Tensor:
@@ -80,18 +87,34 @@ class SemiSupervisedObjective(nn.Module):
             groups = ["photo+consis"]
         else:
             groups = [name for name in ("photo", "consis") if getattr(terms, name)]
-        return groups + [name for name in ("style", "sup") if getattr(terms, name)]
+        return groups + (["labeled"] if terms.style or terms.sup else [])
 
     def last_group_uses_every_parameter(self) -> bool:
         """Whether the last group's loss reaches every parameter (else DDP must look for unused ones):
         sup and style do through all stages, photo when every stage weighs, consis never (stage 1 only)."""
         last = self.groups()[-1]
-        return last in ("sup", "style") or (last == "photo" and min(self.photo_stage_weights) > 0)
+        return last == "labeled" or (last == "photo" and min(self.photo_stage_weights) > 0)
 
     def run_model(self, imgs: torch.Tensor, batch: dict) -> dict:
         """The model on ``imgs`` with the batch's cameras and hypotheses (under autocast when AMP is on)."""
         with torch.autocast(imgs.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
             return self.model(imgs, batch["proj_matrices"], batch["depth_values"])
+
+    def run_passes(self, images: Sequence[torch.Tensor], batch: dict) -> list[dict]:
+        """The outputs of the model on each of ``images`` (B, V, 3, H, W) with the batch's cameras and
+        hypotheses, in order. Single samples run as one batch under per-sample BatchNorm (the outputs,
+        gradients and running statistics of batch-1 passes in turn, round-off apart); larger batches one
+        pass each, their BatchNorm pooling each pass's own batch."""
+        if len(images) == 1 or images[0].shape[0] > 1:
+            return [self.run_model(imgs, batch) for imgs in images]
+        count = len(images)
+        shared = {
+            "proj_matrices": {stage: m.expand(count, *m.shape[1:]) for stage, m in batch["proj_matrices"].items()},
+            "depth_values": batch["depth_values"].expand(count, -1),
+        }
+        with per_sample_batch_norm(self.model):
+            outputs = self.run_model(torch.cat(tuple(images)), shared)
+        return [sample_outputs(outputs, index) for index in range(count)]
 
     def photometric(self, outputs: dict, batch: dict) -> torch.Tensor:
         """Sum over stages of photo_stage_weight x L_photo of the stage's depth (images box-filtered to it)."""
@@ -102,7 +125,7 @@ class SemiSupervisedObjective(nn.Module):
                 loss, _ = photometric_loss(
                     imgs[:, 0],
                     imgs[:, 1:],
-                    outputs[stage]["depth"].float(),
+                    outputs[stage]["depth"].to(imgs.dtype),  # float32 under AMP too
                     *split_cameras(batch["proj_matrices"][stage]),
                     ssim_weight=self.ssim_weight,
                     smooth_weight=self.smooth_weight,
@@ -128,18 +151,25 @@ class SemiSupervisedObjective(nn.Module):
                 reference = clean if clean is not None else {"stage1": {"log_prob_volume": target}}
                 augmented_outputs = self.run_model(augmented, batch)
                 result["consis"] = consistency_loss(reference, augmented_outputs, detach_clean=self.consis_detach)
-        elif group == "style":
-            outputs = self.run_model(batch["style_imgs"], batch)
-            result["style"], _ = style_loss(outputs, batch["depth"], batch["mask"], self.stage_weights, self.sup_kind)
-        elif group == "sup":
-            outputs = self.run_model(batch["imgs"], batch)
-            result["sup"], _ = supervised_loss(
-                outputs, batch["depth"], batch["mask"], self.stage_weights, self.sup_kind
-            )
+        elif group == "labeled":
+            # the style variant first: the running statistics' order of the sequential passes
+            names = [name for name in ("style", "sup") if getattr(self.terms, name)]
+            images = [batch["style_imgs" if name == "style" else "imgs"] for name in names]
+            for name, outputs in zip(names, self.run_passes(images, batch), strict=True):
+                loss = style_loss if name == "style" else supervised_loss
+                result[name], _ = loss(outputs, batch["depth"], batch["mask"], self.stage_weights, self.sup_kind)
         else:
             raise ValueError(f"unknown pass group {group!r}")
         result["loss"] = total_loss({k: v for k, v in result.items() if k in TERM_NAMES}, self.weights)
         return result
+
+
+def sample_outputs(outputs: dict, index: int) -> dict:
+    """Sample ``index`` of the model's (nested) outputs, as a batch of one."""
+    return {
+        key: sample_outputs(value, index) if isinstance(value, dict) else value[index : index + 1]
+        for key, value in outputs.items()
+    }
 
 
 @dataclass
@@ -185,7 +215,7 @@ def train_step(
         for position, group in enumerate(groups):
             last = index == len(batches) - 1 and position == len(groups) - 1
             synced = contextlib.nullcontext() if last or world_size == 1 else module.no_sync()
-            batch = micro.labeled if group in ("style", "sup") else micro.unlabeled
+            batch = micro.labeled if group == "labeled" else micro.unlabeled
             with synced:
                 result = module(group, batch, micro.augmented, target)
                 scaler.scale(result["loss"] / len(batches)).backward()
