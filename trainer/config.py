@@ -14,7 +14,6 @@ stage weights 0.5 / 1 / 2, Eq. 13's weights 1 / 1 / 0.1 / 1.
 
 from __future__ import annotations
 
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field, fields, replace
@@ -23,7 +22,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from common.errors import DataError
 from common.options import Layout, check_bounds, check_choice, check_device_name, parse_size
-from common.profiles import profile_table
+from common.profiles import profile_table, read_toml
 from trainer.choices import AmpMode, LabelMode, SupKind
 
 if TYPE_CHECKING:
@@ -217,12 +216,7 @@ def known_setting(name: str, value: Any) -> Any:
 def read_config_file(path: str | Path) -> dict[str, Any]:
     """The settings of a TOML file, typed; DataError naming the file for bad TOML, unknown keys or types."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as error:
-        raise DataError(path, f"cannot read config file: {error}") from None
-    except tomllib.TOMLDecodeError as error:
-        raise DataError(path, f"not valid TOML: {error}") from None
+    raw = read_toml(path, "config file")
     unknown = sorted(set(raw) - set(CONFIG_FIELDS))
     if unknown:
         raise DataError(path, f"unknown setting(s) {unknown}; known: {sorted(CONFIG_FIELDS)}")

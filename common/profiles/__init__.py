@@ -39,13 +39,18 @@ def profile_path(name: str, directory: Path = PROFILE_DIR) -> Path:
     return path
 
 
-def _read(path: Path) -> dict[str, Any]:
+def read_toml(path: Path, what: str) -> dict[str, Any]:
+    """A TOML file's content; DataError naming the file (and ``what`` it should be) if unreadable or not TOML."""
     try:
-        raw = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except OSError as error:
-        raise DataError(path, f"cannot read profile: {error}") from None
+        raise DataError(path, f"cannot read {what}: {error}") from None
     except tomllib.TOMLDecodeError as error:
         raise DataError(path, f"not valid TOML: {error}") from None
+
+
+def _read(path: Path) -> dict[str, Any]:
+    raw = read_toml(path, "profile")
     for table, body in raw.items():
         if table not in COMMANDS or not isinstance(body, dict):
             raise DataError(path, f"{table!r} is not a command table; a profile holds tables of {', '.join(COMMANDS)}")
