@@ -206,22 +206,39 @@ def run_render(
     if world > 1 and options.device in ("auto", "cuda") and torch.cuda.is_available():
         options = _replace_device(options, f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
     renderer = open_renderer(inputs, options)
-    with lock_output_dir(out) if rank == 0 else contextlib.nullcontext(), rank_zero_sync(world) as sync:
-        rendered = sync(lambda: _prepare(renderer, out, force))  # samples to render; None: complete
-        if rendered is None:
-            if rank == 0:
-                echo(f"{out}: already complete ({len(renderer.jobs)} samples, same configuration); nothing to do")
-            return RenderResult(True, 0, read_manifest(out) if rank == 0 else None)
-        start = time.perf_counter()
-        if workers > 1 and rendered:
-            _render_in_workers(inputs, options, out, renderer, workers, threads, progress)
-        elif rendered:
-            _render_here(renderer, out, rank, world, threads, progress)
-        sync(lambda: None)  # every rank's shards exist past this point
-        seconds = time.perf_counter() - start
-    if rank != 0:
-        return RenderResult(False, rendered, None)
-    figures: dict[str, Any] = {"render_seconds_per_view": seconds / (rendered * options.views) if rendered else None}
+    # rank 0 holds the output's lock over the whole run: preparing, rendering, measuring and the manifest
+    with lock_output_dir(out) if rank == 0 else contextlib.nullcontext():
+        with rank_zero_sync(world) as sync:
+            rendered = sync(lambda: _prepare(renderer, out, force))  # samples to render; None: complete
+            if rendered is None:
+                if rank == 0:
+                    echo(f"{out}: already complete ({len(renderer.jobs)} samples, same configuration); nothing to do")
+                return RenderResult(True, 0, read_manifest(out) if rank == 0 else None)
+            start = time.perf_counter()
+            if workers > 1 and rendered:
+                _render_in_workers(inputs, options, out, renderer, workers, threads, progress)
+            elif rendered:
+                _render_here(renderer, out, rank, world, threads, progress)
+            sync(lambda: None)  # every rank's shards exist past this point
+            seconds = time.perf_counter() - start
+        if rank != 0:
+            return RenderResult(False, rendered, None)
+        seconds_per_view = seconds / (rendered * options.views) if rendered else None
+        return _measure_and_finish(renderer, out, rendered, seconds_per_view, measure, colmap, preview, echo)
+
+
+def _measure_and_finish(
+    renderer: Renderer,
+    out: Path,
+    rendered: int,
+    seconds_per_view: float | None,
+    measure: bool,
+    colmap: bool,
+    preview: int,
+    echo: Echo,
+) -> RenderResult:
+    """Rank 0, once every shard exists: the self-measurement, the previews and the manifest."""
+    figures: dict[str, Any] = {"render_seconds_per_view": seconds_per_view}
     cache: dict[str, Comparison] = {}
 
     def comparisons(count: int) -> list[Comparison]:
