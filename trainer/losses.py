@@ -14,15 +14,14 @@ with a zero gradient.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 
 from common.geometry import warp_by_depth
+from trainer.choices import SupKind
 from trainer.model import STAGES
-
-DepthLossKind = Literal["smooth_l1", "l2"]
 
 CASMVSNET_STAGE_WEIGHTS = (0.5, 1.0, 2.0)  # the official cas_mvsnet_loss dlossw for stages 1..3
 SSIM_C1, SSIM_C2 = 0.01**2, 0.03**2  # SSIM constants for images in [0, 1]
@@ -39,7 +38,7 @@ def mean_of_selected(values: torch.Tensor) -> torch.Tensor:
     return values.sum() / max(values.numel(), 1)
 
 
-def depth_error(est: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, kind: DepthLossKind) -> torch.Tensor:
+def depth_error(est: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, kind: SupKind) -> torch.Tensor:
     """Masked regression error of one depth map: est, gt, mask (B, H, W); pixels with mask > 0.5 count.
 
     ``"smooth_l1"``: F.smooth_l1_loss (beta 1, in scene units) averaged over valid pixels, as the official
@@ -62,7 +61,7 @@ def supervised_loss(
     depth_gt: dict[str, torch.Tensor],
     mask: dict[str, torch.Tensor],
     weights: tuple[float, ...] = CASMVSNET_STAGE_WEIGHTS,
-    kind: DepthLossKind = "smooth_l1",
+    kind: SupKind = "smooth_l1",
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_sup: the weighted sum over the three stages of :func:`depth_error` of ``outputs[stage]["depth"]``
     against ``depth_gt[stage]`` on ``mask[stage] > 0.5`` (all (B, H_s, W_s)).
@@ -85,7 +84,7 @@ def style_loss(
     depth_gt: dict[str, torch.Tensor],
     mask: dict[str, torch.Tensor],
     weights: tuple[float, ...] = CASMVSNET_STAGE_WEIGHTS,
-    kind: DepthLossKind = "smooth_l1",
+    kind: SupKind = "smooth_l1",
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_style (Eq. 12): :func:`supervised_loss` of the network's outputs on a style-augmented sample S^g
     (images replaced by their style-transferred versions, cameras unchanged) against the GT depth and mask of

@@ -45,7 +45,6 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
@@ -70,6 +69,7 @@ from common.outputs import lock_output_dir
 from common.precision import Amp, amp_dtype
 from common.profiles import profile_table
 from common.scene_checks import SIZE_MULTIPLE, skip_bad_from_env
+from trainer.choices import EvalProtocol
 from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
 from trainer.metrics import (
     GroundTruth,
@@ -443,7 +443,6 @@ def fuse_predictions(
 
 # ----------------------------------------------------------------------------------------- evaluate
 
-EvalProtocol = Literal["auto", "dtu", "tnt"]
 DEPTH_NOTE = "GT depth resized to the prediction's size by nearest neighbour (as CasMVSNet's per-stage GT)"
 
 
