@@ -63,19 +63,12 @@ class Case:
     says: str = ""
 
 
-def negative_interval(command: str) -> Callable[[Probe, Path], tuple]:
+def bad_depth_line(command: str, view: int, line: str) -> Callable[[Probe, Path], tuple]:
+    """``command`` on the data with view ``view``'s cam depth line replaced by ``line``; the cam must be named."""
+
     def make(probe: Probe, tmp: Path) -> tuple:
         data = copy_data(probe, tmp)
-        cam = set_depth_line(data, 2, "2.0 -0.05 192")
-        return "trainer", ARGS[command](probe, data, tmp / "out"), cam, tmp / "out"
-
-    return make
-
-
-def min_above_max(command: str) -> Callable[[Probe, Path], tuple]:
-    def make(probe: Probe, tmp: Path) -> tuple:
-        data = copy_data(probe, tmp)
-        cam = set_depth_line(data, 1, "948.9778 2.43 192 457")
+        cam = set_depth_line(data, view, line)
         return "trainer", ARGS[command](probe, data, tmp / "out"), cam, tmp / "out"
 
     return make
@@ -239,8 +232,18 @@ OUTPUT_COMMANDS: dict[str, tuple[str, Callable[[Probe, Path], list[object]]]] = 
 }
 
 CASES: dict[str, Case] = {
-    **{f"cam-negative-interval-{c}": Case(negative_interval(c), says="DEPTH_INTERVAL must be positive") for c in ARGS},
-    **{f"cam-min-above-max-{c}": Case(min_above_max(c), says="DEPTH_MAX 457.0 must exceed DEPTH_MIN") for c in ARGS},
+    **{
+        f"cam-negative-interval-{c}": Case(
+            bad_depth_line(c, 2, "2.0 -0.05 192"), says="DEPTH_INTERVAL must be positive"
+        )
+        for c in ARGS
+    },
+    **{
+        f"cam-min-above-max-{c}": Case(
+            bad_depth_line(c, 1, "948.9778 2.43 192 457"), says="DEPTH_MAX 457.0 must exceed DEPTH_MIN"
+        )
+        for c in ARGS
+    },
     "cam-min-above-max-fuse": Case(fuse_bad_cam, says="must exceed DEPTH_MIN"),
     "pair-duplicate-ref": Case(pair_case(duplicate_ref), says="has a second entry (the first is at line 2)"),
     "pair-own-source": Case(pair_case(own_source), says="is listed among its own source views"),
