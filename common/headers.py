@@ -24,6 +24,8 @@ _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}  # colour type -> channels (palette decodes to RGB)
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 _JPEG_TAIL = 4096
+_PNG_HEAD = 64  # signature + IHDR (33 bytes)
+_JPEG_HEAD = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -84,9 +86,12 @@ def read_image_header(path: str | Path) -> ImageHeader:
     path = Path(path)
     try:
         with open(path, "rb") as f:
-            head = f.read(1 << 16)
+            head = f.read(_PNG_HEAD)
+            if head.startswith(b"\xff\xd8"):  # JPEG: the frame header may follow up to 64 KiB of EXIF
+                head += f.read(_JPEG_HEAD - len(head))
+            tail_bytes = len(_PNG_IEND) if head.startswith(_PNG_SIGNATURE) else _JPEG_TAIL
             size = f.seek(0, 2)
-            f.seek(max(size - _JPEG_TAIL, 0))
+            f.seek(max(size - tail_bytes, 0))
             tail = f.read()
     except OSError as e:
         raise DataError(path, f"cannot read image: {e.strerror or e}") from None
