@@ -110,7 +110,7 @@ DATA_READY := $(if $(filter $(DEMO),$(DATA)),$(DEMO)/synth.json,check-data)
 $(SPLIT): | $(STAMP) $(DATA_READY)
 	$(TRAINER) split --data $(DATA) --out $@ --ratio $(RATIO) --mode $(MODE) --seed $(SEED)
 
-$(AE): | $(STAMP) $(DATA_READY)
+$(AE): | $(STAMP) $(DATA_READY) $(VGG16_HED)
 	$(STYLEGEN) fit-ae --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED)
 
 $(SPARSE)/.done: | $(STAMP) $(DATA_READY)

@@ -42,7 +42,7 @@ from stylegen.options import (
     scene_views,
     settings_from_profile,
 )
-from stylegen.vgg import load_encoder
+from stylegen.vgg import EncoderChoice, choose_encoder
 
 AE_EVAL_BATCHES = 4  # batches of held-out crops for the AE's PSNR
 
@@ -120,6 +120,7 @@ def fit_autoencoder(
     data: Path,
     out: Path,
     settings: AESettings,
+    encoder_choice: EncoderChoice = "auto",
     vgg_weights: Path | None = None,
     layout: str = "auto",
     device: str = "auto",
@@ -129,8 +130,9 @@ def fit_autoencoder(
 ) -> FitOutcome:
     """Train the decoders of ``settings.levels`` on the dataset's images and write AE.pt (module docstring).
 
-    The encoder: ``vgg_weights``, else the torch hub cache's VGG19, else a random one from the seed
-    (:func:`stylegen.vgg.load_encoder`, which warns). Skipped when ``out`` is complete for the same settings,
+    The encoder: :func:`stylegen.vgg.choose_encoder` of ``encoder_choice`` and ``vgg_weights`` (auto: the file,
+    else the torch hub cache's VGG19, else the converted VGG16-HED, else a DataError naming ``make weights``;
+    random only when asked for). Skipped when ``out`` is complete for the same settings,
     dataset and encoder, unless ``force``. DataError / ValueError for bad input before training starts;
     OutputError when another process is writing ``out`` (:func:`common.outputs.lock_output_file`).
     """
@@ -138,7 +140,7 @@ def fit_autoencoder(
     dataset = open_dataset(data, settings.list_name, layout)
     pairs = {scene: dataset.pairs(scene) for scene in dataset.scenes}
     vgg_path = None if vgg_weights is None else Path(vgg_weights).resolve()
-    encoder, info = load_encoder(vgg_path, settings.seed)
+    encoder, info = choose_encoder(encoder_choice, vgg_path, settings.seed)
     identity = _identity_ae(settings, dataset.fingerprint(), info.to_dict())
     if not force and (metrics := _reusable_ae(out, identity, vgg_path)) is not None:
         return FitOutcome(out, True, metrics)

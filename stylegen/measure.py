@@ -8,7 +8,11 @@ floor, STM only, STM + GPM; :meth:`stylegen.render.Renderer.compare`):
   which are biased in favour of the STM (it matches statistics of the same features, random or not);
 - geometry (the paper's Fig. 1(b)): RANSAC-verified SIFT inliers between the reference view and each source
   view, and COLMAP points triangulated with the known cameras, per mode; kept = mode / original, and the share
-  of what the STM loses that the GPM wins back.
+  of what the STM loses that the GPM wins back;
+- distribution gap (paper Fig. 1a; :mod:`stylegen.gap`): MMD between the encoder embeddings of the labeled
+  views (content, and each mode's output) and those of held-out style samples, style samples that styled none
+  of the measured jobs (:func:`measure_gap`); the STM's purpose is MMD(styled, unlabeled) well below
+  MMD(labeled, unlabeled).
 
 :func:`verdicts` turns the figures into plain sentences (printed), saying so when a module does not do its job.
 """
@@ -28,13 +32,16 @@ import numpy as np
 import torch
 
 from common.io import Camera, PairEntry, write_image
-from stylegen.render import MODES, Comparison, Renderer, uint8_views
+from stylegen.gap import median_bandwidth, mmd, view_embedding
+from stylegen.render import MODES, Comparison, Renderer, evenly_spaced, uint8_views
 from stylegen.sparse import SparseOptions, triangulate_scene
 
 MEASURE_SAMPLES = 8
 CLEARLY_BELOW = 0.8  # a style ratio at or above this does not count as "clearly below 1"
 MOST = 0.5  # the GPM must win back at least this share of the geometry the STM loses
 LOSS = 0.9  # STM+GPM below this share of STM alone's count: the GPM itself loses geometry
+GAP_SAMPLES = 32  # held-out style samples (reference images) the styled views are compared with
+GAP_HALVED = 0.5  # the STM's goal: MMD(styled, unlabeled) at most this share of MMD(labeled, unlabeled)
 
 
 def lab_statistics(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -212,6 +219,34 @@ def measure_geometry(
     return figures
 
 
+def measure_gap(renderer: Renderer, comparisons: Sequence[Comparison]) -> dict[str, Any] | None:
+    """MMD (:func:`stylegen.gap.mmd`, one median-heuristic bandwidth over every embedding involved) between the
+    measured samples' views, as they are (``labeled``) and as each mode renders them, and the reference images
+    of up to ``GAP_SAMPLES`` evenly spaced held-out style samples (none of them styled a measured job), all at
+    the render size, embedded by the AE's encoder (:func:`stylegen.gap.view_embedding`). None when every style
+    sample was used by the measured jobs. ``ratio``: each mode's MMD over the labeled one."""
+    used = {c.job.style for c in comparisons}
+    held_out = evenly_spaced([k for k in renderer.styles if k not in used], GAP_SAMPLES)
+    if not held_out:
+        return None
+    encoder = renderer.ae.encoder
+
+    def embed(images: torch.Tensor) -> np.ndarray:
+        return view_embedding(encoder, images.to(renderer.device)).double().cpu().numpy()
+
+    unlabeled = np.concatenate([embed(renderer.style_image(k)) for k in held_out])
+    sets = {"labeled": np.concatenate([embed(c.content) for c in comparisons])}
+    sets.update({mode: np.concatenate([embed(c.outputs[mode]) for c in comparisons]) for mode in MODES})
+    sigma = median_bandwidth(np.concatenate([unlabeled, *sets.values()]))
+    gaps = {name: mmd(x, unlabeled, sigma) for name, x in sets.items()}
+    return {
+        "mmd_to_unlabeled": gaps,
+        "ratio": {mode: _ratio(gaps[mode], gaps["labeled"]) for mode in MODES},
+        "held_out_style_samples": len(held_out),
+        "bandwidth": sigma,
+    }
+
+
 def measure_all(renderer: Renderer, comparisons: Sequence[Comparison], colmap: bool = True) -> dict[str, Any]:
     """The manifest's self-measurement figures (style, geometry, what was measured) and their verdicts."""
     figures: dict[str, Any] = {
@@ -220,6 +255,7 @@ def measure_all(renderer: Renderer, comparisons: Sequence[Comparison], colmap: b
         "encoder": renderer.ae.encoder_info.source,
         "style": measure_style(comparisons, renderer.ae.encoder),
         "geometry": measure_geometry(comparisons, colmap),
+        "gap": measure_gap(renderer, comparisons),
     }
     figures["verdicts"] = verdicts(figures)
     return figures
@@ -231,8 +267,9 @@ def _fmt(x: float | None) -> str:
 
 def verdicts(figures: dict[str, Any]) -> list[str]:
     """Plain sentences on whether the STM moves the style (ratios clearly below 1, i.e. < ``CLEARLY_BELOW``),
-    beside the RGB-WCT floor, and whether the GPM keeps most (>= ``MOST``) of the geometry the STM loses, or
-    itself loses some (STM+GPM below ``LOSS`` times STM alone)."""
+    beside the RGB-WCT floor, whether the GPM keeps most (>= ``MOST``) of the geometry the STM loses, or
+    itself loses some (STM+GPM below ``LOSS`` times STM alone), and whether the styled views are at most
+    ``GAP_HALVED`` of the labeled views' distance from the unlabeled ones, and nearer than RGB-WCT's."""
     style, lines = figures["style"], []
     random = " (random encoder)" if figures.get("encoder") == "random" else ""
     for key, what in (("lab_cov", "colour (Lab covariance)"), ("texture_gram", "texture (Gabor Gram)")):
@@ -263,5 +300,20 @@ def verdicts(figures: dict[str, Any]) -> list[str]:
             tail = f"the GPM keeps {recovered:.0%} of what the STM loses"
         else:
             tail = f"the GPM does NOT keep most of what the STM loses (recovers {recovered:.0%}, needs >= {MOST:.0%})"
+        lines.append(f"{head}: {tail}")
+    if (gap := figures.get("gap")) is not None:
+        d, ratio = gap["mmd_to_unlabeled"], gap["ratio"]
+        head = (f"gap{random}, MMD to {gap['held_out_style_samples']} held-out style samples: labeled {d['labeled']:.3f}, "
+                f"RGB-WCT {d['rgb']:.3f} ({_fmt(ratio['rgb'])}x), STM {d['stm']:.3f} ({_fmt(ratio['stm'])}x), "
+                f"STM+GPM {d['stm+gpm']:.3f} ({_fmt(ratio['stm+gpm'])}x)")  # fmt: skip
+        best = ratio["stm+gpm"]
+        if best is None:
+            tail = "nothing to compare (the labeled views are the unlabeled ones)"
+        elif best <= GAP_HALVED and d["stm+gpm"] < d["rgb"]:
+            tail = f"the STM closes the gap (to at most {GAP_HALVED:.0%}, nearer than RGB-WCT)"
+        elif best <= GAP_HALVED:
+            tail = f"the STM halves the gap, but RGB-WCT closes it further ({_fmt(ratio['rgb'])}x)"
+        else:
+            tail = f"the STM does NOT halve the gap (needs <= {GAP_HALVED:.0%} of labeled)"
         lines.append(f"{head}: {tail}")
     return lines

@@ -226,6 +226,7 @@ class Renderer:
         self.ae, self.spn, self.levels, self.device = ae, spn, levels, device
         self._index = _key_index(samples)
         self._style_index = _key_index(style_samples)
+        self.styles = tuple(styles)
         self.jobs = plan_jobs(labeled, styles, options.variants, options.seed)
         self.shards = chunk_jobs(self.jobs, options.samples_per_shard)
         self.config: dict[str, Any] = canonical_json(

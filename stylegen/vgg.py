@@ -22,9 +22,9 @@ Padding is zero padding, as in torchvision's VGG and Keras' "same" convs: those 
 and zero padding is fused into the convolution (no padded copy of every activation), which matters for
 speed. Pooling floors odd sizes: level k's features are (H >> (k-1), W >> (k-1)).
 
-Which weights: :func:`load_encoder` (a given file, else the torch hub cache's VGG19, else a seeded random
-VGG19 with a warning) and :func:`choose_encoder` (an explicit choice: auto, vgg19, vgg16, random). No
-weights are ever fetched over the network here (``stylegen fetch-weights`` and ``make weights`` do that).
+Which weights: :func:`choose_encoder` (auto: a given file, else the torch hub cache's VGG19, else the
+converted VGG16-HED of ``make weights``, else an error naming ``make weights``; or vgg19, vgg16, and random,
+the seeded random VGG19 ablation, taken only when asked for). No weights are ever fetched over the network here (``stylegen fetch-weights`` and ``make weights`` do that).
 :class:`EncoderInfo` records which weights, family and normalisation, for AE.pt.
 """
 
@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -324,28 +323,6 @@ def random_encoder(seed: int, family: Family = "vgg19") -> Encoder:
             module.weight.copy_(weight)
             nn.init.zeros_(module.bias)
     return encoder
-
-
-def load_encoder(vgg_weights: Path | None, seed: int) -> tuple[Encoder, EncoderInfo]:
-    """The encoder (on CPU) and its provenance.
-
-    ``vgg_weights`` given: load that torchvision-format VGG16/VGG19 file (DataError if unreadable or of
-    the wrong keys/shapes). Otherwise the torch hub cache's ``vgg19-*.pth`` if there is one (never a
-    download). Otherwise a random VGG19 from ``seed``, with a warning saying so.
-    """
-    path, source = (Path(vgg_weights), "file") if vgg_weights is not None else (hub_vgg19_weights(), "hub")
-    if path is None:
-        warnings.warn(
-            f"no VGG19 weights given and none in the torch hub cache ({torch.hub.get_dir()}/checkpoints/"
-            f"vgg19-*.pth): using a RANDOM encoder (He-normal, seed {seed}). Style transfer quality with random "
-            "features is much lower; put torchvision's vgg19-dcbb9e9d.pth there or pass the file.",
-            UserWarning,
-            stacklevel=2,
-        )
-        encoder = random_encoder(seed)
-        return encoder, EncoderInfo.of(encoder, "random", None, seed)
-    encoder = encoder_from_file(path)
-    return encoder, EncoderInfo.of(encoder, source, path, seed)  # type: ignore[arg-type]
 
 
 def choose_encoder(choice: EncoderChoice, vgg_weights: Path | None, seed: int) -> tuple[Encoder, EncoderInfo]:

@@ -5,7 +5,6 @@ tiny-run settings, the run log."""
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,7 @@ from common.splits import Split, make_split, split_fingerprint, write_split
 from common.threads import intra_op_threads
 from stylegen.decoder import crop_sampler, save_autoencoder, train_decoders
 from stylegen.spn import SPN, save_spn
-from stylegen.vgg import load_encoder
+from stylegen.vgg import choose_encoder
 
 SIZE = (32, 32)  # the synthetic 64x64 images at half size: a 4-term step takes about a second on one core
 TINTS = ((0.8, 1.0, 1.2), (1.2, 0.9, 0.7))  # the "style" of the test shards: a colour change per variant
@@ -48,9 +47,7 @@ def write_style_shards(root: Path, split: Split, out: Path, size: tuple[int, int
 def write_render_models(dataset: MVSDataset, folder: Path) -> tuple[Path, Path]:
     """AE.pt with levels 1-2 (random encoder, a few decoder steps on the dataset's first images) and an SPN.pt
     whose gate head has small random weights (so that the GPM changes the images), under ``folder``."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the random-encoder warning
-        encoder, info = load_encoder(None, seed=0)
+    encoder, info = choose_encoder("random", None, seed=0)
     images = [read_image(dataset.image_path(s, r, light)) for s, r, _, light in dataset.keys[:6]]
     with intra_op_threads(1):
         decoders = train_decoders(encoder, crop_sampler(images, (32, 32), 4, seed=0), [1, 2], 2)

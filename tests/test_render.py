@@ -169,7 +169,15 @@ def test_render_manifest_holds_the_figures(rendered: Path) -> None:
     assert figures["style"]["rgb"]["lab_cov"] < 0.5  # RGB WCT matches colour covariances (nearly, in Lab)
     sift = figures["geometry"]["sift_inliers"]["counts"]
     assert sift["original"] > 0 and figures["geometry"]["colmap_points"]["counts"]["original"] > 0
-    assert len(figures["verdicts"]) == 4 and figures["render_seconds_per_view"] > 0
+    assert len(figures["verdicts"]) == 5 and figures["render_seconds_per_view"] > 0
+    gap = figures["gap"]  # held-out style samples: the unlabeled scene has more samples than the 8 measured jobs use
+    assert gap["held_out_style_samples"] > 0 and gap["bandwidth"] > 0
+    d = gap["mmd_to_unlabeled"]
+    assert set(d) == {"labeled", "rgb", "stm", "stm+gpm"} and all(0 <= x <= 2**0.5 for x in d.values())
+    assert d["labeled"] > 0  # the labeled scene is not the unlabeled one
+    for mode in ("rgb", "stm", "stm+gpm"):
+        assert gap["ratio"][mode] == pytest.approx(d[mode] / d["labeled"])
+    assert figures["verdicts"][-1].startswith("gap (random encoder), MMD to ")
 
 
 def test_render_preview_sheet_has_four_columns_of_views(rendered: Path) -> None:

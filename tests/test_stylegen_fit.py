@@ -32,6 +32,7 @@ TRAIN_SCENES = ("scene001", "scene003")  # the synthetic test profile's train li
 AE_ARGS = ["--levels", "2,1", "--steps-per-level", "3", "--crop", "32", "--batch", "2", "--held-out", "2"]
 SPN_ARGS = ["--steps", "3", "--crop", "32", "--views", "2", "--held-out", "1"]
 COMMON = ["--device", "cpu", "--no-progress"]
+RANDOM = ["--encoder", "random"]  # the ablation encoder: no weights file needed, same cost as a pretrained one
 
 
 def run(*args: str | Path):
@@ -53,8 +54,7 @@ def empty_hub(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 
 
 def fit_ae(synth_root: Path, out: Path, *extra: str):
-    with pytest.warns(UserWarning, match="RANDOM encoder"):
-        return run("fit-ae", "--data", synth_root, "--out", out, *AE_ARGS, *COMMON, *extra)
+    return run("fit-ae", "--data", synth_root, "--out", out, *AE_ARGS, *RANDOM, *COMMON, *extra)
 
 
 def fit_spn(synth_root: Path, ae: Path, sparse: Path, out: Path, *extra: str):
@@ -133,9 +133,20 @@ def test_fit_ae_bad_input_is_one_clear_error(synth_root: Path, tmp_path: Path) -
     assert missing.exit_code == 1 and "error: " in missing.stderr and "nowhere" in missing.stderr
     levels = run("fit-ae", "--data", synth_root, "--out", tmp_path / "AE.pt", "--levels", "6,1", *COMMON)
     assert levels.exit_code == 1 and "levels" in levels.stderr
-    with pytest.warns(UserWarning, match="RANDOM encoder"):
-        crop = run("fit-ae", "--data", synth_root, "--out", tmp_path / "AE.pt", "--crop", "128", *COMMON)
+    crop = run("fit-ae", "--data", synth_root, "--out", tmp_path / "AE.pt", "--crop", "128", *RANDOM, *COMMON)
     assert crop.exit_code == 1 and "smaller than the crop" in crop.stderr
+
+
+def test_fit_ae_without_pretrained_weights_stops_naming_make_weights(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """auto (the default) never falls back to the random encoder: no hub VGG19 (the module's empty hub) and no
+    converted VGG16-HED is one clear error, before any training; --encoder vgg16 says the same."""
+    monkeypatch.setenv("SDA_MVS_WEIGHTS", str(tmp_path / "no-weights"))
+    for extra in ([], ["--encoder", "vgg16"]):
+        result = run("fit-ae", "--data", synth_root, "--out", tmp_path / "AE.pt", *AE_ARGS, *COMMON, *extra)
+        assert result.exit_code == 1 and "make weights" in result.stderr and "--encoder random" in result.stderr
+        assert "Traceback" not in result.stdout + result.stderr and not (tmp_path / "AE.pt").exists()
 
 
 def test_parse_levels() -> None:

@@ -23,7 +23,7 @@ from stylegen.decoder import (
     save_autoencoder,
     train_decoders,
 )
-from stylegen.vgg import CHANNELS, Encoder, choose_encoder, load_encoder, random_encoder, weights_sha256
+from stylegen.vgg import CHANNELS, Encoder, choose_encoder, random_encoder, weights_sha256
 from stylegen.wct import stylize
 
 # torchvision vgg19().features conv layers: index -> (out, in) channels
@@ -78,7 +78,7 @@ def test_torchvision_state_dict_loads_and_taps_match_a_manual_forward(tmp_path: 
     state = _torchvision_like_state(1)
     path = tmp_path / "vgg19-dcbb9e9d.pth"
     torch.save(state, path)
-    encoder, info = load_encoder(path, seed=5)
+    encoder, info = choose_encoder("auto", path, seed=5)
     assert (info.source, info.path, info.seed) == ("file", str(path), 5)
     assert info.sha256 == weights_sha256(encoder.state_dict())
     torch.testing.assert_close(encoder.features[28].weight, state["features.28.weight"])
@@ -104,21 +104,20 @@ def test_wrong_files_are_refused_naming_file_and_key(tmp_path: Path) -> None:
     bad_shape = tmp_path / "shape.pth"
     torch.save(state, bad_shape)
     with pytest.raises(DataError, match=r"shape\.pth.*features\.5\.weight"):
-        load_encoder(bad_shape, 0)
+        choose_encoder("auto", bad_shape, 0)
     del state["features.5.weight"]
     missing = tmp_path / "missing.pth"
     torch.save(state, missing)
     with pytest.raises(DataError, match=r"missing\.pth.*missing key 'features\.5\.weight'"):
-        load_encoder(missing, 0)
+        choose_encoder("auto", missing, 0)
     garbage = tmp_path / "garbage.pth"
     garbage.write_bytes(b"not a torch file")
     with pytest.raises(DataError, match="garbage.pth"):
-        load_encoder(garbage, 0)
+        choose_encoder("auto", garbage, 0)
 
 
-def test_random_fallback_without_weights_never_downloads(hub_dir: Path) -> None:
-    with pytest.warns(UserWarning, match="RANDOM encoder"):
-        encoder, info = load_encoder(None, seed=3)
+def test_random_encoder_when_asked_for_never_downloads(hub_dir: Path) -> None:
+    encoder, info = choose_encoder("random", None, seed=3)
     assert (info.source, info.path, info.seed) == ("random", None, 3)
     assert not (hub_dir / "checkpoints").exists() or not any((hub_dir / "checkpoints").iterdir())
     assert info.sha256 == weights_sha256(random_encoder(3).state_dict())
@@ -135,7 +134,7 @@ def test_hub_cache_weights_are_found(hub_dir: Path) -> None:
     (hub_dir / "checkpoints").mkdir(parents=True)
     path = hub_dir / "checkpoints" / "vgg19-dcbb9e9d.pth"
     torch.save(_torchvision_like_state(2), path)
-    _, info = load_encoder(None, seed=0)
+    _, info = choose_encoder("auto", None, seed=0)
     assert (info.source, info.path) == ("hub", str(path))
 
 
@@ -230,8 +229,7 @@ def test_short_training_lowers_the_loss_and_is_deterministic(encoder: Encoder, i
 
 
 def test_autoencoder_round_trip_and_refusals(tmp_path: Path, hub_dir: Path) -> None:
-    with pytest.warns(UserWarning):
-        encoder, info = load_encoder(None, seed=6)
+    encoder, info = choose_encoder("random", None, seed=6)
     decoders = {k: new_decoder(k, 6).eval() for k in (1, 2)}
     path = tmp_path / "AE.pt"
     ae_id = save_autoencoder(path, info, decoders, {"steps": 10, "lr": 1e-3, "crop": [32, 32]}, {"psnr": {1: 40.0}})
@@ -262,7 +260,7 @@ def test_autoencoder_round_trip_and_refusals(tmp_path: Path, hub_dir: Path) -> N
 def test_pretrained_encoder_is_found_again_and_checked(tmp_path: Path, hub_dir: Path) -> None:
     weights = tmp_path / "vgg19-test.pth"
     torch.save(_torchvision_like_state(3), weights)
-    encoder, info = load_encoder(weights, seed=0)
+    encoder, info = choose_encoder("auto", weights, seed=0)
     path = tmp_path / "AE.pt"
     save_autoencoder(path, info, {1: new_decoder(1, 0)}, {}, {})
     assert "encoder_state" not in torch.load(path, weights_only=True)
@@ -299,7 +297,7 @@ def test_vgg16_files_are_detected_and_tap_relu5_1_after_eleven_convs(tmp_path: P
     state = _vgg16_state(1, "caffe")
     path = tmp_path / "vgg16.pth"
     torch.save(state, path)
-    encoder, info = load_encoder(path, seed=0)
+    encoder, info = choose_encoder("auto", path, seed=0)
     assert (info.family, info.normalisation, encoder.family) == ("vgg16", "caffe", "vgg16")
     assert encoder.tap_index == {1: 1, 2: 6, 3: 11, 4: 18, 5: 25}  # torchvision vgg16's relu{k}_1
     assert sum(isinstance(m, torch.nn.Conv2d) for m in encoder.features) == 11  # 2+2+3+3+1
@@ -312,19 +310,19 @@ def test_vgg16_files_are_detected_and_tap_relu5_1_after_eleven_convs(tmp_path: P
         x = F.relu(F.conv2d(x, state[f"features.{i}.weight"], state[f"features.{i}.bias"], padding=1))
     torch.testing.assert_close(encoder.encode(image, 5), x, atol=1e-3, rtol=1e-4)
     torch.save(_vgg16_state(1), path)  # a plain torchvision file: ImageNet normalisation
-    assert load_encoder(path, 0)[1].normalisation == "imagenet"
+    assert choose_encoder("auto", path, 0)[1].normalisation == "imagenet"
     torch.save({**_torchvision_like_state(1), **_vgg16_state(1)}, tmp_path / "both.pth")
     with pytest.raises(DataError, match=r"both\.pth.*VGG16/VGG19"):
-        load_encoder(tmp_path / "both.pth", 0)
+        choose_encoder("auto", tmp_path / "both.pth", 0)
     torch.save(_vgg16_state(1, "sRGB"), tmp_path / "norm.pth")
     with pytest.raises(DataError, match=r"norm\.pth.*input_normalisation"):
-        load_encoder(tmp_path / "norm.pth", 0)
+        choose_encoder("auto", tmp_path / "norm.pth", 0)
 
 
 def test_vgg16_autoencoder_mirrors_its_encoder_and_records_family_and_normalisation(tmp_path: Path) -> None:
     path = tmp_path / "vgg16.pth"
     torch.save(_vgg16_state(2, "caffe"), path)
-    encoder, info = load_encoder(path, seed=0)
+    encoder, info = choose_encoder("auto", path, seed=0)
     image = torch.rand(2, 3, 24, 40)
     decoders = train_decoders(encoder, [image], [1, 4], 2)
     convs = [m for m in decoders[4].modules() if isinstance(m, torch.nn.Conv2d)]

@@ -18,7 +18,7 @@ from common.splits import make_split, write_split
 from stylegen.cli import app as stylegen_app
 from stylegen.decoder import crop_sampler, save_autoencoder, train_decoders
 from stylegen.spn import SPN, save_spn
-from stylegen.vgg import load_encoder
+from stylegen.vgg import choose_encoder
 from trainer.cli import app as trainer_app
 from trainer.model import CascadeMVSNet
 
@@ -45,16 +45,14 @@ def make_probe(synth_root: Path, folder: Path) -> Iterator[Probe]:
     from helpers import write_style_shards
 
     hub = torch.hub.get_dir()
-    torch.hub.set_dir(str(folder / "empty-hub"))  # no VGG19 anywhere: the seeded random encoder
+    torch.hub.set_dir(str(folder / "empty-hub"))  # no VGG19 anywhere; fit-ae asks for the random encoder
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     dataset = MVSDataset(synth_root, load_depth=False)
     split = make_split(dataset.units(), dataset.fingerprint(), 0.5, "scenes", 0)
     write_split(folder / "split.json", split)
     torch.save({"model": CascadeMVSNet().state_dict()}, folder / "casmvsnet.ckpt")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the random-encoder warning
-        encoder, info = load_encoder(None, seed=0)
+    encoder, info = choose_encoder("random", None, seed=0)
     images = [np.random.default_rng(0).random((64, 64, 3), dtype=np.float32) for _ in range(2)]
     ae_id = save_autoencoder(
         folder / "AE.pt", info, train_decoders(encoder, crop_sampler(images, (32, 32), 2, 0), [1], 1), {}, {}
@@ -104,7 +102,8 @@ def render_args(probe: Probe, out: Path, *extra: object, spn: Path | None = None
 
 def ae_args(probe: Probe, out: Path) -> list[object]:
     return ["fit-ae", "--data", probe.data, "--out", out, "--levels", "1", "--steps-per-level", "2", "--crop", "32",
-            "--batch", "1", "--held-out", "1", "--max-images", "3", "--device", "cpu", "--no-progress"]  # fmt: skip
+            "--batch", "1", "--held-out", "1", "--max-images", "3", "--encoder", "random", "--device", "cpu",
+            "--no-progress"]  # fmt: skip
 
 
 def spn_args(probe: Probe, ae: Path, out: Path, *extra: object) -> list[object]:
