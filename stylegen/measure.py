@@ -31,10 +31,12 @@ import cv2
 import numpy as np
 import torch
 
+from common.errors import DataError
 from common.io import Camera, PairEntry, write_image
 from stylegen.gap import median_bandwidth, mmd, view_embedding
 from stylegen.render import MODES, Comparison, Renderer, evenly_spaced, uint8_views
 from stylegen.sparse import SparseOptions, triangulate_scene
+from stylegen.vgg import choose_encoder
 
 MEASURE_SAMPLES = 8
 CLEARLY_BELOW = 0.8  # a style ratio at or above this does not count as "clearly below 1"
@@ -223,13 +225,18 @@ def measure_gap(renderer: Renderer, comparisons: Sequence[Comparison]) -> dict[s
     """MMD (:func:`stylegen.gap.mmd`, one median-heuristic bandwidth over every embedding involved) between the
     measured samples' views, as they are (``labeled``) and as each mode renders them, and the reference images
     of up to ``GAP_SAMPLES`` evenly spaced held-out style samples (none of them styled a measured job), all at
-    the render size, embedded by the AE's encoder (:func:`stylegen.gap.view_embedding`). None when every style
-    sample was used by the measured jobs. ``ratio``: each mode's MMD over the labeled one."""
+    the render size, embedded (:func:`stylegen.gap.view_embedding`) by the pretrained encoder that
+    ``--encoder auto`` finds (the same for every AE, so runs compare), else by the AE's own. None when every
+    style sample was used by the measured jobs. ``ratio``: each mode's MMD over the labeled one."""
     used = {c.job.style for c in comparisons}
     held_out = evenly_spaced([k for k in renderer.styles if k not in used], GAP_SAMPLES)
     if not held_out:
         return None
-    encoder = renderer.ae.encoder
+    try:
+        encoder, info = choose_encoder("auto", None, 0)
+        encoder = encoder.to(renderer.device)
+    except DataError:  # no pretrained weights on this machine
+        encoder, info = renderer.ae.encoder, renderer.ae.encoder_info
 
     def embed(images: torch.Tensor) -> np.ndarray:
         return view_embedding(encoder, images.to(renderer.device)).double().cpu().numpy()
@@ -244,6 +251,7 @@ def measure_gap(renderer: Renderer, comparisons: Sequence[Comparison]) -> dict[s
         "ratio": {mode: _ratio(gaps[mode], gaps["labeled"]) for mode in MODES},
         "held_out_style_samples": len(held_out),
         "bandwidth": sigma,
+        "encoder": {"family": info.family, "source": info.source, "sha256": info.sha256},
     }
 
 
@@ -303,6 +311,7 @@ def verdicts(figures: dict[str, Any]) -> list[str]:
         lines.append(f"{head}: {tail}")
     if (gap := figures.get("gap")) is not None:
         d, ratio = gap["mmd_to_unlabeled"], gap["ratio"]
+        random = " (random encoder)" if gap["encoder"]["source"] == "random" else ""
         head = (f"gap{random}, MMD to {gap['held_out_style_samples']} held-out style samples: labeled {d['labeled']:.3f}, "
                 f"RGB-WCT {d['rgb']:.3f} ({_fmt(ratio['rgb'])}x), STM {d['stm']:.3f} ({_fmt(ratio['stm'])}x), "
                 f"STM+GPM {d['stm+gpm']:.3f} ({_fmt(ratio['stm+gpm'])}x)")  # fmt: skip

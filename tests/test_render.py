@@ -177,7 +177,9 @@ def test_render_manifest_holds_the_figures(rendered: Path) -> None:
     assert d["labeled"] > 0  # the labeled scene is not the unlabeled one
     for mode in ("rgb", "stm", "stm+gpm"):
         assert gap["ratio"][mode] == pytest.approx(d[mode] / d["labeled"])
-    assert figures["verdicts"][-1].startswith("gap (random encoder), MMD to ")
+    assert figures["verdicts"][-1].startswith("gap") and "MMD to" in figures["verdicts"][-1]
+    # the pretrained encoder of `make weights` when it is there (make test makes it), else the AE's random one
+    assert gap["encoder"]["source"] in {"file", "hub", "random"}
 
 
 def test_render_preview_sheet_has_four_columns_of_views(rendered: Path) -> None:
