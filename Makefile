@@ -47,7 +47,7 @@ TRAINER  := $(BIN)/trainer
 
 ABLATION := $(WORK)/ablation
 
-.PHONY: all ablation venv demo-data weights check-data test test-all lint format clean bench-synth bench-train bench-stylegen bench-eval bench-predict
+.PHONY: all ablation evidence evidence-quick evidence-sweep venv demo-data weights check-data test test-all lint format clean bench-synth bench-train bench-stylegen bench-eval bench-predict
 
 all: $(METRICS)
 	@cat $(WORK)/metrics.md
@@ -155,6 +155,35 @@ $(ABLATION)/%/metrics.json: | $(SPLIT)
 	$(TRAINER) fuse --data $(TEST_DATA) --depths $(ABLATION)/$*/pred --out $(ABLATION)/$*/pred --profile $(PROFILE)
 	$(TRAINER) evaluate --pred $(ABLATION)/$*/pred --data $(TEST_DATA) --out $@ $(EVAL_ARGS) | tee $(ABLATION)/$*/.metrics.md
 	mv $(ABLATION)/$*/.metrics.md $(ABLATION)/$*/metrics.md
+
+# ---------------------------------------------------------------------------------------------- evidence
+
+# The paper's tables over seeds (python -m evidence; README, "Does it work?"). Demo scale: a synthetic
+# benchmark (studio -> dusk for UDA, a mixed-domain dataset for SSL) at 96x64, 200 steps per run. At paper
+# scale give the datasets: make evidence PROFILE=dtu DATA=<source+SSL> TARGET_DATA=<target> [SSL_DATA=...].
+# Every step is skipped when complete, so an interrupted run resumes. Results: $(EVIDENCE)/results.{json,md}, *.png.
+comma       := ,
+EVIDENCE    ?= work/evidence$(if $(filter demo,$(PROFILE)),,-$(PROFILE))
+SEEDS       ?= 0,1,2
+SPLIT_SEEDS ?= 0
+STEPS       ?=
+# THREADS=1: every step on one thread (faster when other jobs share the CPU); default torch's choice.
+THREADS     ?=
+EVIDENCE_ARGS := --profile $(PROFILE) --out $(EVIDENCE) --seeds $(SEEDS) --split-seeds $(SPLIT_SEEDS) \
+	$(if $(STEPS),--steps $(STEPS)) $(if $(THREADS),--threads $(THREADS)) $(if $(filter $(DEMO),$(DATA)),,--data $(DATA)) \
+	$(if $(TARGET_DATA),--target-data $(TARGET_DATA)) $(if $(SSL_DATA),--ssl-data $(SSL_DATA))
+
+evidence: | $(STAMP) weights
+	$(PY) -m evidence run --tables uda,ssl $(EVIDENCE_ARGS)
+	@cat $(EVIDENCE)/results.md
+
+evidence-quick: | $(STAMP) weights
+	$(PY) -m evidence run --tables uda $(EVIDENCE_ARGS) --seeds $(firstword $(subst $(comma), ,$(SEEDS)))
+	@cat $(EVIDENCE)/results.md
+
+evidence-sweep: | $(STAMP) weights
+	$(PY) -m evidence run --tables sweep $(EVIDENCE_ARGS)
+	@cat $(EVIDENCE)/results.md
 
 # ---------------------------------------------------------------------------------------------- tests
 

@@ -1,0 +1,155 @@
+"""`python -m evidence run|report`: run the tables' rows for each seed (each step skipped when complete), then
+write OUT/results.json, OUT/results.md and the PNG plots; `report` only rewrites those from finished runs.
+
+    python -m evidence run --tables uda,ssl --seeds 0,1,2            # make evidence
+    python -m evidence run --tables uda --seeds 0                    # make evidence-quick
+    python -m evidence run --tables sweep --seeds 0,1,2              # make evidence-sweep
+    python -m evidence run --profile dtu --data GTA --target-data DTU --ssl-data DTU ...   # paper scale
+
+Exit status 1 for bad input (named with its file) and for a step that fails (its log's tail is shown).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from common.errors import DataError
+from common.io import write_text_atomic
+from common.options import parse_size
+from common.profiles import profile_names
+from evidence.ledger import Ledger, StepFailed
+from evidence.plots import draw_all
+from evidence.protocol import TABLES, scale_for
+from evidence.runs import Evidence, Settings, size_text
+from evidence.tables import results_markdown
+
+
+def int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected one or more integers >= 0, got {text!r}")
+    return values
+
+
+def table_list(text: str) -> list[str]:
+    tables = [t for t in text.split(",") if t]
+    unknown = [t for t in tables if t not in TABLES]
+    if not tables or unknown:
+        raise argparse.ArgumentTypeError(f"tables are some of {','.join(TABLES)}, got {text!r}")
+    return tables
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m evidence", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run the tables' rows, then write the results")
+    run.add_argument("--tables", type=table_list, default=["uda", "ssl"], help="some of uda,ssl,sweep")
+    run.add_argument("--seeds", type=int_list, default=[0, 1, 2], help="training seeds (model init, shuffles)")
+    run.add_argument("--split-seeds", type=int_list, default=[0], help="seeds of the label splits (SSL, sweep)")
+    run.add_argument("--profile", default="demo", help=f"settings of every command: {', '.join(profile_names())}")
+    run.add_argument("--data", type=Path, help="UDA source and SSL dataset (default: synthetic, demo only)")
+    run.add_argument("--target-data", type=Path, help="UDA target dataset (default: synthetic, demo only)")
+    run.add_argument("--ssl-data", type=Path, help="SSL dataset (default: --data)")
+    run.add_argument("--steps", type=int, help="optimizer steps per run (default: the profile's scale)")
+    run.add_argument("--size", help="training, rendering and test size WxH (default: the profile's scale)")
+    run.add_argument("--test-list", default="test", help="scene list the runs are tested on (default test)")
+    run.add_argument("--threads", type=int, help="OMP_NUM_THREADS of every step (1: faster on a shared CPU)")
+    run.add_argument("--out", type=Path, default=Path("work/evidence"))
+    report = sub.add_parser("report", help="rewrite results.json/md and the plots from the finished runs")
+    report.add_argument("--out", type=Path, default=Path("work/evidence"))
+    return p
+
+
+def datasets(args: argparse.Namespace) -> dict[str, Path]:
+    """Roots per role given on the command line (checked to exist); the demo profile builds the missing ones."""
+    given = {"source": args.data, "target": args.target_data, "ssl": args.ssl_data or args.data}
+    given = {role: path for role, path in given.items() if path is not None}
+    for role, path in given.items():
+        if not path.is_dir():
+            raise DataError(path, f"the {role} dataset is not a folder")
+    needed = {"uda": ("source", "target"), "ssl": ("ssl",), "sweep": ("ssl",)}
+    missing = sorted({role for t in args.tables for role in needed[t]} - set(given))
+    if missing and args.profile != "demo":
+        raise ValueError(
+            f"profile {args.profile} runs on your data: give the {', '.join(missing)} dataset(s) "
+            "(--data, --target-data, --ssl-data; make: DATA=, TARGET_DATA=, SSL_DATA=)"
+        )
+    return given
+
+
+def write_results(out: Path, settings: dict) -> None:
+    """results.json (settings, every finished run, the shared steps' wall times), results.md and the plots."""
+    runs = [json.loads(p.read_text()) for p in sorted(out.glob("runs/*/*/result.json"))]
+    prepared = Ledger(out / "prepared.json", "prepare").steps
+    document = {
+        "settings": settings,
+        "runs": runs,
+        "prepared": {k: {"wall_s": v["wall_s"]} for k, v in prepared.items()},
+    }
+    write_text_atomic(out / "results.json", json.dumps(document, indent=1) + "\n")
+    write_text_atomic(out / "results.md", results_markdown(document))
+    figures = draw_all(runs, out)
+    print(f"wrote {out / 'results.json'}, {out / 'results.md'}" + "".join(f", {p}" for p in figures))
+
+
+def run(args: argparse.Namespace) -> None:
+    if args.profile not in profile_names():
+        raise ValueError(f"--profile must be one of {', '.join(profile_names())}, not {args.profile!r}")
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    scale = scale_for(args.profile, parse_size(args.size) if args.size else None, args.steps)
+    evidence = Evidence(Settings(args.out, args.profile, scale, datasets(args), args.test_list, args.threads))
+    jobs = []
+    for table in args.tables:
+        for row in TABLES[table]:
+            for seed in args.seeds:
+                for split_seed in args.split_seeds if row.split is not None else [args.split_seeds[0]]:
+                    if (row, seed, split_seed) not in jobs:
+                        jobs.append((row, seed, split_seed))
+    settings = {
+        "profile": args.profile,
+        "size": None if scale.size is None else size_text(scale.size),
+        "steps": scale.steps,
+        "accumulate": scale.accumulate,
+        "seeds": args.seeds,
+        "split_seeds": args.split_seeds,
+        "tables": args.tables,
+        "test_list": args.test_list,
+    }
+    start = time.perf_counter()
+    try:
+        for index, (row, seed, split_seed) in enumerate(jobs, start=1):
+            print(
+                f"[{index}/{len(jobs)}] {row.label}, seed {seed}" + (f", split {split_seed}" if row.split else ""),
+                flush=True,
+            )
+            evidence.run(row, seed, split_seed)
+    finally:
+        write_results(args.out, settings)
+    print(f"{len(jobs)} runs complete in {(time.perf_counter() - start) / 60:.1f} min (this invocation)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            run(args)
+        else:
+            write_results(args.out, json.loads((args.out / "results.json").read_text())["settings"])
+    except (DataError, ValueError, StepFailed) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,146 @@
+"""What `make evidence` runs: the benchmark's datasets, the rows of each table (a `trainer fit` flag set each)
+and the scale (image size, steps, global batch) a profile runs them at.
+
+Datasets are named by role: ``source`` and ``target`` (the UDA table: train on the source, test on the target's
+test list) and ``ssl`` (the SSL table and the sweep: one mixed-domain dataset). At the demo scale they are built
+by ``common.synth`` with fixed seeds (:data:`SYNTH_DATASETS`); at paper scale the user names them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+DatasetRole = Literal["source", "target", "ssl"]
+ShardKind = Literal["uda", "split", "all"]
+SplitMode = Literal["scenes", "views"]
+
+
+@dataclass(frozen=True)
+class SynthDataset:
+    """One generated dataset: ``python -m common.synth --profile demo --domain DOMAIN --seed SEED`` (8 scenes x
+    16 views x 3 lights at 160x128; lists: 6 train, 1 val, 1 test scene)."""
+
+    domain: str
+    seed: int
+
+
+# Different seeds give different scenes (the geometry is drawn from the same distribution in every domain).
+SYNTH_DATASETS: dict[DatasetRole, SynthDataset] = {
+    "source": SynthDataset("studio", 101),
+    "target": SynthDataset("dusk", 102),
+    "ssl": SynthDataset("mixed", 103),
+}
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    """A `trainer split` of the ssl dataset: ``ratio`` labeled, ``mode`` scenes (-S) or views (-V)."""
+
+    mode: SplitMode
+    ratio: float
+
+    @property
+    def name(self) -> str:
+        """File stem of the split and its shards: ``views10``, ``scenes5``..."""
+        return f"{self.mode}{round(self.ratio * 100)}"
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of a table: what `trainer fit` trains on and with which terms.
+
+    ``shards``: uda = the source rendered with the target's styles (render --labels all --style-data TARGET);
+    split = the split's labeled units with its unlabeled units' styles; all = every ssl sample with styles
+    of the ssl dataset itself (the 100% point with L_style)."""
+
+    name: str
+    label: str
+    data: DatasetRole
+    test: DatasetRole
+    labels: Literal["split", "none", "all"]
+    terms: str
+    unlabeled: DatasetRole | None = None
+    split: SplitSpec | None = None
+    shards: ShardKind | None = None
+
+    @property
+    def has_style(self) -> bool:
+        return "style" in self.terms.split(",")
+
+
+SEMI = "sup,photo,consis"
+S10, V10 = SplitSpec("scenes", 0.1), SplitSpec("views", 0.1)
+SWEEP_PERCENTS = (5, 10, 20, 50, 100)
+
+
+def _sweep_row(percent: int) -> Row:
+    if percent == 100:
+        return Row("sda_100", "100% SDA-MVS", "ssl", "ssl", "all", "sup,style", shards="all")
+    if percent == 10:
+        return ROWS_BY_NAME["sda_10v"]
+    spec = SplitSpec("views", percent / 100)
+    return Row(
+        f"sda_{percent}v", f"{percent}%-V SDA-MVS", "ssl", "ssl", "split", SEMI + ",style", split=spec, shards="split"
+    )
+
+
+_TABLE_ROWS = {
+    "uda": (
+        Row("source_only", "Source only", "source", "target", "all", "sup"),
+        Row("pi_like", "Pi-like", "source", "target", "all", SEMI, unlabeled="target"),
+        Row("sda_uda", "SDA-MVS", "source", "target", "all", SEMI + ",style", unlabeled="target", shards="uda"),
+        Row("target_oracle", "Target oracle", "target", "target", "all", "sup"),
+    ),
+    "ssl": (
+        Row("photo0", "Photo only, 0%", "ssl", "ssl", "none", "photo"),
+        Row("consis_10s", "10%-S consis", "ssl", "ssl", "split", SEMI, split=S10),
+        Row("sda_10s", "10%-S SDA-MVS", "ssl", "ssl", "split", SEMI + ",style", split=S10, shards="split"),
+        Row("consis_10v", "10%-V consis", "ssl", "ssl", "split", SEMI, split=V10),
+        Row("sda_10v", "10%-V SDA-MVS", "ssl", "ssl", "split", SEMI + ",style", split=V10, shards="split"),
+        Row("sup100", "100% supervised", "ssl", "ssl", "all", "sup"),
+    ),
+}
+ROWS_BY_NAME = {row.name: row for rows in _TABLE_ROWS.values() for row in rows}
+TABLES: dict[str, tuple[Row, ...]] = {**_TABLE_ROWS, "sweep": tuple(_sweep_row(p) for p in SWEEP_PERCENTS)}
+TABLE_TITLES = {
+    "uda": "UDA: source (studio) -> target (dusk), tested on the target",
+    "ssl": "SSL: mixed-domain dataset",
+    "sweep": "Label-percentage sweep (SDA-MVS, views split)",
+}
+
+# SDA-MVS minus its row without L_style, per seed: (with style, without style).
+PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
+    "uda": (("sda_uda", "pi_like"),),
+    "ssl": (("sda_10s", "consis_10s"), ("sda_10v", "consis_10v")),
+    "sweep": (),
+}
+
+
+def sweep_percent(row: Row) -> int:
+    """The label percentage of a sweep row (100 for --labels all)."""
+    return 100 if row.split is None else round(row.split.ratio * 100)
+
+
+@dataclass(frozen=True)
+class Scale:
+    """How big each run is. ``None`` keeps the profile's value (size: fit's, render's and predict's size;
+    steps: fit's --max-steps, else the profile's epochs). ``accumulate``: micro-batches per optimizer step."""
+
+    size: tuple[int, int] | None
+    steps: int | None
+    accumulate: int = 1
+
+
+# demo: 96x64 (the 160x128 data shrunk: about 0.3 s a supervised and 0.8 s a four-term step on 2 quiet cores),
+# 200 steps per run, so that both tables over 3 seeds fit in 90 minutes (README, "Does it work?").
+# Paper-scale profiles keep their own size and epochs and train one GPU at the paper's global batch of 8
+# (8 GPUs x batch 1): --accumulate 8.
+DEMO_SCALE = Scale((96, 64), 200)
+PAPER_SCALE = Scale(None, None, accumulate=8)
+
+
+def scale_for(profile: str, size: tuple[int, int] | None = None, steps: int | None = None) -> Scale:
+    """The profile's scale, with ``size`` / ``steps`` given on the command line winning."""
+    base = DEMO_SCALE if profile == "demo" else PAPER_SCALE
+    return Scale(size or base.size, steps or base.steps, base.accumulate)

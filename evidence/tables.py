@@ -1,0 +1,161 @@
+"""The tables of results.md from the runs of results.json: per row, mean +- std over the seeds of each metric;
+per SDA-MVS row, the paired difference to its row without L_style.
+
+Conventions: std is the sample standard deviation (ddof=1; none for a single value); a run whose metric is
+None (an empty fused cloud) is left out of that metric, and each cell's n says how many runs it holds.
+Pairs match runs of the same seed and split seed. Lower is better for ``mae`` and the cloud metrics, higher
+for the ``within_K`` shares; "better" counts the pairs whose difference has the better sign (a tie is not
+better).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+from evidence.protocol import PAIRS, TABLE_TITLES, TABLES, sweep_percent
+
+
+@dataclass(frozen=True)
+class Spread:
+    """Mean, sample std (None for one value) and count of a set of values."""
+
+    mean: float
+    std: float | None
+    n: int
+
+
+def spread(values: Iterable[float | None]) -> Spread | None:
+    """Mean +- sample std of the values that are not None; None when there are none."""
+    kept = [float(v) for v in values if v is not None]
+    if not kept:
+        return None
+    mean = sum(kept) / len(kept)
+    std = math.sqrt(sum((v - mean) ** 2 for v in kept) / (len(kept) - 1)) if len(kept) > 1 else None
+    return Spread(mean, std, len(kept))
+
+
+def higher_is_better(metric: str) -> bool:
+    return metric.startswith("within_")
+
+
+def metric_names(runs: Sequence[dict]) -> list[str]:
+    """The metrics of the runs, in the order of the first run that has each."""
+    names: list[str] = []
+    for run in runs:
+        names += [k for k in run["metrics"] if k not in names]
+    return names
+
+
+def runs_of(runs: Sequence[dict], row: str) -> list[dict]:
+    return [r for r in runs if r["row"] == row]
+
+
+def row_spreads(runs: Sequence[dict], row: str, metrics: Sequence[str]) -> dict[str, Spread | None]:
+    """Per metric, the spread over ``row``'s runs."""
+    mine = runs_of(runs, row)
+    return {m: spread(r["metrics"].get(m) for r in mine) for m in metrics}
+
+
+@dataclass(frozen=True)
+class Paired:
+    """Differences (with L_style minus without) over matched runs: their spread and how many are better."""
+
+    difference: Spread | None
+    better: int
+
+
+def paired(runs: Sequence[dict], with_style: str, without: str, metric: str) -> Paired:
+    """``metric`` of ``with_style`` minus ``without`` for every (seed, split seed) both have a value for."""
+
+    def key(run: dict) -> tuple:
+        return run["seed"], run["split_seed"]
+
+    base = {key(r): r["metrics"].get(metric) for r in runs_of(runs, without)}
+    differences = [
+        r["metrics"][metric] - base[key(r)]
+        for r in runs_of(runs, with_style)
+        if r["metrics"].get(metric) is not None and base.get(key(r)) is not None
+    ]
+    sign = 1 if higher_is_better(metric) else -1
+    return Paired(spread(differences), sum(1 for d in differences if sign * d > 0))
+
+
+def format_value(metric: str, value: float, signed: bool = False) -> str:
+    """Shares as percent (1 decimal), MAE with 2 decimals, cloud metrics (mm) with 3."""
+    plus = "+" if signed else ""
+    if higher_is_better(metric):
+        return f"{value * 100:{plus}.1f}"
+    return f"{value:{plus}.2f}" if metric == "mae" else f"{value:{plus}.3f}"
+
+
+def format_spread(metric: str, s: Spread | None, signed: bool = False) -> str:
+    if s is None:
+        return "-"
+    text = format_value(metric, s.mean, signed)
+    return text + (f" +- {format_value(metric, s.std)}" if s.std is not None else "")
+
+
+def column_title(metric: str) -> str:
+    if higher_is_better(metric):
+        return f"<{metric.removeprefix('within_')} int. (%)"
+    return {"mae": "MAE", "accuracy": "acc.", "completeness": "comp.", "overall": "overall"}.get(metric, metric)
+
+
+def _table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> list[str]:
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join("---" for _ in header) + "|",
+        *("| " + " | ".join(cells) + " |" for cells in lines),
+    ]
+
+
+def table_lines(table: str, runs: Sequence[dict]) -> list[str]:
+    """Markdown lines of one table (rows with at least one run; nothing when none has run)."""
+    metrics = metric_names(runs)
+    rows = [row for row in TABLES[table] if runs_of(runs, row.name)]
+    if not rows:
+        return []
+    lines = [f"### {TABLE_TITLES[table]}", ""]
+    body = []
+    for row in rows:
+        label = f"{sweep_percent(row)}%" if table == "sweep" else row.label
+        spreads = row_spreads(runs, row.name, metrics)
+        body.append([label, str(len(runs_of(runs, row.name))), *(format_spread(m, spreads[m]) for m in metrics)])
+    lines += _table(["row", "runs", *map(column_title, metrics)], body)
+    pairs = [(a, b) for a, b in PAIRS[table] if runs_of(runs, a) and runs_of(runs, b)]
+    if pairs:
+        lines += ["", "Paired, SDA-MVS minus its row without L_style (same seed and split); better: seeds it wins.", ""]
+        body = []
+        for with_style, without in pairs:
+            cells = []
+            for m in metrics:
+                p = paired(runs, with_style, without, m)
+                n = 0 if p.difference is None else p.difference.n
+                cells.append(f"{format_spread(m, p.difference, signed=True)} ({p.better}/{n})")
+            body.append([f"{with_style} - {without}", *cells])
+        lines += _table(["pair", *map(column_title, metrics)], body)
+    return [*lines, ""]
+
+
+def results_markdown(document: dict) -> str:
+    """results.md from results.json's content (``settings``, ``runs``, ``prepared``)."""
+    settings, runs = document["settings"], document["runs"]
+    fit_total = sum(r["wall_s"]["total"] for r in runs)
+    prepared_total = sum(step["wall_s"] for step in document["prepared"].values())
+    size = settings["size"] or "the profile's"
+    steps = f"{settings['steps']} steps" if settings["steps"] else "the profile's epochs"
+    lines = [
+        "# Evidence: the paper's tables over seeds",
+        "",
+        f"Profile {settings['profile']}, size {size}, {steps} per run, global batch x{settings['accumulate']}; "
+        f"{len(runs)} runs. Depth MAE in scene units, shares in % within K depth intervals, "
+        "DTU cloud metrics in scene units (lower is better except the shares). Mean +- sample std over the runs.",
+        f"Wall time: runs {fit_total / 60:.1f} min, shared artefacts {prepared_total / 60:.1f} min "
+        "(as recorded by the attempt that finished each step).",
+        "",
+    ]
+    for table in TABLES:
+        lines += table_lines(table, runs)
+    return "\n".join(lines)

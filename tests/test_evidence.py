@@ -1,0 +1,171 @@
+"""`python -m evidence`: the aggregation (mean/std, paired differences, results.md) against hand computations,
+the skip-when-complete ledger with real subprocesses and files, the empty-cloud handling and the CLI's
+refusals."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.errors import DataError
+from common.io import write_ply
+from evidence.__main__ import main
+from evidence.ledger import Ledger, StepFailed
+from evidence.runs import read_metrics, set_aside_empty_clouds
+from evidence.tables import paired, results_markdown, spread, table_lines
+
+
+def result(row: str, seed: int, mae: float | None, within: float, overall: float | None, split_seed=None) -> dict:
+    """A run's result as evidence.runs writes it (only what the tables read)."""
+    metrics = {"mae": mae, "within_1.6": within, "overall": overall}
+    return {"row": row, "seed": seed, "split_seed": split_seed, "metrics": metrics, "wall_s": {"total": 60.0}}
+
+
+# Pi-like and SDA-MVS over three seeds; by hand: SDA - Pi MAE = -0.5, +0.2, -0.5 (mean -0.8/3 = -0.2667,
+# deviations -0.2333, +0.4667, -0.2333, squares sum 0.32667, /2 -> std 0.40415), lower in 2 of 3 seeds.
+RUNS = [
+    result("pi_like", 0, 1.5, 0.50, 4.0),
+    result("pi_like", 1, 1.8, 0.60, 3.0),
+    result("pi_like", 2, 4.0, 0.40, None),
+    result("sda_uda", 0, 1.0, 0.55, 3.5),
+    result("sda_uda", 1, 2.0, 0.60, 3.5),
+    result("sda_uda", 2, 3.5, 0.45, 2.0),
+]
+
+
+def test_spread_is_the_mean_and_sample_std_of_the_values_present():
+    s = spread([1.0, None, 2.0, 4.0])
+    # mean 7/3; deviations -4/3, -1/3, 5/3; squares 42/9; / (3 - 1) = 7/3
+    assert (s.mean, s.n) == (pytest.approx(7 / 3), 3)
+    assert s.std == pytest.approx(math.sqrt(7 / 3))
+    assert spread([5.0]).std is None and spread([5.0]).mean == 5.0
+    assert spread([None, None]) is None
+
+
+def test_paired_differences_match_seeds_and_count_the_better_ones():
+    mae = paired(RUNS, "sda_uda", "pi_like", "mae")
+    assert mae.difference.mean == pytest.approx(-0.8 / 3)
+    assert mae.difference.std == pytest.approx(0.40415, abs=1e-5)
+    assert (mae.difference.n, mae.better) == (3, 2)
+    # a share: higher is better; differences +0.05, 0, +0.05 -> better in 2 (a tie is not better)
+    within = paired(RUNS, "sda_uda", "pi_like", "within_1.6")
+    assert within.difference.mean == pytest.approx(0.1 / 3)
+    assert within.better == 2
+    # seed 2's Pi-like has no cloud metric: only seeds 0 and 1 pair (-0.5, +0.5)
+    overall = paired(RUNS, "sda_uda", "pi_like", "overall")
+    assert (overall.difference.n, overall.better, overall.difference.mean) == (2, 1, pytest.approx(0.0))
+    # a seed only one row has is not paired
+    extra = [*RUNS, result("sda_uda", 3, 0.1, 0.9, 0.1)]
+    assert paired(extra, "sda_uda", "pi_like", "mae").difference.n == 3
+
+
+def test_table_lines_hold_the_hand_computed_cells():
+    lines = table_lines("uda", RUNS)
+    text = "\n".join(lines)
+    # Pi-like MAE: mean 7.3/3 = 2.4333, std: deviations -0.9333, -0.6333, 1.5667 -> squares 3.7267 / 2 -> 1.3650
+    assert "| Pi-like | 3 | 2.43 +- 1.37 | 50.0 +- 10.0 | 3.500 +- 0.707 |" in text
+    assert "| SDA-MVS | 3 | 2.17 +- 1.26 | 53.3 +- 7.6 | 3.000 +- 0.866 |" in text
+    assert "| sda_uda - pi_like | -0.27 +- 0.40 (2/3) | +3.3 +- 2.9 (2/3) | +0.000 +- 0.707 (1/2) |" in text
+    assert "Source only" not in text  # rows without runs are left out
+    assert table_lines("ssl", RUNS) == []
+
+
+def test_results_markdown_names_the_scale_and_every_table_with_runs():
+    document = {
+        "settings": {"profile": "demo", "size": "96x64", "steps": 200, "accumulate": 1},
+        "runs": RUNS,
+        "prepared": {"synth-source": {"wall_s": 30.0}, "fit-ae-source": {"wall_s": 90.0}},
+    }
+    text = results_markdown(document)
+    assert "size 96x64, 200 steps per run" in text
+    assert "runs 6.0 min, shared artefacts 2.0 min" in text
+    assert "### UDA" in text and "### SSL" not in text
+
+
+def counting_step(counter: Path) -> list[str]:
+    """A real command that appends one line to ``counter`` each time it runs."""
+    return [sys.executable, "-c", f"open({str(counter)!r}, 'a').write('ran\\n')"]
+
+
+def test_ledger_skips_finished_steps_and_refuses_other_settings(tmp_path: Path):
+    counter = tmp_path / "out.txt"
+    ledger = Ledger(tmp_path / "stages.json", "test")
+    ledger.run("step", counter_argv := counting_step(counter), counter, echo=False)
+    ledger.run("step", counter_argv, counter, echo=False)
+    Ledger(tmp_path / "stages.json", "test").run("step", counter_argv, counter, echo=False)  # read from disk
+    assert counter.read_text() == "ran\n"
+    with pytest.raises(DataError, match="another command line") as refused:
+        Ledger(tmp_path / "stages.json", "test").run("step", [*counter_argv, "x"], counter, echo=False)
+    assert str(tmp_path / "stages.json") in str(refused.value)
+    counter.unlink()  # the product is gone: the step runs again
+    ledger.run("step", counter_argv, counter, echo=False)
+    assert counter.read_text() == "ran\n"
+
+
+def test_ledger_records_nothing_for_a_failed_or_productless_step(tmp_path: Path):
+    ledger = Ledger(tmp_path / "stages.json", "test")
+    failing = [sys.executable, "-c", "import sys; print('bad input: x.pfm'); sys.exit(3)"]
+    with pytest.raises(StepFailed, match=r"exit 3(.|\n)*bad input: x.pfm"):
+        ledger.run("fail", failing, tmp_path / "never", echo=False)
+    with pytest.raises(StepFailed, match="did not write"):
+        ledger.run("quiet", [sys.executable, "-c", "pass"], tmp_path / "never", echo=False)
+    assert not (tmp_path / "stages.json").exists()
+    (tmp_path / "broken.json").write_text("{")
+    with pytest.raises(DataError, match="unreadable step ledger"):
+        Ledger(tmp_path / "broken.json", "test")
+
+
+def test_empty_clouds_are_set_aside_and_leave_the_cloud_metrics_out(tmp_path: Path):
+    write_ply(tmp_path / "scan1.ply", np.zeros((0, 3)))
+    write_ply(tmp_path / "scan2.ply", np.ones((4, 3)))
+    assert set_aside_empty_clouds(tmp_path) == ["scan1"]
+    assert set_aside_empty_clouds(tmp_path) == ["scan1"]  # again: still reported, nothing else renamed
+    assert sorted(p.name for p in tmp_path.glob("*.ply")) == ["scan1.empty.ply", "scan2.ply"]
+    report = {
+        "depth": {"overall": {"mae": 2.5, "threshold_intervals": [0.8, 1.6], "within": [0.25, 0.5]}},
+        "clouds": {"mean": {"dtu": {"accuracy": 1.0, "completeness": 2.0, "overall": 1.5}}},
+    }
+    (tmp_path / "metrics.json").write_text(json.dumps(report))
+    full = read_metrics(tmp_path / "metrics.json", [])
+    assert full == {
+        "mae": 2.5,
+        "within_0.8": 0.25,
+        "within_1.6": 0.5,
+        "accuracy": 1.0,
+        "completeness": 2.0,
+        "overall": 1.5,
+    }
+    assert read_metrics(tmp_path / "metrics.json", ["scan1"])["overall"] is None
+
+
+def test_report_rewrites_results_from_the_finished_runs(tmp_path: Path):
+    for run in RUNS:
+        folder = tmp_path / "runs" / run["row"] / f"seed{run['seed']}"
+        folder.mkdir(parents=True)
+        (folder / "result.json").write_text(json.dumps({**run, "label": run["row"]}))
+    settings = {"profile": "demo", "size": "96x64", "steps": 200, "accumulate": 1}
+    (tmp_path / "results.json").write_text(json.dumps({"settings": settings, "runs": [], "prepared": {}}))
+    assert main(["report", "--out", str(tmp_path)]) == 0
+    document = json.loads((tmp_path / "results.json").read_text())
+    assert len(document["runs"]) == 6
+    assert "| sda_uda - pi_like | -0.27 +- 0.40 (2/3)" in (tmp_path / "results.md").read_text()
+    assert (tmp_path / "uda.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not (tmp_path / "ssl.png").exists()
+
+
+def test_paper_scale_needs_the_datasets(tmp_path: Path):
+    done = subprocess.run(
+        [sys.executable, "-m", "evidence", "run", "--profile", "dtu", "--out", str(tmp_path / "e")],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 1
+    assert "give the source, ssl, target dataset(s)" in done.stderr
+    missing = tmp_path / "nowhere"
+    assert main(["run", "--data", str(missing), "--out", str(tmp_path / "e")]) == 1
