@@ -17,7 +17,8 @@ from common.errors import DataError
 from common.io import write_ply
 from evidence.__main__ import main
 from evidence.ledger import Ledger, StepFailed
-from evidence.runs import read_metrics, set_aside_empty_clouds
+from evidence.protocol import ROWS_BY_NAME, Scale
+from evidence.runs import Evidence, Settings, read_metrics, set_aside_empty_clouds
 from evidence.tables import paired, results_markdown, spread, table_lines
 
 
@@ -169,3 +170,23 @@ def test_paper_scale_needs_the_datasets(tmp_path: Path):
     assert "give the source, ssl, target dataset(s)" in done.stderr
     missing = tmp_path / "nowhere"
     assert main(["run", "--data", str(missing), "--out", str(tmp_path / "e")]) == 1
+
+
+def test_one_row_end_to_end_then_skipped_when_complete(synth_root: Path, tmp_path: Path):
+    """The real chain for one row (trainer fit 1 step at 32x32, predict, fuse, evaluate as subprocesses) on
+    the tiny synthetic dataset; a second call runs nothing and returns the same result."""
+    settings = Settings(tmp_path, "demo", Scale((32, 32), 1), {"source": synth_root, "target": synth_root}, threads=1)
+    row = ROWS_BY_NAME["source_only"]
+    first = Evidence(settings).run(row, seed=0, split_seed=0)
+    assert first["metrics"]["mae"] > 0 and 0 <= first["metrics"]["within_3.2"] <= 1
+    assert first["flags"] == ["--labels", "all", "--terms", "sup"]
+    stages = json.loads((tmp_path / "runs/source_only/seed0/stages.json").read_text())
+    assert list(stages) == ["fit", "predict", "fuse", "evaluate"]
+    assert "--max-steps" in stages["fit"]["argv"] and "32x32" in stages["fit"]["argv"]
+    logs = sorted((tmp_path / "runs/source_only/seed0/logs").iterdir())
+    mtimes = [p.stat().st_mtime_ns for p in logs]
+    second = Evidence(settings).run(row, seed=0, split_seed=0)
+    assert second == first
+    assert [p.stat().st_mtime_ns for p in logs] == mtimes  # no step ran again
+    with pytest.raises(DataError, match="another command line"):
+        Evidence(Settings(tmp_path, "demo", Scale((32, 32), 2), settings.data, threads=1)).run(row, 0, 0)
