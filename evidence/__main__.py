@@ -62,6 +62,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--steps", type=int, help="optimizer steps per run (default: the profile's scale)")
     run.add_argument("--size", help="training, rendering and test size WxH (default: the profile's scale)")
     run.add_argument("--test-list", default="test", help="scene list the runs are tested on (default test)")
+    run.add_argument("--dtu-gt", type=Path, help="official DTU 'MVS Data' folder, for evaluate on real DTU")
     run.add_argument("--threads", type=int, help="OMP_NUM_THREADS of every step (1: faster on a shared CPU)")
     run.add_argument("--out", type=Path, default=Path("work/evidence"))
     report = sub.add_parser("report", help="rewrite results.json/md and the plots from the finished runs")
@@ -107,7 +108,9 @@ def run(args: argparse.Namespace) -> None:
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
     scale = scale_for(args.profile, parse_size(args.size) if args.size else None, args.steps)
-    evidence = Evidence(Settings(args.out, args.profile, scale, datasets(args), args.test_list, args.threads))
+    evidence = Evidence(
+        Settings(args.out, args.profile, scale, datasets(args), args.test_list, args.threads, args.dtu_gt)
+    )
     jobs = []
     for table in args.tables:
         for row in TABLES[table]:
@@ -144,7 +147,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             run(args)
         else:
-            write_results(args.out, json.loads((args.out / "results.json").read_text())["settings"])
+            previous = args.out / "results.json"
+            if not previous.is_file():
+                raise DataError(previous, "missing: `python -m evidence run` writes it (with the settings)")
+            write_results(args.out, json.loads(previous.read_text())["settings"])
     except (DataError, ValueError, StepFailed) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -14,7 +14,18 @@ import matplotlib.pyplot as plt  # noqa: E402 (the backend is chosen first)
 
 from common.io import atomic_path  # noqa: E402
 from evidence.protocol import TABLE_TITLES, TABLES, sweep_percent  # noqa: E402
-from evidence.tables import column_title, metric_names, row_spreads, runs_of  # noqa: E402
+from evidence.tables import Spread, column_title, higher_is_better, metric_names, row_spreads, runs_of  # noqa: E402
+
+
+def _shown(metric: str, s: Spread | None) -> Spread | None:
+    """The spread in plotted units: shares as percent (as in results.md), the rest unchanged."""
+    if s is None or not higher_is_better(metric):
+        return s
+    return Spread(s.mean * 100, None if s.std is None else s.std * 100, s.n)
+
+
+def _no_values(ax: plt.Axes) -> None:
+    ax.text(0.5, 0.5, "no run has this metric\n(empty fused clouds)", ha="center", va="center", transform=ax.transAxes)
 
 
 def _save(figure: plt.Figure, path: Path) -> Path:
@@ -34,13 +45,16 @@ def table_bars(table: str, runs: Sequence[dict], path: Path) -> Path | None:
     lines = -(-len(metrics) // columns)
     figure, axes = plt.subplots(lines, columns, figsize=(4.2 * columns, 3.6 * lines), squeeze=False)
     for ax, metric in zip(axes.flat, metrics, strict=False):
+        factor = 100 if higher_is_better(metric) else 1
         for x, row in enumerate(rows):
-            s = row_spreads(runs, row.name, [metric])[metric]
+            s = _shown(metric, row_spreads(runs, row.name, [metric])[metric])
             values = [r["metrics"].get(metric) for r in runs_of(runs, row.name)]
-            values = [v for v in values if v is not None]
+            values = [v * factor for v in values if v is not None]
             if s is not None:
                 ax.bar(x, s.mean, yerr=s.std or 0.0, capsize=3, color="#9ecae1" if "sda" not in row.name else "#3182bd")
             ax.scatter([x] * len(values), values, s=10, color="black", zorder=3)
+        if all(row_spreads(runs, row.name, [metric])[metric] is None for row in rows):
+            _no_values(ax)
         ax.set_xticks(range(len(rows)), [row.label for row in rows], rotation=35, ha="right", fontsize=8)
         ax.set_title(column_title(metric), fontsize=9)
     for ax in axes.flat[len(metrics) :]:
@@ -59,7 +73,7 @@ def sweep_curve(runs: Sequence[dict], path: Path) -> Path | None:
     figure, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3.2), squeeze=False)
     percents = [sweep_percent(row) for row in rows]
     for ax, metric in zip(axes.flat, metrics, strict=True):
-        spreads = [row_spreads(runs, row.name, [metric])[metric] for row in rows]
+        spreads = [_shown(metric, row_spreads(runs, row.name, [metric])[metric]) for row in rows]
         points = [(p, s) for p, s in zip(percents, spreads, strict=True) if s is not None]
         if points:
             ax.errorbar(
@@ -69,6 +83,8 @@ def sweep_curve(runs: Sequence[dict], path: Path) -> Path | None:
                 marker="o",
                 capsize=3,
             )
+        else:
+            _no_values(ax)
         ax.set_xscale("log")
         ax.set_xticks(percents, [f"{p}%" for p in percents])
         ax.set_title(column_title(metric), fontsize=9)

@@ -170,6 +170,7 @@ def test_paper_scale_needs_the_datasets(tmp_path: Path):
     assert "give the source, ssl, target dataset(s)" in done.stderr
     missing = tmp_path / "nowhere"
     assert main(["run", "--data", str(missing), "--out", str(tmp_path / "e")]) == 1
+    assert main(["report", "--out", str(missing)]) == 1
 
 
 def test_one_row_end_to_end_then_skipped_when_complete(synth_root: Path, tmp_path: Path):
