@@ -159,7 +159,7 @@ $(ABLATION)/%/metrics.json: | $(SPLIT)
 # ---------------------------------------------------------------------------------------------- evidence
 
 # The paper's tables over seeds (python -m evidence; README, "Does it work?"). Demo scale: a synthetic
-# benchmark (studio -> dusk for UDA, a mixed-domain dataset for SSL) at 96x64, 200 steps per run. At paper
+# benchmark (studio -> dusk for UDA, a mixed-domain dataset for SSL) at 96x64, 150 steps per run. At paper
 # scale give the datasets: make evidence PROFILE=dtu DATA=<source+SSL> TARGET_DATA=<target> [SSL_DATA=...].
 # Every step is skipped when complete, so an interrupted run resumes. Results: $(EVIDENCE)/results.{json,md}, *.png.
 comma       := ,

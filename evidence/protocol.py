@@ -132,11 +132,12 @@ class Scale:
     accumulate: int = 1
 
 
-# demo: 96x64 (the 160x128 data shrunk: about 0.3 s a supervised and 0.8 s a four-term step on 2 quiet cores),
-# 200 steps per run, so that both tables over 3 seeds fit in 90 minutes (README, "Does it work?").
+# demo: 96x64 (the 160x128 data shrunk), 150 steps per run. Measured CPU seconds per step on one thread (README,
+# "Does it work?"): sup 0.37, photo 0.39, sup+photo+consis 1.19, with style 1.32; both tables over 3 seeds
+# extrapolate to about 81 minutes, the UDA table for one seed to about 12.
 # Paper-scale profiles keep their own size and epochs and train one GPU at the paper's global batch of 8
 # (8 GPUs x batch 1): --accumulate 8.
-DEMO_SCALE = Scale((96, 64), 200)
+DEMO_SCALE = Scale((96, 64), 150)
 PAPER_SCALE = Scale(None, None, accumulate=8)
 
 

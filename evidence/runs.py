@@ -73,6 +73,10 @@ class Evidence:
 
     # ---------------------------------------------------------------------------------- shared artefacts
 
+    def _prepare(self, name: str, argv: list[str], product: Path) -> None:
+        """One shared step, recorded in prepared.json."""
+        self.ledger.run(name, argv, product, env=self.env)
+
     def dataset(self, role: DatasetRole) -> Path:
         """The dataset root of ``role``: the user's, or the synthetic one (generated once)."""
         if role in self.settings.data:
@@ -80,7 +84,7 @@ class Evidence:
         spec = SYNTH_DATASETS[role]
         root = self.out / "data" / role
         argv = self._cli("common.synth", "--profile", "demo", "--domain", spec.domain, "--seed", str(spec.seed))
-        self.ledger.run(f"synth-{role}", [*argv, "--out", str(root), "--quiet"], root / "synth.json", env=self.env)
+        self._prepare(f"synth-{role}", [*argv, "--out", str(root), "--quiet"], root / "synth.json")
         return root
 
     def style_models(self, role: DatasetRole) -> tuple[Path, Path]:
@@ -88,19 +92,14 @@ class Evidence:
         data, folder, profile = str(self.dataset(role)), self.out / "stm" / role, self.settings.profile
         ae, sparse, spn = folder / "ae.pt", folder / "sparse", folder / "spn.pt"
         stylegen = "stylegen.cli"
-        self.ledger.run(
+        self._prepare(
             f"fit-ae-{role}",
             self._cli(stylegen, "fit-ae", "--data", data, "--out", str(ae), "--profile", profile, "--no-progress"),
             ae,
-            env=self.env,
         )
-        self.ledger.run(
-            f"sparse-{role}", self._cli(stylegen, "sparse", "--data", data, "--out", str(sparse)), sparse, env=self.env
-        )
+        self._prepare(f"sparse-{role}", self._cli(stylegen, "sparse", "--data", data, "--out", str(sparse)), sparse)
         fit_spn = ["fit-spn", "--data", data, "--ae", str(ae), "--sparse", str(sparse), "--out", str(spn)]
-        self.ledger.run(
-            f"fit-spn-{role}", self._cli(stylegen, *fit_spn, "--profile", profile, "--no-progress"), spn, env=self.env
-        )
+        self._prepare(f"fit-spn-{role}", self._cli(stylegen, *fit_spn, "--profile", profile, "--no-progress"), spn)
         return ae, spn
 
     def split(self, spec: SplitSpec, split_seed: int) -> Path:
@@ -108,11 +107,10 @@ class Evidence:
         name = f"{spec.name}_seed{split_seed}"
         path = self.out / "splits" / f"{name}.json"
         args = ["split", "--data", str(self.dataset("ssl")), "--out", str(path), "--ratio", str(spec.ratio)]
-        self.ledger.run(
+        self._prepare(
             f"split-{name}",
             self._cli("trainer.cli", *args, "--mode", spec.mode, "--seed", str(split_seed)),
             path,
-            env=self.env,
         )
         return path
 
@@ -132,7 +130,7 @@ class Evidence:
         out = self.out / "shards" / name
         argv = self._cli("stylegen.cli", "render", "--data", str(data), *which, "--ae", str(ae), "--spn", str(spn))
         argv += ["--out", str(out), "--profile", self.settings.profile, *self._size_args(), "--no-progress"]
-        self.ledger.run(f"render-{name}", argv, out / "manifest.json", env=self.env)
+        self._prepare(f"render-{name}", argv, out / "manifest.json")
         return out
 
     # --------------------------------------------------------------------------------------------- runs
