@@ -86,6 +86,7 @@ def sweep_curve(runs: Sequence[dict], path: Path) -> Path | None:
         else:
             _no_values(ax)
         ax.set_xscale("log")
+        ax.minorticks_off()
         ax.set_xticks(percents, [f"{p}%" for p in percents])
         ax.set_title(column_title(metric), fontsize=9)
     figure.suptitle(TABLE_TITLES["sweep"], fontsize=10)
