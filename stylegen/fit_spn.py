@@ -4,7 +4,9 @@ Its input is the auto-encoder's own distortion, :func:`reconstruct`: the image t
 to fine (deepest level first), each level encoding the previous level's output and decoding it again, WITHOUT
 the WCT; i.e. what ``wct.stylize`` does with alpha = 0, so the SPN learns to undo what the decoders do to an
 image (docs/method.md#random-encoder-experiment: most of the geometry loss comes from the decoders). Guide and
-target are the original images.
+target are the original images. The SPN (:class:`stylegen.spn.SPN`) adds the content's propagated detail layer
+and keeps x's colour statistics, so it can only learn which structure to bring back, never the content's colours
+(on a stylised x it keeps the style's).
 One sample (reference + sources of a pair.txt entry, one light) per step, drawn with a seeded generator; one
 random crop offset shared by its views. The sparse term uses the COLMAP points of the sample's scene
 (``stylegen sparse``) seen in the reference and in each source view (:func:`crop_correspondences`); a scene
@@ -61,8 +63,9 @@ from stylegen.vgg import RGB_LEVEL, Encoder
 FINAL_LOSS_SHARE = 10  # final losses: mean over the last 1/10 of the steps
 
 # SPN learning rate. The first gate head (tanh) saturated at +-1 within ~25 Adam steps at 1e-3 (pure propagation,
-# streaks); with bounded gates (stylegen.spn.bounded_gates) 1e-3 trains stably. Measured on the demo data with STM
-# levels 2,1, 150 steps: held-out PSNR 23.05 dB (AE reconstruction) -> 23.19 dB (SPN) at 1e-3.
+# streaks); with bounded gates (stylegen.spn.bounded_gates) 1e-3 trains stably. Measured on the demo data, HED
+# encoder, STM levels 2,1, 150 steps, the detail-layer SPN: held-out PSNR 16.52 dB (AE reconstruction) -> 17.35 dB;
+# its gates end at the bound (sum |g| = 0.9 = 1 - MIN_INPUT_WEIGHT) almost everywhere.
 SPN_LR = 1e-3
 
 

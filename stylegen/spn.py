@@ -48,9 +48,11 @@ from common.json_values import canonical_json
 
 DIRECTIONS = ("LR", "RL", "TB", "BT")
 CHECKPOINT_FORMAT = "sda-mvs/spn"
-CHECKPOINT_VERSION = 2  # 2: bounded gates (GuidanceNet); version 1 files (tanh gates) are refused
+CHECKPOINT_VERSION = 3  # 3: detail layer of the propagated grey level, colour anchor; older files are refused
 # Least weight the input keeps in every scan step (bounded_gates); measured on the demo data, see stylegen.fit_spn.SPN_LR.
 MIN_INPUT_WEIGHT = 0.1
+# Gain of the content's detail layer added to the stylised image (SPN); see the measurements in SPN's docstring.
+DETAIL_GAIN = 1.0
 
 # ---------------------------------------------------------------------------------------------- scan
 
@@ -282,26 +284,86 @@ class GuidanceNet(nn.Module):
         return bounded_gates(self.head(d0), self.min_input_weight)
 
 
-class SPN(nn.Module):
-    """The GPM: ``forward(x (B, C, H, W) distorted signal, guide (B, 3, H, W) original image) -> (B, C, H, W)``.
+COLOUR_EPS = 1e-6  # eigenvalue floor of the colour covariances (RGB in [0, 1]: variances ~1e-2)
 
-    x is normally the STM output image (C = 3, RGB in [0, 1]); the output is not clipped. Untrained (zero
-    gate head) the SPN is exactly the identity on x. ``channels`` and ``width`` (the guidance network's base
-    width) are the constructor arguments a checkpoint stores (:attr:`hparams`).
+
+@torch.no_grad()
+def colour_map(
+    image: torch.Tensor, reference: torch.Tensor, eps: float = COLOUR_EPS
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The affine colour map (A (B, 3, 3), b (B, 3, 1)) that gives ``image`` (B, 3, H, W) the RGB mean and
+    covariance (over pixels) of ``reference`` (B, 3, H', W'): ``A = Cr^1/2 Ci^-1/2`` (symmetric roots,
+    eigenvalues floored at ``eps``), ``b = mr - A mi``. float64, no gradient (:func:`match_colour` applies
+    it as a constant)."""
+    flat_i, flat_r = image.flatten(2).double(), reference.flatten(2).double()
+    mean_i, mean_r = flat_i.mean(dim=2, keepdim=True), flat_r.mean(dim=2, keepdim=True)
+
+    def power(flat: torch.Tensor, mean: torch.Tensor, exponent: float) -> torch.Tensor:
+        centred = flat - mean
+        d, e = torch.linalg.eigh(centred @ centred.mT / flat.shape[2])
+        return (e * d.clamp_min(eps).pow(exponent).unsqueeze(-2)) @ e.mT
+
+    a = power(flat_r, mean_r, 0.5) @ power(flat_i, mean_i, -0.5)
+    return a, mean_r - a @ mean_i
+
+
+def match_colour(image: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """``image`` (B, 3, H, W) through :func:`colour_map` towards ``reference``: the same RGB mean and
+    covariance as the reference, per batch element; the gradient flows to ``image`` through the map (not
+    through the map's estimation)."""
+    a, b = colour_map(image, reference)
+    out = torch.baddbmm(b.to(image.dtype), a.to(image.dtype), image.flatten(2))
+    return out.view_as(image)
+
+
+LUMA = (0.299, 0.587, 0.114)  # Rec. 601 weights of R, G, B in the grey level
+
+
+def grey_level(image: torch.Tensor) -> torch.Tensor:
+    """The Rec. 601 grey level (B, 1, H, W) of an RGB image (B, 3, H, W)."""
+    weights = image.new_tensor(LUMA).view(1, 3, 1, 1)
+    return (image * weights).sum(dim=1, keepdim=True)
+
+
+class SPN(nn.Module):
+    """The GPM: ``forward(x (B, 3, H, W) stylised image, guide (B, 3, H, W) content image) -> (B, 3, H, W)``,
+    RGB in [0, 1], the output not clipped:
+
+        g = grey_level(guide);   y = match_colour(x + k * (g - propagate(g, gates(guide))), x)
+
+    The SPN propagates the content's grey level with gates from the content (an edge-aware base layer);
+    ``g - propagate(g)`` is the content's structure (detail layer), added to every channel of the stylised
+    image with the gain ``k = detail_gain``; the result is then given back the stylised image's colour mean and covariance
+    (:func:`match_colour`), so the style's colours stay. Why not the propagation of x itself (the first
+    GPM): a propagation is a combination of its input's values, so on x it can only smooth the stylised image
+    and never bring back structure the STM lost (measured on the demo, HED encoder, levels 2,1: it won back
+    none of the SIFT inliers the STM loses, and lost some). Untrained (zero gate head) the detail layer is 0
+    and the SPN is the identity on x up to float rounding. ``width`` (the guidance network's base width) and
+    ``min_input_weight`` (:func:`bounded_gates`: about 1 / m pixels of reach) and ``detail_gain`` are the
+    constructor arguments a checkpoint stores (:attr:`hparams`).
     """
 
-    def __init__(self, channels: int = 3, width: int = 16, min_input_weight: float = MIN_INPUT_WEIGHT) -> None:
+    def __init__(
+        self, width: int = 16, min_input_weight: float = MIN_INPUT_WEIGHT, detail_gain: float = DETAIL_GAIN
+    ) -> None:
         super().__init__()
-        self.hparams = {"channels": channels, "width": width, "min_input_weight": min_input_weight}
-        self.channels = channels
-        self.guidance = GuidanceNet(channels, width, min_input_weight)
+        if detail_gain <= 0:
+            raise ValueError(f"detail_gain must be > 0, got {detail_gain}")
+        self.hparams = {"width": width, "min_input_weight": min_input_weight, "detail_gain": detail_gain}
+        self.detail_gain = detail_gain
+        self.guidance = GuidanceNet(1, width, min_input_weight)
+
+    def detail(self, guide: torch.Tensor) -> torch.Tensor:
+        """The content's detail layer (B, 1, H, W): grey level minus its propagation."""
+        grey = grey_level(guide)
+        return grey - propagate(grey, self.guidance(guide))
 
     def forward(self, x: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
-        if x.ndim != 4 or x.shape[1] != self.channels:
-            raise ValueError(f"x must be (B, {self.channels}, H, W), got {tuple(x.shape)}")
-        if guide.shape != (x.shape[0], 3, *x.shape[2:]):
-            raise ValueError(f"guide must be (B, 3, H, W) = {(x.shape[0], 3, *x.shape[2:])}, got {tuple(guide.shape)}")
-        return propagate(x, self.guidance(guide))
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise ValueError(f"x must be (B, 3, H, W), got {tuple(x.shape)}")
+        if guide.shape != x.shape:
+            raise ValueError(f"guide must be (B, 3, H, W) = {tuple(x.shape)}, got {tuple(guide.shape)}")
+        return match_colour(x + self.detail_gain * self.detail(guide), x)
 
 
 # ---------------------------------------------------------------------------------------------- loss

@@ -12,7 +12,9 @@ from stylegen.spn import (
     SPN,
     SparseCorrespondences,
     bounded_gates,
+    colour_map,
     load_spn,
+    match_colour,
     propagate,
     propagate_directions,
     sample_pixels,
@@ -112,23 +114,62 @@ def test_bounded_gates_keep_the_input_weight_for_any_head_output():
 
 
 def test_untrained_spn_is_identity_for_any_size():
-    spn = SPN(channels=3, width=4)
+    spn = SPN(width=4)
     gen = torch.Generator().manual_seed(3)
     for h, w in [(13, 7), (1, 9), (16, 16)]:
         x, guide = torch.rand(2, 3, h, w, generator=gen), torch.rand(2, 3, h, w, generator=gen)
-        assert torch.equal(spn(x, guide), x)
+        torch.testing.assert_close(spn(x, guide), x, rtol=0, atol=1e-5)
     with pytest.raises(ValueError, match="guide"):
         spn(torch.rand(1, 3, 8, 8), torch.rand(1, 3, 8, 9))
+    with pytest.raises(ValueError, match="x must be"):
+        spn(torch.rand(1, 4, 8, 8), torch.rand(1, 4, 8, 8))
+    with pytest.raises(ValueError, match="detail_gain"):
+        SPN(detail_gain=0.0)
 
 
-def test_spn_with_other_channel_count_and_inference_mode():
+def _covariance_by_hand(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean (3,) and covariance (3, 3) over pixels (divided by N) of one (3, H, W) image, float64, by a loop."""
+    pixels = [image[:, i, j].double() for i in range(image.shape[1]) for j in range(image.shape[2])]
+    mean = sum(pixels) / len(pixels)
+    cov = sum(torch.outer(p - mean, p - mean) for p in pixels) / len(pixels)
+    return mean, cov
+
+
+def test_match_colour_gives_the_reference_mean_and_covariance():
+    gen = torch.Generator().manual_seed(11)
+    image = torch.rand(2, 3, 9, 7, generator=gen, dtype=torch.float64)
+    mix = torch.tensor([[0.5, 0.2, 0.0], [0.1, 0.3, 0.1], [0.0, 0.4, 0.2]], dtype=torch.float64)
+    reference = torch.einsum("ck,bkhw->bchw", mix, torch.rand(2, 3, 5, 6, generator=gen, dtype=torch.float64)) + 0.2
+    out = match_colour(image, reference)
+    for b in range(2):
+        mean, cov = _covariance_by_hand(out[b])
+        ref_mean, ref_cov = _covariance_by_hand(reference[b])
+        torch.testing.assert_close(mean, ref_mean)
+        torch.testing.assert_close(cov, ref_cov)
+    # an affine map of the pixels: a constant image stays constant, and the map is the same for every pixel
+    a, offset = colour_map(image, reference)
+    by_hand = torch.einsum("bck,bkhw->bchw", a, image) + offset.view(2, 3, 1, 1)
+    torch.testing.assert_close(out, by_hand)
+    torch.testing.assert_close(match_colour(reference, reference), reference)
+
+
+def test_spn_adds_the_propagated_grey_detail_then_matches_colour():
     torch.manual_seed(4)
-    spn = SPN(channels=5, width=4)
+    spn = SPN(width=4, detail_gain=1.5)
     torch.nn.init.normal_(spn.guidance.head.weight, std=0.1)
-    x, guide = torch.rand(1, 5, 9, 11), torch.rand(1, 3, 9, 11)
+    gen = torch.Generator().manual_seed(5)
+    x, guide = torch.rand(2, 3, 9, 11, generator=gen), torch.rand(2, 3, 9, 11, generator=gen)
     with torch.inference_mode():
         out = spn(x, guide)
-    assert out.shape == x.shape and not torch.equal(out, x)
+        gates = spn.guidance(guide)
+    grey = 0.299 * guide[:, :1] + 0.587 * guide[:, 1:2] + 0.114 * guide[:, 2:]
+    base = torch.stack([_loop_propagation(grey.double(), gates.double(), d) for d in DIRECTIONS]).amax(dim=0)
+    detail = (grey.double() - base).float()
+    torch.testing.assert_close(spn.detail(guide), detail, rtol=0, atol=1e-5)
+    torch.testing.assert_close(out, match_colour(x + 1.5 * detail, x), rtol=0, atol=1e-5)
+    assert not torch.allclose(out, x, atol=1e-3)
+    for b in range(2):  # the stylised image's colour statistics stay
+        torch.testing.assert_close(_covariance_by_hand(out[b])[1], _covariance_by_hand(x[b])[1], rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(out, spn(x, guide).detach())
 
 
@@ -215,13 +256,14 @@ def test_loss_without_points_is_dense_term_and_flagged():
         SparseCorrespondences((torch.zeros(3, 2),), (torch.zeros(4, 2),))
 
 
-def test_loss_decreases_on_blurred_noisy_views():
+def test_loss_decreases_on_blurred_views():
     gen = torch.Generator().manual_seed(7)
-    base = F.interpolate(torch.rand(1, 3, 6, 6, generator=gen), size=(26, 26), mode="nearest")  # piecewise flat
+    cells = torch.rand(1, 3, 6, 6, generator=gen)
+    cells = 0.8 * cells.mean(dim=1, keepdim=True) + 0.2 * cells  # mostly grey: the SPN restores grey structure
+    base = F.interpolate(cells, size=(26, 26), mode="nearest")  # piecewise flat
     images = torch.cat((base[..., 2:26, 0:24], base[..., 0:24, 2:26]))  # view 1 at (u, v) = view 0 at (u+2, v-2)
     blur = torch.full((3, 1, 5, 5), 1 / 25)
-    distorted = F.conv2d(F.pad(images, (2, 2, 2, 2), mode="replicate"), blur, groups=3)
-    distorted = distorted + 0.05 * torch.randn(images.shape, generator=gen)
+    distorted = F.conv2d(F.pad(images, (2, 2, 2, 2), mode="replicate"), blur, groups=3)  # the structure lost
     src = torch.tensor([[float(j), float(i)] for i in range(2, 22, 3) for j in range(0, 20, 3)])
     matches = SparseCorrespondences((src + torch.tensor([2.0, -2.0]),), (src,))
     torch.manual_seed(7)
@@ -235,7 +277,7 @@ def test_loss_decreases_on_blurred_noisy_views():
         opt.step()
         losses.append(float(loss.detach()))
     assert parts.has_sparse and parts.num_points == len(src)
-    assert losses[-1] < 0.9 * losses[0]  # 0.175 -> 0.142 here; longer runs keep going (0.066 after 200 steps)
+    assert losses[-1] < 0.7 * losses[0]  # 0.048 -> 0.025 here (the identity SPN's loss is the first)
 
 
 # ----------------------------------------------------------------------------------------- checkpoint
@@ -243,7 +285,7 @@ def test_loss_decreases_on_blurred_noisy_views():
 
 def _trained_like_spn() -> SPN:
     torch.manual_seed(8)
-    spn = SPN(channels=3, width=4)
+    spn = SPN(width=4)
     torch.nn.init.normal_(spn.guidance.head.weight, std=0.2)
     return spn
 
