@@ -51,7 +51,7 @@ CHECKPOINT_FORMAT = "sda-mvs/spn"
 CHECKPOINT_VERSION = 3  # 3: detail layer of the propagated grey level, colour anchor; older files are refused
 # Least weight the input keeps in every scan step (bounded_gates); measured on the demo data, see stylegen.fit_spn.SPN_LR.
 MIN_INPUT_WEIGHT = 0.1
-# Gain of the content's detail layer added to the stylised image (SPN); see the measurements in SPN's docstring.
+# Gain of the content's detail layer added to the stylised image (SPN; measured with 1.0, see its docstring).
 DETAIL_GAIN = 1.0
 
 # ---------------------------------------------------------------------------------------------- scan
@@ -333,12 +333,14 @@ class SPN(nn.Module):
 
     The SPN propagates the content's grey level with gates from the content (an edge-aware base layer);
     ``g - propagate(g)`` is the content's structure (detail layer), added to every channel of the stylised
-    image with the gain ``k = detail_gain``; the result is then given back the stylised image's colour mean and covariance
-    (:func:`match_colour`), so the style's colours stay. Why not the propagation of x itself (the first
-    GPM): a propagation is a combination of its input's values, so on x it can only smooth the stylised image
-    and never bring back structure the STM lost (measured on the demo, HED encoder, levels 2,1: it won back
-    none of the SIFT inliers the STM loses, and lost some). Untrained (zero gate head) the detail layer is 0
-    and the SPN is the identity on x up to float rounding. ``width`` (the guidance network's base width) and
+    image with the gain ``k = detail_gain``; the result is then given back the stylised image's colour mean
+    and covariance (:func:`match_colour`), so the style's colours stay. Why not the propagation of x itself
+    (the first GPM): a propagation is a combination of its input's values, so on x it can only smooth the
+    stylised image and never bring back structure the STM lost. Measured on the demo (HED encoder, levels 2,1,
+    150 fit-spn steps, render's figures, STM -> STM+GPM): the first GPM: SIFT inliers kept 0.41 -> 0.35,
+    COLMAP points 0.57 -> 0.50, Lab-cov 0.30 -> 0.38; this one: SIFT 0.41 -> 0.68, COLMAP 0.57 -> 0.81,
+    Lab-cov 0.30 -> 0.30, texture 0.71 -> 0.69. Untrained (zero gate head) the detail layer is 0 and the SPN
+    is the identity on x up to float rounding. ``width`` (the guidance network's base width),
     ``min_input_weight`` (:func:`bounded_gates`: about 1 / m pixels of reach) and ``detail_gain`` are the
     constructor arguments a checkpoint stores (:attr:`hparams`).
     """
