@@ -16,7 +16,7 @@ PROFILE   ?= demo
 DEMO      := work/demo-data
 DATA      ?= $(DEMO)
 TEST_DATA ?= $(DATA)
-WORK      ?= work/$(PROFILE)$(if $(filter $(DEMO),$(DATA)),,-$(notdir $(abspath $(DATA))))
+WORK      ?= work/$(PROFILE)$(if $(filter $(DEMO),$(DATA)),,-$(notdir $(abspath $(DATA))))$(if $(LABELED),-$(LABELED))
 RATIO     ?= 0.1
 MODE      ?= scenes
 SEED      ?= 0
@@ -24,6 +24,15 @@ VARIANTS  ?= 1
 EVAL_ARGS ?=
 # SKIP_BAD=1: every stage drops bad scenes/views with a warning instead of refusing the data.
 SKIP_BAD  ?=
+# LABELED=synthetic: DATA is unlabeled (your photos); the labeled source is generated (see "Zero labels" below)
+# with SYNTH_ARGS; FIT_ARGS go to its `trainer fit` (e.g. --max-steps 100), FUSE_ARGS to its `trainer fuse`.
+LABELED    ?=
+SYNTH_ARGS ?= --profile demo
+FIT_ARGS   ?=
+FUSE_ARGS  ?=
+ifneq ($(filter-out synthetic,$(LABELED)),)
+$(error LABELED must be synthetic (or unset: DATA has its own labels), not '$(LABELED)')
+endif
 export SDA_MVS_SKIP_BAD := $(SKIP_BAD)
 
 # Every stage reads its settings from common/profiles/$(PROFILE).toml (one table per command: the render size,
@@ -41,6 +50,10 @@ SHARDS  := $(WORK)/shards
 RUN     := $(WORK)/run
 PRED    := $(WORK)/pred
 METRICS := $(WORK)/metrics.json
+SYN       := $(WORK)/synthetic
+SIZE_FILE := $(WORK)/size.txt
+# With LABELED=synthetic `all` ends at the drawn clouds, or at the metrics where the photos have GT depth.
+ZERO_LABEL_DONE := $(if $(wildcard $(DATA)/*/depths),$(METRICS),$(PRED)/.done)
 
 STYLEGEN := $(BIN)/stylegen
 TRAINER  := $(BIN)/trainer
@@ -49,9 +62,15 @@ ABLATION := $(WORK)/ablation
 
 .PHONY: all ablation venv demo-data weights check-data test test-all lint format clean bench-synth bench-train bench-stylegen bench-eval bench-predict
 
+ifeq ($(LABELED),synthetic)
+all: $(ZERO_LABEL_DONE)
+	@if [ -f $(WORK)/metrics.md ]; then cat $(WORK)/metrics.md; else echo "(no GT depth in $(DATA): not evaluated)"; fi
+	@echo "== done: $(WORK) (clouds $(PRED)/*.ply, drawn as $(PRED)/*.png)"
+else
 all: $(METRICS)
 	@cat $(WORK)/metrics.md
 	@echo "== done: $(WORK) (metrics $(METRICS); clouds $(PRED)/*.ply)"
+endif
 
 venv: $(STAMP)
 
@@ -107,6 +126,58 @@ DATA_READY := $(if $(filter $(DEMO),$(DATA)),$(DEMO)/synth.json,check-data)
 
 # ------------------------------------------------------------------------------------------- pipeline
 
+ifeq ($(LABELED),synthetic)
+# Zero labels: DATA holds photos without depth (`trainer prepare`; GT depth, where it exists, is only
+# evaluated). The labeled source is synthetic, generated at the photos' size rounded to multiples of 32
+# (common.fitting_size: $(SIZE_FILE)), the size every stage then runs at. fit-ae and fit-spn train on both
+# roots, with the sparse points of both; render styles the synthetic samples after the photos; fit trains
+# L_sup on the synthetic scenes and L_photo + L_consis (+ L_style) on the photos; predict, fuse and
+# render-cloud (PNG of each fused cloud) run on the photos, evaluate only where they have GT depth.
+SIZE_OF := --size $$(cat $(SIZE_FILE))
+PHOTO_SCENES = $(notdir $(patsubst %/pair.txt,%,$(wildcard $(DATA)/*/pair.txt)))
+
+$(SIZE_FILE): | $(STAMP) check-data
+	mkdir -p $(WORK)
+	$(PY) -m common.fitting_size $(DATA) > $@.tmp
+	mv $@.tmp $@
+
+$(SYN)/synth.json: $(SIZE_FILE)
+	$(PY) -m common.synth $(SYNTH_ARGS) $(SIZE_OF) --seed $(SEED) --out $(SYN) --quiet
+
+$(AE): | $(SYN)/synth.json $(VGG16_HED)
+	$(STYLEGEN) fit-ae --data $(SYN) --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED)
+
+$(SPARSE)/.done: | $(SYN)/synth.json
+	$(STYLEGEN) sparse --data $(DATA) --out $(SPARSE)
+	$(STYLEGEN) sparse --data $(SYN) --out $(SPARSE)
+	touch $@
+
+$(SPN): $(AE) $(SPARSE)/.done
+	$(STYLEGEN) fit-spn --data $(SYN) --data $(DATA) --ae $(AE) --sparse $(SPARSE) --out $@ \
+		--profile $(PROFILE) --seed $(SEED) $(SIZE_OF)
+
+$(SHARDS)/manifest.json: $(AE) $(SPN)
+	$(STYLEGEN) render --data $(SYN) --labels all --style-data $(DATA) --ae $(AE) \
+		--spn $(SPN) --out $(SHARDS) --profile $(PROFILE) --variants $(VARIANTS) --seed $(SEED) $(SIZE_OF) --preview 2
+
+$(RUN)/.done: $(SHARDS)/manifest.json
+	$(TRAINER) fit --data $(SYN) --labels all --unlabeled-data $(DATA) \
+		--shards $(SHARDS) --out $(RUN) --profile $(PROFILE) --seed $(SEED) $(SIZE_OF) $(FIT_ARGS) --resume
+	touch $@
+
+$(PRED)/.done: $(RUN)/.done
+	$(TRAINER) predict --data $(DATA) --checkpoint $(RUN) --out $(PRED) --profile $(PROFILE) $(SIZE_OF)
+	$(TRAINER) fuse --data $(DATA) --depths $(PRED) --out $(PRED) --profile $(PROFILE) $(FUSE_ARGS)
+	for scene in $(PHOTO_SCENES); do \
+		$(TRAINER) render-cloud --ply $(PRED)/$$scene.ply --data $(DATA) --scene $$scene --out $(PRED)/$$scene.png \
+			|| exit 1; done
+	touch $@
+
+$(METRICS): $(PRED)/.done
+	$(TRAINER) evaluate --pred $(PRED) --data $(DATA) --out $@ $(EVAL_ARGS) | tee $(WORK)/.metrics.md
+	mv $(WORK)/.metrics.md $(WORK)/metrics.md
+
+else
 $(SPLIT): | $(STAMP) $(DATA_READY)
 	$(TRAINER) split --data $(DATA) --out $@ --ratio $(RATIO) --mode $(MODE) --seed $(SEED)
 
@@ -137,6 +208,7 @@ $(PRED)/.done: $(RUN)/.done
 $(METRICS): $(PRED)/.done
 	$(TRAINER) evaluate --pred $(PRED) --data $(TEST_DATA) --out $@ $(EVAL_ARGS) | tee $(WORK)/.metrics.md
 	mv $(WORK)/.metrics.md $(WORK)/metrics.md
+endif
 
 # The paper's ablation rows beside the main run ($(RUN): 10% with consis + style), same profile and steps:
 # photo0 (0% labels, photometric only), consis10 (10%, without the style term), sup100 (100% supervised).

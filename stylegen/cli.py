@@ -88,9 +88,14 @@ def _spn_option(key: str, text: str) -> Any:
     )
 
 
+_ROOTS = typer.Option(
+    ..., "--data", help="Dataset root; repeat it to train on several (e.g. a labeled source and the target photos)."
+)
+
+
 @app.command("fit-ae")
 def fit_ae(
-    data: Path = data_option(),
+    data: list[Path] = _ROOTS,
     out: Path = typer.Option(..., help="AE.pt to write (encoder provenance, decoders, config, metrics)."),
     list_name: str | None = list_option(
         f"Scene list of --data to train on ({_defaults('fit-ae', 'list_name', AE.list_name)})", default=None
@@ -177,9 +182,11 @@ def sparse(
 
 @app.command("fit-spn")
 def fit_spn(
-    data: Path = data_option(),
+    data: list[Path] = _ROOTS,
     ae: Path = typer.Option(..., help="AE.pt of `stylegen fit-ae`: its decoders make the distorted input."),
-    sparse: Path = typer.Option(..., help="Folder of `stylegen sparse` (one SCENE.npz per scene of the list)."),
+    sparse: Path = typer.Option(
+        ..., help="Folder of `stylegen sparse` (one SCENE.npz per scene of the list, of every --data root)."
+    ),
     out: Path = typer.Option(..., help="SPN.pt to write (weights, the AE's id, config, metrics)."),
     list_name: str | None = list_option(
         f"Scene list of --data to train on ({_defaults('fit-spn', 'list_name', SPN.list_name)})", default=None

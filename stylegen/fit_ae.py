@@ -20,7 +20,6 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
 from common.json_values import canonical_json, same_json
@@ -34,11 +33,12 @@ from stylegen.options import (
     PURPOSE_EVAL,
     PURPOSE_HELD_OUT,
     PURPOSE_POOL,
+    DatasetUnion,
     FitOutcome,
     check_positive,
     default_log,
     jsonl_log,
-    open_dataset,
+    open_datasets,
     scene_views,
     settings_from_profile,
 )
@@ -96,7 +96,7 @@ def _reusable_ae(out: Path, identity: Mapping[str, Any], vgg_weights: Path | Non
 
 
 def _ae_images(
-    dataset: MVSDataset, pairs: Mapping[str, Mapping[int, Sequence[int]]], settings: AESettings, progress: bool
+    dataset: DatasetUnion, pairs: Mapping[str, Mapping[int, Sequence[int]]], settings: AESettings, progress: bool
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(training images, held-out images): float RGB (H, W, 3) at their own size, chosen with the seed."""
     scene_lights = {(scene, light) for scene, _, _, light in dataset.keys}
@@ -117,7 +117,7 @@ def _ae_images(
 
 
 def fit_autoencoder(
-    data: Path,
+    data: Sequence[Path],
     out: Path,
     settings: AESettings,
     encoder_choice: EncoderChoice = "auto",
@@ -128,7 +128,8 @@ def fit_autoencoder(
     force: bool = False,
     progress: bool = True,
 ) -> FitOutcome:
-    """Train the decoders of ``settings.levels`` on the dataset's images and write AE.pt (module docstring).
+    """Train the decoders of ``settings.levels`` on the images of every root of ``data`` (one or several,
+    :class:`stylegen.options.DatasetUnion`) and write AE.pt (module docstring).
 
     The encoder: :func:`stylegen.vgg.choose_encoder` of ``encoder_choice`` and ``vgg_weights`` (auto: the file,
     else the torch hub cache's VGG19, else the converted VGG16-HED, else a DataError naming ``make weights``;
@@ -137,7 +138,7 @@ def fit_autoencoder(
     OutputError when another process is writing ``out`` (:func:`common.outputs.lock_output_file`).
     """
     torch_device = select_device(device)
-    dataset = open_dataset(data, settings.list_name, layout)
+    dataset = open_datasets(data, settings.list_name, layout)
     pairs = {scene: dataset.pairs(scene) for scene in dataset.scenes}
     vgg_path = None if vgg_weights is None else Path(vgg_weights).resolve()
     encoder, info = choose_encoder(encoder_choice, vgg_path, settings.seed)
@@ -146,7 +147,7 @@ def fit_autoencoder(
         return FitOutcome(out, True, metrics)
     train, held = _ae_images(dataset, pairs, settings, progress)
     log_path = log or default_log(out)
-    config = canonical_json({**asdict(settings), "data": str(data), "vgg_weights": None if vgg_path is None else str(vgg_path),
+    config = canonical_json({**asdict(settings), "data": [str(root) for root in data], "vgg_weights": None if vgg_path is None else str(vgg_path),
                      "device": str(torch_device), "log": str(log_path), "identity": identity})  # fmt: skip
     start = time.perf_counter()
     with lock_output_file(out), jsonl_log(log_path) as write:  # one writer of out (and its log)

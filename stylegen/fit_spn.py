@@ -33,7 +33,6 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
 from common.json_values import same_json
@@ -45,12 +44,13 @@ from stylegen.options import (
     PURPOSE_HELD_OUT,
     PURPOSE_INIT,
     PURPOSE_SAMPLES,
+    DatasetUnion,
     FitOutcome,
     LogWriter,
     check_positive,
     default_log,
     jsonl_log,
-    open_dataset,
+    open_datasets,
     settings_from_profile,
     stm_levels,
 )
@@ -187,7 +187,7 @@ def load_sparse_dir(sparse_dir: Path, scenes: Sequence[str]) -> tuple[dict[str, 
     return loaded, digest.hexdigest()
 
 
-def _check_sparse_sizes(dataset: MVSDataset, sparse: Mapping[str, SparseScene], sparse_dir: Path) -> None:
+def _check_sparse_sizes(dataset: DatasetUnion, sparse: Mapping[str, SparseScene], sparse_dir: Path) -> None:
     """Each cache must come from images of the scene's own size (read from one of its images)."""
     for scene, points in sparse.items():
         scene_key = next(k for k in dataset.keys if k[0] == scene)
@@ -200,7 +200,7 @@ def _check_sparse_sizes(dataset: MVSDataset, sparse: Mapping[str, SparseScene], 
             )
 
 
-def _held_out_samples(dataset: MVSDataset, count: int, seed: int) -> tuple[list[int], list[int]]:
+def _held_out_samples(dataset: DatasetUnion, count: int, seed: int) -> tuple[list[int], list[int]]:
     """(held-out sample indices, training sample indices): ``count`` samples drawn with the seed, and every
     sample that shares no image (scene, view, light) with them."""
     if count >= len(dataset):
@@ -222,14 +222,14 @@ def new_spn(seed: int) -> SPN:
         return SPN()
 
 
-def _views(dataset: MVSDataset, index: int) -> tuple[str, tuple[int, ...], int]:
+def _views(dataset: DatasetUnion, index: int) -> tuple[str, tuple[int, ...], int]:
     scene, ref, sources, light = dataset.keys[index]
     return scene, (ref, *sources), light
 
 
 @torch.no_grad()
 def _held_out_psnr(
-    spn: SPN, dataset: MVSDataset, held: Sequence[int], cache: ReconstructionCache, device: torch.device
+    spn: SPN, dataset: DatasetUnion, held: Sequence[int], cache: ReconstructionCache, device: torch.device
 ) -> tuple[float, float]:
     """PSNR (dB, peak 1) of x and of clamp(SPN(x, I)) against I over every view of the held-out samples."""
     spn.eval()
@@ -272,7 +272,7 @@ def _crop_window(rng: np.random.Generator, crop: int, size: tuple[int, int]) -> 
 
 
 def fit_spn(
-    data: Path,
+    data: Sequence[Path],
     ae_path: Path,
     sparse_dir: Path,
     out: Path,
@@ -284,12 +284,13 @@ def fit_spn(
     cache_gb: float = 4.0,
     progress: bool = True,
 ) -> FitOutcome:
-    """Train the GPM's SPN on Eq. 10 with the AE's reconstructions and the sparse points; write SPN.pt
+    """Train the GPM's SPN on Eq. 10 with the AE's reconstructions and the sparse points of the samples of
+    every root of ``data`` (one or several, :class:`stylegen.options.DatasetUnion`); write SPN.pt
     (module docstring). Refuses (DataError) an unreadable AE.pt and a sparse folder lacking scenes of the
     list before any work; skipped when ``out`` is complete for the same settings, data, sparse points and
     AE, unless ``force``."""
     torch_device = select_device(device)
-    dataset = open_dataset(data, settings.list_name, layout, num_views=settings.views, size=settings.size)
+    dataset = open_datasets(data, settings.list_name, layout, num_views=settings.views, size=settings.size)
     ae = load_autoencoder(ae_path, torch_device)
     levels = stm_levels(ae_path, ae.levels, settings.levels)
     sparse, sparse_sha = load_sparse_dir(sparse_dir, dataset.scenes)
@@ -304,7 +305,7 @@ def fit_spn(
         raise ValueError(f"crop {settings.crop} is larger than scene {small[0]}'s {w}x{h} images; lower crop")
     held, train = _held_out_samples(dataset, settings.held_out, settings.seed)
     log_path = log or default_log(out)
-    config = {**asdict(settings), "levels": list(levels), "data": str(data), "ae": str(ae_path), "sparse": str(sparse_dir),
+    config = {**asdict(settings), "levels": list(levels), "data": [str(root) for root in data], "ae": str(ae_path), "sparse": str(sparse_dir),
               "device": str(torch_device), "log": str(log_path), "cache_gb": cache_gb, "identity": identity}  # fmt: skip
     start = time.perf_counter()
     spn = new_spn(settings.seed).to(torch_device)
@@ -335,7 +336,7 @@ def fit_spn(
 
 def _train_spn(
     spn: SPN,
-    dataset: MVSDataset,
+    dataset: DatasetUnion,
     train: Sequence[int],
     sparse: Mapping[str, SparseScene],
     cache: ReconstructionCache,

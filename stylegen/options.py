@@ -1,6 +1,6 @@
 """What the stylegen commands (fit-ae, sparse, fit-spn, render) share: their options as read and checked (STM
-levels, the scene list, settings over a profile's table), the dataset as they open it (and the views a scene's pairs
-name), seeds per purpose, and the JSON-lines log beside an output file.
+levels, the scene list, settings over a profile's table), the dataset as they open it (one root or several as one, and the views a
+scene's pairs name), seeds per purpose, and the JSON-lines log beside an output file.
 
 Reproducibility and reuse: every random choice is seeded by the run's seed and its purpose (a ``PURPOSE_*``
 name) through :mod:`common.seeding`, so a CPU run is repeated exactly. AE.pt and SPN.pt record every option (``config``) and what the result depends on; when the
@@ -10,12 +10,16 @@ file exists and that matches the request (:func:`common.json_values.same_json`) 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import typing
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
+
+import numpy as np
+from torch.utils.data import Dataset
 
 from common.datasets import MVSDataset
 from common.errors import DataError, OutputError
@@ -95,6 +99,58 @@ def check_positive(**values: float) -> None:
 def open_dataset(data: Path, list_name: str, layout: str = "auto", **options: Any) -> MVSDataset:
     """The dataset without GT (no stage here reads it); DataError for bad data, before any work."""
     return MVSDataset(data, list_name=list_option(list_name), layout=layout, load_depth=False, **options)
+
+
+class DatasetUnion(Dataset):
+    """Several dataset roots as one sample list (fit-ae and fit-spn train on a labeled source and an unlabeled
+    target together): samples root by root in the given order, each root's as :class:`MVSDataset` gives them.
+    Scenes are named by their own names, which must differ between the roots; queries by scene go to its root."""
+
+    def __init__(self, datasets: Sequence[MVSDataset]) -> None:
+        if not datasets:
+            raise ValueError("a dataset union needs at least one root")
+        self.datasets = list(datasets)
+        self._by_scene: dict[str, MVSDataset] = {}
+        for dataset in self.datasets:
+            for scene in dataset.scenes:
+                if (other := self._by_scene.setdefault(scene, dataset)) is not dataset:
+                    raise DataError(dataset.root, f"has a scene {scene!r}, as {other.root} does; rename one")
+        self.keys = [key for dataset in self.datasets for key in dataset.keys]
+        self._starts = np.cumsum([0] + [len(d) for d in self.datasets])
+
+    @property
+    def scenes(self) -> list[str]:
+        """Every root's scenes, root by root."""
+        return list(self._by_scene)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self.keys):
+            raise IndexError(f"sample {index} of {len(self.keys)}")
+        root = int(np.searchsorted(self._starts, index, side="right")) - 1
+        return self.datasets[root][index - int(self._starts[root])]
+
+    def fingerprint(self) -> str:
+        """One root: its :meth:`MVSDataset.fingerprint` (so a one-root result stays reusable); several: sha256
+        over theirs in order."""
+        prints = [d.fingerprint() for d in self.datasets]
+        return prints[0] if len(prints) == 1 else hashlib.sha256(json.dumps(prints).encode()).hexdigest()
+
+    def pairs(self, scene: str) -> dict[int, tuple[int, ...]]:
+        return self._by_scene[scene].pairs(scene)
+
+    def input_size(self, scene: str) -> tuple[int, int]:
+        return self._by_scene[scene].input_size(scene)
+
+    def image_path(self, scene: str, view: int, light: int) -> Path:
+        return self._by_scene[scene].image_path(scene, view, light)
+
+
+def open_datasets(roots: Sequence[Path], list_name: str, layout: str = "auto", **options: Any) -> DatasetUnion:
+    """:func:`open_dataset` of every root (each with its own list ``list_name``, layout and options) as one."""
+    return DatasetUnion([open_dataset(root, list_name, layout, **options) for root in roots])
 
 
 def scene_views(pairs: Mapping[int, Sequence[int]]) -> list[int]:

@@ -1,0 +1,53 @@
+"""The input size (W, H) that fits a dataset's photos: each side rounded to the nearest multiple of 32 (the
+network's and ``common.synth --size``'s constraint; halves round up, at least 32). The zero-label chain
+(``make all LABELED=synthetic``) generates its synthetic source at this size and runs every stage at it, so
+both domains share one resolution; the photos are resized to it by the loaders (K scaled per axis).
+
+``python -m common.fitting_size ROOT`` prints ``WxH``; on stderr, the photos' own size it was rounded from.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter
+from pathlib import Path
+
+from common.datasets import MVSDataset
+from common.errors import DataError
+from common.headers import read_image_header
+from common.scene_checks import SIZE_MULTIPLE
+
+
+def nearest_multiple(n: int) -> int:
+    """``n`` rounded to the nearest multiple of 32 (halves up), at least 32."""
+    return max(SIZE_MULTIPLE, (n + SIZE_MULTIPLE // 2) // SIZE_MULTIPLE * SIZE_MULTIPLE)
+
+
+def photo_size(root: str | Path) -> tuple[int, int]:
+    """(W, H) of the dataset's images: the size most of its scenes have (one image header per scene)."""
+    dataset = MVSDataset(root, list_name=None, num_views=2, load_depth=False, size=(SIZE_MULTIPLE, SIZE_MULTIPLE))
+    firsts = {key.scene: key for key in reversed(dataset.keys)}
+    sizes = Counter()
+    for scene, key in firsts.items():
+        header = read_image_header(dataset.image_path(scene, key.ref, key.light))
+        sizes[(header.width, header.height)] += 1
+    if not sizes:
+        raise DataError(Path(root), "has no scene with images")
+    return sizes.most_common(1)[0][0]
+
+
+def fitting_size(root: str | Path) -> tuple[int, int]:
+    """:func:`photo_size` with each side rounded by :func:`nearest_multiple`."""
+    width, height = photo_size(root)
+    return nearest_multiple(width), nearest_multiple(height)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m common.fitting_size ROOT  (prints WxH, multiples of 32 nearest the photos')")
+    try:
+        (w0, h0), (w, h) = photo_size(sys.argv[1]), fitting_size(sys.argv[1])
+    except DataError as e:
+        sys.exit(str(e))
+    print(f"{sys.argv[1]}: photos are {w0}x{h0}; nearest multiples of {SIZE_MULTIPLE}: {w}x{h}", file=sys.stderr)
+    print(f"{w}x{h}")
