@@ -1,7 +1,8 @@
 # SDA-MVS. Quick start: `make all` (venv + demo dataset + every stage) and `make test`.
-# `make all DATA=<root> [PROFILE=demo|dtu|blendedmvs|gta]` runs the pipeline on your data. Every stage skips
-# what is already complete (its output exists), so a second `make all` takes seconds; a failing stage
-# stops the chain with its own message. Intermediate outputs go to $(WORK).
+# `make all DATA=<root> [PROFILE=demo|dtu|blendedmvs|gta]` runs the pipeline on your data; `make all
+# DATA=<photos root> LABELED=synthetic` on unlabeled photos (`trainer prepare`) with a synthetic labeled source.
+# Every stage skips what is already complete (its output exists), so a second `make all` takes seconds; a
+# failing stage stops the chain with its own message. Intermediate outputs go to $(WORK).
 
 SHELL       := /bin/bash
 .SHELLFLAGS := -o pipefail -c
@@ -25,9 +26,12 @@ EVAL_ARGS ?=
 # SKIP_BAD=1: every stage drops bad scenes/views with a warning instead of refusing the data.
 SKIP_BAD  ?=
 # LABELED=synthetic: DATA is unlabeled (your photos); the labeled source is generated (see "Zero labels" below)
-# with SYNTH_ARGS; FIT_ARGS go to its `trainer fit` (e.g. --max-steps 100), FUSE_ARGS to its `trainer fuse`.
+# with SYNTH_ARGS; AE_ARGS, SPN_ARGS, FIT_ARGS, FUSE_ARGS go to its fit-ae, fit-spn (e.g. --crop 64 for photos
+# smaller than the profile's crop), trainer fit (e.g. --max-steps 100) and trainer fuse.
 LABELED    ?=
 SYNTH_ARGS ?= --profile demo
+AE_ARGS    ?=
+SPN_ARGS   ?=
 FIT_ARGS   ?=
 FUSE_ARGS  ?=
 ifneq ($(filter-out synthetic,$(LABELED)),)
@@ -145,7 +149,7 @@ $(SYN)/synth.json: $(SIZE_FILE)
 	$(PY) -m common.synth $(SYNTH_ARGS) $(SIZE_OF) --seed $(SEED) --out $(SYN) --quiet
 
 $(AE): | $(SYN)/synth.json $(VGG16_HED)
-	$(STYLEGEN) fit-ae --data $(SYN) --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED)
+	$(STYLEGEN) fit-ae --data $(SYN) --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED) $(AE_ARGS)
 
 $(SPARSE)/.done: | $(SYN)/synth.json
 	$(STYLEGEN) sparse --data $(DATA) --out $(SPARSE)
@@ -154,7 +158,7 @@ $(SPARSE)/.done: | $(SYN)/synth.json
 
 $(SPN): $(AE) $(SPARSE)/.done
 	$(STYLEGEN) fit-spn --data $(SYN) --data $(DATA) --ae $(AE) --sparse $(SPARSE) --out $@ \
-		--profile $(PROFILE) --seed $(SEED) $(SIZE_OF)
+		--profile $(PROFILE) --seed $(SEED) $(SIZE_OF) $(SPN_ARGS)
 
 $(SHARDS)/manifest.json: $(AE) $(SPN)
 	$(STYLEGEN) render --data $(SYN) --labels all --style-data $(DATA) --ae $(AE) \
