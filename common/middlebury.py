@@ -12,7 +12,8 @@ both photos resized by one factor s (cv2.INTER_AREA) so that they cover ``size``
 camera at the world origin, view 1 the right one at (B, 0, 0) mm with the same orientation (world->camera
 extrinsic ``[I | (-B, 0, 0)]``). GT depth: ``depths/00000000.pfm`` from the disparity at full size, resized by
 nearest neighbour; ``depths/00000001.pfm`` the left GT points splatted into the right view (z-buffered,
-nearest pixel; holes 0 = no GT). Depth ranges from each view's GT (:func:`common.view_selection.range_camera`),
+nearest pixel; holes 0 = no GT); ``gt/points.ply`` the left view's GT points with their colours (the GT
+cloud `trainer evaluate` compares fused clouds with, e.g. at ``--tau``). Depth ranges from each view's GT (:func:`common.view_selection.range_camera`),
 pair.txt each view the other's source (score over the left GT points), ``lists/{train,val,test}.txt`` the
 scene (as ``trainer prepare`` writes photos: one pool). The scene is built beside its final name and renamed.
 
@@ -28,7 +29,16 @@ import cv2
 import numpy as np
 import typer
 
-from common.io import Camera, PairEntry, write_cam, write_image, write_pair, write_pfm, write_text_atomic
+from common.io import (
+    Camera,
+    PairEntry,
+    write_cam,
+    write_image,
+    write_pair,
+    write_pfm,
+    write_ply,
+    write_text_atomic,
+)
 from common.view_selection import angle_score, range_camera
 
 SCENE = "motorcycle"
@@ -95,6 +105,13 @@ def splat_depth(depth: np.ndarray, k_from: np.ndarray, k_to: np.ndarray, to_from
     return np.where(np.isfinite(out), out, 0.0).reshape(h, w).astype(np.float32)
 
 
+def left_points(depth: np.ndarray, k_left: np.ndarray) -> np.ndarray:
+    """(N, 3) world points (mm; the left camera's frame) of the left view's valid GT pixels, row-major order."""
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u].astype(np.float64)
+    return (np.linalg.inv(k_left) @ np.stack([u * z, v * z, z])).T
+
+
 def convert(out: str | Path, size: tuple[int, int] = NATIVE_SIZE) -> Path:
     """Write the pair into ``out/motorcycle`` at ``size`` (W, H) (module docstring); returns the scene folder.
     A finished scene is rewritten (it is small); the lists name the scene."""
@@ -121,9 +138,8 @@ def convert(out: str | Path, size: tuple[int, int] = NATIVE_SIZE) -> Path:
         write_pfm(staging / "depths" / f"{view:08d}.pfm", depth)
         c = cam[view]
         write_cam(staging / "cams" / f"{view:08d}_cam.txt", range_camera(c.extrinsic, c.intrinsic, depth[depth > 0]))
-    v, u = np.nonzero(depth0 > 0)
-    z = depth0[v, u].astype(np.float64)
-    points = (np.linalg.inv(cam[0].intrinsic) @ np.stack([u * z, v * z, z])).T
+    points = left_points(depth0, cam[0].intrinsic)
+    write_ply(staging / "gt" / "points.ply", points, _resize(left, scale, (cx, cy), size, nearest=False)[depth0 > 0])
     score = angle_score(points, cam[0].center, cam[1].center)
     write_pair(staging / "pair.txt", [PairEntry(0, (1,), (score,)), PairEntry(1, (0,), (score,))])
     shutil.rmtree(folder, ignore_errors=True)

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 from common.datasets import MVSDataset
 from common.errors import DataError
 from common.fitting_size import fitting_size, nearest_multiple
-from common.io import read_cam, read_image, read_pair, read_pfm
+from common.io import read_cam, read_image, read_pair, read_pfm, read_ply
 from common.middlebury import SCENE, convert
 from stylegen.cli import app
 from stylegen.decoder import load_autoencoder
@@ -80,6 +80,12 @@ def test_small_scene_is_a_scaled_crop_that_the_dataset_reads(small_root: Path) -
     assert 0.8 < float(mask.mean()) < 1.0
     valid = depth[mask > 0]
     assert float(valid.min()) >= cam.depth_min and float(valid.max()) <= cam.depth_max
+    cloud = read_ply(small_root / SCENE / "gt" / "points.ply")
+    gt = read_pfm(small_root / SCENE / "depths" / "00000000.pfm")
+    assert len(cloud.xyz) == int((gt > 0).sum())
+    pix = cam.intrinsic @ cloud.xyz.T  # the GT cloud, seen from the left camera, lands on its own depth map
+    u, v = np.rint(pix[0] / pix[2]).astype(int), np.rint(pix[1] / pix[2]).astype(int)
+    assert np.allclose(gt[v, u], pix[2], rtol=1e-5)
 
 
 def test_fitting_size_rounds_each_side_to_the_nearest_multiple_of_32(native_root: Path) -> None:
