@@ -20,6 +20,7 @@ from common.errors import refuse_bad_input
 from common.options import Layout, bounds_of
 from common.outputs import check_output_dir, check_output_file
 from common.profiles import Command, profile_values, shown_value
+from stylegen.decoder import DecoderKind
 from stylegen.fit_ae import AESettings
 from stylegen.fit_spn import SPNSettings
 from stylegen.render import RenderOptions
@@ -96,6 +97,11 @@ def fit_ae(
         None, help="torchvision VGG19 weights (vgg19-dcbb9e9d.pth); default the torch hub cache's, else RANDOM."
     ),
     profile: str | None = profile_option("fit-ae"),
+    decoder: DecoderKind | None = typer.Option(
+        None,
+        help="Decoder kind: upsample (nearest x2) or unpool (max-unpooling with the content's pooling indices, "
+        f"PhotoWCT: keeps edges) ({_defaults('fit-ae', 'decoder', AE.decoder)}).",
+    ),
     steps_per_level: int | None = _ae_option("steps_per_level", "Adam steps per level (level 1 is closed form)"),
     crop: int | None = _ae_option("crop", "Square crop side in px"),
     batch: int | None = _ae_option("batch", "Crops per step"),
@@ -126,7 +132,7 @@ def fit_ae(
         settings = AESettings.from_profile(
             profile, list_name=list_name, levels=None if levels is None else parse_levels(levels),
             steps_per_level=steps_per_level, crop=crop, batch=batch, max_images=max_images, held_out=held_out,
-            lr=lr, seed=seed,
+            lr=lr, seed=seed, decoder=decoder,
         )  # fmt: skip
         result = fit_autoencoder(data, out, settings, vgg_weights, layout, device, log, force, progress)
     metrics = result.metrics
@@ -136,6 +142,7 @@ def fit_ae(
     psnr = ", ".join(f"level {k} {v:.2f}" for k, v in metrics["psnr_db"].items()) or "no decoder"
     typer.echo(
         f"{out}: held-out PSNR (dB) {psnr}; encoder {metrics['encoder_source']}; "
+        f"decoder {metrics.get('decoder_kind', 'upsample')}; "
         f"{metrics['train_images']} training images; {metrics['seconds']} s"
     )
 

@@ -1,8 +1,15 @@
 """STM decoders (one per VGG level), their training (the core of ``stylegen fit-ae``) and AE.pt.
 
 A level-k decoder mirrors the encoder up to relu{k}_1: the same convolutions in reverse order with in/out
-channels swapped, nearest upsampling where the encoder pools, ReLU after every conv but the last (linear,
-RGB out, roughly [0, 1]: clamp at use). Zero padding, as in the encoder. It is built of *stages*: stage j
+channels swapped, an upsampling where the encoder pools, ReLU after every conv but the last (linear,
+RGB out, roughly [0, 1]: clamp at use). The upsampling is the decoder's *kind* (:data:`DECODER_KINDS`,
+recorded in AE.pt; files without the field are "upsample"):
+
+- "upsample": nearest-neighbour x2 (the WCT reference's);
+- "unpool": max-unpooling with the encoder's pooling indices of the image being decoded (PhotoWCT, Li et
+  al. 2018): each value goes back to where its 2x2 window's maximum was, the other three positions are 0
+  and the convolutions after it fill them. It keeps edges where the content had them by design; at
+  stylisation time the indices are the content image's (:func:`content_pool_indices`). Zero padding, as in the encoder. It is built of *stages*: stage j
 (j >= 2) inverts encoder block j's entry, relu{j-1}_1 -> relu{j}_1 (mirror conv of conv{j}_1, upsample, the
 mirrors of conv{j-1}_n .. conv{j-1}_2); stage 1 is the output conv (64 -> 3). So decoder k = stage k +
 decoder k-1, with identical parameter names (``stages.{j}.*``), which is what warm starts use. The mirror
@@ -37,7 +44,7 @@ import math
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -55,6 +62,7 @@ from stylegen.vgg import (
     Encoder,
     EncoderInfo,
     Family,
+    PoolIndices,
     default_weights,
     encoder_block_convs,
     encoder_from_file,
@@ -66,6 +74,9 @@ from stylegen.vgg import (
 
 AE_FORMAT = "sda-mvs/stm-autoencoder"
 AE_VERSION = 2  # 2: the encoder record names its VGG family and input normalisation
+DecoderKind = Literal["upsample", "unpool"]
+DECODER_KINDS: tuple[DecoderKind, ...] = get_args(DecoderKind)
+LEGACY_DECODER_KIND: DecoderKind = "upsample"  # the kind of AE.pt files that do not record one
 STAGE_FRACTION = 0.8
 FEATURE_WEIGHT = 0.1
 JOINT_LR_FACTOR = 0.1
@@ -79,14 +90,30 @@ Log = Callable[[dict[str, Any]], None]
 # ------------------------------------------------------------------------------------------- modules
 
 
+def check_decoder_kind(kind: str) -> DecoderKind:
+    """``kind`` if it is one of :data:`DECODER_KINDS`, else ValueError naming them."""
+    if kind not in DECODER_KINDS:
+        raise ValueError(f"decoder kind must be one of {DECODER_KINDS}, not {kind!r}")
+    return kind  # type: ignore[return-value]
+
+
+def max_unpool(x: torch.Tensor, indices: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Undo a 2x2 stride-2 max pool: (B, C, h, w) values to the (B, C, ``size``) map, each at the flat
+    position ``indices`` (B, C, h, w) gives (:meth:`stylegen.vgg.Encoder.taps_and_pool_indices`), 0
+    elsewhere; channels_last."""
+    return F.max_unpool2d(x, indices, 2, 2, output_size=size).contiguous(memory_format=torch.channels_last)
+
+
 class MirrorStage(nn.Module):
     """Stage ``level`` of a decoder: relu{level}_1 features -> relu{level-1}_1 features (level >= 2),
     or, for level 1, relu1_1 features -> RGB (one linear conv). ``family``: the encoder's VGG family,
-    whose block {level-1} convolutions this stage mirrors."""
+    whose block {level-1} convolutions this stage mirrors; ``kind``: how it undoes the pool (module
+    docstring)."""
 
-    def __init__(self, level: int, family: Family = "vgg19") -> None:
+    def __init__(self, level: int, family: Family = "vgg19", kind: DecoderKind = "upsample") -> None:
         super().__init__()
         self.level = level
+        self.kind = check_decoder_kind(kind)
         c_in, c_out = CHANNELS[level], CHANNELS[level - 1]
         self.first = nn.Conv2d(c_in, c_out, 3, padding=1)
         rest: list[nn.Module] = []
@@ -95,47 +122,92 @@ class MirrorStage(nn.Module):
                 rest += [nn.Conv2d(c_out, c_out, 3, padding=1), nn.ReLU(inplace=True)]
         self.rest = nn.Sequential(*rest)
 
-    def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        """``x`` at this level's resolution; ``size`` (h, w) of the output (the level below's features)."""
+    def forward(self, x: torch.Tensor, size: tuple[int, int], indices: torch.Tensor | None = None) -> torch.Tensor:
+        """``x`` at this level's resolution; ``size`` (h, w) of the output (the level below's features);
+        ``indices``: for "unpool", the encoder's indices of the pool entering block ``level``."""
         x = self.first(x)
         if self.level == 1:
             return x
-        x = F.interpolate(F.relu(x, inplace=True), size=size, mode="nearest")
+        x = F.relu(x, inplace=True)
+        if self.kind == "unpool":
+            if indices is None:
+                raise ValueError(f"an unpooling decoder stage {self.level} needs the encoder's pooling indices")
+            x = max_unpool(x, indices, size)
+        else:
+            x = F.interpolate(x, size=size, mode="nearest")
         return self.rest(x)
 
 
 class Decoder(nn.Module):
     """relu{level}_1 features (B, C, h, w) of a ``family`` encoder -> RGB (B, 3, H, W), roughly [0, 1]
-    (unclamped)."""
+    (unclamped). ``kind``: "upsample" or "unpool" (module docstring); the two have the same parameters."""
 
-    def __init__(self, level: int, family: Family = "vgg19") -> None:
+    def __init__(self, level: int, family: Family = "vgg19", kind: DecoderKind = "upsample") -> None:
         super().__init__()
         if level not in VGG_LEVELS:
             raise ValueError(f"decoders exist for levels 1..5, got {level}")
         self.level = level
         self.family = family
-        self.stages = nn.ModuleDict({str(j): MirrorStage(j, family) for j in range(level, 0, -1)})
+        self.kind = check_decoder_kind(kind)
+        self.stages = nn.ModuleDict({str(j): MirrorStage(j, family, kind) for j in range(level, 0, -1)})
         self.to(memory_format=torch.channels_last)
-
-    def forward(self, features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        """Decode to an image of ``size`` (H, W), the size of the image the features came from."""
-        return self.output_conv(self.penultimate(features, size))
-
-    def penultimate(self, features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        """The input of the output conv (stage 1): relu1_1-like features (B, 64, H, W)."""
-        x = features.contiguous(memory_format=torch.channels_last)
-        for j in range(self.level, 1, -1):
-            x = self.stages[str(j)](x, feature_size(size, j - 1))
-        return x
 
     @property
     def output_conv(self) -> nn.Conv2d:
         return self.stages["1"].first
 
+    @property
+    def unpools(self) -> bool:
+        """Whether decoding needs the encoder's pooling indices (blocks 2..level)."""
+        return self.kind == "unpool" and self.level > 1
 
-def new_decoder(level: int, seed: int, family: Family = "vgg19") -> Decoder:
+    def forward(
+        self, features: torch.Tensor, size: tuple[int, int], indices: PoolIndices | None = None
+    ) -> torch.Tensor:
+        """Decode to an image of ``size`` (H, W), the size of the image the features came from;
+        ``indices``: the encoder's pooling indices of that image (blocks 2..level) when :attr:`unpools`."""
+        return self.output_conv(self.penultimate(features, size, indices))
+
+    def penultimate(
+        self, features: torch.Tensor, size: tuple[int, int], indices: PoolIndices | None = None
+    ) -> torch.Tensor:
+        """The input of the output conv (stage 1): relu1_1-like features (B, 64, H, W)."""
+        if self.unpools and (indices is None or any(j not in indices for j in range(2, self.level + 1))):
+            have = "none" if indices is None else sorted(indices)
+            raise ValueError(f"the level {self.level} unpooling decoder needs the encoder's pooling indices of "
+                             f"blocks 2..{self.level} (got {have})")  # fmt: skip
+        x = features.contiguous(memory_format=torch.channels_last)
+        for j in range(self.level, 1, -1):
+            x = self.stages[str(j)](x, feature_size(size, j - 1), None if indices is None else indices.get(j))
+        return x
+
+
+def encode_for(
+    encoder: Encoder, decoder: Decoder, image: torch.Tensor, levels: Iterable[int] | None = None
+) -> tuple[dict[int, torch.Tensor], PoolIndices | None]:
+    """The encoder's taps of ``image`` at ``levels`` (default the decoder's level) and, when ``decoder``
+    unpools, the pooling indices it needs (else None), from one pass."""
+    wanted = (decoder.level,) if levels is None else levels
+    if decoder.unpools:
+        return encoder.taps_and_pool_indices(image, (*wanted, decoder.level))
+    return encoder.taps(image, wanted), None
+
+
+def content_pool_indices(
+    encoder: Encoder, decoders: Mapping[int, Decoder], content: torch.Tensor
+) -> PoolIndices | None:
+    """The pooling indices of ``content`` (B, 3, H, W) that the unpooling ``decoders`` need (blocks 2..
+    their deepest level), None when none of them unpools. The STM decodes every level with the content's
+    indices, so each level's output keeps the content's edges, not those of the level before's output."""
+    deepest = max((d.level for d in decoders.values() if d.unpools), default=0)
+    if deepest == 0:
+        return None
+    return encoder.taps_and_pool_indices(content, (deepest,))[1]
+
+
+def new_decoder(level: int, seed: int, family: Family = "vgg19", kind: DecoderKind = "upsample") -> Decoder:
     """A decoder with He-normal weights (drawn contiguous, seeded by (seed, "decoder", level)) and zero biases."""
-    decoder = Decoder(level, family)
+    decoder = Decoder(level, family, kind)
     gen = seeded_generator(seed, "decoder", level)
     with torch.no_grad():
         for module in decoder.modules():
@@ -212,8 +284,9 @@ def reconstruction_loss(
     """Eq. 8 for a batch (B, 3, H, W): (total, pixel MSE, relative feature MSE); no feature pass if weight 0."""
     size = (image.shape[-2], image.shape[-1])
     with torch.no_grad():
-        target = encoder.encode(image, decoder.level)
-    recon = decoder(target, size)
+        taps, indices = encode_for(encoder, decoder, image)
+    target = taps[decoder.level]
+    recon = decoder(target, size, indices)
     pixel = F.mse_loss(recon, image.contiguous(memory_format=torch.channels_last))
     if feature_weight == 0:
         return pixel, pixel.detach(), torch.zeros_like(pixel)
@@ -225,8 +298,9 @@ def _stage_loss(encoder: Encoder, decoder: Decoder, image: torch.Tensor) -> torc
     """Relative MSE of stage ``level`` regressing relu{level-1}_1 from relu{level}_1."""
     k = decoder.level
     with torch.no_grad():
-        taps = encoder.taps(image, (k - 1, k))
-    out = decoder.stages[str(k)](taps[k], (taps[k - 1].shape[-2], taps[k - 1].shape[-1]))
+        taps, indices = encode_for(encoder, decoder, image, (k - 1, k))
+    out = decoder.stages[str(k)](taps[k], (taps[k - 1].shape[-2], taps[k - 1].shape[-1]),
+                                 None if indices is None else indices[k])  # fmt: skip
     return _relative_mse(out, taps[k - 1])
 
 
@@ -280,7 +354,8 @@ def fit_output_conv(
     for _ in range(batches):
         image = next(stream).to(device)
         size = (image.shape[-2], image.shape[-1])
-        acts = decoder.penultimate(encoder.encode(image, decoder.level), size)
+        taps, indices = encode_for(encoder, decoder, image)
+        acts = decoder.penultimate(taps[decoder.level], size, indices)
         for a, y in zip(acts, image, strict=True):  # one image at a time keeps the patch matrix small
             patches = F.unfold(a.unsqueeze(0), 3, padding=1)[0]  # (64*9, HW), ordered (c, ky, kx) like weights
             xt = torch.cat([patches, torch.ones_like(patches[:1])], dim=0)
@@ -309,6 +384,7 @@ def train_decoders(
     log: Log | None = None,
     progress: bool = False,
     feature_weight: float = FEATURE_WEIGHT,
+    kind: DecoderKind = "upsample",
 ) -> dict[int, Decoder]:
     """Train one decoder per level in ``levels`` (level 0, RGB, needs none and is skipped), lowest first
     so each warm-starts from the one below (see the module docstring for the schedule).
@@ -316,7 +392,8 @@ def train_decoders(
     ``images``: batches (B, 3, h, w) float RGB in [0, 1], a callable or an iterable (e.g.
     :func:`crop_sampler`); ``steps_per_level``: optimiser steps for each level >= 2 (level 1 is closed
     form); ``log`` receives one dict per step (level, phase, step, steps, loss, lr, ...) and one per
-    closed-form fit (phase "lsq", mse). Returns {level: decoder} in eval mode on ``device``.
+    closed-form fit (phase "lsq", mse); ``kind``: the decoders' (module docstring). Returns {level:
+    decoder} in eval mode on ``device``.
     """
     cfg = _Settings(lr, torch.device(device), log, progress, feature_weight)
     encoder = encoder.to(cfg.device)
@@ -324,7 +401,7 @@ def train_decoders(
     decoders: dict[int, Decoder] = {}
     for level in sorted(set(levels) - {RGB_LEVEL}):
         steps = steps_per_level[level] if isinstance(steps_per_level, Mapping) else steps_per_level
-        decoder = new_decoder(level, seed, encoder.family).to(cfg.device)
+        decoder = new_decoder(level, seed, encoder.family, kind).to(cfg.device)
         decoders[level] = _train_level(encoder, decoder, decoders.get(level - 1), stream, steps, cfg)
     return decoders
 
@@ -371,9 +448,12 @@ def reconstruction_psnr(
     for image in images:
         image = image.to(device)
         size = (image.shape[-2], image.shape[-1])
-        taps = encoder.taps(image, decoders)
+        if any(d.unpools for d in decoders.values()):
+            taps, indices = encoder.taps_and_pool_indices(image, decoders)
+        else:
+            taps, indices = encoder.taps(image, decoders), None
         for level, decoder in decoders.items():
-            sums[level] += float((decoder(taps[level], size).clamp(0, 1) - image).square().sum())
+            sums[level] += float((decoder(taps[level], size, indices).clamp(0, 1) - image).square().sum())
         count += image.numel()
     if count == 0:
         raise ValueError("reconstruction_psnr got no images")
@@ -402,10 +482,26 @@ class AutoEncoder:
     def levels(self) -> tuple[int, ...]:
         return tuple(sorted(self.decoders))
 
+    @property
+    def decoder_kind(self) -> DecoderKind:
+        return decoders_kind(self.decoders)
 
-def autoencoder_id(encoder_sha256: str, decoders: Mapping[int, nn.Module]) -> str:
-    """sha256 over the encoder's weight hash and each decoder's (level order)."""
+
+def decoders_kind(decoders: Mapping[int, Decoder]) -> DecoderKind:
+    """The one kind of ``decoders`` ("upsample" when there are none); ValueError if they mix kinds."""
+    kinds = sorted({d.kind for d in decoders.values()})
+    if len(kinds) > 1:
+        raise ValueError(f"decoders of one auto-encoder must be of one kind, got {kinds}")
+    return kinds[0] if kinds else LEGACY_DECODER_KIND
+
+
+def autoencoder_id(encoder_sha256: str, decoders: Mapping[int, Decoder]) -> str:
+    """sha256 over the encoder's weight hash, each decoder's (level order) and the decoders' kind; the
+    "upsample" kind adds nothing, so files written before decoders had kinds keep their id."""
     parts = [encoder_sha256] + [f"{k}:{weights_sha256(decoders[k].state_dict())}" for k in sorted(decoders)]
+    kind = decoders_kind(decoders)
+    if kind != LEGACY_DECODER_KIND:
+        parts.append(f"kind:{kind}")
     return hashlib.sha256("|".join(parts).encode()).hexdigest()
 
 
@@ -434,7 +530,8 @@ def save_autoencoder(
 
     A plain dict: format, version, encoder info, the encoder's state when it is random (rebuilt from the
     seed here and checked against ``encoder_info.sha256``; pretrained weights are found again at load time
-    and checked by sha256), decoder state dicts by level, levels, config, metrics, ae_id.
+    and checked by sha256), decoder state dicts by level, levels, the decoders' kind (one for all),
+    config, metrics, ae_id.
     """
     _check_plain(dict(config), "config")
     _check_plain(dict(metrics), "metrics")
@@ -443,6 +540,7 @@ def save_autoencoder(
         "version": AE_VERSION,
         "encoder_info": encoder_info.to_dict(),
         "levels": sorted(decoders),
+        "decoder_kind": decoders_kind(decoders),
         "decoders": {k: {n: t.detach().cpu().contiguous() for n, t in d.state_dict().items()} for k, d in decoders.items()},
         "config": dict(config),
         "metrics": dict(metrics),
@@ -478,8 +576,9 @@ def load_autoencoder(
 ) -> AutoEncoder:
     """Read AE.pt (see :func:`save_autoencoder`) onto ``device``. A pretrained encoder is loaded from
     ``vgg_weights``, else the recorded path, else its family's default place, and must match the recorded
-    sha256 and normalisation.
-    DataError names the file if it is unreadable, of another format/version, or inconsistent."""
+    sha256 and normalisation. A file without ``decoder_kind`` (written before decoders had kinds) holds
+    "upsample" decoders. DataError names the file if it is unreadable, of another format/version, of an
+    unknown decoder kind, or inconsistent."""
     path = Path(path)
     record = load_torch_safely(path, what="STM auto-encoder file")
     if not isinstance(record, dict) or record.get("format") != AE_FORMAT:
@@ -490,6 +589,7 @@ def load_autoencoder(
         info = EncoderInfo.from_dict(record["encoder_info"])
         levels, states, ae_id = list(record["levels"]), record["decoders"], str(record["ae_id"])
         config, metrics = dict(record["config"]), dict(record["metrics"])
+        kind = check_decoder_kind(record.get("decoder_kind", LEGACY_DECODER_KIND))
     except (KeyError, TypeError, ValueError) as e:
         raise DataError(path, f"auto-encoder file lacks or garbles a field: {e!r}") from None
     if info.source == "random":
@@ -505,7 +605,7 @@ def load_autoencoder(
     for level in levels:
         if level not in VGG_LEVELS or level not in states:
             raise DataError(path, f"level {level!r} has no decoder weights or is not a VGG level (1..5)")
-        decoder = Decoder(level, info.family)
+        decoder = Decoder(level, info.family, kind)
         try:
             decoder.load_state_dict(states[level])
         except RuntimeError as e:

@@ -27,7 +27,14 @@ from common.json_values import canonical_json, same_json
 from common.options import bounded, check_bounds, select_device
 from common.outputs import lock_output_file
 from common.seeding import derive_seed, seeded_rng
-from stylegen.decoder import crop_sampler, load_autoencoder, reconstruction_psnr, save_autoencoder
+from stylegen.decoder import (
+    DecoderKind,
+    check_decoder_kind,
+    crop_sampler,
+    load_autoencoder,
+    reconstruction_psnr,
+    save_autoencoder,
+)
 from stylegen.decoder import train_decoders as run_decoder_training
 from stylegen.options import (
     PURPOSE_CROPS,
@@ -53,7 +60,9 @@ class AESettings:
     optimiser steps of each level >= 2 (level 1 is solved in closed form); crop: square crop side (px, >= 16:
     level 5 features are crop / 16); batch: crops per step; lr: Adam's peak rate; seed: every random choice
     (encoder when random, decoder init, held-out images, crops); max_images: training images drawn from the
-    pool (0: all); held_out: images kept out of training for the PSNR. The defaults are the paper-scale ones
+    pool (0: all); held_out: images kept out of training for the PSNR; decoder: the decoders' kind,
+    "upsample" (nearest) or "unpool" (the encoder's max-pooling indices, PhotoWCT; :mod:`stylegen.decoder`),
+    recorded in AE.pt and used by every consumer. The defaults are the paper-scale ones
     (for a GPU); the profiles' [fit-ae] tables (:mod:`common.profiles`) size them per dataset."""
 
     list_name: str = "train"
@@ -65,6 +74,7 @@ class AESettings:
     seed: int = bounded(0, min=0)
     max_images: int = bounded(1024, min=0)
     held_out: int = bounded(8, min=1)
+    decoder: DecoderKind = "upsample"
 
     @classmethod
     def from_profile(cls, profile: str | None, **given: Any) -> AESettings:
@@ -74,6 +84,7 @@ class AESettings:
     def __post_init__(self) -> None:
         check_bounds(self)
         check_positive(lr=self.lr)
+        check_decoder_kind(self.decoder)
 
 
 def _identity_ae(settings: AESettings, fingerprint: str, encoder: Mapping[str, Any]) -> dict[str, Any]:
@@ -161,6 +172,7 @@ def fit_autoencoder(
             device=torch_device,
             log=lambda record: write({"event": "step", **record}),
             progress=progress,
+            kind=settings.decoder,
         )
         sampler = crop_sampler(
             held, (settings.crop, settings.crop), settings.batch, derive_seed(settings.seed, PURPOSE_EVAL)
@@ -171,6 +183,7 @@ def fit_autoencoder(
             "train_images": len(train),
             "held_out_images": len(held),
             "encoder_source": info.source,
+            "decoder_kind": settings.decoder,
             "seconds": round(time.perf_counter() - start, 1),
         }
         write({"event": "metrics", **metrics})

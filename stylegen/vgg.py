@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Literal, get_args
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from common.errors import DataError
@@ -46,6 +47,8 @@ from common.errors import DataError
 RGB_LEVEL = 0
 VGG_LEVELS = (1, 2, 3, 4, 5)
 CHANNELS = {0: 3, 1: 64, 2: 128, 3: 256, 4: 512, 5: 512}
+# Max-pooling indices by the block the pool enters (2..5): see Encoder.taps_and_pool_indices.
+PoolIndices = dict[int, torch.Tensor]
 
 Family = Literal["vgg16", "vgg19"]
 FAMILIES: tuple[Family, ...] = get_args(Family)
@@ -154,6 +157,20 @@ class Encoder(nn.Module):
 
         Level 0 is the image itself. Deeper layers than the deepest level asked for are not run.
         """
+        return self._run(image, levels, None)
+
+    def taps_and_pool_indices(
+        self, image: torch.Tensor, levels: Iterable[int]
+    ) -> tuple[dict[int, torch.Tensor], PoolIndices]:
+        """:meth:`taps` and, from the same pass, the max-pooling indices of every pool run: {j: indices}
+        for the pool entering block j (2 .. the deepest level asked for), (B, CHANNELS[j-1], h_j, w_j)
+        int64, each the flat position ``y * w + x`` of its 2x2 window's maximum in the (h, w) map pooled
+        (``F.max_pool2d(..., return_indices=True)``'s convention, what ``F.max_unpool2d`` takes)."""
+        indices: PoolIndices = {}
+        return self._run(image, levels, indices), indices
+
+    def _run(self, image: torch.Tensor, levels: Iterable[int], indices: PoolIndices | None) -> dict[int, torch.Tensor]:
+        """The pass of :meth:`taps`; pooling indices are put into ``indices`` when it is a dict."""
         wanted = sorted(set(levels))
         bad = [k for k in wanted if k not in CHANNELS]
         if bad:
@@ -166,7 +183,13 @@ class Encoder(nn.Module):
             return out
         stops = {self.tap_index[k]: k for k in deep}
         x = self.normalisation.apply(image).contiguous(memory_format=torch.channels_last)
+        block = 1
         for i, layer in enumerate(self.features[: max(stops) + 1]):
+            if isinstance(layer, nn.MaxPool2d):
+                block += 1
+                if indices is not None:
+                    x, indices[block] = F.max_pool2d(x, 2, 2, return_indices=True)
+                    continue
             x = layer(x)
             if i in stops:
                 out[stops[i]] = x
