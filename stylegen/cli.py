@@ -99,8 +99,9 @@ def fit_ae(
     profile: str | None = profile_option("fit-ae"),
     decoder: DecoderKind | None = typer.Option(
         None,
-        help="Decoder kind: upsample (nearest x2) or unpool (max-unpooling with the content's pooling indices, "
-        f"PhotoWCT: keeps edges) ({_defaults('fit-ae', 'decoder', AE.decoder)}).",
+        help="Decoder kind: upsample (nearest x2), unpool (max-unpooling with the content's pooling indices, "
+        "PhotoWCT) or wavelet (Haar pooling, the content's high-frequency bands as skips, WCT2) "
+        f"({_defaults('fit-ae', 'decoder', AE.decoder)}).",
     ),
     steps_per_level: int | None = _ae_option("steps_per_level", "Adam steps per level (level 1 is closed form)"),
     crop: int | None = _ae_option("crop", "Square crop side in px"),

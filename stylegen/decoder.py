@@ -8,8 +8,14 @@ recorded in AE.pt; files without the field are "upsample"):
 - "upsample": nearest-neighbour x2 (the WCT reference's);
 - "unpool": max-unpooling with the encoder's pooling indices of the image being decoded (PhotoWCT, Li et
   al. 2018): each value goes back to where its 2x2 window's maximum was, the other three positions are 0
-  and the convolutions after it fill them. It keeps edges where the content had them by design; at
-  stylisation time the indices are the content image's (:func:`content_pool_indices`). Zero padding, as in the encoder. It is built of *stages*: stage j
+  and the convolutions after it fill them. It keeps edges where the content had them by design;
+- "wavelet": WCT2-style (Yoo et al. 2019): the encoder pools with the Haar LL band (the window mean,
+  :mod:`stylegen.wavelet`) instead of the maximum (:data:`ENCODER_POOLING`; the pretrained convolutions
+  are kept as they are), and the decoder inverts the Haar transform from its estimate of LL and the
+  image's own high-frequency bands (LH, HL, HH), so the detail the pool removed comes back exactly.
+
+The skips (indices or bands) are the encoder's of the image decoded; at stylisation time the content
+image's (:func:`content_skips`). Zero padding, as in the encoder. It is built of *stages*: stage j
 (j >= 2) inverts encoder block j's entry, relu{j-1}_1 -> relu{j}_1 (mirror conv of conv{j}_1, upsample, the
 mirrors of conv{j-1}_n .. conv{j-1}_2); stage 1 is the output conv (64 -> 3). So decoder k = stage k +
 decoder k-1, with identical parameter names (``stages.{j}.*``), which is what warm starts use. The mirror
@@ -62,7 +68,8 @@ from stylegen.vgg import (
     Encoder,
     EncoderInfo,
     Family,
-    PoolIndices,
+    Pooling,
+    PoolSkips,
     default_weights,
     encoder_block_convs,
     encoder_from_file,
@@ -71,12 +78,15 @@ from stylegen.vgg import (
     random_encoder,
     weights_sha256,
 )
+from stylegen.wavelet import haar_unpool
 
 AE_FORMAT = "sda-mvs/stm-autoencoder"
 AE_VERSION = 2  # 2: the encoder record names its VGG family and input normalisation
-DecoderKind = Literal["upsample", "unpool"]
+DecoderKind = Literal["upsample", "unpool", "wavelet"]
 DECODER_KINDS: tuple[DecoderKind, ...] = get_args(DecoderKind)
 LEGACY_DECODER_KIND: DecoderKind = "upsample"  # the kind of AE.pt files that do not record one
+# The encoder pooling each kind is trained and used with.
+ENCODER_POOLING: dict[DecoderKind, Pooling] = {"upsample": "max", "unpool": "max", "wavelet": "haar"}
 STAGE_FRACTION = 0.8
 FEATURE_WEIGHT = 0.1
 JOINT_LR_FACTOR = 0.1
@@ -99,7 +109,7 @@ def check_decoder_kind(kind: str) -> DecoderKind:
 
 def max_unpool(x: torch.Tensor, indices: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """Undo a 2x2 stride-2 max pool: (B, C, h, w) values to the (B, C, ``size``) map, each at the flat
-    position ``indices`` (B, C, h, w) gives (:meth:`stylegen.vgg.Encoder.taps_and_pool_indices`), 0
+    position ``indices`` (B, C, h, w) gives (:meth:`stylegen.vgg.Encoder.taps_and_skips`), 0
     elsewhere; channels_last."""
     return F.max_unpool2d(x, indices, 2, 2, output_size=size).contiguous(memory_format=torch.channels_last)
 
@@ -122,19 +132,22 @@ class MirrorStage(nn.Module):
                 rest += [nn.Conv2d(c_out, c_out, 3, padding=1), nn.ReLU(inplace=True)]
         self.rest = nn.Sequential(*rest)
 
-    def forward(self, x: torch.Tensor, size: tuple[int, int], indices: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, size: tuple[int, int], skip: torch.Tensor | None = None) -> torch.Tensor:
         """``x`` at this level's resolution; ``size`` (h, w) of the output (the level below's features);
-        ``indices``: for "unpool", the encoder's indices of the pool entering block ``level``."""
+        ``skip``: for "unpool" / "wavelet", the encoder's skip of the pool entering block ``level``
+        (:meth:`stylegen.vgg.Encoder.taps_and_skips`)."""
         x = self.first(x)
         if self.level == 1:
             return x
         x = F.relu(x, inplace=True)
-        if self.kind == "unpool":
-            if indices is None:
-                raise ValueError(f"an unpooling decoder stage {self.level} needs the encoder's pooling indices")
-            x = max_unpool(x, indices, size)
-        else:
+        if self.kind == "upsample":
             x = F.interpolate(x, size=size, mode="nearest")
+        elif skip is None:
+            raise ValueError(f"a {self.kind} decoder stage {self.level} needs the encoder's pooling skips")
+        elif self.kind == "unpool":
+            x = max_unpool(x, skip, size)
+        else:
+            x = haar_unpool(x, skip, size)
         return self.rest(x)
 
 
@@ -157,52 +170,55 @@ class Decoder(nn.Module):
         return self.stages["1"].first
 
     @property
-    def unpools(self) -> bool:
-        """Whether decoding needs the encoder's pooling indices (blocks 2..level)."""
-        return self.kind == "unpool" and self.level > 1
+    def needs_skips(self) -> bool:
+        """Whether decoding needs the encoder's pooling skips (blocks 2..level)."""
+        return self.kind != "upsample" and self.level > 1
 
-    def forward(
-        self, features: torch.Tensor, size: tuple[int, int], indices: PoolIndices | None = None
-    ) -> torch.Tensor:
+    def forward(self, features: torch.Tensor, size: tuple[int, int], skips: PoolSkips | None = None) -> torch.Tensor:
         """Decode to an image of ``size`` (H, W), the size of the image the features came from;
-        ``indices``: the encoder's pooling indices of that image (blocks 2..level) when :attr:`unpools`."""
-        return self.output_conv(self.penultimate(features, size, indices))
+        ``skips``: the encoder's pooling skips of that image (blocks 2..level) when :attr:`needs_skips`."""
+        return self.output_conv(self.penultimate(features, size, skips))
 
     def penultimate(
-        self, features: torch.Tensor, size: tuple[int, int], indices: PoolIndices | None = None
+        self, features: torch.Tensor, size: tuple[int, int], skips: PoolSkips | None = None
     ) -> torch.Tensor:
         """The input of the output conv (stage 1): relu1_1-like features (B, 64, H, W)."""
-        if self.unpools and (indices is None or any(j not in indices for j in range(2, self.level + 1))):
-            have = "none" if indices is None else sorted(indices)
-            raise ValueError(f"the level {self.level} unpooling decoder needs the encoder's pooling indices of "
+        if self.needs_skips and (skips is None or any(j not in skips for j in range(2, self.level + 1))):
+            have = "none" if skips is None else sorted(skips)
+            raise ValueError(f"the level {self.level} {self.kind} decoder needs the encoder's pooling skips of "
                              f"blocks 2..{self.level} (got {have})")  # fmt: skip
         x = features.contiguous(memory_format=torch.channels_last)
         for j in range(self.level, 1, -1):
-            x = self.stages[str(j)](x, feature_size(size, j - 1), None if indices is None else indices.get(j))
+            x = self.stages[str(j)](x, feature_size(size, j - 1), None if skips is None else skips.get(j))
         return x
+
+
+def check_pairing(encoder: Encoder, kind: DecoderKind) -> None:
+    """ValueError unless ``encoder`` pools as decoders of ``kind`` need (:data:`ENCODER_POOLING`)."""
+    if encoder.pooling != ENCODER_POOLING[kind]:
+        raise ValueError(f"{kind} decoders need an encoder with {ENCODER_POOLING[kind]} pooling, "
+                         f"this one pools with {encoder.pooling}")  # fmt: skip
 
 
 def encode_for(
     encoder: Encoder, decoder: Decoder, image: torch.Tensor, levels: Iterable[int] | None = None
-) -> tuple[dict[int, torch.Tensor], PoolIndices | None]:
+) -> tuple[dict[int, torch.Tensor], PoolSkips | None]:
     """The encoder's taps of ``image`` at ``levels`` (default the decoder's level) and, when ``decoder``
-    unpools, the pooling indices it needs (else None), from one pass."""
+    needs them, the pooling skips (else None), from one pass."""
     wanted = (decoder.level,) if levels is None else levels
-    if decoder.unpools:
-        return encoder.taps_and_pool_indices(image, (*wanted, decoder.level))
+    if decoder.needs_skips:
+        return encoder.taps_and_skips(image, (*wanted, decoder.level))
     return encoder.taps(image, wanted), None
 
 
-def content_pool_indices(
-    encoder: Encoder, decoders: Mapping[int, Decoder], content: torch.Tensor
-) -> PoolIndices | None:
-    """The pooling indices of ``content`` (B, 3, H, W) that the unpooling ``decoders`` need (blocks 2..
-    their deepest level), None when none of them unpools. The STM decodes every level with the content's
-    indices, so each level's output keeps the content's edges, not those of the level before's output."""
-    deepest = max((d.level for d in decoders.values() if d.unpools), default=0)
+def content_skips(encoder: Encoder, decoders: Mapping[int, Decoder], content: torch.Tensor) -> PoolSkips | None:
+    """The pooling skips of ``content`` (B, 3, H, W) that ``decoders`` need (blocks 2.. their deepest
+    level), None when none needs any. The STM decodes every level with the content's skips, so each
+    level's output keeps the content's edges, not those of the level before's output."""
+    deepest = max((d.level for d in decoders.values() if d.needs_skips), default=0)
     if deepest == 0:
         return None
-    return encoder.taps_and_pool_indices(content, (deepest,))[1]
+    return encoder.taps_and_skips(content, (deepest,))[1]
 
 
 def new_decoder(level: int, seed: int, family: Family = "vgg19", kind: DecoderKind = "upsample") -> Decoder:
@@ -284,9 +300,9 @@ def reconstruction_loss(
     """Eq. 8 for a batch (B, 3, H, W): (total, pixel MSE, relative feature MSE); no feature pass if weight 0."""
     size = (image.shape[-2], image.shape[-1])
     with torch.no_grad():
-        taps, indices = encode_for(encoder, decoder, image)
+        taps, skips = encode_for(encoder, decoder, image)
     target = taps[decoder.level]
-    recon = decoder(target, size, indices)
+    recon = decoder(target, size, skips)
     pixel = F.mse_loss(recon, image.contiguous(memory_format=torch.channels_last))
     if feature_weight == 0:
         return pixel, pixel.detach(), torch.zeros_like(pixel)
@@ -298,9 +314,9 @@ def _stage_loss(encoder: Encoder, decoder: Decoder, image: torch.Tensor) -> torc
     """Relative MSE of stage ``level`` regressing relu{level-1}_1 from relu{level}_1."""
     k = decoder.level
     with torch.no_grad():
-        taps, indices = encode_for(encoder, decoder, image, (k - 1, k))
+        taps, skips = encode_for(encoder, decoder, image, (k - 1, k))
     out = decoder.stages[str(k)](taps[k], (taps[k - 1].shape[-2], taps[k - 1].shape[-1]),
-                                 None if indices is None else indices[k])  # fmt: skip
+                                 None if skips is None else skips[k])  # fmt: skip
     return _relative_mse(out, taps[k - 1])
 
 
@@ -354,8 +370,8 @@ def fit_output_conv(
     for _ in range(batches):
         image = next(stream).to(device)
         size = (image.shape[-2], image.shape[-1])
-        taps, indices = encode_for(encoder, decoder, image)
-        acts = decoder.penultimate(taps[decoder.level], size, indices)
+        taps, skips = encode_for(encoder, decoder, image)
+        acts = decoder.penultimate(taps[decoder.level], size, skips)
         for a, y in zip(acts, image, strict=True):  # one image at a time keeps the patch matrix small
             patches = F.unfold(a.unsqueeze(0), 3, padding=1)[0]  # (64*9, HW), ordered (c, ky, kx) like weights
             xt = torch.cat([patches, torch.ones_like(patches[:1])], dim=0)
@@ -392,9 +408,10 @@ def train_decoders(
     ``images``: batches (B, 3, h, w) float RGB in [0, 1], a callable or an iterable (e.g.
     :func:`crop_sampler`); ``steps_per_level``: optimiser steps for each level >= 2 (level 1 is closed
     form); ``log`` receives one dict per step (level, phase, step, steps, loss, lr, ...) and one per
-    closed-form fit (phase "lsq", mse); ``kind``: the decoders' (module docstring). Returns {level:
-    decoder} in eval mode on ``device``.
+    closed-form fit (phase "lsq", mse); ``kind``: the decoders' (module docstring; ``encoder`` must pool
+    as it needs, :func:`check_pairing`). Returns {level: decoder} in eval mode on ``device``.
     """
+    check_pairing(encoder, kind)
     cfg = _Settings(lr, torch.device(device), log, progress, feature_weight)
     encoder = encoder.to(cfg.device)
     stream = batch_stream(images)
@@ -448,12 +465,12 @@ def reconstruction_psnr(
     for image in images:
         image = image.to(device)
         size = (image.shape[-2], image.shape[-1])
-        if any(d.unpools for d in decoders.values()):
-            taps, indices = encoder.taps_and_pool_indices(image, decoders)
+        if any(d.needs_skips for d in decoders.values()):
+            taps, skips = encoder.taps_and_skips(image, decoders)
         else:
-            taps, indices = encoder.taps(image, decoders), None
+            taps, skips = encoder.taps(image, decoders), None
         for level, decoder in decoders.items():
-            sums[level] += float((decoder(taps[level], size, indices).clamp(0, 1) - image).square().sum())
+            sums[level] += float((decoder(taps[level], size, skips).clamp(0, 1) - image).square().sum())
         count += image.numel()
     if count == 0:
         raise ValueError("reconstruction_psnr got no images")
@@ -576,8 +593,8 @@ def load_autoencoder(
 ) -> AutoEncoder:
     """Read AE.pt (see :func:`save_autoencoder`) onto ``device``. A pretrained encoder is loaded from
     ``vgg_weights``, else the recorded path, else its family's default place, and must match the recorded
-    sha256 and normalisation. A file without ``decoder_kind`` (written before decoders had kinds) holds
-    "upsample" decoders. DataError names the file if it is unreadable, of another format/version, of an
+    sha256 and normalisation, and pools as the decoders' kind needs (:data:`ENCODER_POOLING`). A file
+    without ``decoder_kind`` (written before decoders had kinds) holds "upsample" decoders. DataError names the file if it is unreadable, of another format/version, of an
     unknown decoder kind, or inconsistent."""
     path = Path(path)
     record = load_torch_safely(path, what="STM auto-encoder file")
@@ -613,4 +630,5 @@ def load_autoencoder(
         decoders[level] = decoder.requires_grad_(False).eval().to(device)
     if autoencoder_id(info.sha256, decoders) != ae_id:
         raise DataError(path, "weights do not match the recorded ae_id (corrupt or edited file)")
+    encoder.pooling = ENCODER_POOLING[kind]
     return AutoEncoder(encoder.to(device), info, decoders, ae_id, config, metrics)

@@ -28,6 +28,7 @@ from common.options import bounded, check_bounds, select_device
 from common.outputs import lock_output_file
 from common.seeding import derive_seed, seeded_rng
 from stylegen.decoder import (
+    ENCODER_POOLING,
     DecoderKind,
     check_decoder_kind,
     crop_sampler,
@@ -61,8 +62,9 @@ class AESettings:
     level 5 features are crop / 16); batch: crops per step; lr: Adam's peak rate; seed: every random choice
     (encoder when random, decoder init, held-out images, crops); max_images: training images drawn from the
     pool (0: all); held_out: images kept out of training for the PSNR; decoder: the decoders' kind,
-    "upsample" (nearest) or "unpool" (the encoder's max-pooling indices, PhotoWCT; :mod:`stylegen.decoder`),
-    recorded in AE.pt and used by every consumer. The defaults are the paper-scale ones
+    "upsample" (nearest), "unpool" (the encoder's max-pooling indices, PhotoWCT) or "wavelet" (Haar
+    pooling, the content's high-frequency bands as skips, WCT2) (:mod:`stylegen.decoder`), recorded in
+    AE.pt and used by every consumer. The defaults are the paper-scale ones
     (for a GPU); the profiles' [fit-ae] tables (:mod:`common.profiles`) size them per dataset."""
 
     list_name: str = "train"
@@ -150,6 +152,7 @@ def fit_autoencoder(
     pairs = {scene: dataset.pairs(scene) for scene in dataset.scenes}
     vgg_path = None if vgg_weights is None else Path(vgg_weights).resolve()
     encoder, info = load_encoder(vgg_path, settings.seed)
+    encoder.pooling = ENCODER_POOLING[settings.decoder]
     identity = _identity_ae(settings, dataset.fingerprint(), info.to_dict())
     if not force and (metrics := _reusable_ae(out, identity, vgg_path)) is not None:
         return FitOutcome(out, True, metrics)

@@ -40,7 +40,7 @@ from common.json_values import same_json
 from common.options import bounded, check_bounds, select_device
 from common.seeding import derive_seed, seeded_rng
 from common.units import unit_id
-from stylegen.decoder import Decoder, content_pool_indices, load_autoencoder
+from stylegen.decoder import Decoder, content_skips, load_autoencoder
 from stylegen.options import (
     PURPOSE_HELD_OUT,
     PURPOSE_INIT,
@@ -103,13 +103,13 @@ class SPNSettings:
 def reconstruct(encoder: Encoder, decoders: Mapping[int, Decoder], image: torch.Tensor) -> torch.Tensor:
     """The SPN's training input x = Dec(F(I)): ``image`` (B, 3, H, W) in [0, 1] through every decoder's level,
     deepest first, each level encoding the previous level's output (as ``wct.stylize`` with alpha = 0: the
-    same chain without the transform, unpooling decoders with the image's pooling indices); intermediate
+    same chain without the transform, the image's own pooling skips); intermediate
     results unclamped, the result clamped to [0, 1]."""
     size = (image.shape[-2], image.shape[-1])
-    indices = content_pool_indices(encoder, decoders, image)
+    skips = content_skips(encoder, decoders, image)
     x = image
     for level in sorted(decoders, reverse=True):
-        x = decoders[level](encoder.encode(x, level), size, indices)
+        x = decoders[level](encoder.encode(x, level), size, skips)
     return x.clamp(0.0, 1.0)
 
 

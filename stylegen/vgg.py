@@ -43,12 +43,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from common.errors import DataError
+from stylegen.wavelet import haar_pool
 
 RGB_LEVEL = 0
 VGG_LEVELS = (1, 2, 3, 4, 5)
 CHANNELS = {0: 3, 1: 64, 2: 128, 3: 256, 4: 512, 5: 512}
-# Max-pooling indices by the block the pool enters (2..5): see Encoder.taps_and_pool_indices.
-PoolIndices = dict[int, torch.Tensor]
+# What the encoder's pools leave for a decoder, by the block the pool enters (2..5): Encoder.taps_and_skips.
+PoolSkips = dict[int, torch.Tensor]
+Pooling = Literal["max", "haar"]
+POOLINGS: tuple[Pooling, ...] = get_args(Pooling)
 
 Family = Literal["vgg16", "vgg19"]
 FAMILIES: tuple[Family, ...] = get_args(Family)
@@ -127,19 +130,25 @@ def feature_size(size: tuple[int, int], level: int) -> tuple[int, int]:
 class Encoder(nn.Module):
     """Frozen VGG (``family``) up to relu5_1. ``encode`` gives one level, ``taps`` several from one pass.
 
-    ``normalisation`` names an entry of :data:`NORMALISATIONS`. Parameters never require grad and the
+    ``normalisation`` names an entry of :data:`NORMALISATIONS`. ``pooling``: "max" (the VGG's own, 2x2
+    stride 2) or "haar" (the Haar LL band, the window mean: :mod:`stylegen.wavelet`, for WCT2-style
+    decoders); a plain attribute, set by whoever pairs the encoder with its decoders (AE.pt records the
+    decoders' kind, which implies it). Parameters never require grad and the
     module stays in eval mode, but gradients do flow to the input (the decoders' feature loss needs them).
     Activations are kept channels_last (faster convolutions on CPU with oneDNN, and on CUDA); results are
     ordinary (B, C, h, w) tensors.
     """
 
-    def __init__(self, family: Family = "vgg19", normalisation: str = "imagenet") -> None:
+    def __init__(self, family: Family = "vgg19", normalisation: str = "imagenet", pooling: Pooling = "max") -> None:
         super().__init__()
         if family not in FAMILIES:
             raise ValueError(f"VGG family must be one of {FAMILIES}, not {family!r}")
         if normalisation not in NORMALISATIONS:
             raise ValueError(f"input normalisation must be one of {list(NORMALISATIONS)}, not {normalisation!r}")
+        if pooling not in POOLINGS:
+            raise ValueError(f"pooling must be one of {POOLINGS}, not {pooling!r}")
         self.family: Family = family
+        self.pooling: Pooling = pooling
         self.normalisation = NORMALISATIONS[normalisation]
         layers, relus = vgg_layers(encoder_block_convs(family))
         self.tap_index = {level: relus[(level, 1)] for level in VGG_LEVELS}
@@ -159,18 +168,18 @@ class Encoder(nn.Module):
         """
         return self._run(image, levels, None)
 
-    def taps_and_pool_indices(
-        self, image: torch.Tensor, levels: Iterable[int]
-    ) -> tuple[dict[int, torch.Tensor], PoolIndices]:
-        """:meth:`taps` and, from the same pass, the max-pooling indices of every pool run: {j: indices}
-        for the pool entering block j (2 .. the deepest level asked for), (B, CHANNELS[j-1], h_j, w_j)
-        int64, each the flat position ``y * w + x`` of its 2x2 window's maximum in the (h, w) map pooled
-        (``F.max_pool2d(..., return_indices=True)``'s convention, what ``F.max_unpool2d`` takes)."""
-        indices: PoolIndices = {}
-        return self._run(image, levels, indices), indices
+    def taps_and_skips(self, image: torch.Tensor, levels: Iterable[int]) -> tuple[dict[int, torch.Tensor], PoolSkips]:
+        """:meth:`taps` and, from the same pass, what every pool run leaves for a decoder: {j: skip} for
+        the pool entering block j (2 .. the deepest level asked for), of the (B, C, h, w) map it pools
+        (C = CHANNELS[j-1]). Max pooling: the indices (B, C, h // 2, w // 2) int64, each the flat position
+        ``y * w + x`` of its 2x2 window's maximum (``F.max_pool2d(..., return_indices=True)``'s
+        convention, what ``F.max_unpool2d`` takes). Haar pooling: the high-frequency bands
+        (3, B, C, h // 2, w // 2), LH, HL, HH (:func:`stylegen.wavelet.haar_pool`)."""
+        skips: PoolSkips = {}
+        return self._run(image, levels, skips), skips
 
-    def _run(self, image: torch.Tensor, levels: Iterable[int], indices: PoolIndices | None) -> dict[int, torch.Tensor]:
-        """The pass of :meth:`taps`; pooling indices are put into ``indices`` when it is a dict."""
+    def _run(self, image: torch.Tensor, levels: Iterable[int], skips: PoolSkips | None) -> dict[int, torch.Tensor]:
+        """The pass of :meth:`taps`; the pools' skips are put into ``skips`` when it is a dict."""
         wanted = sorted(set(levels))
         bad = [k for k in wanted if k not in CHANNELS]
         if bad:
@@ -187,8 +196,13 @@ class Encoder(nn.Module):
         for i, layer in enumerate(self.features[: max(stops) + 1]):
             if isinstance(layer, nn.MaxPool2d):
                 block += 1
-                if indices is not None:
-                    x, indices[block] = F.max_pool2d(x, 2, 2, return_indices=True)
+                if self.pooling == "haar":
+                    x, bands = haar_pool(x)
+                    if skips is not None:
+                        skips[block] = bands
+                    continue
+                if skips is not None:
+                    x, skips[block] = F.max_pool2d(x, 2, 2, return_indices=True)
                     continue
             x = layer(x)
             if i in stops:

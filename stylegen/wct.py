@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import torch
 
 from common.threads import intra_op_threads
-from stylegen.decoder import Decoder, content_pool_indices
+from stylegen.decoder import Decoder, content_skips
 from stylegen.vgg import RGB_LEVEL, Encoder
 
 DEFAULT_EPS = 1e-5
@@ -173,8 +173,8 @@ def stylize(
 
     ``style``: an image (1, 3, Hs, Ws) or :func:`style_taps` of one (covering ``levels``). Levels run in
     the order given (coarse to fine, 5 first, by default); each encodes the previous level's output, applies
-    :func:`transfer` and decodes with ``decoders[level]`` (level 0, raw RGB, needs no decoder); unpooling
-    decoders use the content's pooling indices (:func:`stylegen.decoder.content_pool_indices`). Intermediate
+    :func:`transfer` and decodes with ``decoders[level]`` (level 0, raw RGB, needs no decoder); decoders
+    that need pooling skips use the content's (:func:`stylegen.decoder.content_skips`). Intermediate
     results are not clamped (as in the reference), the final image is. ``content_reg`` per level defaults to
     ``DEFAULT_CONTENT_REG``. Runs under ``torch.inference_mode``.
     """
@@ -185,11 +185,11 @@ def stylize(
     with torch.inference_mode():
         stats = style_taps(encoder, style, levels, eps) if isinstance(style, torch.Tensor) else style
         size = (content.shape[-2], content.shape[-1])
-        indices = content_pool_indices(encoder, {k: decoders[k] for k in levels if k != RGB_LEVEL}, content)
+        skips = content_skips(encoder, {k: decoders[k] for k in levels if k != RGB_LEVEL}, content)
         x = content
         for level in levels:
             if level not in stats:
                 raise ValueError(f"style statistics lack level {level} (have {sorted(stats)})")
             feats = transfer(encoder.encode(x, level), stats[level], alpha, eps, regs[level])
-            x = feats if level == RGB_LEVEL else decoders[level](feats, size, indices)
+            x = feats if level == RGB_LEVEL else decoders[level](feats, size, skips)
         return x.clamp(0.0, 1.0)

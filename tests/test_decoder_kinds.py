@@ -1,4 +1,5 @@
-"""Decoder kinds (stylegen.decoder): the encoder's pooling indices, max-unpooling, training, AE.pt's kind."""
+"""Decoder kinds (stylegen.decoder): the encoder's pooling skips (max-pooling indices, Haar bands), unpooling,
+training, AE.pt's kind."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import torch
 from common.errors import DataError
 from stylegen.decoder import (
     Decoder,
-    content_pool_indices,
+    check_pairing,
+    content_skips,
     crop_sampler,
     load_autoencoder,
     max_unpool,
@@ -22,6 +24,7 @@ from stylegen.decoder import (
 )
 from stylegen.fit_spn import reconstruct
 from stylegen.vgg import Encoder, EncoderInfo, random_encoder, weights_sha256
+from stylegen.wavelet import haar_pool, haar_unpool
 from stylegen.wct import style_taps, stylize, transfer
 
 
@@ -62,7 +65,7 @@ def test_pooling_indices_unpool_exactly_as_a_per_pixel_loop(encoder: Encoder) ->
     image = torch.rand(2, 3, 23, 34)  # odd sizes: the pools floor
     with torch.no_grad():
         plain = encoder.taps(image, (1, 2, 3))
-        taps, indices = encoder.taps_and_pool_indices(image, (1, 2, 3))
+        taps, indices = encoder.taps_and_skips(image, (1, 2, 3))
         maps = _pre_pool_maps(encoder, image)
     assert sorted(indices) == [2, 3]
     for level in (1, 2, 3):  # the indices pass changes no feature
@@ -90,7 +93,7 @@ def test_unpool_stage_puts_its_values_where_the_content_had_its_maxima(encoder: 
         conv.weight.zero_()
         conv.weight[:, :, 1, 1] = torch.eye(64)
         conv.bias.zero_()
-        taps, indices = encoder.taps_and_pool_indices(image, (2,))
+        taps, indices = encoder.taps_and_skips(image, (2,))
         out = stage(taps[2], (16, 20), indices[2])
         m = _pre_pool_maps(encoder, image)[2].numpy()
     _, back = _loop_pool_unpool(m + np.random.default_rng(0).random(m.shape, dtype=np.float32) * 1e-6 * (m == 0))
@@ -104,8 +107,8 @@ def test_unpool_stage_puts_its_values_where_the_content_had_its_maxima(encoder: 
 def test_unpooling_decoders_refuse_missing_indices_and_mixed_kinds(encoder: Encoder) -> None:
     image = torch.rand(1, 3, 16, 16)
     decoder = new_decoder(3, 0, "vgg16", "unpool")
-    feats, indices = encoder.taps_and_pool_indices(image, (3,))
-    with pytest.raises(ValueError, match="pooling indices"):
+    feats, indices = encoder.taps_and_skips(image, (3,))
+    with pytest.raises(ValueError, match="pooling skips"):
         decoder(feats[3], (16, 16))
     with pytest.raises(ValueError, match=r"blocks 2\.\.3 \(got \[2\]\)"):
         decoder(feats[3], (16, 16), {2: indices[2]})
@@ -141,13 +144,13 @@ def test_unpool_training_is_deterministic_and_the_stm_uses_the_contents_indices(
     content, style = held[:1], torch.rand(1, 3, 24, 28)
     out = stylize(encoder, decoders, content, style, (3, 2, 1))
     with torch.inference_mode():  # the chain by hand: every level decodes with the content's indices
-        stats, (_, indices) = style_taps(encoder, style, (3, 2, 1)), encoder.taps_and_pool_indices(content, (3,))
+        stats, (_, indices) = style_taps(encoder, style, (3, 2, 1)), encoder.taps_and_skips(content, (3,))
         x = content
         for level in (3, 2, 1):
             x = decoders[level](transfer(encoder.encode(x, level), stats[level]), (32, 40), indices)
     torch.testing.assert_close(out, x.clamp(0, 1))
-    assert sorted(content_pool_indices(encoder, decoders, content)) == [2, 3]
-    assert content_pool_indices(encoder, upsample, content) is None
+    assert sorted(content_skips(encoder, decoders, content)) == [2, 3]
+    assert content_skips(encoder, upsample, content) is None
     chain = content
     with torch.no_grad():
         for level in (3, 2, 1):
@@ -174,7 +177,7 @@ def test_autoencoder_records_the_decoder_kind(tmp_path: Path, encoder: Encoder) 
     torch.save(record, tmp_path / "edited.pt")
     with pytest.raises(DataError, match="edited.pt.*ae_id"):
         load_autoencoder(tmp_path / "edited.pt")
-    record["decoder_kind"] = "wavelet"
+    record["decoder_kind"] = "bilinear"
     torch.save(record, tmp_path / "unknown.pt")
     with pytest.raises(DataError, match="unknown.pt.*decoder kind"):
         load_autoencoder(tmp_path / "unknown.pt")
@@ -184,3 +187,58 @@ def test_autoencoder_records_the_decoder_kind(tmp_path: Path, encoder: Encoder) 
     torch.save(legacy, tmp_path / "legacy.pt")
     old = load_autoencoder(tmp_path / "legacy.pt")
     assert old.decoder_kind == "upsample" and old.ae_id == legacy["ae_id"]
+
+
+def _loop_haar(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Independent per-window Haar bands in mean units: (LL, (3, ...) LH HL HH) of each 2x2 window (floor)."""
+    b, c, h, w = m.shape
+    ll, bands = np.zeros((b, c, h // 2, w // 2), np.float64), np.zeros((3, b, c, h // 2, w // 2), np.float64)
+    for n, k, y, x in np.ndindex(b, c, h // 2, w // 2):
+        (p, q), (r, s) = m[n, k, 2 * y : 2 * y + 2, 2 * x : 2 * x + 2].astype(np.float64)
+        ll[n, k, y, x] = (p + q + r + s) / 4
+        bands[:, n, k, y, x] = (p + q - r - s) / 4, (p - q + r - s) / 4, (p - q - r + s) / 4
+    return ll, bands
+
+
+def test_haar_pooling_matches_a_per_window_loop_and_inverts_exactly(encoder: Encoder) -> None:
+    m = torch.rand(2, 3, 9, 12, generator=torch.Generator().manual_seed(4))
+    ll, bands = haar_pool(m)
+    want_ll, want_bands = _loop_haar(m.numpy())
+    np.testing.assert_allclose(ll.numpy(), want_ll, atol=1e-6)
+    np.testing.assert_allclose(bands.numpy(), want_bands, atol=1e-6)
+    back = haar_unpool(ll, bands, (9, 12))
+    np.testing.assert_allclose(back[..., :8, :].numpy(), m[..., :8, :].numpy(), atol=1e-6)
+    assert float(back[..., 8, :].abs().max()) == 0.0  # the row the pool dropped
+
+    # a Haar-pooling encoder: block j sees the LL band of the map before, and leaves its bands as skips
+    haar = Encoder("vgg16", pooling="haar")
+    haar.load_state_dict(encoder.state_dict())
+    image = torch.rand(1, 3, 16, 20)
+    with torch.no_grad():
+        taps, skips = haar.taps_and_skips(image, (2,))
+        relu1_2 = haar.features[:4](haar.normalisation.apply(image))
+        want_ll, want_bands = _loop_haar(relu1_2.numpy())
+        np.testing.assert_allclose(skips[2].numpy(), want_bands, rtol=1e-5, atol=1e-4)
+        conv2_1 = haar.features[5:7](torch.from_numpy(want_ll).float())
+        torch.testing.assert_close(taps[2], conv2_1, rtol=1e-4, atol=1e-3)
+        torch.testing.assert_close(haar.taps(image, (2,))[2], taps[2], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="pooling"):
+        Encoder("vgg16", pooling="average")  # type: ignore[arg-type]
+
+
+def test_wavelet_decoders_pair_with_haar_encoders_only(tmp_path: Path, encoder: Encoder) -> None:
+    images = [np.random.default_rng(3).random((32, 32, 3), dtype=np.float32)]
+    with pytest.raises(ValueError, match="wavelet decoders need an encoder with haar pooling"):
+        train_decoders(encoder, crop_sampler(images, (32, 32), 1, seed=0), [1, 2], 2, kind="wavelet")
+    haar = Encoder("vgg16", pooling="haar")
+    haar.load_state_dict(encoder.state_dict())
+    with pytest.raises(ValueError, match="unpool decoders need an encoder with max pooling"):
+        check_pairing(haar, "unpool")
+    decoders = train_decoders(haar, crop_sampler(images, (32, 32), 1, seed=0), [1, 2], 2, kind="wavelet")
+    path = tmp_path / "AE.pt"
+    save_autoencoder(path, EncoderInfo.of(haar, "random", None, 0), decoders, {}, {})
+    ae = load_autoencoder(path)
+    assert ae.decoder_kind == "wavelet" and ae.encoder.pooling == "haar"
+    content, style = torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32)
+    torch.testing.assert_close(stylize(ae.encoder, ae.decoders, content, style, (2, 1)),
+                               stylize(haar, decoders, content, style, (2, 1)))  # fmt: skip
