@@ -1,8 +1,21 @@
 """STM decoders (one per VGG level), their training (the core of ``stylegen fit-ae``) and AE.pt.
 
 A level-k decoder mirrors the encoder up to relu{k}_1: the same convolutions in reverse order with in/out
-channels swapped, nearest upsampling where the encoder pools, ReLU after every conv but the last (linear,
-RGB out, roughly [0, 1]: clamp at use). Zero padding, as in the encoder. It is built of *stages*: stage j
+channels swapped, an upsampling where the encoder pools, ReLU after every conv but the last (linear,
+RGB out, roughly [0, 1]: clamp at use). The upsampling is the decoder's *kind* (:data:`DECODER_KINDS`,
+recorded in AE.pt; files without the field are "upsample"):
+
+- "upsample": nearest-neighbour x2 (the WCT reference's);
+- "unpool": max-unpooling with the encoder's pooling indices of the image being decoded (PhotoWCT, Li et
+  al. 2018): each value goes back to where its 2x2 window's maximum was, the other three positions are 0
+  and the convolutions after it fill them. It keeps edges where the content had them by design;
+- "wavelet": WCT2-style (Yoo et al. 2019): the encoder pools with the Haar LL band (the window mean,
+  :mod:`stylegen.wavelet`) instead of the maximum (:data:`ENCODER_POOLING`; the pretrained convolutions
+  are kept as they are), and the decoder inverts the Haar transform from its estimate of LL and the
+  image's own high-frequency bands (LH, HL, HH), so the detail the pool removed comes back exactly.
+
+The skips (indices or bands) are the encoder's of the image decoded; at stylisation time the content
+image's (:func:`content_skips`). Zero padding, as in the encoder. It is built of *stages*: stage j
 (j >= 2) inverts encoder block j's entry, relu{j-1}_1 -> relu{j}_1 (mirror conv of conv{j}_1, upsample, the
 mirrors of conv{j-1}_n .. conv{j-1}_2); stage 1 is the output conv (64 -> 3). So decoder k = stage k +
 decoder k-1, with identical parameter names (``stages.{j}.*``), which is what warm starts use. The mirror
@@ -37,7 +50,7 @@ import math
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -55,6 +68,8 @@ from stylegen.vgg import (
     Encoder,
     EncoderInfo,
     Family,
+    Pooling,
+    PoolSkips,
     default_weights,
     encoder_block_convs,
     encoder_from_file,
@@ -63,9 +78,15 @@ from stylegen.vgg import (
     random_encoder,
     weights_sha256,
 )
+from stylegen.wavelet import haar_unpool
 
 AE_FORMAT = "sda-mvs/stm-autoencoder"
 AE_VERSION = 2  # 2: the encoder record names its VGG family and input normalisation
+DecoderKind = Literal["upsample", "unpool", "wavelet"]
+DECODER_KINDS: tuple[DecoderKind, ...] = get_args(DecoderKind)
+LEGACY_DECODER_KIND: DecoderKind = "upsample"  # the kind of AE.pt files that do not record one
+# The encoder pooling each kind is trained and used with.
+ENCODER_POOLING: dict[DecoderKind, Pooling] = {"upsample": "max", "unpool": "max", "wavelet": "haar"}
 STAGE_FRACTION = 0.8
 FEATURE_WEIGHT = 0.1
 JOINT_LR_FACTOR = 0.1
@@ -79,14 +100,30 @@ Log = Callable[[dict[str, Any]], None]
 # ------------------------------------------------------------------------------------------- modules
 
 
+def check_decoder_kind(kind: str) -> DecoderKind:
+    """``kind`` if it is one of :data:`DECODER_KINDS`, else ValueError naming them."""
+    if kind not in DECODER_KINDS:
+        raise ValueError(f"decoder kind must be one of {DECODER_KINDS}, not {kind!r}")
+    return kind  # type: ignore[return-value]
+
+
+def max_unpool(x: torch.Tensor, indices: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Undo a 2x2 stride-2 max pool: (B, C, h, w) values to the (B, C, ``size``) map, each at the flat
+    position ``indices`` (B, C, h, w) gives (:meth:`stylegen.vgg.Encoder.taps_and_skips`), 0
+    elsewhere; channels_last."""
+    return F.max_unpool2d(x, indices, 2, 2, output_size=size).contiguous(memory_format=torch.channels_last)
+
+
 class MirrorStage(nn.Module):
     """Stage ``level`` of a decoder: relu{level}_1 features -> relu{level-1}_1 features (level >= 2),
     or, for level 1, relu1_1 features -> RGB (one linear conv). ``family``: the encoder's VGG family,
-    whose block {level-1} convolutions this stage mirrors."""
+    whose block {level-1} convolutions this stage mirrors; ``kind``: how it undoes the pool (module
+    docstring)."""
 
-    def __init__(self, level: int, family: Family = "vgg19") -> None:
+    def __init__(self, level: int, family: Family = "vgg19", kind: DecoderKind = "upsample") -> None:
         super().__init__()
         self.level = level
+        self.kind = check_decoder_kind(kind)
         c_in, c_out = CHANNELS[level], CHANNELS[level - 1]
         self.first = nn.Conv2d(c_in, c_out, 3, padding=1)
         rest: list[nn.Module] = []
@@ -95,47 +132,98 @@ class MirrorStage(nn.Module):
                 rest += [nn.Conv2d(c_out, c_out, 3, padding=1), nn.ReLU(inplace=True)]
         self.rest = nn.Sequential(*rest)
 
-    def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        """``x`` at this level's resolution; ``size`` (h, w) of the output (the level below's features)."""
+    def forward(self, x: torch.Tensor, size: tuple[int, int], skip: torch.Tensor | None = None) -> torch.Tensor:
+        """``x`` at this level's resolution; ``size`` (h, w) of the output (the level below's features);
+        ``skip``: for "unpool" / "wavelet", the encoder's skip of the pool entering block ``level``
+        (:meth:`stylegen.vgg.Encoder.taps_and_skips`)."""
         x = self.first(x)
         if self.level == 1:
             return x
-        x = F.interpolate(F.relu(x, inplace=True), size=size, mode="nearest")
+        x = F.relu(x, inplace=True)
+        if self.kind == "upsample":
+            x = F.interpolate(x, size=size, mode="nearest")
+        elif skip is None:
+            raise ValueError(f"a {self.kind} decoder stage {self.level} needs the encoder's pooling skips")
+        elif self.kind == "unpool":
+            x = max_unpool(x, skip, size)
+        else:
+            x = haar_unpool(x, skip, size)
         return self.rest(x)
 
 
 class Decoder(nn.Module):
     """relu{level}_1 features (B, C, h, w) of a ``family`` encoder -> RGB (B, 3, H, W), roughly [0, 1]
-    (unclamped)."""
+    (unclamped). ``kind``: "upsample" or "unpool" (module docstring); the two have the same parameters."""
 
-    def __init__(self, level: int, family: Family = "vgg19") -> None:
+    def __init__(self, level: int, family: Family = "vgg19", kind: DecoderKind = "upsample") -> None:
         super().__init__()
         if level not in VGG_LEVELS:
             raise ValueError(f"decoders exist for levels 1..5, got {level}")
         self.level = level
         self.family = family
-        self.stages = nn.ModuleDict({str(j): MirrorStage(j, family) for j in range(level, 0, -1)})
+        self.kind = check_decoder_kind(kind)
+        self.stages = nn.ModuleDict({str(j): MirrorStage(j, family, kind) for j in range(level, 0, -1)})
         self.to(memory_format=torch.channels_last)
-
-    def forward(self, features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        """Decode to an image of ``size`` (H, W), the size of the image the features came from."""
-        return self.output_conv(self.penultimate(features, size))
-
-    def penultimate(self, features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        """The input of the output conv (stage 1): relu1_1-like features (B, 64, H, W)."""
-        x = features.contiguous(memory_format=torch.channels_last)
-        for j in range(self.level, 1, -1):
-            x = self.stages[str(j)](x, feature_size(size, j - 1))
-        return x
 
     @property
     def output_conv(self) -> nn.Conv2d:
         return self.stages["1"].first
 
+    @property
+    def needs_skips(self) -> bool:
+        """Whether decoding needs the encoder's pooling skips (blocks 2..level)."""
+        return self.kind != "upsample" and self.level > 1
 
-def new_decoder(level: int, seed: int, family: Family = "vgg19") -> Decoder:
+    def forward(self, features: torch.Tensor, size: tuple[int, int], skips: PoolSkips | None = None) -> torch.Tensor:
+        """Decode to an image of ``size`` (H, W), the size of the image the features came from;
+        ``skips``: the encoder's pooling skips of that image (blocks 2..level) when :attr:`needs_skips`."""
+        return self.output_conv(self.penultimate(features, size, skips))
+
+    def penultimate(
+        self, features: torch.Tensor, size: tuple[int, int], skips: PoolSkips | None = None
+    ) -> torch.Tensor:
+        """The input of the output conv (stage 1): relu1_1-like features (B, 64, H, W)."""
+        if self.needs_skips and (skips is None or any(j not in skips for j in range(2, self.level + 1))):
+            have = "none" if skips is None else sorted(skips)
+            raise ValueError(f"the level {self.level} {self.kind} decoder needs the encoder's pooling skips of "
+                             f"blocks 2..{self.level} (got {have})")  # fmt: skip
+        x = features.contiguous(memory_format=torch.channels_last)
+        for j in range(self.level, 1, -1):
+            x = self.stages[str(j)](x, feature_size(size, j - 1), None if skips is None else skips.get(j))
+        return x
+
+
+def check_pairing(encoder: Encoder, kind: DecoderKind) -> None:
+    """ValueError unless ``encoder`` pools as decoders of ``kind`` need (:data:`ENCODER_POOLING`)."""
+    if encoder.pooling != ENCODER_POOLING[kind]:
+        raise ValueError(f"{kind} decoders need an encoder with {ENCODER_POOLING[kind]} pooling, "
+                         f"this one pools with {encoder.pooling}")  # fmt: skip
+
+
+def encode_for(
+    encoder: Encoder, decoder: Decoder, image: torch.Tensor, levels: Iterable[int] | None = None
+) -> tuple[dict[int, torch.Tensor], PoolSkips | None]:
+    """The encoder's taps of ``image`` at ``levels`` (default the decoder's level) and, when ``decoder``
+    needs them, the pooling skips (else None), from one pass."""
+    wanted = (decoder.level,) if levels is None else levels
+    if decoder.needs_skips:
+        return encoder.taps_and_skips(image, (*wanted, decoder.level))
+    return encoder.taps(image, wanted), None
+
+
+def content_skips(encoder: Encoder, decoders: Mapping[int, Decoder], content: torch.Tensor) -> PoolSkips | None:
+    """The pooling skips of ``content`` (B, 3, H, W) that ``decoders`` need (blocks 2.. their deepest
+    level), None when none needs any. The STM decodes every level with the content's skips, so each
+    level's output keeps the content's edges, not those of the level before's output."""
+    deepest = max((d.level for d in decoders.values() if d.needs_skips), default=0)
+    if deepest == 0:
+        return None
+    return encoder.taps_and_skips(content, (deepest,))[1]
+
+
+def new_decoder(level: int, seed: int, family: Family = "vgg19", kind: DecoderKind = "upsample") -> Decoder:
     """A decoder with He-normal weights (drawn contiguous, seeded by (seed, "decoder", level)) and zero biases."""
-    decoder = Decoder(level, family)
+    decoder = Decoder(level, family, kind)
     gen = seeded_generator(seed, "decoder", level)
     with torch.no_grad():
         for module in decoder.modules():
@@ -212,8 +300,9 @@ def reconstruction_loss(
     """Eq. 8 for a batch (B, 3, H, W): (total, pixel MSE, relative feature MSE); no feature pass if weight 0."""
     size = (image.shape[-2], image.shape[-1])
     with torch.no_grad():
-        target = encoder.encode(image, decoder.level)
-    recon = decoder(target, size)
+        taps, skips = encode_for(encoder, decoder, image)
+    target = taps[decoder.level]
+    recon = decoder(target, size, skips)
     pixel = F.mse_loss(recon, image.contiguous(memory_format=torch.channels_last))
     if feature_weight == 0:
         return pixel, pixel.detach(), torch.zeros_like(pixel)
@@ -225,8 +314,9 @@ def _stage_loss(encoder: Encoder, decoder: Decoder, image: torch.Tensor) -> torc
     """Relative MSE of stage ``level`` regressing relu{level-1}_1 from relu{level}_1."""
     k = decoder.level
     with torch.no_grad():
-        taps = encoder.taps(image, (k - 1, k))
-    out = decoder.stages[str(k)](taps[k], (taps[k - 1].shape[-2], taps[k - 1].shape[-1]))
+        taps, skips = encode_for(encoder, decoder, image, (k - 1, k))
+    out = decoder.stages[str(k)](taps[k], (taps[k - 1].shape[-2], taps[k - 1].shape[-1]),
+                                 None if skips is None else skips[k])  # fmt: skip
     return _relative_mse(out, taps[k - 1])
 
 
@@ -280,7 +370,8 @@ def fit_output_conv(
     for _ in range(batches):
         image = next(stream).to(device)
         size = (image.shape[-2], image.shape[-1])
-        acts = decoder.penultimate(encoder.encode(image, decoder.level), size)
+        taps, skips = encode_for(encoder, decoder, image)
+        acts = decoder.penultimate(taps[decoder.level], size, skips)
         for a, y in zip(acts, image, strict=True):  # one image at a time keeps the patch matrix small
             patches = F.unfold(a.unsqueeze(0), 3, padding=1)[0]  # (64*9, HW), ordered (c, ky, kx) like weights
             xt = torch.cat([patches, torch.ones_like(patches[:1])], dim=0)
@@ -309,6 +400,7 @@ def train_decoders(
     log: Log | None = None,
     progress: bool = False,
     feature_weight: float = FEATURE_WEIGHT,
+    kind: DecoderKind = "upsample",
 ) -> dict[int, Decoder]:
     """Train one decoder per level in ``levels`` (level 0, RGB, needs none and is skipped), lowest first
     so each warm-starts from the one below (see the module docstring for the schedule).
@@ -316,15 +408,17 @@ def train_decoders(
     ``images``: batches (B, 3, h, w) float RGB in [0, 1], a callable or an iterable (e.g.
     :func:`crop_sampler`); ``steps_per_level``: optimiser steps for each level >= 2 (level 1 is closed
     form); ``log`` receives one dict per step (level, phase, step, steps, loss, lr, ...) and one per
-    closed-form fit (phase "lsq", mse). Returns {level: decoder} in eval mode on ``device``.
+    closed-form fit (phase "lsq", mse); ``kind``: the decoders' (module docstring; ``encoder`` must pool
+    as it needs, :func:`check_pairing`). Returns {level: decoder} in eval mode on ``device``.
     """
+    check_pairing(encoder, kind)
     cfg = _Settings(lr, torch.device(device), log, progress, feature_weight)
     encoder = encoder.to(cfg.device)
     stream = batch_stream(images)
     decoders: dict[int, Decoder] = {}
     for level in sorted(set(levels) - {RGB_LEVEL}):
         steps = steps_per_level[level] if isinstance(steps_per_level, Mapping) else steps_per_level
-        decoder = new_decoder(level, seed, encoder.family).to(cfg.device)
+        decoder = new_decoder(level, seed, encoder.family, kind).to(cfg.device)
         decoders[level] = _train_level(encoder, decoder, decoders.get(level - 1), stream, steps, cfg)
     return decoders
 
@@ -371,9 +465,12 @@ def reconstruction_psnr(
     for image in images:
         image = image.to(device)
         size = (image.shape[-2], image.shape[-1])
-        taps = encoder.taps(image, decoders)
+        if any(d.needs_skips for d in decoders.values()):
+            taps, skips = encoder.taps_and_skips(image, decoders)
+        else:
+            taps, skips = encoder.taps(image, decoders), None
         for level, decoder in decoders.items():
-            sums[level] += float((decoder(taps[level], size).clamp(0, 1) - image).square().sum())
+            sums[level] += float((decoder(taps[level], size, skips).clamp(0, 1) - image).square().sum())
         count += image.numel()
     if count == 0:
         raise ValueError("reconstruction_psnr got no images")
@@ -402,10 +499,26 @@ class AutoEncoder:
     def levels(self) -> tuple[int, ...]:
         return tuple(sorted(self.decoders))
 
+    @property
+    def decoder_kind(self) -> DecoderKind:
+        return decoders_kind(self.decoders)
 
-def autoencoder_id(encoder_sha256: str, decoders: Mapping[int, nn.Module]) -> str:
-    """sha256 over the encoder's weight hash and each decoder's (level order)."""
+
+def decoders_kind(decoders: Mapping[int, Decoder]) -> DecoderKind:
+    """The one kind of ``decoders`` ("upsample" when there are none); ValueError if they mix kinds."""
+    kinds = sorted({d.kind for d in decoders.values()})
+    if len(kinds) > 1:
+        raise ValueError(f"decoders of one auto-encoder must be of one kind, got {kinds}")
+    return kinds[0] if kinds else LEGACY_DECODER_KIND
+
+
+def autoencoder_id(encoder_sha256: str, decoders: Mapping[int, Decoder]) -> str:
+    """sha256 over the encoder's weight hash, each decoder's (level order) and the decoders' kind; the
+    "upsample" kind adds nothing, so files written before decoders had kinds keep their id."""
     parts = [encoder_sha256] + [f"{k}:{weights_sha256(decoders[k].state_dict())}" for k in sorted(decoders)]
+    kind = decoders_kind(decoders)
+    if kind != LEGACY_DECODER_KIND:
+        parts.append(f"kind:{kind}")
     return hashlib.sha256("|".join(parts).encode()).hexdigest()
 
 
@@ -434,7 +547,8 @@ def save_autoencoder(
 
     A plain dict: format, version, encoder info, the encoder's state when it is random (rebuilt from the
     seed here and checked against ``encoder_info.sha256``; pretrained weights are found again at load time
-    and checked by sha256), decoder state dicts by level, levels, config, metrics, ae_id.
+    and checked by sha256), decoder state dicts by level, levels, the decoders' kind (one for all),
+    config, metrics, ae_id.
     """
     _check_plain(dict(config), "config")
     _check_plain(dict(metrics), "metrics")
@@ -443,6 +557,7 @@ def save_autoencoder(
         "version": AE_VERSION,
         "encoder_info": encoder_info.to_dict(),
         "levels": sorted(decoders),
+        "decoder_kind": decoders_kind(decoders),
         "decoders": {k: {n: t.detach().cpu().contiguous() for n, t in d.state_dict().items()} for k, d in decoders.items()},
         "config": dict(config),
         "metrics": dict(metrics),
@@ -478,8 +593,9 @@ def load_autoencoder(
 ) -> AutoEncoder:
     """Read AE.pt (see :func:`save_autoencoder`) onto ``device``. A pretrained encoder is loaded from
     ``vgg_weights``, else the recorded path, else its family's default place, and must match the recorded
-    sha256 and normalisation.
-    DataError names the file if it is unreadable, of another format/version, or inconsistent."""
+    sha256 and normalisation, and pools as the decoders' kind needs (:data:`ENCODER_POOLING`). A file
+    without ``decoder_kind`` (written before decoders had kinds) holds "upsample" decoders. DataError names the file if it is unreadable, of another format/version, of an
+    unknown decoder kind, or inconsistent."""
     path = Path(path)
     record = load_torch_safely(path, what="STM auto-encoder file")
     if not isinstance(record, dict) or record.get("format") != AE_FORMAT:
@@ -490,6 +606,7 @@ def load_autoencoder(
         info = EncoderInfo.from_dict(record["encoder_info"])
         levels, states, ae_id = list(record["levels"]), record["decoders"], str(record["ae_id"])
         config, metrics = dict(record["config"]), dict(record["metrics"])
+        kind = check_decoder_kind(record.get("decoder_kind", LEGACY_DECODER_KIND))
     except (KeyError, TypeError, ValueError) as e:
         raise DataError(path, f"auto-encoder file lacks or garbles a field: {e!r}") from None
     if info.source == "random":
@@ -505,7 +622,7 @@ def load_autoencoder(
     for level in levels:
         if level not in VGG_LEVELS or level not in states:
             raise DataError(path, f"level {level!r} has no decoder weights or is not a VGG level (1..5)")
-        decoder = Decoder(level, info.family)
+        decoder = Decoder(level, info.family, kind)
         try:
             decoder.load_state_dict(states[level])
         except RuntimeError as e:
@@ -513,4 +630,5 @@ def load_autoencoder(
         decoders[level] = decoder.requires_grad_(False).eval().to(device)
     if autoencoder_id(info.sha256, decoders) != ae_id:
         raise DataError(path, "weights do not match the recorded ae_id (corrupt or edited file)")
+    encoder.pooling = ENCODER_POOLING[kind]
     return AutoEncoder(encoder.to(device), info, decoders, ae_id, config, metrics)
