@@ -1,8 +1,8 @@
 """Speed of `stylegen render`: seconds per view for the STM, the GPM and the whole render (the 3 s goal).
 
 Run: ``.venv/bin/python -m bench.stylegen [--size 640x512] [--views 3] [--repeats 3] [--level-sets "3,2,1;rgb"]``.
-Networks of the right shapes with arbitrary weights (timing does not depend on training): a random encoder,
-fresh decoders for levels 1-5, an SPN whose gate head has small random weights (non-zero gates, as trained).
+Networks of the right shapes with arbitrary weights (timing does not depend on training): a random encoder of
+``--family`` (default vgg16, the shape of the VGG16-HED that ``make weights`` provides), fresh decoders for levels 1-5, an SPN whose gate head has small random weights (non-zero gates, as trained).
 
 Cases, each the median and best wall time over ``--repeats`` runs after a warm-up, and the median process CPU
 time / threads (the figure to trust while other jobs share the machine; from :mod:`bench.stylegen_stm`):
@@ -42,15 +42,15 @@ from stylegen.options import parse_levels
 from stylegen.render import RenderInputs, RenderOptions
 from stylegen.render_run import run_render
 from stylegen.spn import SPN, save_spn
-from stylegen.vgg import VGG_LEVELS, EncoderInfo, random_encoder
+from stylegen.vgg import FAMILY_BLOCK_CONVS, VGG_LEVELS, EncoderInfo, Family, random_encoder
 from stylegen.wct import style_taps, stylize
 
 
-def _networks(folder: Path, device: torch.device) -> tuple[RenderInputs, torch.nn.Module, dict, SPN]:
-    """AE.pt (random encoder seed 0, fresh decoders 1-5) and SPN.pt (gate head ~ N(0, 0.05)) in ``folder``."""
-    encoder = random_encoder(0)
+def _networks(folder: Path, device: torch.device, family: Family) -> tuple[RenderInputs, torch.nn.Module, dict, SPN]:
+    """AE.pt (random ``family`` encoder seed 0, fresh decoders 1-5) and SPN.pt (gate head ~ N(0, 0.05)) in ``folder``."""
+    encoder = random_encoder(0, family)
     info = EncoderInfo.of(encoder, "random", None, 0)
-    decoders = {k: new_decoder(k, 0).eval().requires_grad_(False) for k in VGG_LEVELS}
+    decoders = {k: new_decoder(k, 0, family).eval().requires_grad_(False) for k in VGG_LEVELS}
     ae_id = save_autoencoder(folder / "AE.pt", info, decoders, {"bench": True}, {})
     spn = SPN()
     with torch.no_grad():
@@ -84,15 +84,16 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--render-variants", type=int, default=1, help="variants in the end-to-end render")
     parser.add_argument("--skip-render", action="store_true", help="leave out the end-to-end render")
+    parser.add_argument("--family", default="vgg16", choices=sorted(FAMILY_BLOCK_CONVS), help="encoder shape")
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
     device = torch.device(args.device)
     (w, h), v, levels = parse_size(args.size), args.views, parse_levels(args.levels)
-    print(f"stylegen render at {w}x{h}, {v} views per sample, levels {list(levels)}, {device}, "
+    print(f"stylegen render at {w}x{h}, {v} views per sample, levels {list(levels)}, {args.family}, {device}, "
           f"{torch.get_num_threads()} threads, {args.repeats} repeats")  # fmt: skip
 
     with tempfile.TemporaryDirectory(prefix="bench-stylegen-") as tmp:
-        inputs, encoder, decoders, spn = _networks(Path(tmp), device)
+        inputs, encoder, decoders, spn = _networks(Path(tmp), device, args.family)
         gen = torch.Generator().manual_seed(0)
         content, style = (
             torch.rand(v, 3, h, w, generator=gen).to(device),
