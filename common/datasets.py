@@ -357,9 +357,13 @@ class MVSDataset(Dataset):
             raise KeyError(f"scene {scene!r} has no sample in {self.root}; its scenes: {self.scenes[:10]}")
         return {ref: sources for ref, sources in self._scenes[scene].pairs.items() if ref in refs}
 
+    def native_size(self, scene: str) -> tuple[int, int]:
+        """The (W, H) of the scene's own images, as read when the dataset was opened."""
+        return self._scenes[scene].native_size
+
     def input_size(self, scene: str) -> tuple[int, int]:
         """The (W, H) the scene's samples come at: ``size``, or the scene's own image size."""
-        return self._opts.size or self._scenes[scene].native_size
+        return self._opts.size or self.native_size(scene)
 
     def camera(self, scene: str, view: int) -> Camera:
         """The view's camera at the input size (K scaled from the image's own size; rescaled units)."""

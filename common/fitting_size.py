@@ -14,7 +14,6 @@ from pathlib import Path
 
 from common.datasets import MVSDataset
 from common.errors import DataError
-from common.headers import read_image_header
 from common.scene_checks import SIZE_MULTIPLE
 
 
@@ -24,29 +23,30 @@ def nearest_multiple(n: int) -> int:
 
 
 def photo_size(root: str | Path) -> tuple[int, int]:
-    """(W, H) of the dataset's images: the size most of its scenes have (one image header per scene)."""
+    """(W, H) of the dataset's images: the size most of its scenes have (as the dataset read it when opened)."""
     dataset = MVSDataset(root, list_name=None, num_views=2, load_depth=False, size=(SIZE_MULTIPLE, SIZE_MULTIPLE))
-    firsts = {key.scene: key for key in reversed(dataset.keys)}
-    sizes = Counter()
-    for scene, key in firsts.items():
-        header = read_image_header(dataset.image_path(scene, key.ref, key.light))
-        sizes[(header.width, header.height)] += 1
+    sizes = Counter(dataset.native_size(scene) for scene in dataset.scenes)
     if not sizes:
         raise DataError(Path(root), "has no scene with images")
     return sizes.most_common(1)[0][0]
 
 
+def rounded(size: tuple[int, int]) -> tuple[int, int]:
+    """(W, H) with each side rounded by :func:`nearest_multiple`."""
+    return nearest_multiple(size[0]), nearest_multiple(size[1])
+
+
 def fitting_size(root: str | Path) -> tuple[int, int]:
-    """:func:`photo_size` with each side rounded by :func:`nearest_multiple`."""
-    width, height = photo_size(root)
-    return nearest_multiple(width), nearest_multiple(height)
+    """:func:`photo_size`, :func:`rounded`."""
+    return rounded(photo_size(root))
 
 
 if __name__ == "__main__":
     if len(sys.argv) != 2:
         sys.exit("usage: python -m common.fitting_size ROOT  (prints WxH, multiples of 32 nearest the photos')")
     try:
-        (w0, h0), (w, h) = photo_size(sys.argv[1]), fitting_size(sys.argv[1])
+        (w0, h0) = photo_size(sys.argv[1])
+        w, h = rounded((w0, h0))
     except DataError as e:
         sys.exit(str(e))
     print(f"{sys.argv[1]}: photos are {w0}x{h0}; nearest multiples of {SIZE_MULTIPLE}: {w}x{h}", file=sys.stderr)
