@@ -138,6 +138,7 @@ ifeq ($(LABELED),synthetic)
 # L_sup on the synthetic scenes and L_photo + L_consis (+ L_style) on the photos; predict, fuse and
 # render-cloud (PNG of each fused cloud) run on the photos, evaluate only where they have GT depth.
 SIZE_OF := --size $$(cat $(SIZE_FILE))
+override TEST_DATA := $(DATA)
 PHOTO_SCENES = $(notdir $(patsubst %/pair.txt,%,$(wildcard $(DATA)/*/pair.txt)))
 
 $(SIZE_FILE): | $(STAMP) check-data
@@ -177,10 +178,6 @@ $(PRED)/.done: $(RUN)/.done
 			|| exit 1; done
 	touch $@
 
-$(METRICS): $(PRED)/.done
-	$(TRAINER) evaluate --pred $(PRED) --data $(DATA) --out $@ $(EVAL_ARGS) | tee $(WORK)/.metrics.md
-	mv $(WORK)/.metrics.md $(WORK)/metrics.md
-
 else
 $(SPLIT): | $(STAMP) $(DATA_READY)
 	$(TRAINER) split --data $(DATA) --out $@ --ratio $(RATIO) --mode $(MODE) --seed $(SEED)
@@ -209,10 +206,12 @@ $(PRED)/.done: $(RUN)/.done
 	$(TRAINER) fuse --data $(TEST_DATA) --depths $(PRED) --out $(PRED) --profile $(PROFILE)
 	touch $@
 
+endif
+
+# Both chains (with LABELED=synthetic, TEST_DATA is the photos, DATA).
 $(METRICS): $(PRED)/.done
 	$(TRAINER) evaluate --pred $(PRED) --data $(TEST_DATA) --out $@ $(EVAL_ARGS) | tee $(WORK)/.metrics.md
 	mv $(WORK)/.metrics.md $(WORK)/metrics.md
-endif
 
 # The paper's ablation rows beside the main run ($(RUN): 10% with consis + style), same profile and steps:
 # photo0 (0% labels, photometric only), consis10 (10%, without the style term), sup100 (100% supervised).
