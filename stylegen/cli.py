@@ -409,7 +409,8 @@ def gap(
     """The distribution gap among scenes: MMD between the sets of their views' VGG embeddings.
 
     Embedding: per-channel mean and std of relu3_1 and relu4_1. Kernel: Gaussian, bandwidth the median
-    pairwise distance of all embeddings. MMD: sqrt of the biased estimator (0 for identical sets).
+    pairwise distance of all embeddings. MMD: sqrt of the biased estimator (0 for identical sets). With
+    --style-data, also the MMD between the two datasets' pooled views beside that of each one's halves.
     """
     import numpy as np
 

@@ -15,6 +15,9 @@ a scene is the set of its views' embeddings; the distance between two scenes is 
   (triangle inequality), and defined for scenes of a single view (the unbiased estimator needs two and can be
   negative). In [0, sqrt(2)].
 
+With a second dataset, :func:`dataset_gaps` also compares the datasets as wholes: the MMD between all their
+views, beside the MMD between the even and the odd scenes of each (is there a domain gap at all?).
+
 ``stylegen gap`` (:func:`run_gap`) writes OUT/gap.json (the scene-by-scene matrix and all of the above) and
 OUT/gap.png (a heatmap with scene labels and a colour bar), atomically.
 """
@@ -159,6 +162,26 @@ def gap_matrix(rows: Mapping[str, np.ndarray], cols: Mapping[str, np.ndarray]) -
     return GapMatrix(list(rows), list(cols), matrix, sigma)
 
 
+def halves(scenes: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The views of the even-numbered and of the odd-numbered scenes (in sorted name order), pooled."""
+    names = sorted(scenes)
+    if len(names) < 2:
+        raise ValueError("two halves need at least two scenes")
+    return tuple(np.concatenate([scenes[n] for n in part]) for part in (names[0::2], names[1::2]))  # type: ignore[return-value]
+
+
+def dataset_gaps(rows: Mapping[str, np.ndarray], cols: Mapping[str, np.ndarray], sigma: float) -> dict[str, float]:
+    """Is there a gap between two datasets? MMD (bandwidth ``sigma``) between all views of ``rows`` and all
+    of ``cols``, beside the MMD between the two :func:`halves` of each: a domain gap shows as ``between``
+    clearly above both ``within`` figures."""
+    pooled = [np.concatenate(list(side.values())) for side in (rows, cols)]
+    return {
+        "between": mmd(*pooled, sigma),
+        "within_rows": mmd(*halves(rows), sigma),
+        "within_cols": mmd(*halves(cols), sigma),
+    }
+
+
 def _text_size(text: str, scale: float) -> tuple[int, int]:
     (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
     return w, h + base
@@ -225,6 +248,7 @@ def run_gap(
     rows = embed_scenes(encoder, data, size, device, progress)
     cols = rows if style is None else embed_scenes(encoder, style, size, device, progress)
     gap = gap_matrix(rows, cols)
+    datasets = None if style is None else dataset_gaps(rows, cols, gap.bandwidth)
     record = {
         "rows": gap.rows,
         "cols": gap.cols,
@@ -233,6 +257,7 @@ def run_gap(
         "style_data": str((style or data).root),
         "views": {"rows": {s: len(v) for s, v in rows.items()}, "cols": {s: len(v) for s, v in cols.items()}},
         "bandwidth": gap.bandwidth,
+        "datasets": datasets,
         "embedding": "per-channel mean and std of relu3_1 and relu4_1 (1536 values)",
         "kernel": "gaussian exp(-|x-y|^2 / (2 sigma^2)), sigma = median pairwise distance of all embeddings",
         "estimator": "sqrt of the biased (V-statistic) MMD^2",
@@ -244,4 +269,8 @@ def run_gap(
     write_image(
         out / GAP_PNG, heatmap(gap, f"MMD between scenes ({info.family} {info.source}, sigma {gap.bandwidth:.3g})")
     )
+    if datasets is not None:
+        echo(f"datasets, every view pooled: MMD between {data.root} and {style.root} {datasets['between']:.4f}; "
+             f"within (even vs odd scenes) {data.root} {datasets['within_rows']:.4f}, "
+             f"{style.root} {datasets['within_cols']:.4f}")  # fmt: skip
     return gap

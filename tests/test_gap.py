@@ -14,7 +14,7 @@ import torch
 from typer.testing import CliRunner
 
 from stylegen.cli import app
-from stylegen.gap import median_bandwidth, mmd, view_embedding
+from stylegen.gap import dataset_gaps, median_bandwidth, mmd, view_embedding
 from stylegen.vgg import random_encoder
 
 
@@ -86,3 +86,22 @@ def test_gap_command_writes_a_symmetric_matrix_and_a_heatmap(synth_root: Path, t
     assert "RANDOM" in result.stdout
     bad = CliRunner().invoke(app, ["gap", "--data", str(tmp_path / "none"), "--out", str(out), "--encoder", "random"])
     assert bad.exit_code == 1 and "none" in bad.stderr and "Traceback" not in bad.stdout + bad.stderr
+
+
+def test_dataset_gaps_pool_every_view_and_split_scenes_even_and_odd() -> None:
+    """A dataset whose scenes alternate between two looks has a large within-gap; two datasets of one look
+    each, both mixing nothing, a large between-gap and small within-gaps (checked against hand-pooled sets)."""
+    rng = np.random.default_rng(0)
+    look = {"a": np.zeros(4), "b": np.full(4, 3.0)}
+    scenes = lambda kind: {f"s{i}": look[kind] + rng.normal(0, 0.3, (5, 4)) for i in range(4)}  # noqa: E731
+    a, b = scenes("a"), scenes("b")
+    gaps = dataset_gaps(a, b, 1.0)
+    assert gaps["between"] == pytest.approx(
+        mmd(np.concatenate(list(a.values())), np.concatenate(list(b.values())), 1.0)
+    )
+    assert gaps["within_rows"] == pytest.approx(
+        mmd(np.concatenate([a["s0"], a["s2"]]), np.concatenate([a["s1"], a["s3"]]), 1.0)
+    )
+    assert gaps["between"] > 4 * max(gaps["within_rows"], gaps["within_cols"])
+    alternating = {name: (a if i % 2 else b)[name] for i, name in enumerate(sorted(a))}
+    assert dataset_gaps(alternating, b, 1.0)["within_rows"] > 4 * gaps["within_rows"]
