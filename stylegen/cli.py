@@ -410,7 +410,7 @@ def gap(
 
     Embedding: per-channel mean and std of relu3_1 and relu4_1. Kernel: Gaussian, bandwidth the median
     pairwise distance of all embeddings. MMD: sqrt of the biased estimator (0 for identical sets). With
-    --style-data, also the MMD between the two datasets' pooled views beside that of each one's halves.
+    --style-data, also the MMD between halves (even or odd scenes) of the two datasets beside that within each.
     """
     import numpy as np
 

@@ -15,8 +15,9 @@ a scene is the set of its views' embeddings; the distance between two scenes is 
   (triangle inequality), and defined for scenes of a single view (the unbiased estimator needs two and can be
   negative). In [0, sqrt(2)].
 
-With a second dataset, :func:`dataset_gaps` also compares the datasets as wholes: the MMD between all their
-views, beside the MMD between the even and the odd scenes of each (is there a domain gap at all?).
+With a second dataset, :func:`dataset_gaps` also compares the datasets as wholes (is there a domain gap at
+all?): the MMD between the even and the odd scenes of each, beside the mean MMD between a half of one and a
+half of the other (sets of the same size in every figure).
 
 ``stylegen gap`` (:func:`run_gap`) writes OUT/gap.json (the scene-by-scene matrix and all of the above) and
 OUT/gap.png (a heatmap with scene labels and a colour bar), atomically.
@@ -171,14 +172,15 @@ def halves(scenes: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def dataset_gaps(rows: Mapping[str, np.ndarray], cols: Mapping[str, np.ndarray], sigma: float) -> dict[str, float]:
-    """Is there a gap between two datasets? MMD (bandwidth ``sigma``) between all views of ``rows`` and all
-    of ``cols``, beside the MMD between the two :func:`halves` of each: a domain gap shows as ``between``
-    clearly above both ``within`` figures."""
-    pooled = [np.concatenate(list(side.values())) for side in (rows, cols)]
+    """Is there a gap between two datasets? MMD (bandwidth ``sigma``) between the two :func:`halves` of each
+    (``within_rows``, ``within_cols``) beside ``between``: the mean MMD between a half of ``rows`` and a half
+    of ``cols`` over the four pairings, so that every figure compares sets of the same size (the biased MMD
+    of smaller sets sits higher). A domain gap shows as ``between`` clearly above both ``within`` figures."""
+    row_halves, col_halves = halves(rows), halves(cols)
     return {
-        "between": mmd(*pooled, sigma),
-        "within_rows": mmd(*halves(rows), sigma),
-        "within_cols": mmd(*halves(cols), sigma),
+        "between": float(np.mean([mmd(a, b, sigma) for a in row_halves for b in col_halves])),
+        "within_rows": mmd(*row_halves, sigma),
+        "within_cols": mmd(*col_halves, sigma),
     }
 
 
@@ -270,7 +272,7 @@ def run_gap(
         out / GAP_PNG, heatmap(gap, f"MMD between scenes ({info.family} {info.source}, sigma {gap.bandwidth:.3g})")
     )
     if datasets is not None:
-        echo(f"datasets, every view pooled: MMD between {data.root} and {style.root} {datasets['between']:.4f}; "
-             f"within (even vs odd scenes) {data.root} {datasets['within_rows']:.4f}, "
+        echo(f"datasets, halves of even or odd scenes: MMD between {data.root} and {style.root} "
+             f"{datasets['between']:.4f}; within {data.root} {datasets['within_rows']:.4f}, "
              f"{style.root} {datasets['within_cols']:.4f}")  # fmt: skip
     return gap

@@ -88,7 +88,7 @@ def test_gap_command_writes_a_symmetric_matrix_and_a_heatmap(synth_root: Path, t
     assert bad.exit_code == 1 and "none" in bad.stderr and "Traceback" not in bad.stdout + bad.stderr
 
 
-def test_dataset_gaps_pool_every_view_and_split_scenes_even_and_odd() -> None:
+def test_dataset_gaps_compare_halves_of_even_and_odd_scenes() -> None:
     """A dataset whose scenes alternate between two looks has a large within-gap; two datasets of one look
     each, both mixing nothing, a large between-gap and small within-gaps (checked against hand-pooled sets)."""
     rng = np.random.default_rng(0)
@@ -96,9 +96,9 @@ def test_dataset_gaps_pool_every_view_and_split_scenes_even_and_odd() -> None:
     scenes = lambda kind: {f"s{i}": look[kind] + rng.normal(0, 0.3, (5, 4)) for i in range(4)}  # noqa: E731
     a, b = scenes("a"), scenes("b")
     gaps = dataset_gaps(a, b, 1.0)
-    assert gaps["between"] == pytest.approx(
-        mmd(np.concatenate(list(a.values())), np.concatenate(list(b.values())), 1.0)
-    )
+    half = lambda d, k: np.concatenate([d[f"s{i}"] for i in (k, k + 2)])  # noqa: E731
+    pairings = [mmd(half(a, i), half(b, j), 1.0) for i in (0, 1) for j in (0, 1)]
+    assert gaps["between"] == pytest.approx(sum(pairings) / 4)
     assert gaps["within_rows"] == pytest.approx(
         mmd(np.concatenate([a["s0"], a["s2"]]), np.concatenate([a["s1"], a["s3"]]), 1.0)
     )

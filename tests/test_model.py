@@ -427,6 +427,29 @@ def test_autocast_bfloat16_keeps_the_heads_in_float32(casmvsnet_fixture):
     assert (low["stage1"]["depth"] - full["stage1"]["depth"]).abs().median() < 5.0  # mm, bf16 convolutions
 
 
+def test_first_stages_alone_equal_those_of_the_whole_cascade(casmvsnet_fixture):
+    """num_stages=k stops after stage k with that stage's outputs unchanged; a train-mode pass leaves the
+    BatchNorm running statistics of the stages it skips untouched."""
+    model = official_model(casmvsnet_fixture, train=False)
+    inputs = (casmvsnet_fixture["imgs"], casmvsnet_fixture["proj_matrices"], casmvsnet_fixture["depth_values"])
+    with torch.no_grad():
+        full = model(*inputs)
+        for count in (1, 2):
+            part = model(*inputs, num_stages=count)
+            assert [s for s in STAGES if s in part] == list(STAGES[:count])
+            for stage in STAGES[:count]:
+                torch.testing.assert_close(part[stage]["depth"], full[stage]["depth"], rtol=0, atol=0)
+            assert part["depth"] is part[STAGES[count - 1]]["depth"]
+    model.train()
+    before = {name: b.clone() for name, b in model.named_buffers()}
+    model(*inputs, num_stages=1)
+    for name, buffer in model.named_buffers():
+        skipped = name.startswith(("cost_regularization.1.", "cost_regularization.2."))
+        assert torch.equal(buffer, before[name]) == skipped, name
+    with pytest.raises(ValueError, match="num_stages"):
+        model(*inputs, num_stages=0)
+
+
 def test_image_size_must_be_a_multiple_of_32(casmvsnet_fixture):
     imgs, proj, depth_values = cropped_inputs(casmvsnet_fixture, 64, 80)
     with pytest.raises(ValueError, match="multiple of 32"):

@@ -59,10 +59,11 @@ def sequential_reference(
     model: CascadeMVSNet, terms: Terms, config: FitConfig, batches: list[MicroBatch]
 ) -> dict[str, float]:
     """Mean terms over ``batches``; leaves in ``model``'s .grad the gradient of the Eq. 13 loss divided by the
-    number of micro-batches, from four passes per micro-batch (of its batch size), each with its own backward."""
+    number of micro-batches, from four passes per micro-batch (of its batch size), each with its own backward.
+    Passes whose outputs only L_consis reads (the augmented one, a no-grad clean target) run stage 1 alone."""
 
-    def run(imgs: torch.Tensor, batch: dict) -> dict:
-        return model(imgs, batch["proj_matrices"], batch["depth_values"])
+    def run(imgs: torch.Tensor, batch: dict, num_stages: int = 3) -> dict:
+        return model(imgs, batch["proj_matrices"], batch["depth_values"], num_stages=num_stages)
 
     def backward(name: str, value: torch.Tensor) -> None:
         sums[name] = sums.get(name, 0.0) + value.item() / len(batches)
@@ -74,7 +75,7 @@ def sequential_reference(
         lab, unl = micro.labeled, micro.unlabeled
         if terms.photo or terms.consis:
             with torch.set_grad_enabled(terms.photo or not config.consis_detach):
-                clean = run(unl["imgs"], unl)
+                clean = run(unl["imgs"], unl, 3 if terms.photo else 1)
             if terms.photo:
                 photo = 0.0
                 for stage, scale, weight in zip(STAGES, STAGE_SCALES, config.photo_stage_weights, strict=True):
@@ -87,7 +88,7 @@ def sequential_reference(
                     photo = photo + weight * loss
                 backward("photo", photo)
             if terms.consis:
-                augmented = run(micro.augmented, unl)
+                augmented = run(micro.augmented, unl, 1)
                 backward("consis", consistency_loss(clean, augmented, detach_clean=config.consis_detach))
         if terms.style:
             styled = run(lab["style_imgs"], lab)

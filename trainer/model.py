@@ -485,9 +485,13 @@ class CascadeMVSNet(nn.Module):
         proj_matrices: dict[str, torch.Tensor],
         depth_values: torch.Tensor,
         keep_prob_volumes: bool = True,
+        num_stages: int = len(STAGES),
     ) -> dict:
         """imgs (B, V, 3, H, W) in [0, 1]; proj_matrices {stage: (B, V, 2, 4, 4)}; depth_values (B, D_total).
-        ``keep_prob_volumes=False`` leaves the probability volumes out of the outputs (saves memory)."""
+        ``keep_prob_volumes=False`` leaves the probability volumes out of the outputs (saves memory);
+        ``num_stages`` < 3 stops after that many stages (outputs["depth"] is then the last one's)."""
+        if not 1 <= num_stages <= len(STAGES):
+            raise ValueError(f"num_stages must be 1..{len(STAGES)}, got {num_stages}")
         num_views, height, width = imgs.shape[1], imgs.shape[3], imgs.shape[4]
         if height % 32 or width % 32:
             raise ValueError(f"image size {width}x{height} is not a multiple of 32")
@@ -501,7 +505,7 @@ class CascadeMVSNet(nn.Module):
         interval = base_interval(depth_values)
         outputs: dict = {}
         depth = None
-        for index, stage in enumerate(STAGES):
+        for index, stage in enumerate(STAGES[:num_stages]):
             scale, num_depth = STAGE_SCALES[index], NUM_DEPTHS[index]
             size = (height // scale, width // scale)
             with record_function(f"{stage}.hypotheses"):
@@ -527,8 +531,8 @@ class CascadeMVSNet(nn.Module):
             if keep_prob_volumes:
                 outputs[stage]["prob_volume"] = prob_volume
                 outputs[stage]["log_prob_volume"] = F.log_softmax(logits, dim=1)
-        outputs["depth"] = outputs[STAGES[-1]]["depth"]
-        outputs["photometric_confidence"] = outputs[STAGES[-1]]["photometric_confidence"]
+        outputs["depth"] = outputs[stage]["depth"]
+        outputs["photometric_confidence"] = outputs[stage]["photometric_confidence"]
         return outputs
 
 

@@ -4,8 +4,8 @@ L = sup L_sup + photo L_photo + consis L_consis + style L_style
 - labeled batch -> model -> supervised_loss vs GT; its style variant (same cameras and GT, images from the
   shards) -> model -> style_loss; unlabeled batch -> model -> photometric_loss of each stage's depth (images
   box-filtered to the stage size, weights ``photo_stage_weights``; stage 1/2 would never learn from a
-  stage-3-only term, their hypotheses being detached); its augmented copy -> model -> consistency_loss vs
-  the clean stage-1 volume. Switched-off terms cost nothing.
+  stage-3-only term, their hypotheses being detached); its augmented copy -> model (stage 1 only) -> consistency_loss vs
+  the clean stage-1 volume. Switched-off terms cost nothing, nor do stages a term does not read.
 - Memory: each pass group is backpropagated right after its forward (gradients accumulate): the same gradient
   as one backward of the sum. Groups: "photo" (the clean pass; it hands its detached stage-1 log-probabilities
   to "consis"), "consis" (the augmented pass, plus a no-grad clean pass when photo is off), "photo+consis"
@@ -16,8 +16,9 @@ L = sup L_sup + photo L_photo + consis L_consis + style L_style
   sequential passes, in the order clean, augmented, style, labeled; losses are taken per sample, so the
   result is that of batch-1 passes in turn, float round-off apart. Larger micro-batches run its passes one
   after the other (BatchNorm pools each pass's own batch). Peak memory: the "labeled" group's two graphs.
-  The clean and augmented passes are not batched: L_consis reaches stage 1 only, and a batch would pay the
-  augmented sample's stage 2-3 backward (measured on the CPU: the step 27 % slower).
+  The clean and augmented passes are not batched: L_consis reads stage 1 only, so the augmented pass stops
+  there (a batch with the clean pass would pay its stages 2-3 forward and backward: the step 27 % slower on
+  the CPU, measured when the augmented pass still ran every stage).
 - Each micro-batch's losses are divided by ``accumulate``; DDP averages over ranks. One process
   sums whole micro-batch gradients (:func:`stash_gradients`), as DDP's all-reduce sums ranks, so (world 2,
   accumulate 1) and (world 1, accumulate 2) reach the same parameter bits on the CPU.
@@ -95,10 +96,11 @@ class SemiSupervisedObjective(nn.Module):
         last = self.groups()[-1]
         return last == "labeled" or (last == "photo" and min(self.photo_stage_weights) > 0)
 
-    def run_model(self, imgs: torch.Tensor, batch: dict) -> dict:
-        """The model on ``imgs`` with the batch's cameras and hypotheses (under autocast when AMP is on)."""
+    def run_model(self, imgs: torch.Tensor, batch: dict, num_stages: int = len(STAGES)) -> dict:
+        """The model on ``imgs`` with the batch's cameras and hypotheses (under autocast when AMP is on),
+        its first ``num_stages`` stages."""
         with torch.autocast(imgs.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
-            return self.model(imgs, batch["proj_matrices"], batch["depth_values"])
+            return self.model(imgs, batch["proj_matrices"], batch["depth_values"], num_stages=num_stages)
 
     def run_passes(self, images: Sequence[torch.Tensor], batch: dict) -> list[dict]:
         """The outputs of the model on each of ``images`` (B, V, 3, H, W) with the batch's cameras and
@@ -141,15 +143,16 @@ class SemiSupervisedObjective(nn.Module):
         if parts & {"photo", "consis"}:
             clean = None
             if "photo" in parts or target is None:
+                # L_consis alone reads stage 1 only
                 with torch.set_grad_enabled("photo" in parts or not self.consis_detach):
-                    clean = self.run_model(batch["imgs"], batch)
+                    clean = self.run_model(batch["imgs"], batch, len(STAGES) if "photo" in parts else 1)
             if "photo" in parts:
                 result["photo"] = self.photometric(clean, batch)
                 if self.terms.consis and "consis" not in parts:
                     result["target"] = clean["stage1"]["log_prob_volume"].detach()
             if "consis" in parts:
                 reference = clean if clean is not None else {"stage1": {"log_prob_volume": target}}
-                augmented_outputs = self.run_model(augmented, batch)
+                augmented_outputs = self.run_model(augmented, batch, num_stages=1)
                 result["consis"] = consistency_loss(reference, augmented_outputs, detach_clean=self.consis_detach)
         elif group == "labeled":
             # the style variant first: the running statistics' order of the sequential passes

@@ -100,9 +100,9 @@ DOMAINS: dict[str, Domain] = {
             blur=(0.0, 0.3, 0.9),
         ),
         Domain(
-            "studio", "bright and neutral: high key light, two soft fills, vivid palette, sharp, low noise",
-            hue=(0.0, 1.0), hue_spread=(0.3, 1.0), saturation=(0.45, 0.9), photo_saturation=(0.25, 0.55),
-            value=(0.45, 0.95), cast=(1.0, 1.0, 1.0), cast_jitter=0.03,
+            "studio", "bright and neutral: high key light, two soft fills, vivid cool palette, sharp, low noise",
+            hue=(0.5, 0.7), hue_spread=(0.15, 0.35), saturation=(0.5, 0.8), photo_saturation=(0.3, 0.5),
+            value=(0.6, 0.9), cast=(1.0, 1.0, 1.0), cast_jitter=0.03,
             azimuth=(-30.0, 30.0), azimuth_jitter=25.0, elevation=(50.0, 70.0), elevation_jitter=10.0,
             strength=(0.45, 0.6), ambient=(0.25, 0.35),
             fill=(FillLight(-70.0, 35.0, 0.25), FillLight(70.0, 35.0, 0.25)),
