@@ -17,10 +17,12 @@ a scene is the set of its views' embeddings; the distance between two scenes is 
 
 With a second dataset, :func:`dataset_gaps` also compares the datasets as wholes (is there a domain gap at
 all?): the MMD between the even and the odd scenes of each, beside the mean MMD between a half of one and a
-half of the other (sets of the same size in every figure).
+half of the other (sets of the same size in every figure); OUT/datasets.png pictures the 4 x 4 matrix of
+the halves (:func:`halves_matrix`).
 
-``stylegen gap`` (:func:`run_gap`) writes OUT/gap.json (the scene-by-scene matrix and all of the above) and
-OUT/gap.png (a heatmap with scene labels and a colour bar), atomically.
+``stylegen gap`` (:func:`run_gap`) writes OUT/gap.json (the scene-by-scene matrix and all of the above),
+OUT/gap.png (a heatmap with scene labels and a colour bar) and, with a second dataset, OUT/datasets.png,
+atomically.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from common.io import read_image, write_image, write_text_atomic
 from stylegen.vgg import Encoder, EncoderInfo
 
 EMBED_LEVELS = (3, 4)
-GAP_JSON, GAP_PNG = "gap.json", "gap.png"
+GAP_JSON, GAP_PNG, DATASETS_PNG = "gap.json", "gap.png", "datasets.png"
 
 
 # ----------------------------------------------------------------------------------------------- MMD
@@ -171,16 +173,24 @@ def halves(scenes: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return tuple(np.concatenate([scenes[n] for n in part]) for part in (names[0::2], names[1::2]))  # type: ignore[return-value]
 
 
+def halves_matrix(rows: Mapping[str, np.ndarray], cols: Mapping[str, np.ndarray], sigma: float) -> GapMatrix:
+    """MMD (bandwidth ``sigma``) between every pair of the four :func:`halves`: rows even, rows odd, cols
+    even, cols odd (a symmetric 4 x 4 matrix, zero diagonal; its picture is the datasets' gap at a glance)."""
+    parts = (*halves(rows), *halves(cols))
+    names = ["rows even", "rows odd", "cols even", "cols odd"]
+    return GapMatrix(names, names, np.array([[mmd(a, b, sigma) for b in parts] for a in parts]), sigma)
+
+
 def dataset_gaps(rows: Mapping[str, np.ndarray], cols: Mapping[str, np.ndarray], sigma: float) -> dict[str, float]:
-    """Is there a gap between two datasets? MMD (bandwidth ``sigma``) between the two :func:`halves` of each
-    (``within_rows``, ``within_cols``) beside ``between``: the mean MMD between a half of ``rows`` and a half
+    """Is there a gap between two datasets? From :func:`halves_matrix`: the MMD between the two halves of each
+    (``within_rows``, ``within_cols``) beside ``between``, the mean MMD between a half of ``rows`` and a half
     of ``cols`` over the four pairings, so that every figure compares sets of the same size (the biased MMD
     of smaller sets sits higher). A domain gap shows as ``between`` clearly above both ``within`` figures."""
-    row_halves, col_halves = halves(rows), halves(cols)
+    matrix = halves_matrix(rows, cols, sigma).mmd
     return {
-        "between": float(np.mean([mmd(a, b, sigma) for a in row_halves for b in col_halves])),
-        "within_rows": mmd(*row_halves, sigma),
-        "within_cols": mmd(*col_halves, sigma),
+        "between": float(matrix[:2, 2:].mean()),
+        "within_rows": float(matrix[0, 1]),
+        "within_cols": float(matrix[2, 3]),
     }
 
 
@@ -244,13 +254,15 @@ def run_gap(
     echo: Callable[[str], object] = print,
 ) -> GapMatrix:
     """Embed the views, compute the matrix (rows: ``data``'s scenes; columns: ``style``'s, or ``data``'s
-    again), write OUT/gap.json and OUT/gap.png atomically, and return the matrix."""
+    again), write OUT/gap.json, OUT/gap.png (and OUT/datasets.png with ``style``) atomically, and return the
+    matrix."""
     if info.source == "random":
         echo("warning: a RANDOM encoder: the gap it measures is not the paper's (ImageNet-pretrained VGG)")
     rows = embed_scenes(encoder, data, size, device, progress)
     cols = rows if style is None else embed_scenes(encoder, style, size, device, progress)
     gap = gap_matrix(rows, cols)
     datasets = None if style is None else dataset_gaps(rows, cols, gap.bandwidth)
+    by_halves = None if style is None else halves_matrix(rows, cols, gap.bandwidth)
     record = {
         "rows": gap.rows,
         "cols": gap.cols,
@@ -260,6 +272,7 @@ def run_gap(
         "views": {"rows": {s: len(v) for s, v in rows.items()}, "cols": {s: len(v) for s, v in cols.items()}},
         "bandwidth": gap.bandwidth,
         "datasets": datasets,
+        "halves": None if by_halves is None else {"names": by_halves.rows, "mmd": by_halves.mmd.round(6).tolist()},
         "embedding": "per-channel mean and std of relu3_1 and relu4_1 (1536 values)",
         "kernel": "gaussian exp(-|x-y|^2 / (2 sigma^2)), sigma = median pairwise distance of all embeddings",
         "estimator": "sqrt of the biased (V-statistic) MMD^2",
@@ -271,6 +284,13 @@ def run_gap(
     write_image(
         out / GAP_PNG, heatmap(gap, f"MMD between scenes ({info.family} {info.source}, sigma {gap.bandwidth:.3g})")
     )
+    if by_halves is not None:
+        names = {"rows": data.root.name, "cols": (style or data).root.name}
+        labels = [f"{names[n.split()[0]]} {n.split()[1]}" for n in by_halves.rows]
+        write_image(
+            out / DATASETS_PNG,
+            heatmap(GapMatrix(labels, labels, by_halves.mmd, by_halves.bandwidth), "MMD between halves of scenes"),
+        )
     if datasets is not None:
         echo(f"datasets, halves of even or odd scenes: MMD between {data.root} and {style.root} "
              f"{datasets['between']:.4f}; within {data.root} {datasets['within_rows']:.4f}, "

@@ -14,7 +14,7 @@ import torch
 from typer.testing import CliRunner
 
 from stylegen.cli import app
-from stylegen.gap import dataset_gaps, median_bandwidth, mmd, view_embedding
+from stylegen.gap import dataset_gaps, halves_matrix, median_bandwidth, mmd, view_embedding
 from stylegen.vgg import random_encoder
 
 
@@ -84,6 +84,13 @@ def test_gap_command_writes_a_symmetric_matrix_and_a_heatmap(synth_root: Path, t
     picture = cv2.imread(str(out / "gap.png"))
     assert picture is not None and picture.shape[0] > 28 * n and picture.shape[1] > 28 * n
     assert "RANDOM" in result.stdout
+    assert record["halves"] is None and not (out / "datasets.png").exists()
+    both = CliRunner().invoke(app, [str(a) for a in [*args[:-1], "--style-data", synth_root, "--out", out / "both"]])
+    assert both.exit_code == 0, both.stdout + both.stderr
+    halves = np.array(json.loads((out / "both" / "gap.json").read_text())["halves"]["mmd"])
+    np.testing.assert_allclose(halves, halves.T, atol=1e-6)
+    assert halves[0, 2] == pytest.approx(0, abs=1e-5) and halves[1, 3] == pytest.approx(0, abs=1e-5)  # same data
+    assert cv2.imread(str(out / "both" / "datasets.png")) is not None
     bad = CliRunner().invoke(app, ["gap", "--data", str(tmp_path / "none"), "--out", str(out), "--encoder", "random"])
     assert bad.exit_code == 1 and "none" in bad.stderr and "Traceback" not in bad.stdout + bad.stderr
 
@@ -103,5 +110,7 @@ def test_dataset_gaps_compare_halves_of_even_and_odd_scenes() -> None:
         mmd(np.concatenate([a["s0"], a["s2"]]), np.concatenate([a["s1"], a["s3"]]), 1.0)
     )
     assert gaps["between"] > 4 * max(gaps["within_rows"], gaps["within_cols"])
+    matrix = halves_matrix(a, b, 1.0).mmd
+    assert matrix.shape == (4, 4) and matrix[1, 2] == pytest.approx(mmd(half(a, 1), half(b, 0), 1.0))
     alternating = {name: (a if i % 2 else b)[name] for i, name in enumerate(sorted(a))}
     assert dataset_gaps(alternating, b, 1.0)["within_rows"] > 4 * gaps["within_rows"]

@@ -187,6 +187,19 @@ def conv_transpose3d_depth_last(volume: torch.Tensor, weight: torch.Tensor) -> t
     return F.conv_transpose3d(volume, kernel, stride=2, padding=1, output_padding=1)
 
 
+def batch_norm_relu(x: torch.Tensor, bn: nn.BatchNorm3d) -> torch.Tensor:
+    """ReLU(bn(x)) for a convolution's output ``x`` (B, C, ...). In eval mode without autograd (inference)
+    the normalisation is applied to ``x`` in place as the per-channel affine map of its running statistics,
+    x * weight / sqrt(var + eps) + (bias - mean * weight / sqrt(var + eps)), so no second volume is allocated
+    (the same values as BatchNorm's, float round-off apart); otherwise BatchNorm, then an in-place ReLU."""
+    if bn.training or torch.is_grad_enabled() or bn.running_var is None:
+        return F.relu(bn(x), inplace=True)
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    shift = bn.bias - bn.running_mean * scale
+    view = (1, -1) + (1,) * (x.dim() - 2)
+    return x.mul_(scale.to(x.dtype).view(view)).add_(shift.to(x.dtype).view(view)).relu_()
+
+
 class ConvBnReLU3d(nn.Module):
     """3x3x3 Conv3d (no bias, padding 1) + BatchNorm3d + ReLU on depth-last volumes (B, C, H, W, D)."""
 
@@ -196,7 +209,7 @@ class ConvBnReLU3d(nn.Module):
         self.bn = BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(self.bn(conv3d_depth_last(x, self.conv.weight, self.conv.stride[0])), inplace=True)
+        return batch_norm_relu(conv3d_depth_last(x, self.conv.weight, self.conv.stride[0]), self.bn)
 
 
 class DeconvBnReLU3d(nn.Module):
@@ -209,7 +222,7 @@ class DeconvBnReLU3d(nn.Module):
         self.bn = BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(self.bn(conv_transpose3d_depth_last(x, self.conv.weight)), inplace=True)
+        return batch_norm_relu(conv_transpose3d_depth_last(x, self.conv.weight), self.bn)
 
 
 # ------------------------------------------------------------------------------------------ feature net
@@ -255,6 +268,12 @@ class FeaturePyramid(nn.Module):
 # --------------------------------------------------------------------------------------- regularisation
 
 
+def add_skip(skip: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """skip + x, written into ``x`` without autograd (inference: no third volume); a new tensor otherwise
+    (``x`` is a ReLU output its backward needs)."""
+    return skip + x if torch.is_grad_enabled() else x.add_(skip)
+
+
 class CostRegularization(nn.Module):
     """The official ``CostRegNet``: a 3D U-Net (base, 2, 4, 8 x base channels, additive skips), depth-last
     cost volume (B, C, H, W, D) -> probability logits (B, D, H, W). D, H, W must be multiples of 8."""
@@ -274,13 +293,17 @@ class CostRegularization(nn.Module):
         self.prob = nn.Conv3d(base, 1, 3, stride=1, padding=1, bias=False)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        conv0 = self.conv0(volume)
+        return self.from_first_layer(self.conv0(volume))
+
+    def from_first_layer(self, conv0: torch.Tensor) -> torch.Tensor:
+        """The network after its first layer, from that layer's output (so that a caller can release the
+        cost volume first: :class:`CascadeMVSNet` does)."""
         conv2 = self.conv2(self.conv1(conv0))
         conv4 = self.conv4(self.conv3(conv2))
         x = self.conv6(self.conv5(conv4))
-        x = conv4 + self.conv7(x)
-        x = conv2 + self.conv9(x)
-        x = conv0 + self.conv11(x)
+        x = add_skip(conv4, self.conv7(x))
+        x = add_skip(conv2, self.conv9(x))
+        x = add_skip(conv0, self.conv11(x))
         logits = conv3d_depth_last(x, self.prob.weight)  # (B, 1, H, W, D)
         return logits.squeeze(1).permute(0, 3, 1, 2).contiguous()
 
@@ -519,8 +542,11 @@ class CascadeMVSNet(nn.Module):
             with record_function(f"{stage}.variance"):
                 volume = variance_volume(features[0], features[1:], projections[0], projections[1:], hypotheses)
             with record_function(f"{stage}.regularization"):
-                logits = self.cost_regularization[index](volume)
-            del volume
+                regularization = self.cost_regularization[index]
+                first_layer = regularization.conv0(volume)
+                del volume  # the largest tensor of the stage; without autograd nothing else holds it
+                logits = regularization.from_first_layer(first_layer)
+                del first_layer
             with record_function(f"{stage}.regression"):
                 logits = logits.float()
                 prob_volume = F.softmax(logits, dim=1)
