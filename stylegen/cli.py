@@ -395,7 +395,9 @@ def fetch_weights(
 def gap(
     data: Path = typer.Option(..., help="Dataset root whose scenes are the matrix's rows (any supported layout)."),
     style_data: Path | None = typer.Option(None, help="Dataset root of the columns (default: --data again)."),
-    out: Path = typer.Option(..., help="Folder for gap.json (the MMD matrix), gap.png (its heatmap) and, with --style-data, datasets.png."),
+    out: Path = typer.Option(
+        ..., help="Folder for gap.json (the MMD matrix), gap.png (its heatmap) and, with --style-data, datasets.png."
+    ),
     list_name: str = typer.Option("all", "--list", help="Scene list of --data ('all': every scene)."),
     style_list: str = typer.Option("all", help="Scene list of --style-data ('all': every scene)."),
     encoder: EncoderChoice = _ENCODER,
