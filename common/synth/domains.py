@@ -7,12 +7,12 @@ per-scene variety; the named domains are narrow looks a user would recognise. ``
 ==================  ===============  ===============  ===============  ===============
 parameter           mixed            studio           dusk             overcast
 ==================  ===============  ===============  ===============  ===============
-hue centre          0-1 (any)        0-1 (any)        0-0.1 (red-or.)  0.45-0.7 (cyan-
-                                                                       blue)
-hue spread          0.1-1            0.3-1            0.1-0.3          0.2-0.8
-saturation          0.3-0.95         0.45-0.9         0.5-0.9          0.1-0.35
- (photo family)     0.1-0.5          0.25-0.55        0.3-0.6          0.05-0.25
-value               0.25-0.95        0.45-0.95        0.3-0.9          0.35-0.85
+hue centre          0-1 (any)        0.5-0.7 (cyan-   0-0.1 (red-or.)  0.45-0.7 (cyan-
+                                     blue-violet)                      blue)
+hue spread          0.1-1            0.15-0.35        0.1-0.3          0.2-0.8
+saturation          0.3-0.95         0.5-0.8          0.5-0.9          0.1-0.35
+ (photo family)     0.1-0.5          0.3-0.5          0.3-0.6          0.05-0.25
+value               0.25-0.95        0.6-0.9          0.3-0.9          0.35-0.85
 cast (R, G, B)      1, 1, 1          1, 1, 1          1.5, 1, 0.55     0.85, 1, 1.2
 cast jitter         +-25%            +-3%             +-5%             +-4%
 key azimuth (deg)   -60-60 +-45      -30-30 +-25      55-75 +-10       -20-20 +-10
