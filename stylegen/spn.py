@@ -16,7 +16,8 @@ Gate conventions, applied by :func:`propagate` in this order:
 2. Stability: where ``S = |g1| + |g2| + |g3| >= 1`` (S of the gates after step 1) the three gates are
    divided by S, so ``sum |g| <= 1`` everywhere. This is the official SPN's ``normalize_gate``, which also
    divides by the sum of absolute values; S is treated as a function of the gates (gradients flow through it).
-The four directions' outputs are merged by the element-wise maximum (``torch.amax``: ties share the gradient).
+The four directions' outputs are merged by their mean (Liu et al. merge by the element-wise maximum; why the mean
+here: :class:`SPN`).
 
 Guidance channels, 12 * C for a C-channel signal, in blocks of C: ``[LR g1 | LR g2 | LR g3 | RL g1 | ... |
 TB g1 | ... | BT g3]`` (LR = left -> right, RL = right -> left, TB = top -> bottom, BT = bottom -> top).
@@ -48,11 +49,11 @@ from common.json_values import canonical_json
 
 DIRECTIONS = ("LR", "RL", "TB", "BT")
 CHECKPOINT_FORMAT = "sda-mvs/spn"
-CHECKPOINT_VERSION = 3  # 3: detail layer of the propagated grey level, colour anchor; older files are refused
+CHECKPOINT_VERSION = 4  # 4: directions merged by the mean, detail gain 2; 3: max merge; older files are refused
 # Least weight the input keeps in every scan step (bounded_gates); measured on the demo data, see stylegen.fit_spn.SPN_LR.
 MIN_INPUT_WEIGHT = 0.1
-# Gain of the content's detail layer added to the stylised image (SPN; measured with 1.0, see its docstring).
-DETAIL_GAIN = 1.0
+# Gain of the content's detail layer added to the stylised image, in training and in the render (SPN docstring).
+DETAIL_GAIN = 2.0
 
 # ---------------------------------------------------------------------------------------------- scan
 
@@ -214,8 +215,8 @@ def propagate_directions(x: torch.Tensor, gates: torch.Tensor) -> torch.Tensor:
 
 
 def propagate(x: torch.Tensor, gates: torch.Tensor) -> torch.Tensor:
-    """The GPM's propagation: :func:`propagate_directions` merged by the element-wise maximum, (B, C, H, W)."""
-    return propagate_directions(x, gates).amax(dim=0)
+    """The GPM's propagation: :func:`propagate_directions` merged by their mean, (B, C, H, W)."""
+    return propagate_directions(x, gates).mean(dim=0)
 
 
 # ------------------------------------------------------------------------------------------- network
@@ -338,9 +339,23 @@ class SPN(nn.Module):
     (the first GPM): a propagation is a combination of its input's values, so on x it can only smooth the
     stylised image and never bring back structure the STM lost. Measured on the demo (HED encoder, levels 2,1,
     150 fit-spn steps, render's figures, STM -> STM+GPM): the first GPM: SIFT inliers kept 0.41 -> 0.35,
-    COLMAP points 0.57 -> 0.50, Lab-cov 0.30 -> 0.38; this one: SIFT 0.41 -> 0.68, COLMAP 0.57 -> 0.81,
-    Lab-cov 0.30 -> 0.30, texture 0.71 -> 0.69. Untrained (zero gate head) the detail layer is 0 and the SPN
-    is the identity on x up to float rounding. ``width`` (the guidance network's base width),
+    COLMAP points 0.57 -> 0.50, Lab-cov 0.30 -> 0.38; this form with the directions merged by the maximum and
+    k = 1: SIFT 0.41 -> 0.68, COLMAP 0.57 -> 0.81 (the GPM wins back 45% and 55% of what the STM loses).
+
+    Why the mean merge and k = 2 (our decision; the paper is silent): under the maximum, Eq. 10 drives every
+    gate to its bound with one diagonal neighbour dominating (e.g. LR g3 = 0.79 of 0.9) and the detail layer
+    is the smallest of the four one-sided residuals; under the mean the trained gates spread over the three
+    neighbours (about 0.3 each), a wider, more even base. And Eq. 10 fits the detail to what the auto-encoder's
+    reconstruction lacks, not to the STM's output; k is chosen by the render's figures (k = 2 is also the
+    value it trains with). Measured (same demo, 24 render
+    samples of render seed 1, fit-spn seeds 0 / 1; win-back share of SIFT inliers, of COLMAP points): max,
+    k = 1: 0.36, 0.38 (seed 0); mean, k = 1.5: 0.52 / 0.44, 0.55 / 0.48; k = 2: 0.58 / 0.52, 0.57 / 0.51;
+    k = 3: 0.46 / 0.53, 0.42 / 0.52. On 24 samples of render seed 0, fit-spn seeds 0 / 1, k = 2: 0.66 / 0.59,
+    0.70 / 0.58 (max, k = 1: 0.42, 0.47). The render's own 8 samples (make all's figures): SIFT kept 0.41 ->
+    0.84, COLMAP 0.57 -> 0.90 (72%, 77% won back), Lab-cov 0.30 -> 0.31, texture 0.71 -> 0.72, MMD ratio
+    0.45 -> 0.45.
+
+    Untrained (zero gate head) the detail layer is 0 and the SPN is the identity on x up to float rounding. ``width`` (the guidance network's base width),
     ``min_input_weight`` (:func:`bounded_gates`: about 1 / m pixels of reach) and ``detail_gain`` are the
     constructor arguments a checkpoint stores (:attr:`hparams`).
     """

@@ -68,7 +68,7 @@ def test_propagation_matches_per_pixel_loop(size):
     per_dir = propagate_directions(x, gates)
     expected = torch.stack([_loop_propagation(x, gates, d) for d in DIRECTIONS])
     torch.testing.assert_close(per_dir, expected, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(propagate(x, gates), expected.amax(dim=0), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(propagate(x, gates), expected.mean(dim=0), rtol=1e-12, atol=1e-12)
 
 
 def test_zero_gates_are_identity_and_first_line_is_x():
@@ -163,7 +163,7 @@ def test_spn_adds_the_propagated_grey_detail_then_matches_colour():
         out = spn(x, guide)
         gates = spn.guidance(guide)
     grey = 0.299 * guide[:, :1] + 0.587 * guide[:, 1:2] + 0.114 * guide[:, 2:]
-    base = torch.stack([_loop_propagation(grey.double(), gates.double(), d) for d in DIRECTIONS]).amax(dim=0)
+    base = torch.stack([_loop_propagation(grey.double(), gates.double(), d) for d in DIRECTIONS]).mean(dim=0)
     detail = (grey.double() - base).float()
     torch.testing.assert_close(spn.detail(guide), detail, rtol=0, atol=1e-5)
     torch.testing.assert_close(out, match_colour(x + 1.5 * detail, x), rtol=0, atol=1e-5)
