@@ -332,7 +332,8 @@ class SPN(nn.Module):
 
         g = grey_level(guide);   y = match_colour(x + k * (g - propagate(g, gates(guide))), x)
 
-    The SPN propagates the content's grey level with gates from the content (an edge-aware base layer);
+    The SPN propagates the content's grey level with gates from the content (a base layer that may follow the
+    content's edges; trained on the demo, the gates barely vary with the content: std 0.003 around 0.3);
     ``g - propagate(g)`` is the content's structure (detail layer), added to every channel of the stylised
     image with the gain ``k = detail_gain``; the result is then given back the stylised image's colour mean
     and covariance (:func:`match_colour`), so the style's colours stay. Why not the propagation of x itself
