@@ -5,7 +5,8 @@ Layout under OUT (``work/evidence``)::
 
     prepared.json, logs/          ledger of the shared artefacts
     data/{source,target,ssl}/     the synthetic benchmark (demo scale only)
-    stm/{source,ssl}/             ae.pt, sparse/, spn.pt: the STM and GPM, once per dataset
+    stm/{source+target,ssl}/      ae.pt, spn.pt: the STM and GPM, once per rendered dataset (UDA: the AE
+                                  also trained on the target's images); stm/{source,ssl}/sparse/
     splits/NAME_seedK.json        trainer split of the ssl dataset (NAME: views10, scenes10, ...)
     shards/uda, shards/all, shards/NAME_seedK/   stylegen render outputs
     runs/ROW/seedS[_splitK]/      run/ (trainer fit), pred/ (predict + fuse), metrics.json, stages.json,
@@ -87,19 +88,25 @@ class Evidence:
         self._prepare(f"synth-{role}", [*argv, "--out", str(root), "--quiet"], root / "synth.json")
         return root
 
-    def style_models(self, role: DatasetRole) -> tuple[Path, Path]:
-        """(ae.pt, spn.pt) of ``role``'s dataset: fit-ae, sparse and fit-spn with the profile's settings."""
-        data, folder, profile = str(self.dataset(role)), self.out / "stm" / role, self.settings.profile
-        ae, sparse, spn = folder / "ae.pt", folder / "sparse", folder / "spn.pt"
+    def style_models(self, role: DatasetRole, style_role: DatasetRole | None = None) -> tuple[Path, Path]:
+        """(ae.pt, spn.pt) for rendering ``role``'s dataset with the profile's settings: fit-ae on its images
+        and, with ``style_role`` (another dataset the styles come from), on that one's too, so that the
+        decoders have seen images of the style's look (trained on the studio source alone, they decode dusk
+        statistics into noise); sparse and fit-spn on ``role``'s dataset. Folder ``stm/ROLE`` or
+        ``stm/ROLE+STYLE_ROLE``."""
+        name = role if style_role is None else f"{role}+{style_role}"
+        data, folder, profile = str(self.dataset(role)), self.out / "stm" / name, self.settings.profile
+        ae, sparse, spn = folder / "ae.pt", self.out / "stm" / role / "sparse", folder / "spn.pt"
+        roots = ["--data", data] + ([] if style_role is None else ["--data", str(self.dataset(style_role))])
         stylegen = "stylegen.cli"
         self._prepare(
-            f"fit-ae-{role}",
-            self._cli(stylegen, "fit-ae", "--data", data, "--out", str(ae), "--profile", profile, "--no-progress"),
+            f"fit-ae-{name}",
+            self._cli(stylegen, "fit-ae", *roots, "--out", str(ae), "--profile", profile, "--no-progress"),
             ae,
         )
         self._prepare(f"sparse-{role}", self._cli(stylegen, "sparse", "--data", data, "--out", str(sparse)), sparse)
         fit_spn = ["fit-spn", "--data", data, "--ae", str(ae), "--sparse", str(sparse), "--out", str(spn)]
-        self._prepare(f"fit-spn-{role}", self._cli(stylegen, *fit_spn, "--profile", profile, "--no-progress"), spn)
+        self._prepare(f"fit-spn-{name}", self._cli(stylegen, *fit_spn, "--profile", profile, "--no-progress"), spn)
         return ae, spn
 
     def split(self, spec: SplitSpec, split_seed: int) -> Path:
@@ -117,7 +124,7 @@ class Evidence:
     def shards(self, row: Row, split_seed: int) -> Path:
         """The style shards ``row`` trains with (see :class:`evidence.protocol.Row`)."""
         data_role: DatasetRole = "source" if row.shards == "uda" else "ssl"
-        ae, spn = self.style_models(data_role)
+        ae, spn = self.style_models(data_role, "target" if row.shards == "uda" else None)
         data = self.dataset(data_role)
         if row.shards == "uda":
             name, which = "uda", ["--labels", "all", "--style-data", str(self.dataset("target"))]

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
 from common.json_values import canonical_json, same_json
@@ -41,12 +42,12 @@ from stylegen.options import (
     PURPOSE_EVAL,
     PURPOSE_HELD_OUT,
     PURPOSE_POOL,
-    DatasetUnion,
     FitOutcome,
     check_positive,
     default_log,
     jsonl_log,
-    open_datasets,
+    open_dataset,
+    roots_fingerprint,
     scene_views,
     settings_from_profile,
 )
@@ -109,11 +110,16 @@ def _reusable_ae(out: Path, identity: Mapping[str, Any], vgg_weights: Path | Non
 
 
 def _ae_images(
-    dataset: DatasetUnion, pairs: Mapping[str, Mapping[int, Sequence[int]]], settings: AESettings, progress: bool
+    datasets: Sequence[MVSDataset], settings: AESettings, progress: bool
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """(training images, held-out images): float RGB (H, W, 3) at their own size, chosen with the seed."""
-    scene_lights = {(scene, light) for scene, _, _, light in dataset.keys}
-    paths = sorted({dataset.image_path(s, v, light) for s, light in scene_lights for v in scene_views(pairs[s])})
+    """(training images, held-out images): float RGB (H, W, 3) at their own size, chosen with the seed from
+    every view of every listed scene and light of every root (roots may share scene names: only the image
+    files count)."""
+    paths: set[Path] = set()
+    for dataset in datasets:
+        for scene, light in {(scene, light) for scene, _, _, light in dataset.keys}:
+            paths.update(dataset.image_path(scene, v, light) for v in scene_views(dataset.pairs(scene)))
+    paths = sorted(paths)
     if settings.held_out >= len(paths):
         raise ValueError(f"held_out {settings.held_out} leaves no training image of the {len(paths)} in the list")
     order = seeded_rng(settings.seed, PURPOSE_HELD_OUT).permutation(len(paths))
@@ -141,8 +147,9 @@ def fit_autoencoder(
     force: bool = False,
     progress: bool = True,
 ) -> FitOutcome:
-    """Train the decoders of ``settings.levels`` on the images of every root of ``data`` (one or several,
-    :class:`stylegen.options.DatasetUnion`) and write AE.pt (module docstring).
+    """Train the decoders of ``settings.levels`` on the images of every root of ``data`` (one or several; their
+    scene names may repeat, e.g. a source and a target domain generated alike) and write AE.pt (module
+    docstring).
 
     The encoder: :func:`stylegen.vgg.choose_encoder` of ``encoder_choice`` and ``vgg_weights`` (auto: the file,
     else the torch hub cache's VGG19, else the converted VGG16-HED, else a DataError naming ``make weights``;
@@ -151,15 +158,14 @@ def fit_autoencoder(
     OutputError when another process is writing ``out`` (:func:`common.outputs.lock_output_file`).
     """
     torch_device = select_device(device)
-    dataset = open_datasets(data, settings.list_name, layout)
-    pairs = {scene: dataset.pairs(scene) for scene in dataset.scenes}
+    datasets = [open_dataset(root, settings.list_name, layout) for root in data]
     vgg_path = None if vgg_weights is None else Path(vgg_weights).resolve()
     encoder, info = choose_encoder(encoder_choice, vgg_path, settings.seed)
     encoder.pooling = ENCODER_POOLING[settings.decoder]
-    identity = _identity_ae(settings, dataset.fingerprint(), info.to_dict())
+    identity = _identity_ae(settings, roots_fingerprint(datasets), info.to_dict())
     if not force and (metrics := _reusable_ae(out, identity, vgg_path)) is not None:
         return FitOutcome(out, True, metrics)
-    train, held = _ae_images(dataset, pairs, settings, progress)
+    train, held = _ae_images(datasets, settings, progress)
     log_path = log or default_log(out)
     config = canonical_json({**asdict(settings), "data": [str(root) for root in data], "vgg_weights": None if vgg_path is None else str(vgg_path),
                      "device": str(torch_device), "log": str(log_path), "identity": identity})  # fmt: skip

@@ -133,10 +133,8 @@ class DatasetUnion(Dataset):
         return self.datasets[root][index - int(self._starts[root])]
 
     def fingerprint(self) -> str:
-        """One root: its :meth:`MVSDataset.fingerprint` (so a one-root result stays reusable); several: sha256
-        over theirs in order."""
-        prints = [d.fingerprint() for d in self.datasets]
-        return prints[0] if len(prints) == 1 else hashlib.sha256(json.dumps(prints).encode()).hexdigest()
+        """:func:`roots_fingerprint` of the roots."""
+        return roots_fingerprint(self.datasets)
 
     def pairs(self, scene: str) -> dict[int, tuple[int, ...]]:
         return self._by_scene[scene].pairs(scene)
@@ -146,6 +144,13 @@ class DatasetUnion(Dataset):
 
     def image_path(self, scene: str, view: int, light: int) -> Path:
         return self._by_scene[scene].image_path(scene, view, light)
+
+
+def roots_fingerprint(datasets: Sequence[MVSDataset]) -> str:
+    """One root: its :meth:`MVSDataset.fingerprint` (so a one-root result stays reusable); several: sha256
+    over theirs in order."""
+    prints = [d.fingerprint() for d in datasets]
+    return prints[0] if len(prints) == 1 else hashlib.sha256(json.dumps(prints).encode()).hexdigest()
 
 
 def open_datasets(roots: Sequence[Path], list_name: str, layout: str = "auto", **options: Any) -> DatasetUnion:

@@ -127,6 +127,12 @@ def test_fit_ae_and_fit_spn_train_on_two_roots(synth_root: Path, small_root: Pat
         )
         trained = {p: load_autoencoder(tmp_path / p, torch.device("cpu")).metrics["train_images"] for p in ("one.pt", "AE.pt")}  # fmt: skip
         assert trained["AE.pt"] == trained["one.pt"] + 2  # the photos' two views join the synthetic images
+        twin = tmp_path / "twin"  # another root with the same scene names (a second domain generated alike)
+        shutil.copytree(synth_root, twin)
+        both = ["--data", str(synth_root), "--data", str(twin), "--out", str(tmp_path / "twins.pt")]
+        _ok(runner.invoke(app, ["fit-ae", *both, *ae_args, "--encoder", "random", *common]))
+        twins = load_autoencoder(tmp_path / "twins.pt", torch.device("cpu")).metrics["train_images"]
+        assert twins == 2 * (trained["one.pt"] + 2) - 2  # every image of both roots, two held out
         sparse = tmp_path / "sparse"
         for root in (synth_root, small_root):
             _ok(runner.invoke(app, ["sparse", "--data", str(root), "--out", str(sparse)]))
