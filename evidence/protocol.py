@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 DatasetRole = Literal["source", "target", "ssl"]
-ShardKind = Literal["uda", "split", "all"]
+ShardKind = Literal["uda", "uda_rgb", "split", "all"]
 SplitMode = Literal["scenes", "views"]
 
 
@@ -51,7 +51,8 @@ class Row:
     """One row of a table: what `trainer fit` trains on and with which terms.
 
     ``shards``: uda = the source rendered with the target's styles (render --labels all --style-data TARGET);
-    split = the split's labeled units with its unlabeled units' styles; all = every ssl sample with styles
+    uda_rgb = the same with ``--levels rgb`` (WCT on the pixels' colours, no auto-encoder: at the demo scale
+    the STM keeps little of the geometry, README "Does it work?"); split = the split's labeled units with its unlabeled units' styles; all = every ssl sample with styles
     of the ssl dataset itself (the 100% point with L_style)."""
 
     name: str
@@ -90,6 +91,16 @@ _TABLE_ROWS = {
         Row("source_only", "Source only", "source", "target", "all", "sup"),
         Row("pi_like", "Pi-like", "source", "target", "all", SEMI, unlabeled="target"),
         Row("sda_uda", "SDA-MVS", "source", "target", "all", SEMI + ",style", unlabeled="target", shards="uda"),
+        Row(
+            "sda_uda_rgb",
+            "SDA-MVS, RGB-WCT styles",
+            "source",
+            "target",
+            "all",
+            SEMI + ",style",
+            unlabeled="target",
+            shards="uda_rgb",
+        ),
         Row("target_oracle", "Target oracle", "target", "target", "all", "sup"),
     ),
     "ssl": (
@@ -111,7 +122,7 @@ TABLE_TITLES = {
 
 # SDA-MVS minus its row without L_style, per seed: (with style, without style).
 PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
-    "uda": (("sda_uda", "pi_like"),),
+    "uda": (("sda_uda", "pi_like"), ("sda_uda_rgb", "pi_like")),
     "ssl": (("sda_10s", "consis_10s"), ("sda_10v", "consis_10v")),
     "sweep": (),
 }

@@ -123,11 +123,13 @@ class Evidence:
 
     def shards(self, row: Row, split_seed: int) -> Path:
         """The style shards ``row`` trains with (see :class:`evidence.protocol.Row`)."""
-        data_role: DatasetRole = "source" if row.shards == "uda" else "ssl"
-        ae, spn = self.style_models(data_role, "target" if row.shards == "uda" else None)
+        uda = row.shards in ("uda", "uda_rgb")
+        data_role: DatasetRole = "source" if uda else "ssl"
+        ae, spn = self.style_models(data_role, "target" if uda else None)
         data = self.dataset(data_role)
-        if row.shards == "uda":
-            name, which = "uda", ["--labels", "all", "--style-data", str(self.dataset("target"))]
+        if uda:
+            name, which = str(row.shards), ["--labels", "all", "--style-data", str(self.dataset("target"))]
+            which += ["--levels", "rgb"] if row.shards == "uda_rgb" else []
         elif row.shards == "all":
             name, which = "all", ["--labels", "all", "--style-data", str(data)]
         else:
