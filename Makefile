@@ -64,7 +64,7 @@ TRAINER  := $(BIN)/trainer
 
 ABLATION := $(WORK)/ablation
 
-.PHONY: all ablation evidence evidence-quick evidence-sweep venv demo-data weights check-data test test-all lint format clean bench-synth bench-train bench-stylegen bench-eval bench-predict
+.PHONY: all ablation evidence evidence-quick evidence-sweep venv demo-data weights check-data test test-all lint format clean bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict
 
 ifeq ($(LABELED),synthetic)
 all: $(ZERO_LABEL_DONE)
@@ -286,6 +286,9 @@ bench-synth: $(STAMP)
 
 bench-train: $(STAMP)
 	$(PY) -m bench.train --sizes 160x128,640x512
+
+bench-profile: $(STAMP)
+	$(PY) -m bench.profile_step --size 160x128 --batch-cost
 
 bench-stylegen: $(STAMP)
 	$(PY) -m bench.stylegen --level-sets "3,2,1;2,1;rgb"
