@@ -52,8 +52,9 @@ class Row:
 
     ``shards``: uda = the source rendered with the target's styles (render --labels all --style-data TARGET);
     uda_rgb = the same with ``--levels rgb`` (WCT on the pixels' colours, no auto-encoder: at the demo scale
-    the STM keeps little of the geometry, README "Does it work?"); split = the split's labeled units with its unlabeled units' styles; all = every ssl sample with styles
-    of the ssl dataset itself (the 100% point with L_style)."""
+    the STM keeps little of the geometry, README "Does it work?"); split = the split's labeled units with
+    its unlabeled units' styles; all = every ssl sample with styles of the ssl dataset itself (the 100% point
+    with L_style)."""
 
     name: str
     label: str

@@ -115,11 +115,11 @@ def _ae_images(
     """(training images, held-out images): float RGB (H, W, 3) at their own size, chosen with the seed from
     every view of every listed scene and light of every root (roots may share scene names: only the image
     files count)."""
-    paths: set[Path] = set()
+    found: set[Path] = set()
     for dataset in datasets:
         for scene, light in {(scene, light) for scene, _, _, light in dataset.keys}:
-            paths.update(dataset.image_path(scene, v, light) for v in scene_views(dataset.pairs(scene)))
-    paths = sorted(paths)
+            found.update(dataset.image_path(scene, v, light) for v in scene_views(dataset.pairs(scene)))
+    paths = sorted(found)
     if settings.held_out >= len(paths):
         raise ValueError(f"held_out {settings.held_out} leaves no training image of the {len(paths)} in the list")
     order = seeded_rng(settings.seed, PURPOSE_HELD_OUT).permutation(len(paths))

@@ -173,20 +173,27 @@ def halves(scenes: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return tuple(np.concatenate([scenes[n] for n in part]) for part in (names[0::2], names[1::2]))  # type: ignore[return-value]
 
 
-def halves_matrix(rows: Mapping[str, np.ndarray], cols: Mapping[str, np.ndarray], sigma: float) -> GapMatrix:
+def halves_matrix(
+    rows: Mapping[str, np.ndarray],
+    cols: Mapping[str, np.ndarray],
+    sigma: float,
+    names: tuple[str, str] = ("rows", "cols"),
+) -> GapMatrix:
     """MMD (bandwidth ``sigma``) between every pair of the four :func:`halves`: rows even, rows odd, cols
-    even, cols odd (a symmetric 4 x 4 matrix, zero diagonal; its picture is the datasets' gap at a glance)."""
+    even, cols odd, labelled with ``names`` (a symmetric 4 x 4 matrix, zero diagonal; its picture is the
+    datasets' gap at a glance)."""
     parts = (*halves(rows), *halves(cols))
-    names = ["rows even", "rows odd", "cols even", "cols odd"]
-    return GapMatrix(names, names, np.array([[mmd(a, b, sigma) for b in parts] for a in parts]), sigma)
+    labels = [f"{name} {half}" for name in names for half in ("even", "odd")]
+    return GapMatrix(labels, labels, np.array([[mmd(a, b, sigma) for b in parts] for a in parts]), sigma)
 
 
-def dataset_gaps(rows: Mapping[str, np.ndarray], cols: Mapping[str, np.ndarray], sigma: float) -> dict[str, float]:
-    """Is there a gap between two datasets? From :func:`halves_matrix`: the MMD between the two halves of each
-    (``within_rows``, ``within_cols``) beside ``between``, the mean MMD between a half of ``rows`` and a half
-    of ``cols`` over the four pairings, so that every figure compares sets of the same size (the biased MMD
-    of smaller sets sits higher). A domain gap shows as ``between`` clearly above both ``within`` figures."""
-    matrix = halves_matrix(rows, cols, sigma).mmd
+def dataset_gaps(halves_gap: GapMatrix) -> dict[str, float]:
+    """Is there a gap between two datasets? From their :func:`halves_matrix`: the MMD between the two halves
+    of each (``within_rows``, ``within_cols``) beside ``between``, the mean MMD between a half of the rows'
+    dataset and a half of the columns' over the four pairings, so that every figure compares sets of the same
+    size (the biased MMD of smaller sets sits higher). A domain gap shows as ``between`` clearly above both
+    ``within`` figures."""
+    matrix = halves_gap.mmd
     return {
         "between": float(matrix[:2, 2:].mean()),
         "within_rows": float(matrix[0, 1]),
@@ -261,8 +268,8 @@ def run_gap(
     rows = embed_scenes(encoder, data, size, device, progress)
     cols = rows if style is None else embed_scenes(encoder, style, size, device, progress)
     gap = gap_matrix(rows, cols)
-    datasets = None if style is None else dataset_gaps(rows, cols, gap.bandwidth)
-    by_halves = None if style is None else halves_matrix(rows, cols, gap.bandwidth)
+    by_halves = None if style is None else halves_matrix(rows, cols, gap.bandwidth, (data.root.name, style.root.name))
+    datasets = None if by_halves is None else dataset_gaps(by_halves)
     record = {
         "rows": gap.rows,
         "cols": gap.cols,
@@ -285,12 +292,7 @@ def run_gap(
         out / GAP_PNG, heatmap(gap, f"MMD between scenes ({info.family} {info.source}, sigma {gap.bandwidth:.3g})")
     )
     if by_halves is not None:
-        names = {"rows": data.root.name, "cols": (style or data).root.name}
-        labels = [f"{names[n.split()[0]]} {n.split()[1]}" for n in by_halves.rows]
-        write_image(
-            out / DATASETS_PNG,
-            heatmap(GapMatrix(labels, labels, by_halves.mmd, by_halves.bandwidth), "MMD between halves of scenes"),
-        )
+        write_image(out / DATASETS_PNG, heatmap(by_halves, "MMD between halves of scenes"))
     if datasets is not None:
         echo(f"datasets, halves of even or odd scenes: MMD between {data.root} and {style.root} "
              f"{datasets['between']:.4f}; within {data.root} {datasets['within_rows']:.4f}, "

@@ -102,7 +102,7 @@ def test_dataset_gaps_compare_halves_of_even_and_odd_scenes() -> None:
     look = {"a": np.zeros(4), "b": np.full(4, 3.0)}
     scenes = lambda kind: {f"s{i}": look[kind] + rng.normal(0, 0.3, (5, 4)) for i in range(4)}  # noqa: E731
     a, b = scenes("a"), scenes("b")
-    gaps = dataset_gaps(a, b, 1.0)
+    gaps = dataset_gaps(halves_matrix(a, b, 1.0))
     half = lambda d, k: np.concatenate([d[f"s{i}"] for i in (k, k + 2)])  # noqa: E731
     pairings = [mmd(half(a, i), half(b, j), 1.0) for i in (0, 1) for j in (0, 1)]
     assert gaps["between"] == pytest.approx(sum(pairings) / 4)
@@ -113,4 +113,4 @@ def test_dataset_gaps_compare_halves_of_even_and_odd_scenes() -> None:
     matrix = halves_matrix(a, b, 1.0).mmd
     assert matrix.shape == (4, 4) and matrix[1, 2] == pytest.approx(mmd(half(a, 1), half(b, 0), 1.0))
     alternating = {name: (a if i % 2 else b)[name] for i, name in enumerate(sorted(a))}
-    assert dataset_gaps(alternating, b, 1.0)["within_rows"] > 4 * gaps["within_rows"]
+    assert dataset_gaps(halves_matrix(alternating, b, 1.0))["within_rows"] > 4 * gaps["within_rows"]
