@@ -242,13 +242,15 @@ EVIDENCE    ?= work/evidence$(if $(filter demo,$(PROFILE)),,-$(PROFILE))
 SEEDS       ?= 0,1,2
 SPLIT_SEEDS ?= 0
 STEPS       ?=
-# THREADS=1: every step on one thread (faster when other jobs share the CPU); default torch's choice.
+# JOBS: runs trained at once (demo: 2, one per core of a 2-core machine; other profiles 1: one GPU).
+# THREADS: OMP_NUM_THREADS of every step (default: the cores / JOBS, torch's choice when JOBS=1).
+JOBS        ?= $(if $(filter demo,$(PROFILE)),2,1)
 THREADS     ?=
 TEST_LIST   ?= test
 # DTU_GT=<the official 'MVS Data' folder>: evaluate real DTU test scenes against the official clouds.
 DTU_GT      ?=
 EVIDENCE_ARGS := --profile $(PROFILE) --out $(EVIDENCE) --seeds $(SEEDS) --split-seeds $(SPLIT_SEEDS) \
-	$(if $(STEPS),--steps $(STEPS)) $(if $(THREADS),--threads $(THREADS)) --test-list $(TEST_LIST) $(if $(DTU_GT),--dtu-gt $(DTU_GT)) $(if $(filter $(DEMO),$(DATA)),,--data $(DATA)) \
+	$(if $(STEPS),--steps $(STEPS)) --jobs $(JOBS) $(if $(THREADS),--threads $(THREADS)) --test-list $(TEST_LIST) $(if $(DTU_GT),--dtu-gt $(DTU_GT)) $(if $(filter $(DEMO),$(DATA)),,--data $(DATA)) \
 	$(if $(TARGET_DATA),--target-data $(TARGET_DATA)) $(if $(SSL_DATA),--ssl-data $(SSL_DATA))
 
 evidence: | $(STAMP) weights

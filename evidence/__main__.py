@@ -13,8 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from common.errors import DataError
@@ -23,7 +26,7 @@ from common.options import parse_size
 from common.profiles import profile_names
 from evidence.ledger import Ledger, StepFailed
 from evidence.plots import draw_all
-from evidence.protocol import TABLES, scale_for
+from evidence.protocol import TABLES, Row, scale_for
 from evidence.runs import Evidence, Settings, size_text
 from evidence.tables import results_markdown
 
@@ -63,7 +66,14 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--size", help="training, rendering and test size WxH (default: the profile's scale)")
     run.add_argument("--test-list", default="test", help="scene list the runs are tested on (default test)")
     run.add_argument("--dtu-gt", type=Path, help="official DTU 'MVS Data' folder, for evaluate on real DTU")
-    run.add_argument("--threads", type=int, help="OMP_NUM_THREADS of every step (1: faster on a shared CPU)")
+    run.add_argument(
+        "--jobs", type=int, default=1, help="runs trained at once (the shared artefacts are made first, one at a time)"
+    )
+    run.add_argument(
+        "--threads",
+        type=int,
+        help="OMP_NUM_THREADS of every step (default: torch's choice with --jobs 1, else the cores / jobs)",
+    )
     run.add_argument("--out", type=Path, default=Path("work/evidence"))
     report = sub.add_parser("report", help="rewrite results.json/md and the plots from the finished runs")
     report.add_argument("--out", type=Path, default=Path("work/evidence"))
@@ -102,16 +112,57 @@ def write_results(out: Path, settings: dict) -> None:
     print(f"wrote {out / 'results.json'}, {out / 'results.md'}" + "".join(f", {p}" for p in figures))
 
 
+Job = tuple[Row, int, int]  # (row, training seed, split seed)
+
+
+def run_jobs(evidence: Evidence, jobs: list[Job], workers: int) -> None:
+    """Every job's chain (:meth:`Evidence.run`), ``workers`` at a time. The shared artefacts all jobs need
+    are made first, in order, in this thread (they share one ledger); the runs then only read them and
+    each writes its own folder. After a failure no further run starts; the first failure (in job order) is
+    raised once the running ones have finished."""
+    for row, _, split_seed in jobs:
+        evidence.prepare(row, split_seed)
+    lock, failed = threading.Lock(), threading.Event()
+
+    def one(index: int, job: Job) -> None:
+        if failed.is_set():
+            return
+        row, seed, split_seed = job
+        with lock:
+            label = f"{row.label}, seed {seed}" + (f", split {split_seed}" if row.split else "")
+            print(f"[{index}/{len(jobs)}] {label}", flush=True)
+        try:
+            evidence.run(row, seed, split_seed)
+        except BaseException:
+            failed.set()
+            raise
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(one, index, job) for index, job in enumerate(jobs, start=1)]
+    errors = [f.exception() for f in futures if f.exception() is not None]
+    if errors:
+        raise errors[0]
+
+
+def default_threads(jobs: int, threads: int | None) -> int | None:
+    """OMP_NUM_THREADS of every step: the given value; torch's choice for one job at a time; else the
+    cores shared out among the jobs (at least one each)."""
+    if threads is not None or jobs == 1:
+        return threads
+    return max(1, (os.cpu_count() or 1) // jobs)
+
+
 def run(args: argparse.Namespace) -> None:
     if args.profile not in profile_names():
         raise ValueError(f"--profile must be one of {', '.join(profile_names())}, not {args.profile!r}")
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     scale = scale_for(args.profile, parse_size(args.size) if args.size else None, args.steps)
-    evidence = Evidence(
-        Settings(args.out, args.profile, scale, datasets(args), args.test_list, args.threads, args.dtu_gt)
-    )
-    jobs = []
+    threads = default_threads(args.jobs, args.threads)
+    evidence = Evidence(Settings(args.out, args.profile, scale, datasets(args), args.test_list, threads, args.dtu_gt))
+    jobs: list[Job] = []
     for table in args.tables:
         for row in TABLES[table]:
             for seed in args.seeds:
@@ -127,17 +178,14 @@ def run(args: argparse.Namespace) -> None:
         "split_seeds": args.split_seeds,
         "tables": args.tables,
         "test_list": args.test_list,
+        "jobs": args.jobs,
+        "threads": threads,
     }
     start = time.perf_counter()
     try:
-        for index, (row, seed, split_seed) in enumerate(jobs, start=1):
-            print(
-                f"[{index}/{len(jobs)}] {row.label}, seed {seed}" + (f", split {split_seed}" if row.split else ""),
-                flush=True,
-            )
-            evidence.run(row, seed, split_seed)
+        run_jobs(evidence, jobs, args.jobs)
     finally:
-        write_results(args.out, settings)
+        write_results(args.out, {**settings, "wall_min": round((time.perf_counter() - start) / 60, 1)})
     print(f"{len(jobs)} runs complete in {(time.perf_counter() - start) / 60:.1f} min (this invocation)")
 
 

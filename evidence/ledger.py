@@ -24,8 +24,8 @@ class StepFailed(RuntimeError):
 
 
 class Ledger:
-    """Completed steps of one folder, kept in ``path`` (``{name: {"argv": [...], "wall_s": float}}``);
-    ``label`` names the folder in progress lines."""
+    """Completed steps of one folder, kept in ``path`` (``{name: {"argv": [...], "started": Unix time,
+    "wall_s": float}}``); ``label`` names the folder in progress lines."""
 
     def __init__(self, path: Path, label: str) -> None:
         self.path = Path(path)
@@ -69,7 +69,7 @@ class Ledger:
         log.parent.mkdir(parents=True, exist_ok=True)
         if echo:
             print(f"{self.label}: {name} ...", flush=True)
-        start = time.perf_counter()
+        started, start = time.time(), time.perf_counter()
         with log.open("w") as out:
             code = subprocess.call(list(argv), stdout=out, stderr=subprocess.STDOUT, env=env)
         wall = time.perf_counter() - start
@@ -78,7 +78,7 @@ class Ledger:
             raise StepFailed(f"{name} failed (exit {code}); log {log}:\n{tail}")
         if not product.exists():
             raise StepFailed(f"{name} exited 0 but did not write {product}; log {log}")
-        self.steps[name] = {"argv": list(argv), "wall_s": round(wall, 3)}
+        self.steps[name] = {"argv": list(argv), "started": round(started, 3), "wall_s": round(wall, 3)}
         write_text_atomic(self.path, json.dumps(self.steps, indent=1) + "\n")
         if echo:
             print(f"{self.label}: {name} done in {wall:.0f} s", flush=True)

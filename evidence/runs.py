@@ -159,6 +159,12 @@ class Evidence:
             flags += ["--shards", str(self.shards(row, split_seed))]
         return flags
 
+    def prepare(self, row: Row, split_seed: int) -> None:
+        """Make the shared artefacts ``row`` needs (datasets, split, STM/GPM, shards), skipped when made."""
+        self.dataset(row.data)
+        self.dataset(row.test)
+        self.fit_flags(row, split_seed)
+
     def run(self, row: Row, seed: int, split_seed: int) -> dict:
         """Train, predict, fuse and evaluate one row for one seed (each step skipped when complete); returns
         the run's result (also written to its result.json)."""

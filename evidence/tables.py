@@ -139,6 +139,17 @@ def table_lines(table: str, runs: Sequence[dict]) -> list[str]:
     return [*lines, ""]
 
 
+def invocation_line(settings: dict) -> list[str]:
+    """The last invocation's wall time and parallelism, when recorded (runs in parallel overlap, so it is
+    less than the sum of the steps)."""
+    if "wall_min" not in settings:
+        return []
+    threads = settings.get("threads") or "torch's choice of"
+    return [
+        f"Last invocation: {settings['wall_min']:.1f} min, {settings['jobs']} run(s) at once, {threads} thread(s) each."
+    ]
+
+
 def results_markdown(document: dict) -> str:
     """results.md from results.json's content (``settings``, ``runs``, ``prepared``)."""
     settings, runs = document["settings"], document["runs"]
@@ -153,7 +164,8 @@ def results_markdown(document: dict) -> str:
         f"{len(runs)} runs. Depth MAE in scene units, shares in % within K depth intervals, "
         "DTU cloud metrics in scene units (lower is better except the shares). Mean +- sample std over the runs.",
         f"Wall time: runs {fit_total / 60:.1f} min, shared artefacts {prepared_total / 60:.1f} min "
-        "(as recorded by the attempt that finished each step).",
+        "(summed over the steps, as recorded by the attempt that finished each).",
+        *invocation_line(settings),
         "",
     ]
     for table in TABLES:

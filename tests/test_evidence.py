@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +17,7 @@ import pytest
 
 from common.errors import DataError
 from common.io import write_ply
-from evidence.__main__ import main
+from evidence.__main__ import default_threads, main, run_jobs
 from evidence.ledger import Ledger, StepFailed
 from evidence.protocol import ROWS_BY_NAME, Scale
 from evidence.runs import Evidence, Settings, read_metrics, set_aside_empty_clouds
@@ -191,3 +193,33 @@ def test_one_row_end_to_end_then_skipped_when_complete(synth_root: Path, tmp_pat
     assert [p.stat().st_mtime_ns for p in logs] == mtimes  # no step ran again
     with pytest.raises(DataError, match="another command line"):
         Evidence(Settings(tmp_path, "demo", Scale((32, 32), 2), settings.data, threads=1)).run(row, 0, 0)
+
+
+def test_runs_in_parallel_overlap_and_give_the_results_of_runs_alone(synth_root: Path, tmp_path: Path):
+    """Two seeds trained at once (--jobs 2, one thread each) overlap in time and give, seed for seed, the
+    figures of a run made alone in another folder: the runs share nothing but the prepared artefacts."""
+    data = {"source": synth_root, "target": synth_root}
+    row = ROWS_BY_NAME["target_oracle"]
+    alone = Evidence(Settings(tmp_path / "alone", "demo", Scale((32, 32), 1), data, threads=1)).run(row, 1, 0)
+    together = tmp_path / "together"
+    run_jobs(Evidence(Settings(together, "demo", Scale((32, 32), 1), data, threads=1)), [(row, 0, 0), (row, 1, 0)], 2)
+    fits = [json.loads((together / f"runs/target_oracle/seed{s}/stages.json").read_text())["fit"] for s in (0, 1)]
+    assert fits[0]["started"] < fits[1]["started"] + fits[1]["wall_s"]
+    assert fits[1]["started"] < fits[0]["started"] + fits[0]["wall_s"]
+    second = json.loads((together / "runs/target_oracle/seed1/result.json").read_text())
+    assert second["metrics"] == alone["metrics"]
+    assert default_threads(1, None) is None and default_threads(4, 3) == 3
+    assert default_threads(2, None) == max(1, (os.cpu_count() or 1) // 2)
+
+
+def test_a_failing_run_is_raised_with_its_log_and_leaves_no_result(synth_root: Path, tmp_path: Path):
+    """Runs whose steps exit non-zero (the interpreter is `false`): StepFailed names the fit's log, no run
+    writes a result and no run starts after the first failure."""
+    false = shutil.which("false")
+    data = {"source": synth_root, "target": synth_root}
+    settings = Settings(tmp_path, "demo", Scale((32, 32), 1), data, threads=1, python=false)
+    jobs = [(ROWS_BY_NAME["source_only"], seed, 0) for seed in range(4)]
+    with pytest.raises(StepFailed, match=r"fit failed \(exit 1\); log .*fit\.log"):
+        run_jobs(Evidence(settings), jobs, 2)
+    assert not list(tmp_path.glob("runs/*/*/result.json"))
+    assert len(list(tmp_path.glob("runs/source_only/*/logs/fit.log"))) <= 2  # the two started at once
