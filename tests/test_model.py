@@ -29,6 +29,7 @@ from trainer.model import (
     photometric_confidence,
     takes_native_conv3d,
     variance_volume,
+    warp_source_views,
 )
 
 LOSS_WEIGHTS = (0.5, 1.0, 2.0)
@@ -228,7 +229,8 @@ def test_inference_variance_by_depth_chunks_equals_the_whole_volume(monkeypatch)
     with torch.no_grad():
         whole = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
         b, c, h, w = feats[0].shape
-        monkeypatch.setattr(model_module, "INFERENCE_CHUNK_ELEMENTS", 3 * b * c * h * w)  # chunks of 3 depths
+        elements = 3 * b * (len(feats) - 1) * c * h * w
+        monkeypatch.setattr(model_module, "INFERENCE_CHUNK_ELEMENTS", elements)  # chunks of 3 depths
         chunked = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
     assert hypotheses.shape[1] % 3 != 0  # a last, shorter chunk too
     assert chunked.is_contiguous(memory_format=torch.channels_last_3d)
@@ -238,8 +240,19 @@ def test_inference_variance_by_depth_chunks_equals_the_whole_volume(monkeypatch)
 def test_variance_backward_passes_gradcheck():
     gen = torch.Generator().manual_seed(4)
     ref = torch.randn(1, 2, 2, 3, generator=gen, dtype=torch.float64, requires_grad=True)
-    warped = [torch.randn(1, 2, 4, 2, 3, generator=gen, dtype=torch.float64, requires_grad=True) for _ in range(2)]
-    assert torch.autograd.gradcheck(VarianceVolume.apply, (ref, *warped))
+    warped = torch.randn(1, 2, 2, 4, 2, 3, generator=gen, dtype=torch.float64, requires_grad=True)  # 2 views
+    assert torch.autograd.gradcheck(VarianceVolume.apply, (ref, warped))
+
+
+def test_source_views_warped_in_one_call_equal_each_warped_alone():
+    gen = torch.Generator().manual_seed(6)
+    feats, projs, hypotheses = small_views(gen)  # batch 2, per-pixel hypotheses
+    together = warp_source_views(feats[1:], projs[1:], projs[0], hypotheses)
+    assert together.shape[:2] == (2, len(feats) - 1)
+    for view, (feature, proj) in enumerate(zip(feats[1:], projs[1:], strict=True)):
+        torch.testing.assert_close(
+            together[:, view], homography_warp(feature, proj, projs[0], hypotheses), rtol=0, atol=0
+        )
 
 
 # ---------------------------------------------------------------------------------------- 3D U-Net

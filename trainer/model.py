@@ -39,7 +39,8 @@ Speed (same arithmetic as the official model, other memory layouts)
   rows), which takes oneDNN too (:func:`conv3d_by_halves`; same result, CPU only).
 - The volumes are stored channels-last ((B, H, W, D, C) in memory), which spares oneDNN its reorders.
 - The variance cost volume is one autograd Function with a fused backward, computed in the warped volumes'
-  own (contiguous) layout and converted to depth-last once (:func:`to_depth_last`).
+  own (contiguous) layout and converted to depth-last once (:func:`to_depth_last`). The source views are
+  warped by one grid_sample call (its CPU kernel parallelises over batch entries only).
 """
 
 from __future__ import annotations
@@ -354,33 +355,47 @@ def accumulate_variance(ref_feature: torch.Tensor, warped_volumes: Iterable[torc
 
 
 class VarianceVolume(torch.autograd.Function):
-    """``to_depth_last(accumulate_variance(ref_feature, warped_volumes))`` with a fused backward: with mean m
-    of N views, d var / d x_i = 2 (x_i - m) / N. Saves its inputs only (no intermediate volumes)."""
+    """``to_depth_last(accumulate_variance(ref_feature, warped.unbind(1)))`` for the warped source volumes
+    stacked (B, N, C, D, h, w), with a fused backward: with mean m of the N + 1 views, d var / d x_i =
+    2 (x_i - m) / (N + 1). Saves its inputs only (no intermediate volumes)."""
 
     @staticmethod
-    def forward(ctx, ref_feature: torch.Tensor, *warped_volumes: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(ref_feature, *warped_volumes)
-        return to_depth_last(accumulate_variance(ref_feature, warped_volumes))
+    def forward(ctx, ref_feature: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(ref_feature, warped)
+        return to_depth_last(accumulate_variance(ref_feature, warped.unbind(1)))
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        ref_feature, *warped_volumes = ctx.saved_tensors
-        num_views = 1 + len(warped_volumes)
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        ref_feature, warped = ctx.saved_tensors
+        num_views = 1 + warped.shape[1]
         scaled_grad = from_depth_last(grad).mul_(2.0 / num_views)
         ref = ref_feature.to(scaled_grad.dtype).unsqueeze(2)
-        mean = ref + warped_volumes[0]
-        for warped in warped_volumes[1:]:
-            mean.add_(warped)
+        mean = ref + warped[:, 0]
+        for view in range(1, warped.shape[1]):
+            mean.add_(warped[:, view])
         mean.div_(num_views)
-        grads = [
-            (warped - mean).mul_(scaled_grad) if ctx.needs_input_grad[i + 1] else None
-            for i, warped in enumerate(warped_volumes)
-        ]
+        grad_warped = (warped - mean.unsqueeze(1)).mul_(scaled_grad.unsqueeze(1)) if ctx.needs_input_grad[1] else None
         grad_ref = mean.sub_(ref).mul_(scaled_grad).sum(2).neg_() if ctx.needs_input_grad[0] else None
-        return (None if grad_ref is None else grad_ref.to(ref_feature.dtype), *grads)
+        return (None if grad_ref is None else grad_ref.to(ref_feature.dtype), grad_warped)
 
 
-INFERENCE_CHUNK_ELEMENTS = 2**24  # elements of one depth chunk's volume without autograd (64 MiB in float32)
+def warp_source_views(
+    src_features: list[torch.Tensor], src_projs: list[torch.Tensor], ref_proj: torch.Tensor, hypotheses: torch.Tensor
+) -> torch.Tensor:
+    """All source views warped onto the hypotheses by one :func:`common.geometry.homography_warp` call,
+    the views stacked as batch entries: (B, N, C, D, h, w) for N source features (B, C, h, w), float32 at
+    least. One call because PyTorch's CPU grid_sample (forward and backward) runs its batch entries in
+    parallel and a single entry on one thread; every entry is computed as it would be alone."""
+    b, n = ref_proj.shape[0], len(src_features)
+    dtype = volume_dtype(src_features[0].dtype)
+    features = torch.stack([f.to(dtype) for f in src_features], 1).flatten(0, 1)
+    projections = torch.stack(src_projs, 1).flatten(0, 1)
+    references = ref_proj.unsqueeze(1).expand(b, n, 4, 4).flatten(0, 1)
+    planes = hypotheses.unsqueeze(1).expand(b, n, *hypotheses.shape[1:]).flatten(0, 1)
+    return homography_warp(features, projections, references, planes).unflatten(0, (b, n))
+
+
+INFERENCE_CHUNK_ELEMENTS = 2**24  # elements of one depth chunk's warped views without autograd (64 MiB in float32)
 
 
 def variance_volume(
@@ -394,27 +409,23 @@ def variance_volume(
 
     ref_feature, src_features[i] (B, C, h, w); ref_proj, src_projs[i] (B, 4, 4) projections at (h, w);
     hypotheses (B, D, h, w). Returns the depth-last volume (B, C, h, w, D) (see :func:`to_depth_last`),
-    float32 at least, accumulated view by view with a running sum and squared sum, never a stacked N-view
-    volume. Without autograd (inference) the hypotheses are taken a chunk of depths at a time (about
-    ``INFERENCE_CHUNK_ELEMENTS`` per chunk volume), each chunk's variance written into the output, so the
-    working memory beside the output is a few chunk volumes (the same values: every element is computed
-    alone).
+    float32 at least, accumulated view by view with a running sum and squared sum. Without autograd
+    (inference) the hypotheses are taken a chunk of depths at a time (about ``INFERENCE_CHUNK_ELEMENTS`` in
+    a chunk's warped source views), each chunk's variance written into the output, so the working memory
+    beside the output is about two chunks (the same values: every element is computed alone).
     """
     dtype = volume_dtype(ref_feature.dtype)
-
-    def warps(planes: torch.Tensor) -> Iterator[torch.Tensor]:
-        for src_feature, src_proj in zip(src_features, src_projs, strict=True):
-            yield homography_warp(src_feature.to(dtype), src_proj, ref_proj, planes)
-
     if torch.is_grad_enabled():
-        return VarianceVolume.apply(ref_feature, *warps(hypotheses))
+        return VarianceVolume.apply(ref_feature, warp_source_views(src_features, src_projs, ref_proj, hypotheses))
     b, c, h, w = ref_feature.shape
     num_depth = hypotheses.shape[1]
-    chunk = max(1, INFERENCE_CHUNK_ELEMENTS // (b * c * h * w))
+    chunk = max(1, INFERENCE_CHUNK_ELEMENTS // (b * len(src_features) * c * h * w))
     volume = torch.empty((b, h, w, num_depth, c), dtype=dtype, device=ref_feature.device).permute(0, 4, 1, 2, 3)
     for first in range(0, num_depth, chunk):
         planes = hypotheses[:, first : first + chunk]
-        variance = accumulate_variance(ref_feature, warps(planes))  # (B, C, d, h, w)
+        warped = warp_source_views(src_features, src_projs, ref_proj, planes)
+        variance = accumulate_variance(ref_feature, warped.unbind(1))  # (B, C, d, h, w)
+        del warped
         volume[..., first : first + chunk] = variance.permute(0, 1, 3, 4, 2)
         del variance
     return volume
