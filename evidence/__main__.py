@@ -72,7 +72,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--threads",
         type=int,
-        help="OMP_NUM_THREADS of every step (default: torch's choice with --jobs 1, else the cores / jobs)",
+        help="OMP_NUM_THREADS of every step (default: torch's choice, and the cores / jobs for the runs)",
     )
     run.add_argument("--out", type=Path, default=Path("work/evidence"))
     report = sub.add_parser("report", help="rewrite results.json/md and the plots from the finished runs")
@@ -161,7 +161,18 @@ def run(args: argparse.Namespace) -> None:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     scale = scale_for(args.profile, parse_size(args.size) if args.size else None, args.steps)
     threads = default_threads(args.jobs, args.threads)
-    evidence = Evidence(Settings(args.out, args.profile, scale, datasets(args), args.test_list, threads, args.dtu_gt))
+    evidence = Evidence(
+        Settings(
+            out=args.out,
+            profile=args.profile,
+            scale=scale,
+            data=datasets(args),
+            test_list=args.test_list,
+            threads=threads,
+            prepare_threads=args.threads,
+            dtu_gt=args.dtu_gt,
+        )
+    )
     jobs: list[Job] = []
     for table in args.tables:
         for row in TABLES[table]:
