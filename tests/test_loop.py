@@ -89,6 +89,7 @@ def test_each_pass_group_runs_only_the_passes_its_terms_need(synth_root, split_p
     model.register_forward_hook(lambda module, args, out: calls.append((torch.is_grad_enabled(), len(args[0]))))
     config = build_config(cli=settings(synth_root, Path("unused")))
     undetached = build_config(cli=settings(synth_root, Path("unused"), consis_detach=False))
+    sequential = build_config(cli=settings(synth_root, Path("unused"), pass_batching="sequential"))
     lab = torch.utils.data.default_collate([labeled[(0, 0)]])
     lab["style_imgs"] = lab["imgs"].flip(2)
     unl = torch.utils.data.default_collate([unlabeled[0]])
@@ -96,6 +97,7 @@ def test_each_pass_group_runs_only_the_passes_its_terms_need(synth_root, split_p
     cases = [
         ("sup", config, ["labeled"], [(True, 1)]),
         ("sup,style", config, ["labeled"], [(True, 2)]),  # one batch of two: the style variant and the sample
+        ("sup,style", sequential, ["labeled"], [(True, 1), (True, 1)]),
         ("photo", config, ["photo"], [(True, 1)]),
         ("consis", config, ["consis"], [(False, 1), (True, 1)]),  # a no-grad clean pass (the target)
         ("photo,consis", config, ["photo", "consis"], [(True, 1), (True, 1)]),  # photo's pass is the target

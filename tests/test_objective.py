@@ -27,7 +27,7 @@ from trainer.losses import (
     supervised_loss,
 )
 from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet
-from trainer.objective import MicroBatch, SemiSupervisedObjective, stage_images, train_step
+from trainer.objective import MicroBatch, SemiSupervisedObjective, batches_labeled_passes, stage_images, train_step
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -102,18 +102,19 @@ def sequential_reference(
 
 
 @pytest.mark.parametrize(
-    ("text", "detach", "count", "batch"),
+    ("text", "detach", "count", "batch", "batching"),
     [
-        ("sup,photo,consis,style", True, 2, 1),  # every term, two micro-batches accumulated
-        ("photo,consis", False, 1, 1),  # the gradient through the clean pass too
-        ("consis", True, 1, 1),  # the clean pass only a no-grad target
-        ("sup,style", True, 1, 1),
-        ("sup,photo,consis,style", True, 1, 2),  # batch 2 per stream: BatchNorm pools each pass's batch
+        ("sup,photo,consis,style", True, 2, 1, "auto"),  # every term, two micro-batches accumulated
+        ("photo,consis", False, 1, 1, "auto"),  # the gradient through the clean pass too
+        ("consis", True, 1, 1, "auto"),  # the clean pass only a no-grad target
+        ("sup,style", True, 1, 1, "batched"),
+        ("sup,style", True, 1, 1, "sequential"),
+        ("sup,photo,consis,style", True, 1, 2, "auto"),  # batch 2 per stream: BatchNorm pools each pass's batch
     ],
 )
-def test_batched_step_equals_four_sequential_passes(synth_root, text, detach, count, batch):
+def test_batched_step_equals_four_sequential_passes(synth_root, text, detach, count, batch, batching):
     terms = parse_terms(text)
-    config = dataclasses.replace(FitConfig(), consis_detach=detach)
+    config = dataclasses.replace(FitConfig(), consis_detach=detach, pass_batching=batching)
     batches = micro_batches(synth_root, count, torch.float64, batch)
     torch.manual_seed(3)
     reference = CascadeMVSNet().double().train()
@@ -153,3 +154,10 @@ def test_training_is_bit_deterministic_on_the_cpu(synth_root):
     assert any(not torch.equal(start[key], value) for key, value in states[0].items())  # it trained
     for key, value in states[0].items():
         assert torch.equal(value, states[1][key]), key
+
+
+def test_auto_pass_batching_batches_small_cpu_images_and_every_accelerator():
+    small, large = torch.zeros(1, 3, 3, 256, 320), torch.zeros(1, 3, 3, 256, 352)
+    assert batches_labeled_passes("auto", small) and not batches_labeled_passes("auto", large)
+    assert batches_labeled_passes("auto", torch.zeros(1, 3, 3, 512, 640, device="meta"))
+    assert batches_labeled_passes("batched", large) and not batches_labeled_passes("sequential", small)

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from common.errors import DataError
 from common.options import Layout, check_bounds, check_choice, check_device_name, parse_size
 from common.profiles import profile_table, read_toml
-from trainer.choices import AmpMode, LabelMode, SupKind
+from trainer.choices import AmpMode, LabelMode, PassBatching, SupKind
 
 if TYPE_CHECKING:
     from trainer.augment import AugmentConfig
@@ -131,6 +131,13 @@ class FitConfig:
     checkpoint_every: int = option(1000, RUN, "Write last.ckpt every this many steps (0: epoch ends only).", min=0)
     device: str = option("auto", RUN, "Torch device: auto (CUDA when available), cpu, cuda or cuda:N.")
     amp: AmpMode = option("none", RUN, "Mixed precision on CUDA (fp16 with a GradScaler).")
+    pass_batching: PassBatching = option(
+        "auto",
+        RUN,
+        "The labeled sample and its style variant as one batch of two (per-sample BatchNorm) or one after the "
+        "other: the same losses and gradients to round-off. auto: batched on CUDA, and on the CPU up to "
+        "320x256 (larger images: sequential, faster there and half the memory).",
+    )
     workers: int | None = option(None, RUN, "DataLoader workers per stream; default 0 on CPU, 4 on CUDA.", min=0)
     threads: int | None = option(None, RUN, "torch CPU threads of each process; default torch's.", min=1)
     tensorboard: bool = option(True, RUN, "Write TensorBoard events too, when tensorboard is installed.")
@@ -250,7 +257,7 @@ def validate(config: FitConfig) -> None:
     from common.scene_checks import check_size
     from trainer.losses import parse_terms
 
-    for name in ("labels", "amp", "sup_kind", "layout", "unlabeled_layout"):
+    for name in ("labels", "amp", "pass_batching", "sup_kind", "layout", "unlabeled_layout"):
         check_choice(name, getattr(config, name), field_type(name))
     check_device_name(config.device)
     for name in ("data", "out"):

@@ -11,11 +11,14 @@ L = sup L_sup + photo L_photo + consis L_consis + style L_style
   to "consis"), "consis" (the augmented pass, plus a no-grad clean pass when photo is off), "photo+consis"
   (one group when the clean target is not detached), "labeled" (the style variant, then the labeled sample).
   "labeled" runs its two passes (same cameras, hypotheses and GT) as one batch when each is a single
-  sample, under :func:`trainer.model.per_sample_batch_norm`: each sample gets the BatchNorm statistics it
+  sample and :func:`batches_labeled_passes` says so (``--pass-batching``), under
+  :func:`trainer.model.per_sample_batch_norm`: each sample gets the BatchNorm statistics it
   would get alone at batch 1 (the paper's setting) and the running statistics the updates of the
   sequential passes, in the order clean, augmented, style, labeled; losses are taken per sample, so the
-  result is that of batch-1 passes in turn, float round-off apart. Larger micro-batches run its passes one
-  after the other (BatchNorm pools each pass's own batch). Peak memory: the "labeled" group's two graphs.
+  result is that of batch-1 passes in turn, float round-off apart. Otherwise, and for larger
+  micro-batches, its passes run one after the other (BatchNorm pools each pass's own batch). On the CPU a
+  batch of two costs 0.70-0.79 of two passes at 160x128 and 1.13 at 640x512 (measured, see the README's
+  speed table), with twice the memory. Peak memory: the "labeled" group's two graphs.
   The clean and augmented passes are not batched: L_consis reads stage 1 only, so the augmented pass stops
   there (a batch with the clean pass would pay its stages 2-3 forward and backward: the step 27 % slower on
   the CPU, measured when the augmented pass still ran every stage).
@@ -39,6 +42,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 
+from trainer.choices import PassBatching
 from trainer.config import FitConfig
 from trainer.losses import (
     TERM_NAMES,
@@ -80,6 +84,7 @@ class SemiSupervisedObjective(nn.Module):
         self.consis_detach = config.consis_detach
         self.ssim_weight, self.smooth_weight = config.ssim_weight, config.smooth_weight
         self.amp_dtype = amp_dtype
+        self.pass_batching = config.pass_batching
 
     def groups(self) -> list[str]:
         """The pass groups of one micro-batch, in order (the last one's backward synchronises DDP)."""
@@ -107,7 +112,7 @@ class SemiSupervisedObjective(nn.Module):
         hypotheses, in order. Single samples run as one batch under per-sample BatchNorm (the outputs,
         gradients and running statistics of batch-1 passes in turn, round-off apart); larger batches one
         pass each, their BatchNorm pooling each pass's own batch."""
-        if len(images) == 1 or images[0].shape[0] > 1:
+        if len(images) == 1 or images[0].shape[0] > 1 or not batches_labeled_passes(self.pass_batching, images[0]):
             return [self.run_model(imgs, batch) for imgs in images]
         count = len(images)
         shared = {
@@ -165,6 +170,19 @@ class SemiSupervisedObjective(nn.Module):
             raise ValueError(f"unknown pass group {group!r}")
         result["loss"] = total_loss({k: v for k, v in result.items() if k in TERM_NAMES}, self.weights)
         return result
+
+
+CPU_BATCHED_MAX_PIXELS = 320 * 256  # pass_batching "auto": the largest image batched on the CPU
+
+
+def batches_labeled_passes(choice: PassBatching, imgs: torch.Tensor) -> bool:
+    """Whether the labeled sample and its style variant (images ``imgs`` (B, V, 3, H, W) of one of them) run
+    as one batch: "batched", "sequential", or "auto": on any accelerator, and on the CPU for images of at
+    most ``CPU_BATCHED_MAX_PIXELS`` (where batching measured faster: the kernels of small batch-1 volumes
+    leave threads idle)."""
+    if choice != "auto":
+        return choice == "batched"
+    return imgs.device.type != "cpu" or imgs.shape[-1] * imgs.shape[-2] <= CPU_BATCHED_MAX_PIXELS
 
 
 def sample_outputs(outputs: dict, index: int) -> dict:
