@@ -1,19 +1,22 @@
 """Speed and memory of one FULL semi-supervised training step (trainer.objective.train_step), batch 1, 3 views.
 
-Run: ``.venv/bin/python -m bench.train_semi [--size 160x128|640x512] [--steps 3] [--warmup 1] [--device cpu]``.
-A step is what `trainer fit` runs with all four terms of Eq. 13: the unlabeled sample's clean pass
-(L_photo on every stage) with its augmented pass (L_consis) as one batch of two, then the labeled sample's
-style variant (L_style) with the labeled sample itself (L_sup) as another (per-sample BatchNorm), each group
-backpropagated after its forward, then Adam. The samples are bench.train_step's synthetic scene (random
-images, three cameras 5 degrees apart, DTU-like hypotheses); the style images are a tinted copy and the
-augmentation is trainer.augment's default. Prints median, best and worst seconds per step after the warm-up
-steps and the process's peak RSS (``ru_maxrss``: run one size per process) and, on CUDA, the peak allocated
-memory. ``--threads`` sets torch's CPU threads.
+Run: ``.venv/bin/python -m bench.train_semi [--size 160x128|640x512] [--steps 3] [--warmup 1] [--device cpu]
+[--pass-batching auto|batched|sequential]``.
+A step is what `trainer fit` runs with all four terms of Eq. 13 (trainer.objective's pass groups): the
+unlabeled sample's clean pass (L_photo on every stage), its augmented pass through stage 1 (L_consis against
+the clean pass's detached stage-1 volume), then the labeled sample's style variant (L_style) and the labeled
+sample itself (L_sup), as one batch of two under per-sample BatchNorm or one after the other
+(``--pass-batching``, default trainer fit's: auto), each group backpropagated after its forward, then Adam.
+The samples are bench.train_step's synthetic scene (random images, three cameras 5 degrees apart, DTU-like
+hypotheses); the style images are a tinted copy and the augmentation is trainer.augment's default. Prints
+median, best and worst seconds per step after the warm-up steps and the process's peak RSS (``ru_maxrss``:
+run one size per process) and, on CUDA, the peak allocated memory. ``--threads`` sets torch's CPU threads.
 """
 
 from __future__ import annotations
 
 import argparse
+from typing import get_args
 
 import torch
 
@@ -21,6 +24,7 @@ from bench.timing import report_steps, timed
 from bench.train_step import synthetic_batch, to_device
 from common.options import parse_size
 from trainer.augment import AugmentConfig, augment_views
+from trainer.choices import PassBatching
 from trainer.config import FitConfig
 from trainer.losses import parse_terms
 from trainer.model import CascadeMVSNet
@@ -47,6 +51,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default torch's)")
+    parser.add_argument("--pass-batching", default="auto", choices=get_args(PassBatching))
     args = parser.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -54,7 +59,8 @@ def main() -> None:
     device = torch.device(args.device)
     torch.manual_seed(args.seed)
     model = CascadeMVSNet().to(device).train()
-    objective = SemiSupervisedObjective(model, parse_terms("sup,photo,consis,style"), FitConfig(), None)
+    config = FitConfig(pass_batching=args.pass_batching)
+    objective = SemiSupervisedObjective(model, parse_terms("sup,photo,consis,style"), config, None)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3, betas=(0.9, 0.999))
     scaler = torch.amp.GradScaler(device.type, enabled=False)
     batch = semi_supervised_batch(height, width, args.seed, device)
@@ -63,7 +69,8 @@ def main() -> None:
     timing = timed(
         lambda: train_step(objective, objective, optimizer, scaler, [batch]), args.steps, device, args.warmup
     )
-    report_steps("semi-supervised step (sup+photo+consis+style)", (width, height), device, timing, args.warmup)
+    label = f"semi-supervised step (sup+photo+consis+style, labeled passes {args.pass_batching})"
+    report_steps(label, (width, height), device, timing, args.warmup)
 
 
 if __name__ == "__main__":
