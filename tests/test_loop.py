@@ -25,7 +25,7 @@ from trainer.data import LabeledSamples
 from trainer.loop import NonFiniteLoss, fit
 from trainer.losses import parse_terms
 from trainer.model import CascadeMVSNet, load_checkpoint
-from trainer.objective import MicroBatch, SemiSupervisedObjective, stage_images
+from trainer.objective import LABELED_GROUPS, MicroBatch, SemiSupervisedObjective, stage_images
 from trainer.schedule import BatchPlan, lr_factor, micro_batches, steps_per_epoch, stream_order
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -89,20 +89,21 @@ def test_each_pass_group_runs_only_the_passes_its_terms_need(synth_root, split_p
     model.register_forward_hook(lambda module, args, out: calls.append((torch.is_grad_enabled(), len(args[0]))))
     config = build_config(cli=settings(synth_root, Path("unused")))
     undetached = build_config(cli=settings(synth_root, Path("unused"), consis_detach=False))
+    batched = build_config(cli=settings(synth_root, Path("unused"), pass_batching="batched"))
     sequential = build_config(cli=settings(synth_root, Path("unused"), pass_batching="sequential"))
     lab = torch.utils.data.default_collate([labeled[(0, 0)]])
     lab["style_imgs"] = lab["imgs"].flip(2)
     unl = torch.utils.data.default_collate([unlabeled[0]])
     micro = MicroBatch(lab, unl, unl["imgs"] * 0.9)
     cases = [
-        ("sup", config, ["labeled"], [(True, 1)]),
-        ("sup,style", config, ["labeled"], [(True, 2)]),  # one batch of two: the style variant and the sample
-        ("sup,style", sequential, ["labeled"], [(True, 1), (True, 1)]),
+        ("sup", config, ["sup"], [(True, 1)]),
+        ("sup,style", batched, ["labeled"], [(True, 2)]),  # one batch of two: the style variant and the sample
+        ("sup,style", sequential, ["style", "sup"], [(True, 1), (True, 1)]),  # one pass each
         ("photo", config, ["photo"], [(True, 1)]),
         ("consis", config, ["consis"], [(False, 1), (True, 1)]),  # a no-grad clean pass (the target)
         ("photo,consis", config, ["photo", "consis"], [(True, 1), (True, 1)]),  # photo's pass is the target
         ("photo,consis", undetached, ["photo+consis"], [(True, 1), (True, 1)]),
-        ("sup,photo,consis,style", config, ["photo", "consis", "labeled"], [(True, 1), (True, 1), (True, 2)]),
+        ("sup,photo,consis,style", batched, ["photo", "consis", "labeled"], [(True, 1), (True, 1), (True, 2)]),
     ]
     for text, fit_config, groups, passes in cases:
         objective = SemiSupervisedObjective(model, parse_terms(text), fit_config, None)
@@ -111,7 +112,7 @@ def test_each_pass_group_runs_only_the_passes_its_terms_need(synth_root, split_p
         names: set[str] = set()
         target = None
         for group in groups:
-            batch = micro.labeled if group == "labeled" else micro.unlabeled
+            batch = micro.labeled if group in LABELED_GROUPS else micro.unlabeled
             result = objective(group, batch, micro.augmented, target)
             target = result.get("target")
             names |= set(result) - {"loss", "target"}

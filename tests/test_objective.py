@@ -104,17 +104,18 @@ def sequential_reference(
 @pytest.mark.parametrize(
     ("text", "detach", "count", "batch", "batching"),
     [
-        ("sup,photo,consis,style", True, 2, 1, "auto"),  # every term, two micro-batches accumulated
+        ("sup,photo,consis,style", True, 2, 1, "batched"),  # every term, two micro-batches accumulated
         ("photo,consis", False, 1, 1, "auto"),  # the gradient through the clean pass too
         ("consis", True, 1, 1, "auto"),  # the clean pass only a no-grad target
         ("sup,style", True, 1, 1, "batched"),
         ("sup,style", True, 1, 1, "sequential"),
-        ("sup,photo,consis,style", True, 1, 2, "auto"),  # batch 2 per stream: BatchNorm pools each pass's batch
+        ("sup,photo,consis,style", True, 1, 2, "batched"),  # batch 2 per stream: each pass pools its own batch
+        ("sup,photo,consis,style", True, 1, 1, "sequential"),  # one pass after the other
     ],
 )
 def test_batched_step_equals_four_sequential_passes(synth_root, text, detach, count, batch, batching):
     terms = parse_terms(text)
-    config = dataclasses.replace(FitConfig(), consis_detach=detach, pass_batching=batching)
+    config = dataclasses.replace(FitConfig(), consis_detach=detach, pass_batching=batching, batch_size=batch)
     batches = micro_batches(synth_root, count, torch.float64, batch)
     torch.manual_seed(3)
     reference = CascadeMVSNet().double().train()
@@ -156,8 +157,10 @@ def test_training_is_bit_deterministic_on_the_cpu(synth_root):
         assert torch.equal(value, states[1][key]), key
 
 
-def test_auto_pass_batching_batches_small_cpu_images_and_every_accelerator():
-    small, large = torch.zeros(1, 3, 3, 256, 320), torch.zeros(1, 3, 3, 256, 352)
-    assert batches_labeled_passes("auto", small) and not batches_labeled_passes("auto", large)
-    assert batches_labeled_passes("auto", torch.zeros(1, 3, 3, 512, 640, device="meta"))
-    assert batches_labeled_passes("batched", large) and not batches_labeled_passes("sequential", small)
+def test_auto_pass_batching_batches_on_accelerators_and_small_cpu_images():
+    cpu, meta = torch.device("cpu"), torch.device("meta")
+    assert batches_labeled_passes("auto", cpu, (160, 128)) and not batches_labeled_passes("auto", cpu, (192, 128))
+    assert batches_labeled_passes("auto", meta, (640, 512))
+    assert batches_labeled_passes("batched", cpu, (640, 512)) and not batches_labeled_passes(
+        "sequential", meta, (32, 32)
+    )

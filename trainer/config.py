@@ -135,8 +135,8 @@ class FitConfig:
         "auto",
         RUN,
         "The labeled sample and its style variant as one batch of two (per-sample BatchNorm) or one after the "
-        "other: the same losses and gradients to round-off. auto: batched on CUDA, and on the CPU up to "
-        "320x256 (larger images: sequential, faster there and half the memory).",
+        "other (each backpropagated at once): the same losses and gradients to round-off. auto: batched on "
+        "CUDA, and on the CPU up to 160x128 (larger: sequential, faster there and less memory). Batch size 1.",
     )
     workers: int | None = option(None, RUN, "DataLoader workers per stream; default 0 on CPU, 4 on CUDA.", min=0)
     threads: int | None = option(None, RUN, "torch CPU threads of each process; default torch's.", min=1)

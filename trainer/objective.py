@@ -9,16 +9,15 @@ L = sup L_sup + photo L_photo + consis L_consis + style L_style
 - Memory: each pass group is backpropagated right after its forward (gradients accumulate): the same gradient
   as one backward of the sum. Groups: "photo" (the clean pass; it hands its detached stage-1 log-probabilities
   to "consis"), "consis" (the augmented pass, plus a no-grad clean pass when photo is off), "photo+consis"
-  (one group when the clean target is not detached), "labeled" (the style variant, then the labeled sample).
-  "labeled" runs its two passes (same cameras, hypotheses and GT) as one batch when each is a single
-  sample and :func:`batches_labeled_passes` says so (``--pass-batching``), under
-  :func:`trainer.model.per_sample_batch_norm`: each sample gets the BatchNorm statistics it
-  would get alone at batch 1 (the paper's setting) and the running statistics the updates of the
-  sequential passes, in the order clean, augmented, style, labeled; losses are taken per sample, so the
-  result is that of batch-1 passes in turn, float round-off apart. Otherwise, and for larger
-  micro-batches, its passes run one after the other (BatchNorm pools each pass's own batch). On the CPU a
-  batch of two costs 0.70-0.79 of two passes at 160x128 and 1.13 at 640x512 (measured, see the README's
-  speed table), with twice the memory. Peak memory: the "labeled" group's two graphs.
+  (one group when the clean target is not detached), then the style variant and the labeled sample: either
+  "style" and "sup", one pass each, or, batched, "labeled", both as one batch of two (same cameras,
+  hypotheses and GT) under :func:`trainer.model.per_sample_batch_norm`: each sample gets the BatchNorm
+  statistics it would get alone at batch 1 (the paper's setting) and the running statistics the updates of
+  the sequential passes, in the order clean, augmented, style, labeled; losses are taken per sample, so the
+  result is that of batch-1 passes in turn, float round-off apart. Batched only at batch 1 and when
+  ``pass_batching`` says so (:func:`batches_labeled_passes`: auto batches on accelerators, and on the CPU
+  only small images; the README's speed section). Peak memory: the largest group's graph (batched: two
+  passes').
   The clean and augmented passes are not batched: L_consis reads stage 1 only, so the augmented pass stops
   there (a batch with the clean pass would pay its stages 2-3 forward and backward: the step 27 % slower on
   the CPU, measured when the augmented pass still ran every stage).
@@ -84,7 +83,10 @@ class SemiSupervisedObjective(nn.Module):
         self.consis_detach = config.consis_detach
         self.ssim_weight, self.smooth_weight = config.ssim_weight, config.smooth_weight
         self.amp_dtype = amp_dtype
-        self.pass_batching = config.pass_batching
+        device = next(model.parameters()).device
+        self.batch_labeled = config.batch_size == 1 and batches_labeled_passes(
+            config.pass_batching, device, tuple(config.size)
+        )
 
     def groups(self) -> list[str]:
         """The pass groups of one micro-batch, in order (the last one's backward synchronises DDP)."""
@@ -93,13 +95,14 @@ class SemiSupervisedObjective(nn.Module):
             groups = ["photo+consis"]
         else:
             groups = [name for name in ("photo", "consis") if getattr(terms, name)]
-        return groups + (["labeled"] if terms.style or terms.sup else [])
+        labeled = [name for name in ("style", "sup") if getattr(terms, name)]  # the running statistics' order
+        return groups + (["labeled"] if self.batch_labeled and len(labeled) == 2 else labeled)
 
     def last_group_uses_every_parameter(self) -> bool:
         """Whether the last group's loss reaches every parameter (else DDP must look for unused ones):
         sup and style do through all stages, photo when every stage weighs, consis never (stage 1 only)."""
         last = self.groups()[-1]
-        return last == "labeled" or (last == "photo" and min(self.photo_stage_weights) > 0)
+        return last in LABELED_GROUPS or (last == "photo" and min(self.photo_stage_weights) > 0)
 
     def run_model(self, imgs: torch.Tensor, batch: dict, num_stages: int = len(STAGES)) -> dict:
         """The model on ``imgs`` with the batch's cameras and hypotheses (under autocast when AMP is on),
@@ -107,21 +110,19 @@ class SemiSupervisedObjective(nn.Module):
         with torch.autocast(imgs.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
             return self.model(imgs, batch["proj_matrices"], batch["depth_values"], num_stages=num_stages)
 
-    def run_passes(self, images: Sequence[torch.Tensor], batch: dict) -> list[dict]:
-        """The outputs of the model on each of ``images`` (B, V, 3, H, W) with the batch's cameras and
-        hypotheses, in order. Single samples run as one batch under per-sample BatchNorm (the outputs,
-        gradients and running statistics of batch-1 passes in turn, round-off apart); larger batches one
-        pass each, their BatchNorm pooling each pass's own batch."""
-        if len(images) == 1 or images[0].shape[0] > 1 or not batches_labeled_passes(self.pass_batching, images[0]):
-            return [self.run_model(imgs, batch) for imgs in images]
-        count = len(images)
+    def run_pair(self, batch: dict) -> tuple[dict, dict]:
+        """The model's outputs on the style variant and on the labeled sample (batch 1 each) as one batch of
+        two under per-sample BatchNorm (the outputs, gradients and running statistics of batch-1 passes in
+        turn, round-off apart)."""
+        if batch["imgs"].shape[0] != 1:
+            raise ValueError(f"the labeled pair is batched at batch size 1 only, got {batch['imgs'].shape[0]}")
         shared = {
-            "proj_matrices": {stage: m.expand(count, *m.shape[1:]) for stage, m in batch["proj_matrices"].items()},
-            "depth_values": batch["depth_values"].expand(count, -1),
+            "proj_matrices": {stage: m.expand(2, *m.shape[1:]) for stage, m in batch["proj_matrices"].items()},
+            "depth_values": batch["depth_values"].expand(2, -1),
         }
         with per_sample_batch_norm(self.model):
-            outputs = self.run_model(torch.cat(tuple(images)), shared)
-        return [sample_outputs(outputs, index) for index in range(count)]
+            outputs = self.run_model(torch.cat((batch["style_imgs"], batch["imgs"])), shared)
+        return sample_outputs(outputs, 0), sample_outputs(outputs, 1)
 
     def photometric(self, outputs: dict, batch: dict) -> torch.Tensor:
         """Sum over stages of photo_stage_weight x L_photo of the stage's depth (images box-filtered to it)."""
@@ -159,11 +160,12 @@ class SemiSupervisedObjective(nn.Module):
                 reference = clean if clean is not None else {"stage1": {"log_prob_volume": target}}
                 augmented_outputs = self.run_model(augmented, batch, num_stages=1)
                 result["consis"] = consistency_loss(reference, augmented_outputs, detach_clean=self.consis_detach)
-        elif group == "labeled":
-            # the style variant first: the running statistics' order of the sequential passes
-            names = [name for name in ("style", "sup") if getattr(self.terms, name)]
-            images = [batch["style_imgs" if name == "style" else "imgs"] for name in names]
-            for name, outputs in zip(names, self.run_passes(images, batch), strict=True):
+        elif group in LABELED_GROUPS:
+            if group == "labeled":
+                names, passes = ("style", "sup"), self.run_pair(batch)
+            else:
+                names, passes = (group,), (self.run_model(batch["style_imgs" if group == "style" else "imgs"], batch),)
+            for name, outputs in zip(names, passes, strict=True):
                 loss = style_loss if name == "style" else supervised_loss
                 result[name], _ = loss(outputs, batch["depth"], batch["mask"], self.stage_weights, self.sup_kind)
         else:
@@ -172,17 +174,20 @@ class SemiSupervisedObjective(nn.Module):
         return result
 
 
-CPU_BATCHED_MAX_PIXELS = 320 * 256  # pass_batching "auto": the largest image batched on the CPU
+LABELED_GROUPS = ("labeled", "style", "sup")  # the pass groups of the labeled stream
 
 
-def batches_labeled_passes(choice: PassBatching, imgs: torch.Tensor) -> bool:
-    """Whether the labeled sample and its style variant (images ``imgs`` (B, V, 3, H, W) of one of them) run
-    as one batch: "batched", "sequential", or "auto": on any accelerator, and on the CPU for images of at
-    most ``CPU_BATCHED_MAX_PIXELS`` (where batching measured faster: the kernels of small batch-1 volumes
-    leave threads idle)."""
+CPU_BATCHED_MAX_PIXELS = 160 * 128  # pass_batching "auto" on the CPU: the largest images batched
+
+
+def batches_labeled_passes(choice: PassBatching, device: torch.device, size: tuple[int, int]) -> bool:
+    """Whether the style variant and the labeled sample (images of ``size`` (W, H)) run as one batch of two
+    on ``device``: "batched", "sequential", or "auto": on accelerators, and on the CPU up to
+    ``CPU_BATCHED_MAX_PIXELS``, the largest size at which a batch of two measured as fast as two passes
+    (0.97x at 160x128; 1.10x at 320x256 and 1.23x at 640x512, with more memory)."""
     if choice != "auto":
         return choice == "batched"
-    return imgs.device.type != "cpu" or imgs.shape[-1] * imgs.shape[-2] <= CPU_BATCHED_MAX_PIXELS
+    return device.type != "cpu" or size[0] * size[1] <= CPU_BATCHED_MAX_PIXELS
 
 
 def sample_outputs(outputs: dict, index: int) -> dict:
@@ -236,7 +241,7 @@ def train_step(
         for position, group in enumerate(groups):
             last = index == len(batches) - 1 and position == len(groups) - 1
             synced = contextlib.nullcontext() if last or world_size == 1 else module.no_sync()
-            batch = micro.labeled if group == "labeled" else micro.unlabeled
+            batch = micro.labeled if group in LABELED_GROUPS else micro.unlabeled
             with synced:
                 result = module(group, batch, micro.augmented, target)
                 scaler.scale(result["loss"] / len(batches)).backward()
