@@ -59,7 +59,7 @@ def main() -> None:
     device = torch.device(args.device)
     torch.manual_seed(args.seed)
     model = CascadeMVSNet().to(device).train()
-    config = FitConfig(pass_batching=args.pass_batching)
+    config = FitConfig(pass_batching=args.pass_batching, size=(width, height))  # auto reads the size
     objective = SemiSupervisedObjective(model, parse_terms("sup,photo,consis,style"), config, None)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3, betas=(0.9, 0.999))
     scaler = torch.amp.GradScaler(device.type, enabled=False)
