@@ -146,7 +146,7 @@ class Scale:
 
 # demo: 96x64 (the 160x128 data shrunk), 150 steps per run. Measured CPU seconds per step on one thread (README,
 # "Does it work?"): sup 0.37, photo 0.39, sup+photo+consis 1.19, with style 1.32; both tables over 3 seeds
-# extrapolate to about 81 minutes, the UDA table for one seed to about 12.
+# took 39.1 minutes with two runs at once on the 2-core machine (JOBS=2), 300 steps about 58.
 # Paper-scale profiles keep their own size and epochs and train one GPU at the paper's global batch of 8
 # (8 GPUs x batch 1): --accumulate 8.
 DEMO_SCALE = Scale((96, 64), 150)
