@@ -122,15 +122,14 @@ def run_jobs(evidence: Evidence, jobs: list[Job], workers: int) -> None:
     raised once the running ones have finished."""
     for row, _, split_seed in jobs:
         evidence.prepare(row, split_seed)
-    lock, failed = threading.Lock(), threading.Event()
+    failed = threading.Event()
 
     def one(index: int, job: Job) -> None:
         if failed.is_set():
             return
         row, seed, split_seed = job
-        with lock:
-            label = f"{row.label}, seed {seed}" + (f", split {split_seed}" if row.split else "")
-            print(f"[{index}/{len(jobs)}] {label}", flush=True)
+        label = f"{row.label}, seed {seed}" + (f", split {split_seed}" if row.split else "")
+        print(f"[{index}/{len(jobs)}] {label}", flush=True)
         try:
             evidence.run(row, seed, split_seed)
         except BaseException:

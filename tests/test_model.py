@@ -247,7 +247,7 @@ def test_variance_backward_passes_gradcheck():
 def test_source_views_warped_in_one_call_equal_each_warped_alone():
     gen = torch.Generator().manual_seed(6)
     feats, projs, hypotheses = small_views(gen)  # batch 2, per-pixel hypotheses
-    together = warp_source_views(feats[1:], projs[1:], projs[0], hypotheses)
+    together = warp_source_views(torch.stack(feats[1:], 1), torch.stack(projs[1:], 1), projs[0], hypotheses)
     assert together.shape[:2] == (2, len(feats) - 1)
     for view, (feature, proj) in enumerate(zip(feats[1:], projs[1:], strict=True)):
         torch.testing.assert_close(

@@ -337,7 +337,7 @@ def accumulate_variance(ref_feature: torch.Tensor, warped_volumes: Iterable[torc
     """Variance over views of the reference feature (B, C, h, w), broadcast over D, and the warped source
     volumes (B, C, D, h, w): (sum of squares - sum^2 / N) / N from a running sum and squared sum, as
     CasMVSNet computes it. Returns a new contiguous (B, C, D, h, w) volume, float32 at least. The volumes are
-    consumed one at a time (a generator keeps a single warped volume alive) and not modified; no autograd."""
+    not modified; no autograd."""
     ref = ref_feature.to(volume_dtype(ref_feature.dtype)).unsqueeze(2)  # (B, C, 1, h, w)
     vol_sum = vol_sq_sum = None
     num_views = 1
@@ -380,19 +380,17 @@ class VarianceVolume(torch.autograd.Function):
 
 
 def warp_source_views(
-    src_features: list[torch.Tensor], src_projs: list[torch.Tensor], ref_proj: torch.Tensor, hypotheses: torch.Tensor
+    src_features: torch.Tensor, src_projs: torch.Tensor, ref_proj: torch.Tensor, hypotheses: torch.Tensor
 ) -> torch.Tensor:
-    """All source views warped onto the hypotheses by one :func:`common.geometry.homography_warp` call,
-    the views stacked as batch entries: (B, N, C, D, h, w) for N source features (B, C, h, w), float32 at
-    least. One call because PyTorch's CPU grid_sample (forward and backward) runs its batch entries in
-    parallel and a single entry on one thread; every entry is computed as it would be alone."""
-    b, n = ref_proj.shape[0], len(src_features)
-    dtype = volume_dtype(src_features[0].dtype)
-    features = torch.stack([f.to(dtype) for f in src_features], 1).flatten(0, 1)
-    projections = torch.stack(src_projs, 1).flatten(0, 1)
+    """The N source views, features (B, N, C, h, w) and projections (B, N, 4, 4), warped onto the
+    hypotheses by one :func:`common.geometry.homography_warp` call with the views as batch entries:
+    (B, N, C, D, h, w). One call because PyTorch's CPU grid_sample (forward and backward) runs its batch
+    entries in parallel and a single entry on one thread; every entry is computed as it would be alone."""
+    b, n = src_features.shape[:2]
     references = ref_proj.unsqueeze(1).expand(b, n, 4, 4).flatten(0, 1)
     planes = hypotheses.unsqueeze(1).expand(b, n, *hypotheses.shape[1:]).flatten(0, 1)
-    return homography_warp(features, projections, references, planes).unflatten(0, (b, n))
+    warped = homography_warp(src_features.flatten(0, 1), src_projs.flatten(0, 1), references, planes)
+    return warped.unflatten(0, (b, n))
 
 
 INFERENCE_CHUNK_ELEMENTS = 2**24  # elements of one depth chunk's warped views without autograd (64 MiB in float32)
@@ -415,15 +413,17 @@ def variance_volume(
     beside the output is about two chunks (the same values: every element is computed alone).
     """
     dtype = volume_dtype(ref_feature.dtype)
+    features = torch.stack([f.to(dtype) for f in src_features], 1)  # (B, N, C, h, w), once for every chunk
+    projections = torch.stack(src_projs, 1)
     if torch.is_grad_enabled():
-        return VarianceVolume.apply(ref_feature, warp_source_views(src_features, src_projs, ref_proj, hypotheses))
+        return VarianceVolume.apply(ref_feature, warp_source_views(features, projections, ref_proj, hypotheses))
     b, c, h, w = ref_feature.shape
     num_depth = hypotheses.shape[1]
     chunk = max(1, INFERENCE_CHUNK_ELEMENTS // (b * len(src_features) * c * h * w))
     volume = torch.empty((b, h, w, num_depth, c), dtype=dtype, device=ref_feature.device).permute(0, 4, 1, 2, 3)
     for first in range(0, num_depth, chunk):
         planes = hypotheses[:, first : first + chunk]
-        warped = warp_source_views(src_features, src_projs, ref_proj, planes)
+        warped = warp_source_views(features, projections, ref_proj, planes)
         variance = accumulate_variance(ref_feature, warped.unbind(1))  # (B, C, d, h, w)
         del warped
         volume[..., first : first + chunk] = variance.permute(0, 1, 3, 4, 2)

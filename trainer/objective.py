@@ -184,7 +184,8 @@ def batches_labeled_passes(choice: PassBatching, device: torch.device, size: tup
     """Whether the style variant and the labeled sample (images of ``size`` (W, H)) run as one batch of two
     on ``device``: "batched", "sequential", or "auto": on accelerators, and on the CPU up to
     ``CPU_BATCHED_MAX_PIXELS``, the largest size at which a batch of two measured as fast as two passes
-    (0.97x at 160x128; 1.10x at 320x256 and 1.23x at 640x512, with more memory)."""
+    (0.97x at 160x128; 1.10x at 320x256 and 1.23x at 640x512, with more memory). Batching there also keeps
+    the demo's and `make evidence`'s training bit-identical to the README's figures."""
     if choice != "auto":
         return choice == "batched"
     return device.type != "cpu" or size[0] * size[1] <= CPU_BATCHED_MAX_PIXELS
