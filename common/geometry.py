@@ -70,6 +70,15 @@ def project(
     return pix[:, :2] / z.unsqueeze(1), z
 
 
+def sampling_layout(feature: torch.Tensor) -> torch.Tensor:
+    """``feature`` (B, C, H, W) in the memory layout grid_sample reads fastest on its device: channels_last
+    on the CPU (a no-op when it already is), where PyTorch's kernel then reads the C values of each bilinear
+    tap side by side instead of H*W apart: forward and backward 1.5-3x faster at the cost volumes' sizes,
+    the same values bit for bit (the output is contiguous either way). Unchanged on other devices, where
+    the channel-planar layout keeps neighbouring threads' reads together."""
+    return feature.contiguous(memory_format=torch.channels_last) if feature.device.type == "cpu" else feature
+
+
 def homography_warp(
     src_feature: torch.Tensor, src_proj: torch.Tensor, ref_proj: torch.Tensor, depth_values: torch.Tensor
 ) -> torch.Tensor:
@@ -95,7 +104,11 @@ def homography_warp(
         proj_xy = proj_xyz[:, :2] / proj_xyz[:, 2:3]  # (B, 2, D, HW)
         grid = normalize_pixels(proj_xy.permute(0, 2, 3, 1), h, w).to(src_feature.dtype)  # (B, D, HW, 2)
     warped = F.grid_sample(
-        src_feature, grid.reshape(b, d * h, w, 2), mode="bilinear", padding_mode="zeros", align_corners=True
+        sampling_layout(src_feature),
+        grid.reshape(b, d * h, w, 2),
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=True,
     )
     return warped.reshape(b, c, d, h, w)
 
@@ -126,5 +139,5 @@ def warp_by_depth(
     valid = (z > 1e-6) & (u >= -tol) & (u <= ws - 1 + tol) & (v >= -tol) & (v <= hs - 1 + tol)
     grid = normalize_pixels(uv.transpose(1, 2), hs, ws).clamp(-1.0, 1.0).reshape(b, h, w, 2)
     grid = torch.where(valid.reshape(b, h, w, 1), grid, torch.full_like(grid, -2.0))  # keep NaN/inf out
-    warped = F.grid_sample(src_image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    warped = F.grid_sample(sampling_layout(src_image), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     return warped, valid.reshape(b, h, w)

@@ -18,6 +18,7 @@ from common.geometry import (
     normalize_pixels,
     pixel_grid,
     project,
+    sampling_layout,
     warp_by_depth,
 )
 
@@ -206,6 +207,26 @@ def test_homography_warp_gradient_flows_to_features_only() -> None:
     homography_warp(feature, p_src, p_ref, depth_values).sum().backward()
     assert feature.grad is not None and feature.grad.abs().sum() > 0
     assert depth_values.grad is None  # the sampling grid carries no gradient, as in CasMVSNet
+
+
+def test_sampling_layout_changes_no_bit_of_grid_sample_or_its_gradients() -> None:
+    gen = torch.Generator().manual_seed(10)
+    feature = torch.randn(2, 5, 7, 9, generator=gen)
+    grid = torch.rand(2, 12, 9, 2, generator=gen) * 2.4 - 1.2  # some taps outside the map
+    upstream = torch.randn(2, 5, 12, 9, generator=gen)
+    fast = sampling_layout(feature)
+    assert fast.is_contiguous(memory_format=torch.channels_last) and torch.equal(fast, feature)
+    assert sampling_layout(fast) is fast  # no copy when it already is
+    results = []
+    for layout in (feature, fast):
+        leaf, taps = layout.detach().clone().requires_grad_(True), grid.clone().requires_grad_(True)
+        if layout is fast:
+            assert leaf.is_contiguous(memory_format=torch.channels_last)
+        out = F.grid_sample(leaf, taps, mode="bilinear", padding_mode="zeros", align_corners=True)
+        (out * upstream).sum().backward()
+        results.append((out.detach(), leaf.grad, taps.grad))
+    for plain, channels_last in zip(*results, strict=True):
+        assert torch.equal(plain, channels_last)
 
 
 # ----------------------------------------------------------------------------------- warp by depth

@@ -17,6 +17,7 @@ from trainer.model import (
     CascadeMVSNet,
     ConvBnReLU3d,
     DeconvBnReLU3d,
+    FeaturePyramid,
     SampleBatchNorm,
     VarianceVolume,
     conv3d_by_halves,
@@ -198,6 +199,22 @@ def stacked_variance(feats, projs, hypotheses) -> torch.Tensor:
     volumes = [feats[0].unsqueeze(2).expand(-1, -1, d, -1, -1)]
     volumes += [homography_warp(f, p, projs[0], hypotheses) for f, p in zip(feats[1:], projs[1:], strict=True)]
     return depth_last(torch.stack(volumes).var(dim=0, unbiased=False))
+
+
+def test_inference_features_are_channels_last_and_equal_the_official_layout():
+    torch.manual_seed(5)
+    pyramid = FeaturePyramid().eval()
+    for module in pyramid.modules():
+        if isinstance(module, torch.nn.BatchNorm2d):  # running statistics other than 0 / 1
+            module.running_mean.uniform_(-0.2, 0.2)
+            module.running_var.uniform_(0.5, 2.0)
+    image = torch.rand(2, 3, 32, 64)
+    official = pyramid(image)  # autograd on: the official layout and BatchNorm
+    with torch.no_grad():
+        fast = pyramid(image)
+    for ours, reference in zip(fast, official, strict=True):
+        assert ours.is_contiguous(memory_format=torch.channels_last) and reference.is_contiguous()
+        torch.testing.assert_close(ours, reference.detach(), rtol=1e-5, atol=1e-6)
 
 
 def test_variance_volume_equals_the_stacked_variance_with_its_gradients():

@@ -56,7 +56,7 @@ from torch.profiler import record_function
 
 from common.checkpoints import load_torch_safely
 from common.errors import DataError
-from common.geometry import homography_warp, intrinsic_projection
+from common.geometry import homography_warp, intrinsic_projection, sampling_layout
 
 STAGES = ("stage1", "stage2", "stage3")
 NUM_DEPTHS = (48, 32, 8)
@@ -117,6 +117,19 @@ def per_sample_batch_norm(model: nn.Module) -> Iterator[None]:
             layer.per_sample = mode
 
 
+def batch_norm_relu(x: torch.Tensor, bn: nn.BatchNorm2d | nn.BatchNorm3d) -> torch.Tensor:
+    """ReLU(bn(x)) for a convolution's output ``x`` (B, C, ...). In eval mode without autograd (inference)
+    the normalisation is applied to ``x`` in place as the per-channel affine map of its running statistics,
+    x * weight / sqrt(var + eps) + (bias - mean * weight / sqrt(var + eps)), so no second volume is allocated
+    (the same values as BatchNorm's, float round-off apart); otherwise BatchNorm, then an in-place ReLU."""
+    if bn.training or torch.is_grad_enabled() or bn.running_var is None:
+        return F.relu(bn(x), inplace=True)
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    shift = bn.bias - bn.running_mean * scale
+    view = (1, -1) + (1,) * (x.dim() - 2)
+    return x.mul_(scale.to(x.dtype).view(view)).add_(shift.to(x.dtype).view(view)).relu_()
+
+
 class ConvBnReLU2d(nn.Module):
     """Conv2d (no bias) + BatchNorm2d + ReLU; the official ``Conv2d`` block (attributes ``conv``, ``bn``)."""
 
@@ -126,7 +139,7 @@ class ConvBnReLU2d(nn.Module):
         self.bn = BatchNorm2d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(self.bn(self.conv(x)), inplace=True)
+        return batch_norm_relu(self.conv(x), self.bn)
 
 
 def depth_last_kernel(weight: torch.Tensor) -> torch.Tensor:
@@ -188,19 +201,6 @@ def conv_transpose3d_depth_last(volume: torch.Tensor, weight: torch.Tensor) -> t
     return F.conv_transpose3d(volume, kernel, stride=2, padding=1, output_padding=1)
 
 
-def batch_norm_relu(x: torch.Tensor, bn: nn.BatchNorm3d) -> torch.Tensor:
-    """ReLU(bn(x)) for a convolution's output ``x`` (B, C, ...). In eval mode without autograd (inference)
-    the normalisation is applied to ``x`` in place as the per-channel affine map of its running statistics,
-    x * weight / sqrt(var + eps) + (bias - mean * weight / sqrt(var + eps)), so no second volume is allocated
-    (the same values as BatchNorm's, float round-off apart); otherwise BatchNorm, then an in-place ReLU."""
-    if bn.training or torch.is_grad_enabled() or bn.running_var is None:
-        return F.relu(bn(x), inplace=True)
-    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-    shift = bn.bias - bn.running_mean * scale
-    view = (1, -1) + (1,) * (x.dim() - 2)
-    return x.mul_(scale.to(x.dtype).view(view)).add_(shift.to(x.dtype).view(view)).relu_()
-
-
 class ConvBnReLU3d(nn.Module):
     """3x3x3 Conv3d (no bias, padding 1) + BatchNorm3d + ReLU on depth-last volumes (B, C, H, W, D)."""
 
@@ -255,6 +255,11 @@ class FeaturePyramid(nn.Module):
         self.out3 = nn.Conv2d(4 * base, base, 3, padding=1, bias=False)
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """image (B, 3, H, W) -> features (coarse, middle, fine). Without autograd on the CPU (inference) the
+        maps are channels_last, which oneDNN convolves and upsamples about twice as fast (the same values,
+        float round-off apart); in training they keep the official layout, so its round-off."""
+        if image.device.type == "cpu" and not torch.is_grad_enabled():
+            image = image.contiguous(memory_format=torch.channels_last)
         conv0 = self.conv0(image)
         conv1 = self.conv1(conv0)
         conv2 = self.conv2(conv1)
@@ -413,7 +418,10 @@ def variance_volume(
     beside the output is about two chunks (the same values: every element is computed alone).
     """
     dtype = volume_dtype(ref_feature.dtype)
-    features = torch.stack([f.to(dtype) for f in src_features], 1)  # (B, N, C, h, w), once for every chunk
+    ref_feature = ref_feature.contiguous()  # the layout of the warped volumes it is combined with
+    # (B, N, C, h, w) in grid_sample's layout (common.geometry.sampling_layout), made once for every chunk
+    features = torch.stack([f.to(dtype) for f in src_features], 1)
+    features = sampling_layout(features.flatten(0, 1)).unflatten(0, features.shape[:2])
     projections = torch.stack(src_projs, 1)
     if torch.is_grad_enabled():
         return VarianceVolume.apply(ref_feature, warp_source_views(features, projections, ref_proj, hypotheses))
