@@ -190,6 +190,7 @@ def run(args: argparse.Namespace) -> None:
         "test_list": args.test_list,
         "jobs": args.jobs,
         "threads": threads,
+        "prepare_threads": args.threads,
     }
     start = time.perf_counter()
     try:

@@ -141,13 +141,18 @@ def table_lines(table: str, runs: Sequence[dict]) -> list[str]:
 
 def invocation_line(settings: dict) -> list[str]:
     """The last invocation's wall time and parallelism, when recorded (runs in parallel overlap, so it is
-    less than the sum of the steps)."""
+    less than the sum of the steps), and the threads of the shared artefacts' steps: fit-ae's and fit-spn's
+    round-off depends on them, and the rows with L_style on those artefacts move with it."""
     if "wall_min" not in settings:
         return []
-    threads = settings.get("threads") or "torch's choice of"
-    return [
-        f"Last invocation: {settings['wall_min']:.1f} min, {settings['jobs']} run(s) at once, {threads} thread(s) each."
-    ]
+    default = "torch's choice of"
+    threads = settings.get("threads") or default
+    line = (
+        f"Last invocation: {settings['wall_min']:.1f} min, {settings['jobs']} run(s) at once, {threads} thread(s) each"
+    )
+    if "prepare_threads" in settings:
+        line += f"; shared artefacts made with {settings['prepare_threads'] or default} thread(s)"
+    return [line + "."]
 
 
 def results_markdown(document: dict) -> str:

@@ -89,6 +89,13 @@ def test_results_markdown_names_the_scale_and_every_table_with_runs():
     assert "size 96x64, 200 steps per run" in text
     assert "runs 6.0 min, shared artefacts 2.0 min" in text
     assert "### UDA" in text and "### SSL" not in text
+    assert "Last invocation" not in text  # no wall time recorded
+    timed = {**document["settings"], "wall_min": 12.5, "jobs": 2, "threads": 1, "prepare_threads": None}
+    text = results_markdown({**document, "settings": timed})
+    assert "Last invocation: 12.5 min, 2 run(s) at once, 1 thread(s) each;" in text
+    assert "shared artefacts made with torch's choice of thread(s)." in text
+    timed["prepare_threads"] = 1
+    assert "shared artefacts made with 1 thread(s)." in results_markdown({**document, "settings": timed})
 
 
 def counting_step(counter: Path) -> list[str]:
