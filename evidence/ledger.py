@@ -61,8 +61,9 @@ class Ledger:
         self, name: str, argv: Sequence[str], product: Path, env: Mapping[str, str] | None = None, echo: bool = True
     ) -> float:
         """Run ``argv`` (in ``env``, default this process's) unless done (see :meth:`is_done`); returns its wall
-        seconds (the recorded ones when skipped). The product must exist afterwards. Raises StepFailed on a
-        non-zero exit. ``env`` is not part of what is compared: it must not change the step's output."""
+        seconds as recorded (to the millisecond; the same figure when the step is skipped later). The product
+        must exist afterwards. Raises StepFailed on a non-zero exit. ``env`` is not part of what is compared,
+        though its thread count can change a step's round-off (fit-ae's, fit-spn's: results.md records it)."""
         if self.is_done(name, argv, product):
             return self.wall(name)
         log = self.path.parent / "logs" / f"{name}.log"
@@ -82,4 +83,4 @@ class Ledger:
         write_text_atomic(self.path, json.dumps(self.steps, indent=1) + "\n")
         if echo:
             print(f"{self.label}: {name} done in {wall:.0f} s", flush=True)
-        return wall
+        return self.wall(name)

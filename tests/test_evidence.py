@@ -106,10 +106,12 @@ def counting_step(counter: Path) -> list[str]:
 def test_ledger_skips_finished_steps_and_refuses_other_settings(tmp_path: Path):
     counter = tmp_path / "out.txt"
     ledger = Ledger(tmp_path / "stages.json", "test")
-    ledger.run("step", counter_argv := counting_step(counter), counter, echo=False)
-    ledger.run("step", counter_argv, counter, echo=False)
-    Ledger(tmp_path / "stages.json", "test").run("step", counter_argv, counter, echo=False)  # read from disk
+    ran = ledger.run("step", counter_argv := counting_step(counter), counter, echo=False)
+    skipped = ledger.run("step", counter_argv, counter, echo=False)
+    from_disk = Ledger(tmp_path / "stages.json", "test").run("step", counter_argv, counter, echo=False)
     assert counter.read_text() == "ran\n"
+    # the figure a run reports is the recorded one, so a resumed invocation reports the same (no double rounding)
+    assert ran == skipped == from_disk == json.loads((tmp_path / "stages.json").read_text())["step"]["wall_s"]
     with pytest.raises(DataError, match="another command line") as refused:
         Ledger(tmp_path / "stages.json", "test").run("step", [*counter_argv, "x"], counter, echo=False)
     assert str(tmp_path / "stages.json") in str(refused.value)
