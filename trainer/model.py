@@ -40,7 +40,11 @@ Speed (same arithmetic as the official model, other memory layouts)
 - The volumes are stored channels-last ((B, H, W, D, C) in memory), which spares oneDNN its reorders.
 - The variance cost volume is one autograd Function with a fused backward, computed in the warped volumes'
   own (contiguous) layout and converted to depth-last once (:func:`to_depth_last`). The source views are
-  warped by one grid_sample call (its CPU kernel parallelises over batch entries only).
+  warped by one grid_sample call (its CPU kernel parallelises over batch entries only), from channels_last
+  feature maps (:func:`common.geometry.sampling_layout`: the same bits, faster on the CPU).
+- Inference only (no autograd, CPU): the feature pyramid runs channels_last and every BatchNorm is applied in
+  place (:func:`batch_norm_relu`); float round-off apart, the same values. Training keeps the official
+  layouts, so its round-off.
 """
 
 from __future__ import annotations
