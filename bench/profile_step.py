@@ -7,7 +7,9 @@ prints the operators by self CPU time (forward and backward kernels alike: ``con
 feature, stageK.hypotheses / variance / regularization / regression; backward time is not attributed to
 them). Then, with ``--batch-cost``, the seconds of forward + backward for batches of 1, 2 and 3 samples
 under per-sample BatchNorm (trainer.model.per_sample_batch_norm: what batching the semi-supervised step's
-passes would cost), each the best of two.
+passes would cost), each the best of two. ``--inference`` profiles ``--steps`` forwards without autograd in
+eval mode instead (what ``trainer predict`` runs per sample: no probability volumes kept); ``--by-shape``
+lists the operators per input shape (which layer a convolution or BatchNorm is).
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default torch's)")
     parser.add_argument("--rows", type=int, default=15, help="operators to print")
     parser.add_argument("--batch-cost", action="store_true", help="also time batches of 1, 2 and 3 samples")
+    parser.add_argument("--inference", action="store_true", help="profile eval forwards without autograd")
+    parser.add_argument("--by-shape", action="store_true", help="operators per input shape")
     args = parser.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -55,19 +59,32 @@ def main() -> None:
     model = CascadeMVSNet().train()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     sample = synthetic_batch(height, width, torch.Generator().manual_seed(0))
-    for _ in range(2):
-        supervised_step(model, optimizer, sample)
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
-        for _ in range(args.steps):
+    if args.inference:
+        model.eval()
+
+    def step() -> None:
+        if not args.inference:
             supervised_step(model, optimizer, sample)
+            return
+        with torch.no_grad():
+            model(sample["imgs"], sample["proj_matrices"], sample["depth_values"], keep_prob_volumes=False)
+
+    for _ in range(2):
+        step()
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=args.by_shape) as prof:
+        for _ in range(args.steps):
+            step()
     events = prof.key_averages()
     total = sum(e.self_cpu_time_total for e in events) / 1e6 / args.steps
-    print(f"supervised step {width}x{height}, {torch.get_num_threads()} threads: {total:.3f} CPU s per step (profiled)")
+    work = "inference forward" if args.inference else "supervised step"
+    print(f"{work} {width}x{height}, {torch.get_num_threads()} threads: {total:.3f} CPU s per step (profiled)")
     print("operator                                  self CPU s/step   share")
-    top = sorted(events, key=lambda e: e.self_cpu_time_total, reverse=True)[: args.rows]
+    listed = prof.key_averages(group_by_input_shape=True) if args.by_shape else events
+    top = sorted(listed, key=lambda e: e.self_cpu_time_total, reverse=True)[: args.rows]
     for event in top:
         seconds = event.self_cpu_time_total / 1e6 / args.steps
-        print(f"{event.key[:40]:40s}  {seconds:14.3f}   {100 * seconds / total:5.1f}%")
+        shapes = f"  {str(event.input_shapes)[:90]}" if args.by_shape else ""
+        print(f"{event.key[:40]:40s}  {seconds:14.3f}   {100 * seconds / total:5.1f}%{shapes}")
     print("forward stage                             CPU s/step (incl. children)")
     for event in events:
         if event.key in STAGE_LABELS:
