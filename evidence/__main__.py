@@ -64,6 +64,11 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--ssl-data", type=Path, help="SSL dataset (default: --data)")
     run.add_argument("--steps", type=int, help="optimizer steps per run (default: the profile's scale)")
     run.add_argument("--size", help="training, rendering and test size WxH (default: the profile's scale)")
+    run.add_argument(
+        "--style-seed",
+        type=int,
+        help="one seed for every run's STM, GPM and style draws (default: each run's training seed)",
+    )
     run.add_argument("--test-list", default="test", help="scene list the runs are tested on (default test)")
     run.add_argument("--dtu-gt", type=Path, help="official DTU 'MVS Data' folder, for evaluate on real DTU")
     run.add_argument(
@@ -120,8 +125,8 @@ def run_jobs(evidence: Evidence, jobs: list[Job], workers: int) -> None:
     are made first, in order, in this thread (they share one ledger); the runs then only read them and
     each writes its own folder. After a failure no further run starts; the first failure (in job order) is
     raised once the running ones have finished."""
-    for row, _, split_seed in jobs:
-        evidence.prepare(row, split_seed)
+    for row, seed, split_seed in jobs:
+        evidence.prepare(row, seed, split_seed)
     failed = threading.Event()
 
     def one(index: int, job: Job) -> None:
@@ -156,6 +161,8 @@ def run(args: argparse.Namespace) -> None:
         raise ValueError(f"--profile must be one of {', '.join(profile_names())}, not {args.profile!r}")
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    if args.style_seed is not None and args.style_seed < 0:
+        raise ValueError(f"--style-seed must be >= 0, got {args.style_seed}")
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     scale = scale_for(args.profile, parse_size(args.size) if args.size else None, args.steps)
@@ -170,6 +177,7 @@ def run(args: argparse.Namespace) -> None:
             threads=threads,
             prepare_threads=args.threads,
             dtu_gt=args.dtu_gt,
+            style_seed=args.style_seed,
         )
     )
     jobs: list[Job] = []
@@ -191,6 +199,7 @@ def run(args: argparse.Namespace) -> None:
         "jobs": args.jobs,
         "threads": threads,
         "prepare_threads": args.threads,
+        "style_seed": args.style_seed,
     }
     start = time.perf_counter()
     try:

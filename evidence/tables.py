@@ -141,8 +141,9 @@ def table_lines(table: str, runs: Sequence[dict]) -> list[str]:
 
 def invocation_line(settings: dict) -> list[str]:
     """The last invocation's wall time and parallelism, when recorded (runs in parallel overlap, so it is
-    less than the sum of the steps), and the threads of the shared artefacts' steps: fit-ae's and fit-spn's
-    round-off depends on them, and the rows with L_style on those artefacts move with it."""
+    less than the sum of the steps), the threads of the shared artefacts' steps (fit-ae's and fit-spn's
+    round-off depends on them, and the rows with L_style on those artefacts move with it) and the seed of
+    the style artefacts."""
     if "wall_min" not in settings:
         return []
     default = "torch's choice of"
@@ -152,6 +153,11 @@ def invocation_line(settings: dict) -> list[str]:
     )
     if "prepare_threads" in settings:
         line += f"; shared artefacts made with {settings['prepare_threads'] or default} thread(s)"
+    if "style_seed" in settings:
+        fixed = settings["style_seed"]
+        line += "; style artefacts (STM, GPM, renders) " + (
+            "of each run's training seed" if fixed is None else f"of seed {fixed} for every run"
+        )
     return [line + "."]
 
 

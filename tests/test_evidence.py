@@ -96,6 +96,47 @@ def test_results_markdown_names_the_scale_and_every_table_with_runs():
     assert "shared artefacts made with torch's choice of thread(s)." in text
     timed["prepare_threads"] = 1
     assert "shared artefacts made with 1 thread(s)." in results_markdown({**document, "settings": timed})
+    timed["style_seed"] = None
+    assert "style artefacts (STM, GPM, renders) of each run's training seed." in results_markdown(
+        {**document, "settings": timed}
+    )
+    timed["style_seed"] = 0
+    assert "renders) of seed 0 for every run." in results_markdown({**document, "settings": timed})
+
+
+def option_value(argv: list[str], option: str) -> str:
+    return argv[argv.index(option) + 1]
+
+
+@pytest.mark.parametrize("row_name", ["sda_uda", "sda_uda_rgb", "sda_10v", "sda_10s"])
+def test_style_artefacts_follow_the_training_seed_unless_one_is_fixed(row_name: str, tmp_path: Path):
+    """The steps behind a style row's shards (fit-ae, sparse, fit-spn, render): by default a run of seed S
+    gets style artefacts of seed S (every seeded step gets --seed S and folders of its own; COLMAP's
+    sparse points are the data's, shared); --style-seed fixes one set for every run."""
+    row = ROWS_BY_NAME[row_name]
+    data = {"source": tmp_path / "s", "target": tmp_path / "t", "ssl": tmp_path / "m"}
+    evidence = Evidence(Settings(tmp_path / "e", "demo", Scale((32, 32), 1), data))
+    evidence.split = lambda spec, split_seed: tmp_path / f"{spec.name}_seed{split_seed}.json"  # no split run
+    plans = {}
+    for seed in (0, 1):
+        steps, shards = evidence.shard_steps(row, 0, evidence.style_seed(seed))
+        plans[seed] = steps, shards
+        names = [step.name.split("-")[0] for step in steps]
+        assert names == ["fit", "sparse", "fit", "render"]
+        for step in steps:
+            if step.name.startswith("sparse"):
+                assert "--seed" not in step.argv
+            else:
+                assert option_value(step.argv, "--seed") == str(seed), step.name
+        assert shards == steps[-1].product.parent
+        ae, spn = steps[0].product, steps[2].product
+        assert option_value(steps[2].argv, "--ae") == str(ae) and option_value(steps[3].argv, "--spn") == str(spn)
+    (steps0, shards0), (steps1, shards1) = plans[0], plans[1]
+    assert shards0 != shards1 and len({s.product for s in steps0 + steps1}) == 7  # the sparse step is shared
+    assert len({s.name for s in steps0 + steps1}) == 7
+    fixed = Evidence(Settings(tmp_path / "f", "demo", Scale((32, 32), 1), data, style_seed=0))
+    assert fixed.style_seed(0) == fixed.style_seed(1) == 0
+    assert main(["run", "--style-seed", "-1", "--out", str(tmp_path / "x")]) == 1
 
 
 def counting_step(counter: Path) -> list[str]:
