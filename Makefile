@@ -247,10 +247,12 @@ STEPS       ?=
 JOBS        ?= $(if $(filter demo,$(PROFILE)),2,1)
 THREADS     ?=
 TEST_LIST   ?= test
+# STYLE_SEED=N: one seed for every run's STM, GPM and style draws (default: each run's training seed).
+STYLE_SEED  ?=
 # DTU_GT=<the official 'MVS Data' folder>: evaluate real DTU test scenes against the official clouds.
 DTU_GT      ?=
 EVIDENCE_ARGS := --profile $(PROFILE) --out $(EVIDENCE) --seeds $(SEEDS) --split-seeds $(SPLIT_SEEDS) \
-	$(if $(STEPS),--steps $(STEPS)) --jobs $(JOBS) $(if $(THREADS),--threads $(THREADS)) --test-list $(TEST_LIST) $(if $(DTU_GT),--dtu-gt $(DTU_GT)) $(if $(filter $(DEMO),$(DATA)),,--data $(DATA)) \
+	$(if $(STEPS),--steps $(STEPS)) --jobs $(JOBS) $(if $(THREADS),--threads $(THREADS)) $(if $(STYLE_SEED),--style-seed $(STYLE_SEED)) --test-list $(TEST_LIST) $(if $(DTU_GT),--dtu-gt $(DTU_GT)) $(if $(filter $(DEMO),$(DATA)),,--data $(DATA)) \
 	$(if $(TARGET_DATA),--target-data $(TARGET_DATA)) $(if $(SSL_DATA),--ssl-data $(SSL_DATA))
 
 evidence: | $(STAMP) weights

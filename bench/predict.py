@@ -6,7 +6,10 @@ rendered at a third or quarter of ``--size``, same aspect; the dataset resizes i
 this process then predicts its test scene through the real predict code (random seeded weights saved as a
 checkpoint, ``--views`` views per sample, every reference view) and prints the wall seconds per view (the
 whole predict_dataset call over the number of views: model load, data loading, inference and writing the
-outputs) and the process's peak RSS (``ru_maxrss``).
+outputs) and the process's peak RSS (``ru_maxrss``), and the arithmetic: the forward's GFLOP per view
+(torch's FlopCounterMode: convolutions and products; counted on the same network at a third of the size and
+scaled by the pixel count: counted at half the size instead, 1152x864 gives 332.7 rather than 332.3) and the
+rate the whole call achieved.
 Goal (issue 11): at most 5 s per view and 2 GB at 1152x864 on the project's 2-core CPU; the official
 CasMVSNet takes about 10.5-13.9 s per view there. The load average is printed with the figures: on a shared
 machine other processes slow the run down.
@@ -24,7 +27,9 @@ import time
 from pathlib import Path
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
+from bench.train_step import synthetic_batch
 from common.options import parse_size
 from trainer.model import CascadeMVSNet
 from trainer.predict import PredictSettings, predict_dataset
@@ -43,6 +48,20 @@ def write_scene(out: Path, width: int, height: int, views: int) -> None:
     command = [sys.executable, "-m", "common.synth", "--out", str(out), "--profile", "test", "--scenes", "3",
                "--views", str(views), "--lights", "1", "--size", f"{w}x{h}", "--quiet"]  # fmt: skip
     subprocess.run(command, check=True)
+
+
+def gflop_per_view(width: int, height: int, views: int) -> float:
+    """GFLOP of one eval forward of a ``views``-view sample at ``width`` x ``height``, counted at
+    :func:`render_size` (random seeded weights and inputs: the count depends on the shapes only) and scaled
+    by the pixel ratio."""
+    small_w, small_h = render_size(width, height)
+    sample = synthetic_batch(small_h, small_w, torch.Generator().manual_seed(0))
+    order = [0, *[1 + i % 2 for i in range(views - 1)]]  # reference, then the two sources in turn
+    proj = {stage: m[:, order] for stage, m in sample["proj_matrices"].items()}
+    model = CascadeMVSNet().eval()
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model(sample["imgs"][:, order], proj, sample["depth_values"], keep_prob_volumes=False)
+    return counter.get_total_flops() / 1e9 * (width * height) / (small_w * small_h)
 
 
 def main() -> None:
@@ -68,10 +87,12 @@ def main() -> None:
     views = sum(len(result.views) for result in results)
     peak_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
     load = os.getloadavg()[0]
+    gflop = gflop_per_view(width, height, args.views)
     print(
         f"predict {width}x{height}, {args.views} views per sample, {views} views on {settings.device}"
         f" (torch {torch.__version__}, {torch.get_num_threads()} threads, load average {load:.1f}):"
-        f" {seconds / views:.2f} s per view (incl. model load and writing); peak RSS {peak_rss_gb:.2f} GB"
+        f" {seconds / views:.2f} s per view (incl. model load and writing); peak RSS {peak_rss_gb:.2f} GB;"
+        f" {gflop:.0f} GFLOP per view, {gflop * views / seconds:.1f} GFLOP/s"
     )
 
 
