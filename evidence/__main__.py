@@ -69,7 +69,11 @@ def parser() -> argparse.ArgumentParser:
         type=int,
         help="one seed for every run's STM, GPM and style draws (default: each run's training seed)",
     )
-    run.add_argument("--test-list", default="test", help="scene list the runs are tested on (default test)")
+    run.add_argument(
+        "--test-list",
+        default="test",
+        help="scene list of your datasets the runs are tested on (default test; the demo's generated test sets: all)",
+    )
     run.add_argument("--dtu-gt", type=Path, help="official DTU 'MVS Data' folder, for evaluate on real DTU")
     run.add_argument(
         "--jobs", type=int, default=1, help="runs trained at once (the shared artefacts are made first, one at a time)"

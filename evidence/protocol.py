@@ -1,9 +1,11 @@
 """What `make evidence` runs: the benchmark's datasets, the rows of each table (a `trainer fit` flag set each)
 and the scale (image size, steps, global batch) a profile runs them at.
 
-Datasets are named by role: ``source`` and ``target`` (the UDA table: train on the source, test on the target's
-test list) and ``ssl`` (the SSL table and the sweep: one mixed-domain dataset). At the demo scale they are built
-by ``common.synth`` with fixed seeds (:data:`SYNTH_DATASETS`); at paper scale the user names them.
+Datasets are named by role: ``source`` and ``target`` (the UDA table: train on the source, test on the target
+domain) and ``ssl`` (the SSL table and the sweep: one mixed-domain dataset). At the demo scale they are built
+by ``common.synth`` with fixed seeds (:data:`SYNTH_DATASETS`), and every run is tested on all 8 scenes of a
+held-out dataset of its test role's domain (:data:`SYNTH_TEST_DATASETS`); at paper scale the user names the
+datasets and the runs are tested on their test list.
 """
 
 from __future__ import annotations
@@ -31,6 +33,15 @@ SYNTH_DATASETS: dict[DatasetRole, SynthDataset] = {
     "target": SynthDataset("dusk", 102),
     "ssl": SynthDataset("mixed", 103),
 }
+# The test sets of the demo scale: per test role, a dataset of the same domain with other scenes, tested on all
+# 8 (its lists are not used). One test scene made a run's figure that scene's: for the 33 runs of a fresh
+# `make evidence`, the MAE on these 8 scenes minus that on the training dataset's one test scene ranged from
+# -24.5 to +17.6 (README, "Does it work?").
+SYNTH_TEST_DATASETS: dict[DatasetRole, SynthDataset] = {
+    "target": SynthDataset("dusk", 202),
+    "ssl": SynthDataset("mixed", 203),
+}
+TEST_ALL_SCENES = "all"
 
 
 @dataclass(frozen=True)
@@ -145,8 +156,9 @@ class Scale:
 
 
 # demo: 96x64 (the 160x128 data shrunk), 150 steps per run. Measured CPU seconds per step on one thread (README,
-# "Does it work?"): sup 0.37, photo 0.39, sup+photo+consis 1.19, with style 1.32; both tables over 3 seeds
-# took 39.1 minutes with two runs at once on the 2-core machine (JOBS=2), 300 steps about 58.
+# "Does it work?"): sup 0.37, photo 0.39, sup+photo+consis 1.19, with style 1.32; both tables over 3 seeds,
+# with each seed's style artefacts and the 8 test scenes, are within the 90 min budget on a 2-core machine
+# with two runs at once (JOBS=2); the README gives the measured wall times.
 # Paper-scale profiles keep their own size and epochs and train one GPU at the paper's global batch of 8
 # (8 GPUs x batch 1): --accumulate 8.
 DEMO_SCALE = Scale((96, 64), 150)

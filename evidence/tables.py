@@ -111,13 +111,22 @@ def _table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> list[str]:
     ]
 
 
+def test_set_lines(runs: Sequence[dict]) -> list[str]:
+    """The "Tested on ..." line: the test sets the runs were scored on (none for runs from before it was kept)."""
+    sets = sorted({(r["test"]["data"], r["test"]["list"], r["test"]["scenes"]) for r in runs if "test" in r})
+    if not sets:
+        return []
+    named = [f"{data} (list {name}, {n} scene{'s' if n != 1 else ''})" for data, name, n in sets]
+    return ["Tested on " + "; ".join(named) + ".", ""]
+
+
 def table_lines(table: str, runs: Sequence[dict]) -> list[str]:
     """Markdown lines of one table (rows with at least one run; nothing when none has run)."""
     metrics = metric_names(runs)
     rows = [row for row in TABLES[table] if runs_of(runs, row.name)]
     if not rows:
         return []
-    lines = [f"### {TABLE_TITLES[table]}", ""]
+    lines = [f"### {TABLE_TITLES[table]}", "", *test_set_lines([r for row in rows for r in runs_of(runs, row.name)])]
     body = []
     for row in rows:
         label = f"{sweep_percent(row)}%" if table == "sweep" else row.label

@@ -212,6 +212,27 @@ def test_report_rewrites_results_from_the_finished_runs(tmp_path: Path):
     assert not (tmp_path / "ssl.png").exists()
 
 
+def test_runs_are_tested_on_a_held_out_test_set_or_on_the_users_test_list(tmp_path: Path):
+    """Demo scale without user data: each test role gets its own generated dataset (the domain of the role's
+    training dataset, another seed), tested on every scene; a dataset the user gives is tested on --test-list."""
+    evidence = Evidence(Settings(tmp_path / "e", "demo", Scale((32, 32), 1), {}, test_list="val"))
+    made = []
+    evidence._prepare = made.append  # record the synth steps instead of generating 8 scenes
+    for role, domain in (("target", "dusk"), ("ssl", "mixed")):
+        root, scenes = evidence.test_set(role)
+        assert (root, scenes) == (tmp_path / "e" / "data" / f"test-{role}", "all")
+        test_step = made[-1]
+        assert test_step.name == f"synth-test-{role}" and option_value(test_step.argv, "--domain") == domain
+        evidence.dataset(role)
+        train_step = made[-1]
+        assert train_step.name == f"synth-{role}" and option_value(train_step.argv, "--domain") == domain
+        assert option_value(test_step.argv, "--seed") != option_value(train_step.argv, "--seed")
+    given = Evidence(Settings(tmp_path / "g", "demo", Scale((32, 32), 1), {"target": tmp_path / "t"}, test_list="val"))
+    assert given.test_set("target") == (tmp_path / "t", "val")
+    lines = table_lines("uda", [{**run, "test": {"data": "T", "list": "all", "scenes": 8}} for run in RUNS])
+    assert "Tested on T (list all, 8 scenes)." in lines
+
+
 def test_paper_scale_needs_the_datasets(tmp_path: Path):
     done = subprocess.run(
         [sys.executable, "-m", "evidence", "run", "--profile", "dtu", "--out", str(tmp_path / "e")],
@@ -233,6 +254,8 @@ def test_one_row_end_to_end_then_skipped_when_complete(synth_root: Path, tmp_pat
     first = Evidence(settings).run(row, seed=0, split_seed=0)
     assert first["metrics"]["mae"] > 0 and 0 <= first["metrics"]["within_3.2"] <= 1
     assert first["flags"] == ["--labels", "all", "--terms", "sup"]
+    scored = json.loads((tmp_path / "runs/source_only/seed0/metrics.json").read_text())["depth"]["scenes"]
+    assert first["test"] == {"data": str(synth_root), "list": "test", "scenes": len(scored)} and scored
     stages = json.loads((tmp_path / "runs/source_only/seed0/stages.json").read_text())
     assert list(stages) == ["fit", "predict", "fuse", "evaluate"]
     assert "--max-steps" in stages["fit"]["argv"] and "32x32" in stages["fit"]["argv"]
