@@ -1,7 +1,7 @@
 """Speed and memory of one CasMVSNet training step (trainer.model), batch 1, 3 views.
 
 Run: ``.venv/bin/python -m bench.train_step [--size 160x128|640x512] [--steps 5] [--warmup 2] [--device cpu]
-[--threads N]``.
+[--threads N] [--amp bf16]``.
 A supervised step is forward + the official smooth-L1 loss (trainer.losses.supervised_loss, stage weights
 0.5 / 1 / 2) + backward + Adam step on a synthetic scene (random images, three cameras 5 degrees apart around a point 650 mm away, DTU-like
 hypotheses 425 + 2.65 k mm). Prints median, best and worst seconds per step after the warm-up steps, and the
@@ -19,6 +19,7 @@ import torch
 
 from bench.timing import report_steps, timed
 from common.options import parse_size
+from common.precision import AMP_DTYPES, amp_dtype
 from trainer.losses import supervised_loss
 from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet
 
@@ -66,10 +67,14 @@ def to_device(sample: dict, device: torch.device) -> dict:
     return {k: to_device(v, device) if isinstance(v, dict) else v.to(device) for k, v in sample.items()}
 
 
-def supervised_step(model: CascadeMVSNet, optimizer: torch.optim.Optimizer, sample: dict) -> None:
-    """One supervised training step: forward, loss, backward, optimizer step."""
+def supervised_step(
+    model: CascadeMVSNet, optimizer: torch.optim.Optimizer, sample: dict, amp: torch.dtype | None = None
+) -> None:
+    """One supervised training step: forward (under autocast in ``amp`` when given, as trainer fit --amp runs
+    it), loss, backward, optimizer step."""
     optimizer.zero_grad(set_to_none=True)
-    outputs = model(sample["imgs"], sample["proj_matrices"], sample["depth_values"])
+    with torch.autocast(sample["imgs"].device.type, dtype=amp, enabled=amp is not None):
+        outputs = model(sample["imgs"], sample["proj_matrices"], sample["depth_values"])
     supervised_loss(outputs, sample["depth"], sample["mask"])[0].backward()
     optimizer.step()
 
@@ -82,6 +87,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default torch's)")
+    parser.add_argument("--amp", choices=list(AMP_DTYPES), default="none", help="autocast dtype (trainer fit --amp)")
     args = parser.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -93,8 +99,10 @@ def main() -> None:
     sample = to_device(synthetic_batch(height, width, torch.Generator().manual_seed(args.seed)), device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    timing = timed(lambda: supervised_step(model, optimizer, sample), args.steps, device, args.warmup)
-    report_steps("supervised step", (width, height), device, timing, args.warmup)
+    amp = amp_dtype(args.amp)
+    timing = timed(lambda: supervised_step(model, optimizer, sample, amp), args.steps, device, args.warmup)
+    label = "supervised step" + ("" if amp is None else f" (amp {args.amp})")
+    report_steps(label, (width, height), device, timing, args.warmup)
 
 
 if __name__ == "__main__":

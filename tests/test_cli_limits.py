@@ -3,6 +3,7 @@ line, naming the option and writing nothing (issue 13, item 5)."""
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from typer.testing import CliRunner
 
 from stylegen.cli import app as stylegen_app
 from trainer.cli import app as trainer_app
+from trainer.config import FitConfig, validate
 
 
 def _limited_options() -> list[tuple[str, typer.Typer, str, str, str]]:
@@ -91,3 +93,10 @@ def test_cuda_n_is_accepted_as_a_device_name() -> None:
     from common.options import check_device_name
 
     assert check_device_name("cuda:1") == "cuda:1"
+
+
+def test_amp_bf16_is_accepted_on_the_cpu_and_fp16_refused() -> None:
+    """--amp bf16 trains on the CPU (torch.autocast on the CPU); fp16 needs CUDA's GradScaler and kernels."""
+    validate(dataclasses.replace(FitConfig(), amp="bf16", device="cpu", data="DATA", out="OUT"))
+    with pytest.raises(ValueError, match="amp fp16 runs on CUDA only; on the CPU use --amp bf16 or none"):
+        validate(dataclasses.replace(FitConfig(), amp="fp16", device="cpu", data="DATA", out="OUT"))

@@ -164,3 +164,29 @@ def test_auto_pass_batching_batches_on_accelerators_and_small_cpu_images():
     assert batches_labeled_passes("batched", cpu, (640, 512)) and not batches_labeled_passes(
         "sequential", meta, (32, 32)
     )
+
+
+def test_bf16_autocast_trains_on_the_cpu_near_float32(synth_root):
+    """--amp bf16 on the CPU: the step runs its convolutions under autocast (the terms differ from float32's,
+    so it is in effect) and stays near them (measured: 0.2-0.6% apart on this sample; bf16 keeps 8 mantissa
+    bits), with finite float32 gradients on every parameter float32 reaches."""
+    terms, config = parse_terms("sup,photo,consis,style"), FitConfig()
+    batches = micro_batches(synth_root, 1, torch.float32)
+    torch.manual_seed(5)
+    start = CascadeMVSNet().train()
+    results, grads = {}, {}
+    for dtype in (None, torch.bfloat16):
+        model = copy.deepcopy(start)
+        objective = SemiSupervisedObjective(model, terms, config, dtype)
+        optimizer = torch.optim.SGD(model.parameters(), lr=0.0)
+        results[dtype] = train_step(
+            objective, objective, optimizer, torch.amp.GradScaler("cpu", enabled=False), batches
+        )
+        grads[dtype] = {name: p.grad for name, p in model.named_parameters() if p.grad is not None}
+    full, half = results[None].terms, results[torch.bfloat16].terms
+    assert set(full) == set(half) and full != half
+    for name, value in full.items():
+        assert half[name] == pytest.approx(value, rel=0.03), name
+    assert set(grads[torch.bfloat16]) == set(grads[None])
+    assert all(torch.isfinite(g).all() for g in grads[torch.bfloat16].values())
+    assert all(g.dtype == torch.float32 for g in grads[torch.bfloat16].values())  # parameters stay float32

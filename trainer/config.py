@@ -130,7 +130,12 @@ class FitConfig:
     max_steps: int | None = option(None, RUN, "Stop after this many optimizer steps in all (smoke runs).", min=1)
     checkpoint_every: int = option(1000, RUN, "Write last.ckpt every this many steps (0: epoch ends only).", min=0)
     device: str = option("auto", RUN, "Torch device: auto (CUDA when available), cpu, cuda or cuda:N.")
-    amp: AmpMode = option("none", RUN, "Mixed precision on CUDA (fp16 with a GradScaler).")
+    amp: AmpMode = option(
+        "none",
+        RUN,
+        "Mixed precision (torch.autocast): bf16 on CUDA or the CPU (fastest on CPUs with AVX-512 BF16 or AMX), "
+        "fp16 with a GradScaler on CUDA only.",
+    )
     pass_batching: PassBatching = option(
         "auto",
         RUN,
@@ -271,8 +276,8 @@ def validate(config: FitConfig) -> None:
         weights = getattr(config, name)
         if len(weights) != 3 or min(weights) < 0:
             raise ValueError(f"{name} needs 3 non-negative stage weights, got {weights}")
-    if config.amp != "none" and config.device == "cpu":
-        raise ValueError(f"amp {config.amp} runs on CUDA only; use --amp none on the CPU")
+    if config.amp == "fp16" and config.device == "cpu":
+        raise ValueError("amp fp16 runs on CUDA only; on the CPU use --amp bf16 or none")
     config.augment_config()
 
 
