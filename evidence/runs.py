@@ -256,18 +256,19 @@ class Evidence:
         }
         empty = set_aside_empty_clouds(pred)
         walls["evaluate"] = ledger.run("evaluate", evaluate, metrics, env=self.env)
+        report = read_report(metrics)
         result = {
             "row": row.name,
             "label": row.label,
             "seed": seed,
             "split_seed": split_seed if row.split is not None else None,
             "flags": flags,
-            "test": {"data": test, "list": test_list, "scenes": count_scenes(metrics)},
+            "test": {"data": test, "list": test_list, "scenes": count_scenes(report)},
             "profile": settings.profile,
             "size": None if scale.size is None else size_text(scale.size),
             "steps": scale.steps,
             "accumulate": scale.accumulate,
-            "metrics": read_metrics(metrics, empty),
+            "metrics": read_metrics(report, empty),
             "empty_clouds": empty,
             "wall_s": {**{k: round(v, 1) for k, v in walls.items()}, "total": round(sum(walls.values()), 1)},
             "dir": str(folder),
@@ -287,20 +288,23 @@ def set_aside_empty_clouds(pred: Path) -> list[str]:
     return sorted(p.name.removesuffix(".empty.ply") for p in pred.glob("*.empty.ply"))
 
 
-def count_scenes(path: Path) -> int:
-    """The number of scenes a `trainer evaluate` report scored (depth, else clouds)."""
-    report = json.loads(path.read_text())
+def read_report(path: Path) -> dict:
+    """A `trainer evaluate` report (metrics.json); DataError naming it when it cannot be read."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DataError(path, f"unreadable evaluation report: {e}") from None
+
+
+def count_scenes(report: dict) -> int:
+    """The number of scenes an evaluation report scored (depth, else clouds)."""
     return len((report.get("depth") or report["clouds"])["scenes"])
 
 
-def read_metrics(path: Path, empty_clouds: list[str]) -> dict[str, float | None]:
-    """The table's figures from a `trainer evaluate` report: depth ``mae`` (scene units), ``within_K`` (share
-    of pixels within K depth intervals) and the DTU cloud ``accuracy`` / ``completeness`` / ``overall`` (mean
+def read_metrics(report: dict, empty_clouds: list[str]) -> dict[str, float | None]:
+    """The table's figures from an evaluation report: depth ``mae`` (scene units), ``within_K`` (share of
+    pixels within K depth intervals) and the DTU cloud ``accuracy`` / ``completeness`` / ``overall`` (mean
     over the test scenes; None when a scene's fused cloud is empty: its cloud cannot be scored)."""
-    try:
-        report = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise DataError(path, f"unreadable evaluation report: {e}") from None
     metrics: dict[str, float | None] = {}
     depth = report.get("depth")
     if depth:

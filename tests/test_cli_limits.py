@@ -8,6 +8,7 @@ import inspect
 from pathlib import Path
 
 import pytest
+import torch
 import typer
 from typer.models import OptionInfo
 from typer.testing import CliRunner
@@ -100,3 +101,6 @@ def test_amp_bf16_is_accepted_on_the_cpu_and_fp16_refused() -> None:
     validate(dataclasses.replace(FitConfig(), amp="bf16", device="cpu", data="DATA", out="OUT"))
     with pytest.raises(ValueError, match="amp fp16 runs on CUDA only; on the CPU use --amp bf16 or none"):
         validate(dataclasses.replace(FitConfig(), amp="fp16", device="cpu", data="DATA", out="OUT"))
+    if not torch.cuda.is_available():  # --device auto resolves to the CPU here
+        with pytest.raises(ValueError, match="amp fp16 runs on CUDA only"):
+            validate(dataclasses.replace(FitConfig(), amp="fp16", device="auto", data="DATA", out="OUT"))

@@ -20,7 +20,7 @@ from common.io import write_ply
 from evidence.__main__ import default_threads, main, run_jobs
 from evidence.ledger import Ledger, StepFailed
 from evidence.protocol import ROWS_BY_NAME, Scale
-from evidence.runs import Evidence, Settings, read_metrics, set_aside_empty_clouds
+from evidence.runs import Evidence, Settings, read_metrics, read_report, set_aside_empty_clouds
 from evidence.tables import paired, results_markdown, spread, table_lines
 
 
@@ -185,7 +185,7 @@ def test_empty_clouds_are_set_aside_and_leave_the_cloud_metrics_out(tmp_path: Pa
         "clouds": {"mean": {"dtu": {"accuracy": 1.0, "completeness": 2.0, "overall": 1.5}}},
     }
     (tmp_path / "metrics.json").write_text(json.dumps(report))
-    full = read_metrics(tmp_path / "metrics.json", [])
+    full = read_metrics(read_report(tmp_path / "metrics.json"), [])
     assert full == {
         "mae": 2.5,
         "within_0.8": 0.25,
@@ -194,7 +194,7 @@ def test_empty_clouds_are_set_aside_and_leave_the_cloud_metrics_out(tmp_path: Pa
         "completeness": 2.0,
         "overall": 1.5,
     }
-    assert read_metrics(tmp_path / "metrics.json", ["scan1"])["overall"] is None
+    assert read_metrics(read_report(tmp_path / "metrics.json"), ["scan1"])["overall"] is None
 
 
 def test_report_rewrites_results_from_the_finished_runs(tmp_path: Path):

@@ -121,8 +121,6 @@ def fit(config: FitConfig, resume: bool = False) -> FitResult:
 
 
 def _fit(config: FitConfig, resume: bool, process: Process) -> FitResult:
-    if config.amp == "fp16" and process.device.type != "cuda":  # --device auto on a machine without CUDA
-        raise ValueError(f"amp fp16 runs on CUDA only, and this run is on {process.device}; use --amp bf16 or none")
     data = open_training_data(config)
     plan = BatchPlan(config.batch_size, config.accumulate, process.world_size)
     lengths = {"labeled": len(data.labeled or ()), "unlabeled": len(data.unlabeled or ())}
