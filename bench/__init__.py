@@ -1,1 +1,5 @@
 """Speed benchmarks: scripts run as `python -m bench.<name>` (Makefile targets), never timed tests."""
+
+from common.huge_pages import prefer_huge_pages
+
+prefer_huge_pages()  # before torch is imported: see common.huge_pages

@@ -1,6 +1,6 @@
 """Speed and peak memory of ``trainer predict`` (trainer.predict.predict_dataset) on a synthetic scene.
 
-Run: ``.venv/bin/python -m bench.predict [--size 1152x864] [--views 5] [--threads N] [--device cpu]``.
+Run: ``.venv/bin/python -m bench.predict [--size 1152x864] [--views 5] [--threads N] [--device cpu] [--amp bf16]``.
 A child process writes a small synthetic dataset (common.synth: 3 scenes x ``--views`` views, one light,
 rendered at a third or quarter of ``--size``, same aspect; the dataset resizes images and K to ``--size``);
 this process then predicts its test scene through the real predict code (random seeded weights saved as a
@@ -31,6 +31,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from bench.train_step import synthetic_batch
 from common.options import parse_size
+from common.precision import AMP_DTYPES
 from trainer.model import CascadeMVSNet
 from trainer.predict import PredictSettings, predict_dataset
 
@@ -70,6 +71,9 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=5, help="views per sample and reference views predicted")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default torch's)")
+    parser.add_argument(
+        "--amp", choices=list(AMP_DTYPES), default="none", help="autocast dtype (trainer predict --amp)"
+    )
     args = parser.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -80,7 +84,7 @@ def main() -> None:
         torch.manual_seed(0)
         checkpoint = Path(tmp) / "model.ckpt"
         torch.save({"model": CascadeMVSNet().state_dict()}, checkpoint)
-        settings = PredictSettings(num_views=args.views, size=(width, height), device=args.device)
+        settings = PredictSettings(num_views=args.views, size=(width, height), amp=args.amp, device=args.device)
         start = time.perf_counter()
         results = predict_dataset(data, checkpoint, out, settings, progress=False)
         seconds = time.perf_counter() - start
@@ -89,7 +93,7 @@ def main() -> None:
     load = os.getloadavg()[0]
     gflop = gflop_per_view(width, height, args.views)
     print(
-        f"predict {width}x{height}, {args.views} views per sample, {views} views on {settings.device}"
+        f"predict {width}x{height}{'' if args.amp == 'none' else f' (amp {args.amp})'}, {args.views} views per sample, {views} views on {settings.device}"
         f" (torch {torch.__version__}, {torch.get_num_threads()} threads, load average {load:.1f}):"
         f" {seconds / views:.2f} s per view (incl. model load and writing); peak RSS {peak_rss_gb:.2f} GB;"
         f" {gflop:.0f} GFLOP per view, {gflop * views / seconds:.1f} GFLOP/s"

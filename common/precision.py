@@ -16,3 +16,10 @@ def amp_dtype(amp: str) -> torch.dtype | None:
     if amp not in AMP_DTYPES:
         raise ValueError(f"amp must be one of {', '.join(AMP_DTYPES)}, got {amp!r}")
     return AMP_DTYPES[amp]
+
+
+def check_amp_device(amp: str, device: torch.device) -> None:
+    """ValueError unless ``amp`` runs on ``device``: bf16 and none everywhere, fp16 on CUDA only (the CPU's
+    float16 autocast is slow and without a gradient scaler's help there)."""
+    if amp_dtype(amp) is torch.float16 and device.type != "cuda":
+        raise ValueError(f"amp fp16 runs on CUDA only (device: {device.type}); use --amp bf16 or none")

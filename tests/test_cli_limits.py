@@ -99,7 +99,7 @@ def test_cuda_n_is_accepted_as_a_device_name() -> None:
 def test_amp_bf16_is_accepted_on_the_cpu_and_fp16_refused() -> None:
     """--amp bf16 trains on the CPU (torch.autocast on the CPU); fp16 needs CUDA's GradScaler and kernels."""
     validate(dataclasses.replace(FitConfig(), amp="bf16", device="cpu", data="DATA", out="OUT"))
-    with pytest.raises(ValueError, match="amp fp16 runs on CUDA only; on the CPU use --amp bf16 or none"):
+    with pytest.raises(ValueError, match=r"amp fp16 runs on CUDA only \(device: cpu\); use --amp bf16 or none"):
         validate(dataclasses.replace(FitConfig(), amp="fp16", device="cpu", data="DATA", out="OUT"))
     if not torch.cuda.is_available():  # --device auto resolves to the CPU here
         with pytest.raises(ValueError, match="amp fp16 runs on CUDA only"):

@@ -136,6 +136,23 @@ def test_other_settings_are_refused(predicted: Path, data: Path, checkpoints):
     assert "predict.json" in result.stderr and "num_views" in result.stderr and "--force" in result.stderr
 
 
+def test_bf16_predicts_on_the_cpu_near_float32_and_fp16_is_refused(
+    predicted: Path, data: Path, checkpoints, tmp_path: Path
+):
+    """--amp bf16 runs the convolutions in bfloat16 under the CPU's autocast: other depths (so autocast is in
+    effect) within a fraction of a depth interval's worth of float32's; fp16 is refused before any file."""
+    result = _predict_cli(data, checkpoints["ours"], tmp_path / "bf16", "--amp", "bf16", "--device", "cpu")
+    assert result.exit_code == 0, result.output
+    for view in VIEWS:
+        exact = read_pfm(view_outputs(predicted, SCENE, view).depth)
+        low = read_pfm(view_outputs(tmp_path / "bf16", SCENE, view).depth)
+        assert not np.array_equal(low, exact)
+        assert np.median(np.abs(low - exact) / exact) < 0.01
+    result = _predict_cli(data, checkpoints["ours"], tmp_path / "fp16", "--amp", "fp16", "--device", "cpu")
+    assert result.exit_code == 1 and "amp fp16 runs on CUDA only" in result.stderr
+    assert not (tmp_path / "fp16").exists()
+
+
 def _resized_copy(data: Path, root: Path, size: tuple[int, int], scale_cams: bool) -> Path:
     """A copy of ``data`` with the test scene's images resized to ``size`` (and K scaled to match)."""
     shutil.copytree(data, root)

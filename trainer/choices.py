@@ -7,7 +7,7 @@ from __future__ import annotations
 from typing import Literal
 
 LabelMode = Literal["split", "none", "all"]  # trainer fit --labels
-AmpMode = Literal["none", "bf16", "fp16"]  # mixed precision (training: bf16 on the CPU too; predict: CUDA only)
+AmpMode = Literal["none", "bf16", "fp16"]  # mixed precision (bf16 on CUDA or the CPU, fp16 on CUDA only)
 PassBatching = Literal["auto", "batched", "sequential"]  # trainer fit --pass-batching (trainer.objective)
 SupKind = Literal["smooth_l1", "l2"]  # the supervised depth loss (trainer.losses)
 FusionMethod = Literal["normal", "dynamic"]  # trainer.fusion

@@ -176,7 +176,9 @@ def predict(
         f"Scene list of the dataset (default test; profiles: {profile_values('predict', 'list_name')})", default=None
     ),
     device: str = device_option(),
-    amp: AmpMode = typer.Option("none", help="Mixed precision (torch.autocast, CUDA only)."),
+    amp: AmpMode = typer.Option(
+        "none", help="Mixed precision (torch.autocast): bf16 on CUDA or the CPU, fp16 on CUDA only."
+    ),
     light: int | None = typer.Option(
         None, min=0, help="Light to predict with (default: each scene's lowest: 0 on DTU)."
     ),

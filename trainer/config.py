@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from common.errors import DataError
 from common.options import Layout, check_bounds, check_choice, check_device_name, parse_size, select_device
+from common.precision import check_amp_device
 from common.profiles import profile_table, read_toml
 from trainer.choices import AmpMode, LabelMode, PassBatching, SupKind
 
@@ -276,8 +277,7 @@ def validate(config: FitConfig) -> None:
         weights = getattr(config, name)
         if len(weights) != 3 or min(weights) < 0:
             raise ValueError(f"{name} needs 3 non-negative stage weights, got {weights}")
-    if config.amp == "fp16" and select_device(config.device).type != "cuda":  # also --device auto without CUDA
-        raise ValueError("amp fp16 runs on CUDA only; on the CPU use --amp bf16 or none")
+    check_amp_device(config.amp, select_device(config.device))  # also --device auto without CUDA
     config.augment_config()
 
 

@@ -19,7 +19,7 @@ a killed run leaves no half-written file. A complete scene with other settings i
 overwrites).
 
 Prediction: batch 1 under ``torch.inference_mode``, ``keep_prob_volumes=False``, nothing kept across views;
-AMP (``torch.autocast`` bf16 / fp16) on CUDA only. A sample is the reference plus the first ``V - 1`` sources
+AMP: ``torch.autocast`` in bf16 (CUDA or the CPU) or fp16 (CUDA only). A sample is the reference plus the first ``V - 1`` sources
 of its pair.txt entry (fewer are padded by repeating the best one, as CasMVSNet does); depth hypotheses are
 the dataset's (``MVSDataset`` with its layout's interval_scale: 1.06 generic and DTU, 1.0 BlendedMVS). Scenes
 with several lights are predicted with one light: ``light``, or the scene's lowest light id (0 on DTU).
@@ -66,7 +66,7 @@ from common.io import (
 from common.layouts import LAYOUTS, detect_layout
 from common.options import select_device
 from common.outputs import lock_output_dir
-from common.precision import Amp, amp_dtype
+from common.precision import Amp, amp_dtype, check_amp_device
 from common.profiles import profile_table
 from common.scene_checks import SIZE_MULTIPLE, skip_bad_from_env
 from trainer.choices import EvalProtocol
@@ -106,9 +106,7 @@ def resolve_views_and_size(
 
 def _autocast(device: torch.device, amp: Amp) -> contextlib.AbstractContextManager:
     dtype = amp_dtype(amp)
-    if dtype is None or device.type != "cuda":
-        return contextlib.nullcontext()
-    return torch.autocast("cuda", dtype=dtype)
+    return contextlib.nullcontext() if dtype is None else torch.autocast(device.type, dtype=dtype)
 
 
 def _sha256(path: Path) -> str:
@@ -317,8 +315,7 @@ def predict_dataset(
     out = Path(out)
     checkpoint = resolve_checkpoint(checkpoint)
     device = select_device(settings.device)
-    if settings.amp != "none" and device.type != "cuda":
-        warnings.warn(f"AMP ({settings.amp}) applies on CUDA only; predicting in float32 on {device}", stacklevel=2)
+    check_amp_device(settings.amp, device)
     model = load_model(checkpoint, device)
     checkpoint_sha = _sha256(Path(checkpoint))
     layout = detect_layout(data)

@@ -1,0 +1,68 @@
+"""common.huge_pages: importing trainer, stylegen or bench puts torch's large CPU tensors on transparent huge
+pages unless the environment says otherwise. Real subprocesses; the kernel's own accounting
+(/proc/self/smaps, AnonHugePages of the mapping that holds the tensor) is the judge."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common.huge_pages import VARIABLE
+
+THP_MODE = Path("/sys/kernel/mm/transparent_hugepage/enabled")
+
+PROBE = """
+import importlib, os, sys
+importlib.import_module(sys.argv[1])
+import torch
+tensor = torch.ones(16 << 20)  # 64 MB, every page touched
+address, huge_kb, inside = tensor.data_ptr(), None, False
+with open("/proc/self/smaps") as smaps:
+    for line in smaps:
+        head = line.split()[0]
+        if not head.endswith(":"):
+            start, end = (int(value, 16) for value in head.split("-"))
+            inside = start <= address < end
+        elif inside and head == "AnonHugePages:":
+            huge_kb = int(line.split()[1])
+print(os.environ.get("THP_MEM_ALLOC_ENABLE"), huge_kb)
+"""
+
+
+def thp_mode() -> str:
+    """The kernel's THP mode: always, madvise or never (the bracketed word)."""
+    text = THP_MODE.read_text()
+    return text[text.index("[") + 1 : text.index("]")]
+
+
+def probe(module: str, value: str | None) -> tuple[str, int]:
+    """Import ``module`` in a fresh interpreter with ``THP_MEM_ALLOC_ENABLE`` set to ``value`` (None: unset),
+    then allocate a 64 MB tensor: (the variable afterwards, the tensor mapping's AnonHugePages in kB)."""
+    env = {k: v for k, v in os.environ.items() if k != VARIABLE}
+    if value is not None:
+        env[VARIABLE] = value
+    done = subprocess.run([sys.executable, "-c", PROBE, module], env=env, capture_output=True, text=True, check=True)
+    variable, huge_kb = done.stdout.split()
+    return variable, int(huge_kb)
+
+
+pytestmark = pytest.mark.skipif(
+    not THP_MODE.exists() or thp_mode() == "never", reason="the kernel offers no transparent huge pages"
+)
+
+
+@pytest.mark.parametrize("package", ["trainer", "stylegen", "bench"])
+def test_our_packages_put_large_tensors_on_huge_pages(package: str) -> None:
+    variable, huge_kb = probe(package, None)
+    assert variable == "1"
+    assert huge_kb >= 32 << 10  # at least half of the 64 MB in 2 MB pages
+
+
+@pytest.mark.skipif(THP_MODE.exists() and thp_mode() != "madvise", reason="'always' gives huge pages to all")
+def test_torch_alone_and_the_users_opt_out_keep_small_pages() -> None:
+    assert probe("json", None) == ("None", 0)  # torch without our packages: the kernel's madvise mode says no
+    assert probe("trainer", "0") == ("0", 0)  # the user's value is kept
