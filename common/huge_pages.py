@@ -5,7 +5,8 @@ afresh from the kernel and unmaps it when it is freed; a training step at 640x51
 such volumes, and the kernel faults each one in 4 KB pages. With ``THP_MEM_ALLOC_ENABLE=1`` (PyTorch >= 2.2,
 ``c10/core/impl/alloc_cpu.cpp``) buffers of 2 MB and more are aligned to 2 MB and advised
 ``MADV_HUGEPAGE``: 2 MB pages, a 512th of the faults. Same arithmetic, same bits; on the project's 2-core
-CPU a 640x512 supervised step goes from 9.1 to 5.4 s (README, "Speed").
+CPU a 640x512 supervised step took 5.4-7.9 s instead of 8.5-9.2 s, peak RSS 0.15-0.4 GB more (README,
+"Speed").
 
 PyTorch reads the variable once, at its first allocation (while ``import torch`` runs), so the ``trainer``,
 ``stylegen`` and ``bench`` packages call :func:`prefer_huge_pages` in their ``__init__``, before anything
