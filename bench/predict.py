@@ -1,6 +1,7 @@
 """Speed and peak memory of ``trainer predict`` (trainer.predict.predict_dataset) on a synthetic scene.
 
-Run: ``.venv/bin/python -m bench.predict [--size 1152x864] [--views 5] [--threads N] [--device cpu] [--amp bf16]``.
+Run: ``.venv/bin/python -m bench.predict [--size 1152x864] [--views 5] [--threads N] [--device cpu]
+[--amp bf16]``.
 A child process writes a small synthetic dataset (common.synth: 3 scenes x ``--views`` views, one light,
 rendered at a third or quarter of ``--size``, same aspect; the dataset resizes images and K to ``--size``);
 this process then predicts its test scene through the real predict code (random seeded weights saved as a
@@ -92,8 +93,9 @@ def main() -> None:
     peak_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
     load = os.getloadavg()[0]
     gflop = gflop_per_view(width, height, args.views)
+    precision = "" if args.amp == "none" else f" (amp {args.amp})"
     print(
-        f"predict {width}x{height}{'' if args.amp == 'none' else f' (amp {args.amp})'}, {args.views} views per sample, {views} views on {settings.device}"
+        f"predict {width}x{height}{precision}, {args.views} views per sample, {views} views on {settings.device}"
         f" (torch {torch.__version__}, {torch.get_num_threads()} threads, load average {load:.1f}):"
         f" {seconds / views:.2f} s per view (incl. model load and writing); peak RSS {peak_rss_gb:.2f} GB;"
         f" {gflop:.0f} GFLOP per view, {gflop * views / seconds:.1f} GFLOP/s"

@@ -19,12 +19,12 @@ a killed run leaves no half-written file. A complete scene with other settings i
 overwrites).
 
 Prediction: batch 1 under ``torch.inference_mode``, ``keep_prob_volumes=False``, nothing kept across views;
-AMP: ``torch.autocast`` in bf16 (CUDA or the CPU) or fp16 (CUDA only). A sample is the reference plus the first ``V - 1`` sources
-of its pair.txt entry (fewer are padded by repeating the best one, as CasMVSNet does); depth hypotheses are
-the dataset's (``MVSDataset`` with its layout's interval_scale: 1.06 generic and DTU, 1.0 BlendedMVS). Scenes
-with several lights are predicted with one light: ``light``, or the scene's lowest light id (0 on DTU).
-Test-time defaults (the paper): the profiles' [predict] tables (:mod:`common.profiles`); without a profile, 5 views at each scene's own image size,
-which must then be a multiple of 32.
+AMP: ``torch.autocast`` in bf16 (CUDA or the CPU) or fp16 (CUDA only). A sample is the reference plus the
+first ``V - 1`` sources of its pair.txt entry (fewer are padded by repeating the best one, as CasMVSNet does);
+depth hypotheses are the dataset's (``MVSDataset`` with its layout's interval_scale: 1.06 generic and DTU, 1.0
+BlendedMVS). Scenes with several lights are predicted with one light: ``light``, or the scene's lowest light
+id (0 on DTU). Test-time defaults (the paper): the profiles' [predict] tables (:mod:`common.profiles`);
+without a profile, 5 views at each scene's own image size, which must then be a multiple of 32.
 
 Evaluation: depth maps against the dataset's GT depth, which the dataset resizes to the prediction's size
 by nearest neighbour; thresholds 0.8 / 1.6 / 3.2 depth intervals (2 / 4 / 8 mm on DTU, whose interval is
