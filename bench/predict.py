@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from bench.timing import precision_label
 from bench.train_step import synthetic_batch
 from common.options import parse_size
 from common.precision import AMP_DTYPES
@@ -93,9 +94,8 @@ def main() -> None:
     peak_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
     load = os.getloadavg()[0]
     gflop = gflop_per_view(width, height, args.views)
-    precision = "" if args.amp == "none" else f" (amp {args.amp})"
     print(
-        f"predict {width}x{height}{precision}, {args.views} views per sample, {views} views on {settings.device}"
+        f"predict {width}x{height}{precision_label(args.amp)}, {args.views} views per sample, {views} views on {settings.device}"
         f" (torch {torch.__version__}, {torch.get_num_threads()} threads, load average {load:.1f}):"
         f" {seconds / views:.2f} s per view (incl. model load and writing); peak RSS {peak_rss_gb:.2f} GB;"
         f" {gflop:.0f} GFLOP per view, {gflop * views / seconds:.1f} GFLOP/s"

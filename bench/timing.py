@@ -55,6 +55,11 @@ def timed(fn: Callable[[], Any], repeats: int, device: torch.device | None = Non
     return Timing(walls, cpus, result)
 
 
+def precision_label(amp: str) -> str:
+    """The report lines' note of an ``--amp`` setting: nothing for float32, " (amp bf16)" otherwise."""
+    return "" if amp == "none" else f" (amp {amp})"
+
+
 def report_steps(what: str, size: tuple[int, int], device: torch.device, timing: Timing, warmup: int) -> None:
     """Print a training benchmark's line: median, best and worst seconds per step, peak RSS of the process
     (``ru_maxrss``, so one size per process) and, on CUDA, the peak allocated memory."""

@@ -17,7 +17,7 @@ import math
 
 import torch
 
-from bench.timing import report_steps, timed
+from bench.timing import precision_label, report_steps, timed
 from common.options import parse_size
 from common.precision import AMP_DTYPES, amp_dtype
 from trainer.losses import supervised_loss
@@ -101,8 +101,7 @@ def main() -> None:
         torch.cuda.reset_peak_memory_stats(device)
     amp = amp_dtype(args.amp)
     timing = timed(lambda: supervised_step(model, optimizer, sample, amp), args.steps, device, args.warmup)
-    label = "supervised step" + ("" if amp is None else f" (amp {args.amp})")
-    report_steps(label, (width, height), device, timing, args.warmup)
+    report_steps("supervised step" + precision_label(args.amp), (width, height), device, timing, args.warmup)
 
 
 if __name__ == "__main__":

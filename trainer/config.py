@@ -134,8 +134,8 @@ class FitConfig:
     amp: AmpMode = option(
         "none",
         RUN,
-        "Mixed precision (torch.autocast): bf16 on CUDA or the CPU (fastest on CPUs with AVX-512 BF16 or AMX), "
-        "fp16 with a GradScaler on CUDA only.",
+        "Mixed precision (torch.autocast): bf16 on CUDA or the CPU (less memory; on CPUs with AVX-512 BF16 or "
+        "AMX), fp16 with a GradScaler on CUDA only.",
     )
     pass_batching: PassBatching = option(
         "auto",
