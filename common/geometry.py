@@ -10,14 +10,23 @@ Conventions (the CasMVSNet ones, fixed here for every caller)
   normalisation and ran under PyTorch 1.2, whose grid_sample default was align_corners=True; its released
   weights were trained that way, so it is fixed here, not left to the default.
 - Depths are in scene units (mm on DTU); a point in front of a camera has z > 0.
+- Precision: the matrix products run in the inputs' dtype also under ``torch.autocast`` (which would take
+  them to bf16 / fp16: pixel coordinates near 1000 then land several pixels off); see :func:`full_precision`.
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import torch
 import torch.nn.functional as F
 
 BORDER_TOLERANCE_PX = 1e-2  # px; float32 round-off of an identity warp at DTU 1600x1200 measured 7e-4 px
+
+
+def full_precision(tensor: torch.Tensor) -> contextlib.AbstractContextManager:
+    """Autocast off on ``tensor``'s device, for geometry: inside, products keep their inputs' dtype."""
+    return torch.autocast(tensor.device.type, enabled=False)
 
 
 def pixel_grid(height: int, width: int, device: torch.device | None = None, dtype=torch.float32) -> torch.Tensor:
@@ -39,7 +48,8 @@ def intrinsic_projection(intrinsic: torch.Tensor, extrinsic: torch.Tensor) -> to
     """``[K 0; 0 1] @ E`` for batched K (B, 3, 3) and E (B, 4, 4), computed as CasMVSNet does
     (the top 3x4 block replaced by ``K @ E[:3, :4]``)."""
     proj = extrinsic.clone()
-    proj[:, :3, :4] = torch.matmul(intrinsic, extrinsic[:, :3, :4])
+    with full_precision(extrinsic):
+        proj[:, :3, :4] = torch.matmul(intrinsic, extrinsic[:, :3, :4])
     return proj
 
 
@@ -96,7 +106,7 @@ def homography_warp(
     """
     b, c, h, w = src_feature.shape
     d = depth_values.shape[1]
-    with torch.no_grad():
+    with torch.no_grad(), full_precision(src_feature):
         proj = torch.matmul(src_proj, torch.inverse(ref_proj))
         rot, trans = proj[:, :3, :3], proj[:, :3, 3:4]
         xyz = pixel_grid(h, w, src_feature.device, proj.dtype).unsqueeze(0).expand(b, 3, h * w)
@@ -134,8 +144,9 @@ def warp_by_depth(
     """
     b, h, w = ref_depth.shape
     hs, ws = src_image.shape[-2:]
-    world = backproject(ref_depth, ref_intrinsic, ref_extrinsic).reshape(b, 3, h * w)
-    uv, z = project(world, src_intrinsic, src_extrinsic)
+    with full_precision(ref_depth):
+        world = backproject(ref_depth, ref_intrinsic, ref_extrinsic).reshape(b, 3, h * w)
+        uv, z = project(world, src_intrinsic, src_extrinsic)
     u, v = uv[:, 0], uv[:, 1]
     tol = BORDER_TOLERANCE_PX
     valid = (z > 1e-6) & (u >= -tol) & (u <= ws - 1 + tol) & (v >= -tol) & (v <= hs - 1 + tol)

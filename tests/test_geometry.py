@@ -318,3 +318,27 @@ def test_warp_by_depth_gradcheck_in_depth_and_image() -> None:
     assert torch.autograd.gradcheck(warped, (depth_t, image))
     warped(depth_t, image).sum().backward()
     assert depth_t.grad.abs().min() > 0  # every pixel's depth moves its sample
+
+
+def test_the_warps_keep_float32_geometry_under_bfloat16_autocast() -> None:
+    """Under torch.autocast the projections and warps give the float32 results bit for bit: their matrix
+    products do not drop to bf16 (which put pixel coordinates of a 288x216 map several pixels off)."""
+    b, c, d, h, w = 1, 4, 6, 216, 288
+    k_ref, e_ref, k_src, e_src = cameras(b, w, h, seed=12)
+    rng = np.random.default_rng(13)
+    feature = t64(rng.normal(size=(b, c, h, w))).float()
+    depth = t64(rng.uniform(4.0, 6.0, (b, h, w))).float()
+    planes = t64(np.sort(rng.uniform(4.0, 6.0, (b, d)), axis=1)).float()
+    kr, er, ks, es = (t64(a).float() for a in (k_ref, e_ref, k_src, e_src))
+
+    def warps() -> tuple[torch.Tensor, ...]:
+        p_src, p_ref = intrinsic_projection(ks, es), intrinsic_projection(kr, er)
+        return (p_src, homography_warp(feature, p_src, p_ref, planes), *warp_by_depth(feature, depth, kr, er, ks, es))
+
+    expected = warps()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low = warps()
+    assert (expected[1] != 0).float().mean() > 0.5
+    for ours, reference in zip(low, expected, strict=True):
+        assert ours.dtype == reference.dtype
+        torch.testing.assert_close(ours, reference, rtol=0, atol=0)
