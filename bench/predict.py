@@ -34,6 +34,7 @@ from bench.timing import precision_label
 from bench.train_step import synthetic_batch
 from common.options import parse_size
 from common.precision import AMP_DTYPES
+from trainer import cpu_kernels
 from trainer.model import CascadeMVSNet
 from trainer.predict import PredictSettings, predict_dataset
 
@@ -87,6 +88,7 @@ def main() -> None:
         checkpoint = Path(tmp) / "model.ckpt"
         torch.save({"model": CascadeMVSNet().state_dict()}, checkpoint)
         settings = PredictSettings(num_views=args.views, size=(width, height), amp=args.amp, device=args.device)
+        kernel = cpu_kernels.kernel_loaded()  # built (once per machine) before the clock starts
         start = time.perf_counter()
         results = predict_dataset(data, checkpoint, out, settings, progress=False)
         seconds = time.perf_counter() - start
@@ -96,7 +98,8 @@ def main() -> None:
     gflop = gflop_per_view(width, height, args.views)
     print(
         f"predict {width}x{height}{precision_label(args.amp)}, {args.views} views per sample, {views} views on {settings.device}"
-        f" (torch {torch.__version__}, {torch.get_num_threads()} threads, load average {load:.1f}):"
+        f" (torch {torch.__version__}, {torch.get_num_threads()} threads, load average {load:.1f},"
+        f" compiled CPU variance kernel {'on' if kernel else 'off'}):"
         f" {seconds / views:.2f} s per view (incl. model load and writing); peak RSS {peak_rss_gb:.2f} GB;"
         f" {gflop:.0f} GFLOP per view, {gflop * views / seconds:.1f} GFLOP/s"
     )

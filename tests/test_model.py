@@ -16,6 +16,7 @@ from trainer.model import (
     STAGES,
     CascadeMVSNet,
     ConvBnReLU3d,
+    CostRegularization,
     DeconvBnReLU3d,
     FeaturePyramid,
     SampleBatchNorm,
@@ -194,11 +195,11 @@ def small_views(gen: torch.Generator, dtype=torch.float32) -> tuple:
 
 
 def stacked_variance(feats, projs, hypotheses) -> torch.Tensor:
-    """All views warped and stacked, population variance over the view axis, depth-last."""
+    """All views warped and stacked, population variance over the view axis, (B, C, D, H, W)."""
     d = hypotheses.shape[1]
     volumes = [feats[0].unsqueeze(2).expand(-1, -1, d, -1, -1)]
     volumes += [homography_warp(f, p, projs[0], hypotheses) for f, p in zip(feats[1:], projs[1:], strict=True)]
-    return depth_last(torch.stack(volumes).var(dim=0, unbiased=False))
+    return torch.stack(volumes).var(dim=0, unbiased=False)
 
 
 def test_inference_features_are_channels_last_and_equal_the_official_layout():
@@ -220,20 +221,21 @@ def test_inference_features_are_channels_last_and_equal_the_official_layout():
 def test_variance_volume_equals_the_stacked_variance_with_its_gradients():
     gen = torch.Generator().manual_seed(3)
     feats, projs, hypotheses = small_views(gen)
-    with torch.no_grad():
+    with torch.no_grad():  # CPU inference: the official order (B, C, D, H, W), stored channels-last
         lean = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
     assert lean.is_contiguous(memory_format=torch.channels_last_3d)
     torch.testing.assert_close(lean, stacked_variance(feats, projs, hypotheses), rtol=1e-5, atol=1e-5)
 
-    upstream = torch.randn(lean.shape, generator=gen)
+    upstream = torch.randn(depth_last(lean).shape, generator=gen)
     grads = []
     for fn in (variance_volume, None):
         leaves = [f.clone().requires_grad_(True) for f in feats]
         if fn is None:
-            volume = stacked_variance(leaves, projs, hypotheses)
-        else:
+            volume = depth_last(stacked_variance(leaves, projs, hypotheses))
+        else:  # autograd: depth-last
             volume = fn(leaves[0], leaves[1:], projs[0], projs[1:], hypotheses)
-        torch.testing.assert_close(volume.detach(), lean, rtol=1e-5, atol=1e-5)
+            assert volume.is_contiguous(memory_format=torch.channels_last_3d)
+        torch.testing.assert_close(volume.detach(), depth_last(lean), rtol=1e-5, atol=1e-5)
         (volume * upstream).sum().backward()
         grads.append([leaf.grad for leaf in leaves])
     for ours, reference in zip(*grads, strict=True):
@@ -303,22 +305,42 @@ def test_depth_last_deconv_block_is_the_plain_conv_transpose3d():
     torch.testing.assert_close(grad_ours, grad_plain)
 
 
+@pytest.mark.parametrize("dim", [2, 3, 4])
 @pytest.mark.parametrize(("stride", "rows"), [(1, 2), (1, 6), (2, 4), (2, 8), ("transposed", 2), ("transposed", 6)])
-def test_convolution_by_halves_equals_the_plain_one_with_its_gradients(stride, rows):
+def test_convolution_by_halves_equals_the_plain_one_with_its_gradients(stride, rows, dim):
     gen = torch.Generator().manual_seed(7)
-    x = torch.randn(1, 3, rows, 5, 6, generator=gen, dtype=torch.float64, requires_grad=True)
+    shape = [1, 3, 5, 6, 7]
+    shape[dim] = rows
+    x = torch.randn(shape, generator=gen, dtype=torch.float64, requires_grad=True)
     if stride == "transposed":
         weight = torch.randn(3, 4, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
-        ours = conv_transpose3d_by_halves(x, weight)
+        ours = conv_transpose3d_by_halves(x, weight, dim=dim)
         plain = F.conv_transpose3d(x, weight, stride=2, padding=1, output_padding=1)
     else:
         weight = torch.randn(4, 3, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
-        ours, plain = conv3d_by_halves(x, weight, stride), F.conv3d(x, weight, stride=stride, padding=1)
+        ours, plain = conv3d_by_halves(x, weight, stride, dim=dim), F.conv3d(x, weight, stride=stride, padding=1)
     torch.testing.assert_close(ours, plain)
     upstream = torch.randn(plain.shape, generator=gen, dtype=torch.float64)
     grads = [torch.autograd.grad((y * upstream).sum(), (x, weight)) for y in (ours, plain)]
     for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b)
+
+
+def test_inference_regularisation_in_the_official_order_equals_the_depth_last_one():
+    """CPU inference runs the 3D U-Net on (B, C, D, H, W) volumes (official kernels, BatchNorm folded, the
+    small deep volumes split along H or W); training on depth-last ones: the same logits."""
+    torch.manual_seed(9)
+    net = CostRegularization(8).eval()
+    for module in net.modules():
+        if isinstance(module, torch.nn.BatchNorm3d):  # running statistics other than 0 / 1
+            module.running_mean.uniform_(-0.2, 0.2)
+            module.running_var.uniform_(0.5, 2.0)
+    volume = torch.rand(1, 8, 8, 16, 24)  # (B, C, D, H, W); the deepest level is 1 x 2 x 3
+    official = net(depth_last(volume).contiguous(memory_format=torch.channels_last_3d))  # autograd: depth-last
+    with torch.no_grad():
+        fast = net(volume.contiguous(memory_format=torch.channels_last_3d))
+    assert fast.shape == official.shape == (1, 8, 16, 24)
+    torch.testing.assert_close(fast, official.detach(), rtol=1e-4, atol=1e-5)
 
 
 def test_small_batch_one_volumes_avoid_the_native_cpu_kernel():

@@ -31,20 +31,23 @@ Precision: under ``torch.autocast`` (bf16 / fp16) the convolutions run in low pr
 the variance cost volume, softmax, soft-argmin and confidence are computed in float32.
 
 Speed (same arithmetic as the official model, other memory layouts)
-- The 3D U-Nets run on depth-last volumes (B, C, H, W, D) with their kernels permuted to match: the same
-  operation, since kernels, strides and paddings are equal along all three axes. PyTorch's CPU dispatch
-  sends a batch-1 3x3x3 conv3d to its slow native kernel when B*C*size(2)*size(3) <= 20480 and to oneDNN
-  otherwise; depth last makes that product B*C*H*W, so the high-resolution, few-channel layers take oneDNN,
-  and the remaining small batch-1 volumes are convolved as a batch of their two halves along H (with halo
-  rows), which takes oneDNN too (:func:`conv3d_by_halves`; same result, CPU only).
-- The volumes are stored channels-last ((B, H, W, D, C) in memory), which spares oneDNN its reorders.
+- In training (and on other devices) the 3D U-Nets run on depth-last volumes (B, C, H, W, D) with their
+  kernels permuted to match: the same operation, since kernels, strides and paddings are equal along all
+  three axes. PyTorch's CPU dispatch sends a batch-1 3x3x3 conv3d to its slow native kernel when
+  B*C*size(2)*size(3) <= 20480 and to oneDNN otherwise; depth last makes that product B*C*H*W, so the
+  high-resolution, few-channel layers take oneDNN, and the remaining small batch-1 volumes are convolved as
+  a batch of their two halves along a spatial axis (with halo rows), which takes oneDNN too
+  (:func:`conv3d_by_halves`; same result, CPU only). CPU inference keeps the official order (B, C, D, H, W),
+  which oneDNN runs faster there without autograd (:func:`volumes_depth_last`).
+- The volumes are stored channels-last (C innermost in memory), which spares oneDNN its reorders.
 - The variance cost volume is one autograd Function with a fused backward, computed in the warped volumes'
   own (contiguous) layout and converted to depth-last once (:func:`to_depth_last`). The source views are
   warped by one grid_sample call (its CPU kernel parallelises over batch entries only), from channels_last
   feature maps (:func:`common.geometry.sampling_layout`: the same bits, faster on the CPU).
-- Inference only (no autograd, CPU): the feature pyramid runs channels_last and every BatchNorm is applied in
-  place (:func:`batch_norm_relu`); float round-off apart, the same values. Training keeps the official
-  layouts, so its round-off.
+- Inference only (no autograd): every BatchNorm is folded into its convolution's kernel and bias
+  (:func:`folded_batch_norm`); on the CPU the feature pyramid runs channels_last and the variance volume is
+  the compiled kernel of :mod:`trainer.cpu_kernels`; float round-off apart, the same values. Training keeps
+  the official layouts and operations, so its round-off.
 """
 
 from __future__ import annotations
@@ -61,6 +64,7 @@ from torch.profiler import record_function
 from common.checkpoints import load_torch_safely
 from common.errors import DataError
 from common.geometry import homography_warp, intrinsic_projection, sampling_layout
+from trainer import cpu_kernels
 
 STAGES = ("stage1", "stage2", "stage3")
 NUM_DEPTHS = (48, 32, 8)
@@ -121,17 +125,20 @@ def per_sample_batch_norm(model: nn.Module) -> Iterator[None]:
             layer.per_sample = mode
 
 
-def batch_norm_relu(x: torch.Tensor, bn: nn.BatchNorm2d | nn.BatchNorm3d) -> torch.Tensor:
-    """ReLU(bn(x)) for a convolution's output ``x`` (B, C, ...). In eval mode without autograd (inference)
-    the normalisation is applied to ``x`` in place as the per-channel affine map of its running statistics,
-    x * weight / sqrt(var + eps) + (bias - mean * weight / sqrt(var + eps)), so no second volume is allocated
-    (the same values as BatchNorm's, float round-off apart); otherwise BatchNorm, then an in-place ReLU."""
+def folded_batch_norm(
+    weight: torch.Tensor, bn: nn.BatchNorm2d | nn.BatchNorm3d, out_dim: int = 0
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """In eval mode without autograd (inference): BatchNorm folded into the preceding bias-free convolution,
+    the kernel ``weight`` scaled per output channel (``out_dim``: 0 for Conv, 1 for ConvTranspose) by
+    weight / sqrt(var + eps) and the bias bn.bias - mean * that scale, so that the convolution's own bias
+    applies the normalisation (no pass over its output; the same values, float round-off apart). None
+    otherwise (training, autograd or no running statistics): then BatchNorm runs as it is."""
     if bn.training or torch.is_grad_enabled() or bn.running_var is None:
-        return F.relu(bn(x), inplace=True)
+        return None
     scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-    shift = bn.bias - bn.running_mean * scale
-    view = (1, -1) + (1,) * (x.dim() - 2)
-    return x.mul_(scale.to(x.dtype).view(view)).add_(shift.to(x.dtype).view(view)).relu_()
+    shape = [1] * weight.dim()
+    shape[out_dim] = -1
+    return weight * scale.to(weight.dtype).view(shape), bn.bias - bn.running_mean * scale
 
 
 class ConvBnReLU2d(nn.Module):
@@ -143,12 +150,23 @@ class ConvBnReLU2d(nn.Module):
         self.bn = BatchNorm2d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return batch_norm_relu(self.conv(x), self.bn)
+        folded = folded_batch_norm(self.conv.weight, self.bn)
+        if folded is None:
+            return F.relu(self.bn(self.conv(x)), inplace=True)
+        return F.conv2d(x, *folded, self.conv.stride, self.conv.padding).relu_()
 
 
 def depth_last_kernel(weight: torch.Tensor) -> torch.Tensor:
     """A 3D kernel (O, I, kD, kH, kW) as the kernel (O, I, kH, kW, kD) for depth-last volumes (a view)."""
     return weight.permute(0, 1, 3, 4, 2)
+
+
+def volumes_depth_last(tensor: torch.Tensor) -> bool:
+    """Whether the cost volumes of a forward on ``tensor``'s device in the current grad mode are depth-last
+    (B, C, H, W, D): always, except in inference on the CPU, where they keep the official order (B, C, D, H, W)
+    (both stored channels-last). Measured on the project's CPU at 1152x864 (inference): stage 3's first
+    convolution 0.40 s depth-last against 0.16 s, its last transposed one 0.33 s against 0.07 s."""
+    return torch.is_grad_enabled() or tensor.device.type != "cpu"
 
 
 NATIVE_CONV3D_LIMIT = 20480  # PyTorch's CPU dispatch: batch 1 and N*C*size(2)*size(3) <= this -> native kernel
@@ -162,51 +180,76 @@ def takes_native_conv3d(volume: torch.Tensor) -> bool:
     return volume.device.type == "cpu" and b == 1 and b * c * s2 * s3 <= NATIVE_CONV3D_LIMIT
 
 
-def conv3d_by_halves(volume: torch.Tensor, weight: torch.Tensor, stride: int) -> torch.Tensor:
-    """``F.conv3d(volume, weight, stride=stride, padding=1)`` (3x3x3 kernel, stride 1 or 2, even size(2)) as
-    one convolution of a batch twice as large: the two halves of ``volume`` along dim 2, each with the rows
-    of its neighbour (or zero padding) it needs, so that PyTorch's CPU dispatch takes oneDNN. Same result;
-    size(2) must be a multiple of 2 * stride."""
-    rows = volume.shape[2]
-    padded = F.pad(volume, (0, 0, 0, 0, 1, 1))  # (B, C, S2 + 2, S3, S4)
+def halving_dim(volume: torch.Tensor, stride: int) -> int | None:
+    """The first spatial dim (2, 3, 4) of ``volume`` whose size is a multiple of 2 * stride (the dim
+    :func:`conv3d_by_halves` can split), None when there is none."""
+    return next((dim for dim in (2, 3, 4) if volume.shape[dim] % (2 * stride) == 0), None)
+
+
+def conv3d_by_halves(
+    volume: torch.Tensor, weight: torch.Tensor, stride: int, bias: torch.Tensor | None = None, dim: int = 2
+) -> torch.Tensor:
+    """``F.conv3d(volume, weight, stride=stride, padding=1)`` (3x3x3 kernel, stride 1 or 2) as one
+    convolution of a batch twice as large: the two halves of ``volume`` along spatial dim ``dim``, each with
+    the rows of its neighbour (or zero padding) it needs, so that PyTorch's CPU dispatch takes oneDNN. Same
+    result; size(dim) must be a multiple of 2 * stride."""
+    rows = volume.shape[dim]
+    pad = [0] * 6
+    pad[2 * (4 - dim)] = pad[2 * (4 - dim) + 1] = 1
+    padded = F.pad(volume, pad)  # size(dim) + 2
     extra = 2 if stride == 1 else 1  # halo rows a half's outputs read beyond their own
-    halves = torch.cat((padded[:, :, : rows // 2 + extra], padded[:, :, rows // 2 : rows + extra]))
-    out = F.conv3d(halves, weight, stride=stride, padding=(0, 1, 1))
-    return torch.cat(out.chunk(2), dim=2)
+    halves = torch.cat((padded.narrow(dim, 0, rows // 2 + extra), padded.narrow(dim, rows // 2, rows // 2 + extra)))
+    padding = [1, 1, 1]
+    padding[dim - 2] = 0
+    out = F.conv3d(halves, weight, bias, stride=stride, padding=padding)
+    return torch.cat(out.chunk(2), dim=dim)
 
 
-def conv_transpose3d_by_halves(volume: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+def conv_transpose3d_by_halves(
+    volume: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, dim: int = 2
+) -> torch.Tensor:
     """``F.conv_transpose3d(volume, weight, stride=2, padding=1, output_padding=1)`` (3x3x3 kernel, even
-    size(2)) as one transposed convolution of a batch twice as large (see :func:`conv3d_by_halves`): output row
-    o reads input rows (o + 1 - k) / 2, so each half needs one row past its end (the second half: zeros)."""
-    rows = volume.shape[2]
-    padded = F.pad(volume, (0, 0, 0, 0, 0, 1))  # (B, C, S2 + 1, S3, S4)
-    halves = torch.cat((padded[:, :, : rows // 2 + 1], padded[:, :, rows // 2 :]))
-    out = F.conv_transpose3d(halves, weight, stride=2, padding=(0, 1, 1), output_padding=(0, 1, 1))
-    return torch.cat(out[:, :, 1 : rows + 1].chunk(2), dim=2)
+    size(dim)) as one transposed convolution of a batch twice as large (see :func:`conv3d_by_halves`): output
+    row o reads input rows (o + 1 - k) / 2, so each half needs one row past its end (the second half: zeros)."""
+    rows = volume.shape[dim]
+    pad = [0] * 6
+    pad[2 * (4 - dim) + 1] = 1
+    padded = F.pad(volume, pad)  # size(dim) + 1
+    halves = torch.cat((padded.narrow(dim, 0, rows // 2 + 1), padded.narrow(dim, rows // 2, rows // 2 + 1)))
+    padding, output_padding = [1, 1, 1], [1, 1, 1]
+    padding[dim - 2] = output_padding[dim - 2] = 0
+    out = F.conv_transpose3d(halves, weight, bias, stride=2, padding=padding, output_padding=output_padding)
+    return torch.cat(out.narrow(dim, 1, rows).chunk(2), dim=dim)
 
 
-def conv3d_depth_last(volume: torch.Tensor, weight: torch.Tensor, stride: int = 1) -> torch.Tensor:
-    """A 3x3x3 convolution (padding 1) of a depth-last volume (B, C, H, W, D) with an official-layout kernel
-    (O, I, kD, kH, kW), through oneDNN on the CPU (see :func:`takes_native_conv3d`)."""
-    kernel = depth_last_kernel(weight)
-    if takes_native_conv3d(volume) and volume.shape[2] % (2 * stride) == 0:
-        return conv3d_by_halves(volume, kernel, stride)
-    return F.conv3d(volume, kernel, stride=stride, padding=1)
+def conv3d_volume(
+    volume: torch.Tensor, weight: torch.Tensor, stride: int = 1, bias: torch.Tensor | None = None
+) -> torch.Tensor:
+    """A 3x3x3 convolution (padding 1) of a cost volume with an official-layout kernel (O, I, kD, kH, kW):
+    the volume depth-last (B, C, H, W, D) or in the official order (see :func:`volumes_depth_last`), through
+    oneDNN on the CPU (see :func:`takes_native_conv3d`)."""
+    kernel = depth_last_kernel(weight) if volumes_depth_last(volume) else weight
+    dim = halving_dim(volume, stride)
+    if takes_native_conv3d(volume) and dim is not None:
+        return conv3d_by_halves(volume, kernel, stride, bias, dim)
+    return F.conv3d(volume, kernel, bias, stride=stride, padding=1)
 
 
-def conv_transpose3d_depth_last(volume: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """A 3x3x3 transposed convolution (stride 2, padding 1, output padding 1: doubles each size) of a
-    depth-last volume (B, C, H, W, D) with an official-layout kernel (I, O, kD, kH, kW), through oneDNN on
-    the CPU (see :func:`takes_native_conv3d`)."""
-    kernel = depth_last_kernel(weight)
-    if takes_native_conv3d(volume) and volume.shape[2] % 2 == 0:
-        return conv_transpose3d_by_halves(volume, kernel)
-    return F.conv_transpose3d(volume, kernel, stride=2, padding=1, output_padding=1)
+def conv_transpose3d_volume(
+    volume: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None
+) -> torch.Tensor:
+    """A 3x3x3 transposed convolution (stride 2, padding 1, output padding 1: doubles each size) of a cost
+    volume (as :func:`conv3d_volume`) with an official-layout kernel (I, O, kD, kH, kW), through oneDNN on
+    the CPU."""
+    kernel = depth_last_kernel(weight) if volumes_depth_last(volume) else weight
+    dim = halving_dim(volume, 1)
+    if takes_native_conv3d(volume) and dim is not None:
+        return conv_transpose3d_by_halves(volume, kernel, bias, dim)
+    return F.conv_transpose3d(volume, kernel, bias, stride=2, padding=1, output_padding=1)
 
 
 class ConvBnReLU3d(nn.Module):
-    """3x3x3 Conv3d (no bias, padding 1) + BatchNorm3d + ReLU on depth-last volumes (B, C, H, W, D)."""
+    """3x3x3 Conv3d (no bias, padding 1) + BatchNorm3d + ReLU on cost volumes (see :func:`conv3d_volume`)."""
 
     def __init__(self, in_channels: int, out_channels: int, stride: int = 1) -> None:
         super().__init__()
@@ -214,12 +257,15 @@ class ConvBnReLU3d(nn.Module):
         self.bn = BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return batch_norm_relu(conv3d_depth_last(x, self.conv.weight, self.conv.stride[0]), self.bn)
+        folded = folded_batch_norm(self.conv.weight, self.bn)
+        if folded is None:
+            return F.relu(self.bn(conv3d_volume(x, self.conv.weight, self.conv.stride[0])), inplace=True)
+        return conv3d_volume(x, folded[0], self.conv.stride[0], folded[1]).relu_()
 
 
 class DeconvBnReLU3d(nn.Module):
-    """3x3x3 ConvTranspose3d (stride 2, padding 1, output padding 1: doubles each size) + BN + ReLU on
-    depth-last volumes (B, C, H, W, D)."""
+    """3x3x3 ConvTranspose3d (stride 2, padding 1, output padding 1: doubles each size) + BN + ReLU on cost
+    volumes (see :func:`conv3d_volume`)."""
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
@@ -227,7 +273,10 @@ class DeconvBnReLU3d(nn.Module):
         self.bn = BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return batch_norm_relu(conv_transpose3d_depth_last(x, self.conv.weight), self.bn)
+        folded = folded_batch_norm(self.conv.weight, self.bn, out_dim=1)
+        if folded is None:
+            return F.relu(self.bn(conv_transpose3d_volume(x, self.conv.weight)), inplace=True)
+        return conv_transpose3d_volume(x, *folded).relu_()
 
 
 # ------------------------------------------------------------------------------------------ feature net
@@ -285,8 +334,9 @@ def add_skip(skip: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 
 
 class CostRegularization(nn.Module):
-    """The official ``CostRegNet``: a 3D U-Net (base, 2, 4, 8 x base channels, additive skips), depth-last
-    cost volume (B, C, H, W, D) -> probability logits (B, D, H, W). D, H, W must be multiples of 8."""
+    """The official ``CostRegNet``: a 3D U-Net (base, 2, 4, 8 x base channels, additive skips), cost volume
+    (depth-last (B, C, H, W, D), or (B, C, D, H, W) in CPU inference: :func:`volumes_depth_last`) ->
+    probability logits (B, D, H, W). D, H, W must be multiples of 8."""
 
     def __init__(self, in_channels: int, base: int = 8) -> None:
         super().__init__()
@@ -314,8 +364,8 @@ class CostRegularization(nn.Module):
         x = add_skip(conv4, self.conv7(x))
         x = add_skip(conv2, self.conv9(x))
         x = add_skip(conv0, self.conv11(x))
-        logits = conv3d_depth_last(x, self.prob.weight)  # (B, 1, H, W, D)
-        return logits.squeeze(1).permute(0, 3, 1, 2).contiguous()
+        logits = conv3d_volume(x, self.prob.weight).squeeze(1)  # (B, H, W, D) or (B, D, H, W)
+        return (logits.permute(0, 3, 1, 2) if volumes_depth_last(x) else logits).contiguous()
 
 
 # ------------------------------------------------------------------------------------------ cost volume
@@ -415,30 +465,41 @@ def variance_volume(
     """Variance over all views (reference included) of the features warped onto the hypotheses.
 
     ref_feature, src_features[i] (B, C, h, w); ref_proj, src_projs[i] (B, 4, 4) projections at (h, w);
-    hypotheses (B, D, h, w). Returns the depth-last volume (B, C, h, w, D) (see :func:`to_depth_last`),
-    float32 at least, accumulated view by view with a running sum and squared sum. Without autograd
-    (inference) the hypotheses are taken a chunk of depths at a time (about ``INFERENCE_CHUNK_ELEMENTS`` in
-    a chunk's warped source views), each chunk's variance written into the output, so the working memory
-    beside the output is about two chunks (the same values: every element is computed alone).
+    hypotheses (B, D, h, w). Returns the cost volume, float32 at least, stored channels-last: depth-last
+    (B, C, h, w, D) (see :func:`to_depth_last`), or (B, C, D, h, w) in CPU inference (see
+    :func:`volumes_depth_last`); accumulated view by view with a running sum and squared sum. In CPU inference
+    the compiled kernel of :mod:`trainer.cpu_kernels` computes it in one pass (float round-off apart, the same
+    values); in inference elsewhere (or without the kernel) the hypotheses are taken a chunk of depths at a
+    time (about ``INFERENCE_CHUNK_ELEMENTS`` in a chunk's warped source views), each chunk's variance written
+    into the output, so the working memory beside the output is about two chunks (the same values: every
+    element is computed alone).
     """
     dtype = volume_dtype(ref_feature.dtype)
+    projections = torch.stack(src_projs, 1)
+    if cpu_kernels.kernel_applies(ref_feature, dtype):
+        sources = torch.stack([f.to(dtype) for f in src_features], 1)
+        return cpu_kernels.variance_volume(ref_feature.to(dtype), sources, projections, ref_proj, hypotheses)
     ref_feature = ref_feature.contiguous()  # the layout of the warped volumes it is combined with
     # (B, N, C, h, w) in grid_sample's layout (common.geometry.sampling_layout), made once for every chunk
     features = torch.stack([f.to(dtype) for f in src_features], 1)
     features = sampling_layout(features.flatten(0, 1)).unflatten(0, features.shape[:2])
-    projections = torch.stack(src_projs, 1)
     if torch.is_grad_enabled():
         return VarianceVolume.apply(ref_feature, warp_source_views(features, projections, ref_proj, hypotheses))
     b, c, h, w = ref_feature.shape
     num_depth = hypotheses.shape[1]
     chunk = max(1, INFERENCE_CHUNK_ELEMENTS // (b * len(src_features) * c * h * w))
-    volume = torch.empty((b, h, w, num_depth, c), dtype=dtype, device=ref_feature.device).permute(0, 4, 1, 2, 3)
+    depth_last = volumes_depth_last(ref_feature)
+    stored = (b, h, w, num_depth, c) if depth_last else (b, num_depth, h, w, c)
+    volume = torch.empty(stored, dtype=dtype, device=ref_feature.device).permute(0, 4, 1, 2, 3)
     for first in range(0, num_depth, chunk):
         planes = hypotheses[:, first : first + chunk]
         warped = warp_source_views(features, projections, ref_proj, planes)
         variance = accumulate_variance(ref_feature, warped.unbind(1))  # (B, C, d, h, w)
         del warped
-        volume[..., first : first + chunk] = variance.permute(0, 1, 3, 4, 2)
+        if depth_last:
+            volume[..., first : first + chunk] = variance.permute(0, 1, 3, 4, 2)
+        else:
+            volume[:, :, first : first + chunk] = variance
         del variance
     return volume
 
@@ -452,13 +513,16 @@ def depth_regression(prob_volume: torch.Tensor, values: torch.Tensor) -> torch.T
 
 def photometric_confidence(prob_volume: torch.Tensor) -> torch.Tensor:
     """Probability mass of bins i-1 .. i+2 around the expected bin index i (truncated to an integer and
-    clamped, as in the official code), (B, D, H, W) -> (B, H, W)."""
+    clamped, as in the official code), (B, D, H, W) -> (B, H, W). The official code sums every window of
+    four bins (avg_pool3d) and picks one; here the four bins of each pixel are gathered and summed (the same
+    values, float round-off apart, without a pass over the volume)."""
     num_depth = prob_volume.shape[1]
-    padded = F.pad(prob_volume.unsqueeze(1), pad=(0, 0, 0, 0, 1, 2))
-    mass4 = 4 * F.avg_pool3d(padded, (4, 1, 1), stride=1, padding=0).squeeze(1)
     bins = torch.arange(num_depth, device=prob_volume.device, dtype=prob_volume.dtype)
-    index = depth_regression(prob_volume, bins.unsqueeze(0)).long().clamp(0, num_depth - 1)
-    return torch.gather(mass4, 1, index.unsqueeze(1)).squeeze(1)
+    index = depth_regression(prob_volume, bins.unsqueeze(0)).long().clamp(0, num_depth - 1)  # (B, H, W)
+    window = index.unsqueeze(1) + torch.arange(-1, 3, device=index.device).view(1, 4, 1, 1)  # (B, 4, H, W)
+    inside = (window >= 0) & (window < num_depth)
+    mass = torch.gather(prob_volume, 1, window.clamp(0, num_depth - 1))
+    return mass.masked_fill_(~inside, 0.0).sum(1)
 
 
 # ----------------------------------------------------------------------------------------- hypotheses
