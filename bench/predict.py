@@ -63,7 +63,7 @@ def gflop_per_view(width: int, height: int, views: int) -> float:
     order = [0, *[1 + i % 2 for i in range(views - 1)]]  # reference, then the two sources in turn
     proj = {stage: m[:, order] for stage, m in sample["proj_matrices"].items()}
     model = CascadeMVSNet().eval()
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
         model(sample["imgs"][:, order], proj, sample["depth_values"], keep_prob_volumes=False)
     return counter.get_total_flops() / 1e9 * (width * height) / (small_w * small_h)
 

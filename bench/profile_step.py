@@ -66,7 +66,7 @@ def main() -> None:
         if not args.inference:
             supervised_step(model, optimizer, sample)
             return
-        with torch.no_grad():
+        with torch.inference_mode():
             model(sample["imgs"], sample["proj_matrices"], sample["depth_values"], keep_prob_volumes=False)
 
     for _ in range(2):

@@ -82,7 +82,7 @@ def test_kernel_equals_the_float32_eager_volume_and_layout() -> None:
     """Against trainer.model.variance_volume's autograd path (warp + running sums in float32, depth-last):
     float round-off apart the same volume, here (B, C, D, h, w) stored channels-last."""
     ref, sources, ref_proj, src_projs, hypotheses = stage_inputs(1, 4, 16, 8, 16, 24, False, seed=3)
-    with torch.no_grad():
+    with torch.inference_mode():
         ours = variance_volume(ref, sources, ref_proj, src_projs, hypotheses)
     eager = variance_volume(ref, sources, ref_proj, src_projs, hypotheses).detach()  # autograd: the eager code
     assert ours.shape == (1, 16, 8, 16, 24) and ours.is_contiguous(memory_format=torch.channels_last_3d)
@@ -104,8 +104,9 @@ def test_points_on_the_source_camera_plane_read_zeros() -> None:
 
 
 def test_the_model_uses_the_kernel_in_inference_only(casmvsnet_fixture, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Every stage's volume comes from the kernel without autograd, none with it (training keeps the
-    official operations). The eval outputs' agreement with the official model is test_model's."""
+    """Every stage's volume comes from the kernel in inference mode (trainer predict), none with autograd
+    or in a no-grad pass (training's detached targets keep the eager code and its round-off). The eval
+    outputs' agreement with the official model is test_model's."""
     calls = []
     original = cpu_kernels.variance_volume
     monkeypatch.setattr(cpu_kernels, "variance_volume", lambda *a: calls.append(a) or original(*a))
@@ -113,8 +114,10 @@ def test_the_model_uses_the_kernel_in_inference_only(casmvsnet_fixture, monkeypa
     model = CascadeMVSNet().eval()
     inputs = (casmvsnet_fixture["imgs"], casmvsnet_fixture["proj_matrices"], casmvsnet_fixture["depth_values"])
     model(*inputs)
-    assert not calls
     with torch.no_grad():
+        model.train()(*inputs)
+    assert not calls
+    with torch.inference_mode():
         model(*inputs)
     assert len(calls) == 3
 
@@ -130,7 +133,7 @@ def test_without_a_compiler_inference_warns_and_runs_the_eager_code(tmp_path) ->
         "    warnings.simplefilter('always')\n"
         "    ref = torch.rand(1, 8, 8, 8)\n"
         "    proj = torch.eye(4).unsqueeze(0)\n"
-        "    with torch.no_grad():\n"
+        "    with torch.inference_mode():\n"
         "        volume = variance_volume(ref, [ref.clone()], proj, [proj], torch.ones(1, 4, 8, 8))\n"
         "print(cpu_kernels.kernel_loaded(), tuple(volume.shape), float(volume.abs().max()))\n"
         "print([str(w.message) for w in caught])\n"

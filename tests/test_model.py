@@ -21,18 +21,16 @@ from trainer.model import (
     FeaturePyramid,
     SampleBatchNorm,
     VarianceVolume,
-    conv3d_by_halves,
-    conv_transpose3d_by_halves,
     count_parameters,
     full_range_hypotheses,
     load_checkpoint,
     local_hypotheses,
     per_sample_batch_norm,
     photometric_confidence,
-    takes_native_conv3d,
     variance_volume,
     warp_source_views,
 )
+from trainer.volume_conv import conv3d_by_halves, conv_transpose3d_by_halves, takes_native_conv3d
 
 LOSS_WEIGHTS = (0.5, 1.0, 2.0)
 
@@ -86,9 +84,10 @@ def test_state_dict_names_shapes_and_order_equal_the_official_ones(reference_dir
     assert count_parameters(model) == tsv_parameters == 934_304
 
 
-def test_eval_outputs_reproduce_the_official_model(casmvsnet_fixture):
+@pytest.mark.parametrize("mode", [torch.no_grad, torch.inference_mode], ids=["no_grad", "inference_mode (predict)"])
+def test_eval_outputs_reproduce_the_official_model(casmvsnet_fixture, mode):
     model = official_model(casmvsnet_fixture, train=False)
-    with torch.no_grad():
+    with mode():
         out = model(casmvsnet_fixture["imgs"], casmvsnet_fixture["proj_matrices"], casmvsnet_fixture["depth_values"])
     for stage, size in zip(STAGES, ((32, 40), (64, 80), (128, 160)), strict=True):
         expected = casmvsnet_fixture["eval"][stage]
@@ -221,7 +220,7 @@ def test_inference_features_are_channels_last_and_equal_the_official_layout():
 def test_variance_volume_equals_the_stacked_variance_with_its_gradients():
     gen = torch.Generator().manual_seed(3)
     feats, projs, hypotheses = small_views(gen)
-    with torch.no_grad():  # CPU inference: the official order (B, C, D, H, W), stored channels-last
+    with torch.inference_mode():  # CPU inference: the official order (B, C, D, H, W), stored channels-last
         lean = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
     assert lean.is_contiguous(memory_format=torch.channels_last_3d)
     torch.testing.assert_close(lean, stacked_variance(feats, projs, hypotheses), rtol=1e-5, atol=1e-5)
@@ -337,7 +336,7 @@ def test_inference_regularisation_in_the_official_order_equals_the_depth_last_on
             module.running_var.uniform_(0.5, 2.0)
     volume = torch.rand(1, 8, 8, 16, 24)  # (B, C, D, H, W); the deepest level is 1 x 2 x 3
     official = net(depth_last(volume).contiguous(memory_format=torch.channels_last_3d))  # autograd: depth-last
-    with torch.no_grad():
+    with torch.inference_mode():
         fast = net(volume.contiguous(memory_format=torch.channels_last_3d))
     assert fast.shape == official.shape == (1, 8, 16, 24)
     torch.testing.assert_close(fast, official.detach(), rtol=1e-4, atol=1e-5)

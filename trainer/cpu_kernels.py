@@ -1,6 +1,6 @@
 """The compiled CPU kernel of inference: CasMVSNet's variance cost volume in one pass (kernels/variance_volume.cpp).
 
-Without autograd on the CPU, :func:`trainer.model.variance_volume` spends most of an inference in
+In inference on the CPU, :func:`trainer.model.variance_volume` spent most of an inference in
 grid_sample and in the arithmetic over the warped volumes it writes and reads again. The kernel samples
 each source view at every reference pixel and depth (the same homography and bilinear taps as
 :func:`common.geometry.homography_warp`, zeros outside, ``align_corners=True``) and writes the variance
@@ -72,11 +72,12 @@ def kernel_loaded() -> bool:
 
 
 def kernel_applies(ref_feature: torch.Tensor, dtype: torch.dtype) -> bool:
-    """Whether :func:`variance_volume` can compute this volume: CPU, no autograd, float32 volume,
-    8 / 16 / 32 channels, and the kernel built."""
+    """Whether :func:`variance_volume` computes this volume: CPU inference (``torch.inference_mode``, as
+    ``trainer predict`` runs; a no-grad pass inside training keeps the eager code and its round-off), float32
+    volume, 8 / 16 / 32 channels, and the kernel built."""
     return (
         ref_feature.device.type == "cpu"
-        and not torch.is_grad_enabled()
+        and torch.is_inference_mode_enabled()
         and dtype == torch.float32
         and ref_feature.shape[1] in CHANNELS
         and kernel_loaded()

@@ -31,15 +31,8 @@ Precision: under ``torch.autocast`` (bf16 / fp16) the convolutions run in low pr
 the variance cost volume, softmax, soft-argmin and confidence are computed in float32.
 
 Speed (same arithmetic as the official model, other memory layouts)
-- In training (and on other devices) the 3D U-Nets run on depth-last volumes (B, C, H, W, D) with their
-  kernels permuted to match: the same operation, since kernels, strides and paddings are equal along all
-  three axes. PyTorch's CPU dispatch sends a batch-1 3x3x3 conv3d to its slow native kernel when
-  B*C*size(2)*size(3) <= 20480 and to oneDNN otherwise; depth last makes that product B*C*H*W, so the
-  high-resolution, few-channel layers take oneDNN, and the remaining small batch-1 volumes are convolved as
-  a batch of their two halves along a spatial axis (with halo rows), which takes oneDNN too
-  (:func:`conv3d_by_halves`; same result, CPU only). CPU inference keeps the official order (B, C, D, H, W),
-  which oneDNN runs faster there without autograd (:func:`volumes_depth_last`).
-- The volumes are stored channels-last (C innermost in memory), which spares oneDNN its reorders.
+- The 3D U-Nets run on depth-last volumes (B, C, H, W, D) in training and on other devices, in the official
+  order in CPU inference, stored channels-last, through oneDNN on the CPU (:mod:`trainer.volume_conv`).
 - The variance cost volume is one autograd Function with a fused backward, computed in the warped volumes'
   own (contiguous) layout and converted to depth-last once (:func:`to_depth_last`). The source views are
   warped by one grid_sample call (its CPU kernel parallelises over batch entries only), from channels_last
@@ -65,6 +58,7 @@ from common.checkpoints import load_torch_safely
 from common.errors import DataError
 from common.geometry import homography_warp, intrinsic_projection, sampling_layout
 from trainer import cpu_kernels
+from trainer.volume_conv import conv3d_volume, conv_transpose3d_volume, volumes_depth_last
 
 STAGES = ("stage1", "stage2", "stage3")
 NUM_DEPTHS = (48, 32, 8)
@@ -154,98 +148,6 @@ class ConvBnReLU2d(nn.Module):
         if folded is None:
             return F.relu(self.bn(self.conv(x)), inplace=True)
         return F.conv2d(x, *folded, self.conv.stride, self.conv.padding).relu_()
-
-
-def depth_last_kernel(weight: torch.Tensor) -> torch.Tensor:
-    """A 3D kernel (O, I, kD, kH, kW) as the kernel (O, I, kH, kW, kD) for depth-last volumes (a view)."""
-    return weight.permute(0, 1, 3, 4, 2)
-
-
-def volumes_depth_last(tensor: torch.Tensor) -> bool:
-    """Whether the cost volumes of a forward on ``tensor``'s device in the current grad mode are depth-last
-    (B, C, H, W, D): always, except in inference on the CPU, where they keep the official order (B, C, D, H, W)
-    (both stored channels-last). Measured on the project's CPU at 1152x864 (inference): stage 3's first
-    convolution 0.40 s depth-last against 0.16 s, its last transposed one 0.33 s against 0.07 s."""
-    return torch.is_grad_enabled() or tensor.device.type != "cpu"
-
-
-NATIVE_CONV3D_LIMIT = 20480  # PyTorch's CPU dispatch: batch 1 and N*C*size(2)*size(3) <= this -> native kernel
-
-
-def takes_native_conv3d(volume: torch.Tensor) -> bool:
-    """Whether PyTorch's CPU dispatch would send a 3x3x3 convolution of ``volume`` (B, C, S2, S3, S4) to its
-    slow native kernel instead of oneDNN (forward and backward): CPU, batch 1 and B*C*S2*S3 at most 20480.
-    Measured on this project's CPU at 1x8x32x40x48, forward + backward 205 ms native vs 12 ms through oneDNN."""
-    b, c, s2, s3 = volume.shape[:4]
-    return volume.device.type == "cpu" and b == 1 and b * c * s2 * s3 <= NATIVE_CONV3D_LIMIT
-
-
-def halving_dim(volume: torch.Tensor, stride: int) -> int | None:
-    """The first spatial dim (2, 3, 4) of ``volume`` whose size is a multiple of 2 * stride (the dim
-    :func:`conv3d_by_halves` can split), None when there is none."""
-    return next((dim for dim in (2, 3, 4) if volume.shape[dim] % (2 * stride) == 0), None)
-
-
-def conv3d_by_halves(
-    volume: torch.Tensor, weight: torch.Tensor, stride: int, bias: torch.Tensor | None = None, dim: int = 2
-) -> torch.Tensor:
-    """``F.conv3d(volume, weight, stride=stride, padding=1)`` (3x3x3 kernel, stride 1 or 2) as one
-    convolution of a batch twice as large: the two halves of ``volume`` along spatial dim ``dim``, each with
-    the rows of its neighbour (or zero padding) it needs, so that PyTorch's CPU dispatch takes oneDNN. Same
-    result; size(dim) must be a multiple of 2 * stride."""
-    rows = volume.shape[dim]
-    pad = [0] * 6
-    pad[2 * (4 - dim)] = pad[2 * (4 - dim) + 1] = 1
-    padded = F.pad(volume, pad)  # size(dim) + 2
-    extra = 2 if stride == 1 else 1  # halo rows a half's outputs read beyond their own
-    halves = torch.cat((padded.narrow(dim, 0, rows // 2 + extra), padded.narrow(dim, rows // 2, rows // 2 + extra)))
-    padding = [1, 1, 1]
-    padding[dim - 2] = 0
-    out = F.conv3d(halves, weight, bias, stride=stride, padding=padding)
-    return torch.cat(out.chunk(2), dim=dim)
-
-
-def conv_transpose3d_by_halves(
-    volume: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, dim: int = 2
-) -> torch.Tensor:
-    """``F.conv_transpose3d(volume, weight, stride=2, padding=1, output_padding=1)`` (3x3x3 kernel, even
-    size(dim)) as one transposed convolution of a batch twice as large (see :func:`conv3d_by_halves`): output
-    row o reads input rows (o + 1 - k) / 2, so each half needs one row past its end (the second half: zeros)."""
-    rows = volume.shape[dim]
-    pad = [0] * 6
-    pad[2 * (4 - dim) + 1] = 1
-    padded = F.pad(volume, pad)  # size(dim) + 1
-    halves = torch.cat((padded.narrow(dim, 0, rows // 2 + 1), padded.narrow(dim, rows // 2, rows // 2 + 1)))
-    padding, output_padding = [1, 1, 1], [1, 1, 1]
-    padding[dim - 2] = output_padding[dim - 2] = 0
-    out = F.conv_transpose3d(halves, weight, bias, stride=2, padding=padding, output_padding=output_padding)
-    return torch.cat(out.narrow(dim, 1, rows).chunk(2), dim=dim)
-
-
-def conv3d_volume(
-    volume: torch.Tensor, weight: torch.Tensor, stride: int = 1, bias: torch.Tensor | None = None
-) -> torch.Tensor:
-    """A 3x3x3 convolution (padding 1) of a cost volume with an official-layout kernel (O, I, kD, kH, kW):
-    the volume depth-last (B, C, H, W, D) or in the official order (see :func:`volumes_depth_last`), through
-    oneDNN on the CPU (see :func:`takes_native_conv3d`)."""
-    kernel = depth_last_kernel(weight) if volumes_depth_last(volume) else weight
-    dim = halving_dim(volume, stride)
-    if takes_native_conv3d(volume) and dim is not None:
-        return conv3d_by_halves(volume, kernel, stride, bias, dim)
-    return F.conv3d(volume, kernel, bias, stride=stride, padding=1)
-
-
-def conv_transpose3d_volume(
-    volume: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None
-) -> torch.Tensor:
-    """A 3x3x3 transposed convolution (stride 2, padding 1, output padding 1: doubles each size) of a cost
-    volume (as :func:`conv3d_volume`) with an official-layout kernel (I, O, kD, kH, kW), through oneDNN on
-    the CPU."""
-    kernel = depth_last_kernel(weight) if volumes_depth_last(volume) else weight
-    dim = halving_dim(volume, 1)
-    if takes_native_conv3d(volume) and dim is not None:
-        return conv_transpose3d_by_halves(volume, kernel, bias, dim)
-    return F.conv_transpose3d(volume, kernel, bias, stride=2, padding=1, output_padding=1)
 
 
 class ConvBnReLU3d(nn.Module):
