@@ -1,5 +1,6 @@
-"""The compiled CPU variance kernel (trainer.cpu_kernels): against a float64 warp and torch.var, against the
-float32 eager path, its edge cases, its use by the model, and the fall-back when it cannot be built."""
+"""The compiled CPU variance kernel (trainer.cpu_kernels): against a float64 warp and torch.var, its gradients
+by gradcheck and against the float32 eager path (values too), determinism, its edge cases, its use by the
+model, and the fall-back when it cannot be built."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import torch
 
 from common.geometry import homography_warp, intrinsic_projection
 from trainer import cpu_kernels
-from trainer.model import CascadeMVSNet, variance_volume
+from trainer.model import CascadeMVSNet, VarianceVolume, variance_volume, warp_source_views
 
 
 def stage_inputs(batch: int, views: int, channels: int, depths: int, h: int, w: int, planes: bool, seed: int):
@@ -53,9 +54,10 @@ def float64_variance(ref, sources, ref_proj, src_projs, hypotheses) -> torch.Ten
     return stacked.var(0, unbiased=False)
 
 
-def kernel_volume(ref, sources, ref_proj, src_projs, hypotheses) -> torch.Tensor:
-    """The kernel's volume (B, C, D, h, w)."""
-    return cpu_kernels.variance_volume(ref, torch.stack(sources, 1), torch.stack(src_projs, 1), ref_proj, hypotheses)
+def kernel_volume(ref, sources, ref_proj, src_projs, hypotheses, depth_last: bool = False) -> torch.Tensor:
+    """The kernel's volume (B, C, D, h, w), or depth-last (B, C, h, w, D)."""
+    stacked, projections = torch.stack(sources, 1), torch.stack(src_projs, 1)
+    return cpu_kernels.variance_volume(ref, stacked, projections, ref_proj, hypotheses, depth_last)
 
 
 def test_the_kernel_is_built_on_this_machine() -> None:
@@ -78,18 +80,42 @@ def test_kernel_equals_the_variance_of_float64_warps(channels: int, views: int, 
     torch.testing.assert_close(ours.double(), expected, rtol=1e-4, atol=2e-3)
 
 
-def test_kernel_equals_the_float32_eager_volume_and_layout() -> None:
-    """Against trainer.model.variance_volume's autograd path (warp + running sums in float32, depth-last):
-    float round-off apart the same volume, here (B, C, D, h, w) stored channels-last."""
-    ref, sources, ref_proj, src_projs, hypotheses = stage_inputs(1, 4, 16, 8, 16, 24, False, seed=3)
-    with torch.inference_mode():
-        ours = variance_volume(ref, sources, ref_proj, src_projs, hypotheses)
-    eager = variance_volume(ref, sources, ref_proj, src_projs, hypotheses).detach()  # autograd: the eager code
-    assert ours.shape == (1, 16, 8, 16, 24) and ours.is_contiguous(memory_format=torch.channels_last_3d)
-    ours = ours.permute(0, 1, 3, 4, 2)  # depth-last, as the eager volume
-    assert ours.shape == eager.shape
-    torch.testing.assert_close(ours, eager, rtol=1e-5, atol=1e-5)
-    assert (ours == eager).float().mean() > 0.3  # mostly the same bits
+@pytest.mark.parametrize("depth_last", [False, True], ids=["official order", "depth-last"])
+def test_kernel_gradients_pass_gradcheck(depth_last: bool) -> None:
+    ref, sources, ref_proj, src_projs, hypotheses = stage_inputs(1, 2, 8, 3, 4, 5, False, seed=6)
+    ref = ref.double().requires_grad_(True)
+    src = torch.stack(sources, 1).double().requires_grad_(True)
+    projections, planes = torch.stack(src_projs, 1).double(), hypotheses.double()
+
+    def volume(r: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        return cpu_kernels.variance_volume(r, s, projections, ref_proj.double(), planes, depth_last)
+
+    assert torch.autograd.gradcheck(volume, (ref, src))
+
+
+def test_kernel_equals_the_float32_eager_volume_and_gradients() -> None:
+    """Against the eager composition (one grid_sample warp of the sources, trainer.model.VarianceVolume), in
+    float32: float round-off apart the same volume, layout and gradients; and the same bits twice."""
+    ref, sources, ref_proj, src_projs, hypotheses = stage_inputs(2, 3, 16, 8, 16, 24, False, seed=3)
+    upstream = torch.randn(2, 16, 16, 24, 8, generator=torch.Generator().manual_seed(0))
+    results = []
+    for use_kernel in (True, True, False):
+        leaves = [f.clone().requires_grad_(True) for f in (ref, *sources)]
+        if use_kernel:
+            volume = variance_volume(leaves[0], leaves[1:], ref_proj, src_projs, hypotheses)  # autograd: depth-last
+        else:
+            stacked, projections = torch.stack(leaves[1:], 1), torch.stack(src_projs, 1)
+            volume = VarianceVolume.apply(leaves[0], warp_source_views(stacked, projections, ref_proj, hypotheses))
+        assert volume.shape == upstream.shape and volume.is_contiguous(memory_format=torch.channels_last_3d)
+        (volume * upstream).sum().backward()
+        results.append([volume.detach(), *(leaf.grad for leaf in leaves)])
+    for ours, again, eager in zip(*results, strict=True):
+        torch.testing.assert_close(ours, again, rtol=0, atol=0)
+        torch.testing.assert_close(ours, eager, rtol=1e-5, atol=1e-5)
+    with torch.inference_mode():  # CPU inference: the official order, the same values
+        inference = variance_volume(ref, sources, ref_proj, src_projs, hypotheses)
+    assert inference.shape == (2, 16, 8, 16, 24) and inference.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(inference.permute(0, 1, 3, 4, 2), results[0][0], rtol=0, atol=0)
 
 
 def test_points_on_the_source_camera_plane_read_zeros() -> None:
@@ -103,23 +129,19 @@ def test_points_on_the_source_camera_plane_read_zeros() -> None:
     torch.testing.assert_close(volume, expected, rtol=1e-6, atol=0)
 
 
-def test_the_model_uses_the_kernel_in_inference_only(casmvsnet_fixture, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Every stage's volume comes from the kernel in inference mode (trainer predict), none with autograd
-    or in a no-grad pass (training's detached targets keep the eager code and its round-off). The eval
-    outputs' agreement with the official model is test_model's."""
+def test_the_model_uses_the_kernel_on_the_cpu(casmvsnet_fixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every stage's volume comes from the kernel, in training (depth-last) and in inference (the official
+    order). The outputs' agreement with the official model is test_model's."""
     calls = []
     original = cpu_kernels.variance_volume
-    monkeypatch.setattr(cpu_kernels, "variance_volume", lambda *a: calls.append(a) or original(*a))
+    monkeypatch.setattr(cpu_kernels, "variance_volume", lambda *a: calls.append(a[-1]) or original(*a))
     torch.manual_seed(0)
-    model = CascadeMVSNet().eval()
+    model = CascadeMVSNet()
     inputs = (casmvsnet_fixture["imgs"], casmvsnet_fixture["proj_matrices"], casmvsnet_fixture["depth_values"])
     model(*inputs)
-    with torch.no_grad():
-        model.train()(*inputs)
-    assert not calls
     with torch.inference_mode():
-        model(*inputs)
-    assert len(calls) == 3
+        model.eval()(*inputs)
+    assert calls == [True] * 3 + [False] * 3  # depth_last
 
 
 def test_without_a_compiler_inference_warns_and_runs_the_eager_code(tmp_path) -> None:

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 from common.errors import DataError
 from common.geometry import homography_warp
+from trainer import cpu_kernels
 from trainer import model as model_module
 from trainer.model import (
     STAGES,
@@ -217,7 +218,17 @@ def test_inference_features_are_channels_last_and_equal_the_official_layout():
         torch.testing.assert_close(ours, reference.detach(), rtol=1e-5, atol=1e-6)
 
 
-def test_variance_volume_equals_the_stacked_variance_with_its_gradients():
+@pytest.fixture(params=["kernel", "eager"])
+def variance_code(request, monkeypatch):
+    """Runs a test with trainer.cpu_kernels' compiled kernel, then with the eager code (the kernel off)."""
+    if request.param == "eager":
+        monkeypatch.setenv(cpu_kernels.ENV_SWITCH, "0")
+    cpu_kernels.kernel_loaded.cache_clear()
+    yield request.param
+    cpu_kernels.kernel_loaded.cache_clear()  # the switch is read again, as the environment was
+
+
+def test_variance_volume_equals_the_stacked_variance_with_its_gradients(variance_code):
     gen = torch.Generator().manual_seed(3)
     feats, projs, hypotheses = small_views(gen)
     with torch.inference_mode():  # CPU inference: the official order (B, C, D, H, W), stored channels-last
@@ -242,6 +253,8 @@ def test_variance_volume_equals_the_stacked_variance_with_its_gradients():
 
 
 def test_inference_variance_by_depth_chunks_equals_the_whole_volume(monkeypatch):
+    monkeypatch.setenv(cpu_kernels.ENV_SWITCH, "0")  # the eager code (CUDA's, or without the kernel)
+    cpu_kernels.kernel_loaded.cache_clear()
     gen = torch.Generator().manual_seed(4)
     feats, projs, hypotheses = small_views(gen)
     with torch.no_grad():
@@ -250,6 +263,7 @@ def test_inference_variance_by_depth_chunks_equals_the_whole_volume(monkeypatch)
         elements = 3 * b * (len(feats) - 1) * c * h * w
         monkeypatch.setattr(model_module, "INFERENCE_CHUNK_ELEMENTS", elements)  # chunks of 3 depths
         chunked = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
+    cpu_kernels.kernel_loaded.cache_clear()
     assert hypotheses.shape[1] % 3 != 0  # a last, shorter chunk too
     assert chunked.is_contiguous(memory_format=torch.channels_last_3d)
     torch.testing.assert_close(chunked, whole, rtol=0, atol=0)

@@ -1,17 +1,20 @@
-"""The compiled CPU kernel of inference: CasMVSNet's variance cost volume in one pass (kernels/variance_volume.cpp).
+"""The compiled CPU kernel of CasMVSNet's variance cost volume, forward and backward
+(kernels/variance_volume.cpp).
 
-In inference on the CPU, :func:`trainer.model.variance_volume` spent most of an inference in
-grid_sample and in the arithmetic over the warped volumes it writes and reads again. The kernel samples
-each source view at every reference pixel and depth (the same homography and bilinear taps as
-:func:`common.geometry.homography_warp`, zeros outside, ``align_corners=True``) and writes the variance
-over views straight into the channels-last volume (B, C, D, h, w) the 3D U-Net reads: no warped volume is
-stored. Float32 only, 8 / 16 / 32 channels (CasMVSNet's), float round-off apart the eager values.
+:func:`trainer.model.variance_volume` in eager PyTorch warps every source view onto every hypothesis with
+grid_sample, stores the warped volumes (for the backward too) and reads them again for the running sums. The
+kernel samples each source view at every reference pixel and depth (the same homography and bilinear taps as
+:func:`common.geometry.homography_warp`, zeros outside, ``align_corners=True``) and writes the variance over
+views straight into the channels-last volume the 3D U-Net reads; its backward samples again and sends each
+view's gradient to its four taps. No warped volume is stored. Float32 (and float64, for gradcheck), 8 / 16 /
+32 channels (CasMVSNet's); float round-off apart the eager values and gradients.
 
-Built on first use with torch.utils.cpp_extension (needs a C++ compiler and ninja; about 10 s), optimised
-for the CPU it runs on (``-march=native``; the build folder is named after the CPU's identity and the torch
-version, so a shared home on mixed machines keeps one build per kind), threads from torch's pool
-(``torch.set_num_threads``), ``-ffp-contract=off`` so that the coordinates are rounded as in PyTorch.
-Where the build fails the eager code runs, with one warning naming the cause. ``SDA_MVS_CPU_KERNELS=0``
+Built on first use with torch.utils.cpp_extension (needs a C++ compiler and ninja; about 15 s), optimised
+for the CPU it runs on (``-march=native``; the build folder is named after the source, the CPU's identity
+and the torch version, so a shared home on mixed machines keeps one build per kind), threads from torch's pool
+(``torch.set_num_threads``), ``-ffp-contract=off`` so that the coordinates are rounded as in PyTorch. The
+backward's source gradients go to one buffer per thread, summed in thread order: deterministic for a thread
+count. Where the build fails the eager code runs, with one warning naming the cause. ``SDA_MVS_CPU_KERNELS=0``
 turns the kernel off (for comparisons).
 """
 
@@ -33,10 +36,11 @@ ENV_SWITCH = "SDA_MVS_CPU_KERNELS"
 CHANNELS = (8, 16, 32)
 
 
-def cpu_identity() -> str:
-    """A short hash of what a ``-march=native`` build depends on: the machine, the CPU's model and feature
-    flags (Linux: /proc/cpuinfo), the torch version."""
-    parts = [platform.machine(), platform.processor(), torch.__version__]
+def build_identity() -> str:
+    """A short hash of what a build depends on: the kernel's source, the torch version and, for
+    ``-march=native``, the machine and the CPU's model and feature flags (Linux: /proc/cpuinfo). Builds of
+    other sources (another checkout) or CPUs keep folders of their own."""
+    parts = [SOURCE.read_text(), platform.machine(), platform.processor(), torch.__version__]
     cpuinfo = Path("/proc/cpuinfo")
     if cpuinfo.is_file():
         lines = cpuinfo.read_text(errors="replace").splitlines()
@@ -54,7 +58,7 @@ def kernel_loaded() -> bool:
         from torch.utils.cpp_extension import load
 
         load(
-            name=f"sda_mvs_cpu_kernels_{cpu_identity()}",
+            name=f"sda_mvs_cpu_kernels_{build_identity()}",
             sources=[str(SOURCE)],
             extra_cflags=["-O3", "-march=native", "-ffp-contract=off", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
@@ -72,36 +76,62 @@ def kernel_loaded() -> bool:
 
 
 def kernel_applies(ref_feature: torch.Tensor, dtype: torch.dtype) -> bool:
-    """Whether :func:`variance_volume` computes this volume: CPU inference (``torch.inference_mode``, as
-    ``trainer predict`` runs; a no-grad pass inside training keeps the eager code and its round-off), float32
-    volume, 8 / 16 / 32 channels, and the kernel built."""
+    """Whether :func:`variance_volume` computes this volume: CPU, a float32 (or float64) volume, 8 / 16 / 32
+    channels, the kernel built."""
     return (
         ref_feature.device.type == "cpu"
-        and torch.is_inference_mode_enabled()
-        and dtype == torch.float32
+        and dtype in (torch.float32, torch.float64)
         and ref_feature.shape[1] in CHANNELS
         and kernel_loaded()
     )
 
 
-def variance_volume(
-    ref_feature: torch.Tensor, src_features: torch.Tensor, src_projs: torch.Tensor, ref_proj: torch.Tensor,
-    hypotheses: torch.Tensor,
-) -> torch.Tensor:  # fmt: skip
-    """The variance over all views of the features warped onto the hypotheses, by the compiled kernel.
+class KernelVariance(torch.autograd.Function):
+    """The kernel's volume as stored ((B, D, h, w, C), or (B, h, w, D, C) depth-last) from channels-last
+    features ref (B, h, w, C) and src (B, N, h, w, C); its backward is the kernel's too (it samples again:
+    nothing but the inputs is saved). No gradient for the geometry (as in CasMVSNet)."""
 
-    ref_feature (B, C, h, w), src_features (B, N, C, h, w) float32 (any memory layout); src_projs (B, N, 4, 4),
-    ref_proj (B, 4, 4) projections at (h, w) (``[K 0; 0 1] @ E``, world->camera); hypotheses (B, D, h, w)
-    float32 (a broadcast view is fine). Returns the volume (B, C, D, h, w) stored channels-last, as
-    (B, D, h, w, C). RuntimeError when the kernel is not available (see :func:`kernel_applies`).
+    @staticmethod
+    def forward(ctx, ref, src, rot, trans, hypotheses, depth_last: bool):  # noqa: ANN001, ANN205
+        ctx.save_for_backward(ref, src, rot, trans, hypotheses)
+        ctx.depth_last = depth_last
+        return torch.ops.sda_mvs.variance_volume(ref, src, rot, trans, hypotheses, depth_last)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):  # noqa: ANN205
+        ref, src, rot, trans, hypotheses = ctx.saved_tensors
+        need_ref, need_src = ctx.needs_input_grad[:2]
+        grad_ref, grad_src = torch.ops.sda_mvs.variance_volume_backward(
+            grad.contiguous(), ref, src, rot, trans, hypotheses, ctx.depth_last, need_ref, need_src
+        )
+        return (grad_ref if need_ref else None), (grad_src if need_src else None), None, None, None, None
+
+
+def variance_volume(
+    ref_feature: torch.Tensor,
+    src_features: torch.Tensor,
+    src_projs: torch.Tensor,
+    ref_proj: torch.Tensor,
+    hypotheses: torch.Tensor,
+    depth_last: bool,
+) -> torch.Tensor:
+    """The variance over all views of the features warped onto the hypotheses, by the compiled kernel,
+    differentiable in the features.
+
+    ref_feature (B, C, h, w), src_features (B, N, C, h, w) float32 or float64 (any memory layout); src_projs
+    (B, N, 4, 4), ref_proj (B, 4, 4) projections at (h, w) (``[K 0; 0 1] @ E``, world->camera); hypotheses
+    (B, D, h, w) (a broadcast view is fine). Returns the volume stored channels-last: (B, C, D, h, w), or
+    depth-last (B, C, h, w, D) with ``depth_last``. RuntimeError when the kernel is not available (see
+    :func:`kernel_applies`).
     """
     if not kernel_loaded():
         raise RuntimeError(f"the compiled CPU variance kernel is not available ({ENV_SWITCH}=0 or its build failed)")
-    with full_precision(ref_feature):  # the geometry in float32, as homography_warp's
-        relative = torch.matmul(src_projs.float(), torch.inverse(ref_proj.float()).unsqueeze(1))  # (B, N, 4, 4)
+    dtype = ref_feature.dtype
+    with full_precision(ref_feature):  # the geometry in the features' precision, as homography_warp's
+        relative = torch.matmul(src_projs.to(dtype), torch.inverse(ref_proj.to(dtype)).unsqueeze(1))  # (B, N, 4, 4)
     rot = relative[..., :3, :3].contiguous()
     trans = relative[..., :3, 3].contiguous()
-    ref = ref_feature.float().permute(0, 2, 3, 1).contiguous()  # (B, h, w, C)
-    src = src_features.float().permute(0, 1, 3, 4, 2).contiguous()  # (B, N, h, w, C)
-    volume = torch.ops.sda_mvs.variance_volume(ref, src, rot, trans, hypotheses.float())  # (B, D, h, w, C)
-    return volume.permute(0, 4, 1, 2, 3)
+    ref = ref_feature.permute(0, 2, 3, 1).contiguous()  # (B, h, w, C)
+    src = src_features.to(dtype).permute(0, 1, 3, 4, 2).contiguous()  # (B, N, h, w, C)
+    volume = KernelVariance.apply(ref, src, rot, trans, hypotheses.detach().to(dtype), depth_last)
+    return volume.permute(0, 4, 1, 2, 3)  # (B, C, D, h, w) or (B, C, h, w, D), as stored

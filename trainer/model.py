@@ -33,14 +33,16 @@ the variance cost volume, softmax, soft-argmin and confidence are computed in fl
 Speed (same arithmetic as the official model, other memory layouts)
 - The 3D U-Nets run on depth-last volumes (B, C, H, W, D) in training and on other devices, in the official
   order in CPU inference, stored channels-last, through oneDNN on the CPU (:mod:`trainer.volume_conv`).
-- The variance cost volume is one autograd Function with a fused backward, computed in the warped volumes'
-  own (contiguous) layout and converted to depth-last once (:func:`to_depth_last`). The source views are
-  warped by one grid_sample call (its CPU kernel parallelises over batch entries only), from channels_last
-  feature maps (:func:`common.geometry.sampling_layout`: the same bits, faster on the CPU).
-- Inference only (no autograd): every BatchNorm is folded into its convolution's kernel and bias
-  (:func:`folded_batch_norm`); on the CPU the feature pyramid runs channels_last and the variance volume is
-  the compiled kernel of :mod:`trainer.cpu_kernels`; float round-off apart, the same values. Training keeps
-  the official layouts and operations, so its round-off.
+- The variance cost volume: on the CPU the compiled kernel of :mod:`trainer.cpu_kernels` (warp and variance
+  in one pass, forward and backward, no warped volume stored; float round-off apart the same values and
+  gradients). Elsewhere (CUDA, float16, or no compiler) one autograd Function with a fused backward
+  (:class:`VarianceVolume`), computed in the warped volumes' own (contiguous) layout and converted to
+  depth-last once (:func:`to_depth_last`); the source views are warped by one grid_sample call (its CPU
+  kernel parallelises over batch entries only), from channels_last feature maps
+  (:func:`common.geometry.sampling_layout`: the same bits, faster on the CPU).
+- Inference only (eval mode without autograd): every BatchNorm is folded into its convolution's kernel and
+  bias (:func:`folded_batch_norm`); on the CPU the feature pyramid runs channels_last; float round-off
+  apart, the same values.
 """
 
 from __future__ import annotations
@@ -369,18 +371,21 @@ def variance_volume(
     ref_feature, src_features[i] (B, C, h, w); ref_proj, src_projs[i] (B, 4, 4) projections at (h, w);
     hypotheses (B, D, h, w). Returns the cost volume, float32 at least, stored channels-last: depth-last
     (B, C, h, w, D) (see :func:`to_depth_last`), or (B, C, D, h, w) in CPU inference (see
-    :func:`volumes_depth_last`); accumulated view by view with a running sum and squared sum. In CPU inference
-    the compiled kernel of :mod:`trainer.cpu_kernels` computes it in one pass (float round-off apart, the same
-    values); in inference elsewhere (or without the kernel) the hypotheses are taken a chunk of depths at a
-    time (about ``INFERENCE_CHUNK_ELEMENTS`` in a chunk's warped source views), each chunk's variance written
-    into the output, so the working memory beside the output is about two chunks (the same values: every
-    element is computed alone).
+    :func:`volumes_depth_last`); accumulated view by view with a running sum and squared sum. On the CPU the
+    compiled kernel of :mod:`trainer.cpu_kernels` computes it in one pass, differentiably (float round-off
+    apart, the same values); elsewhere (or without the kernel) by :class:`VarianceVolume` with autograd, and
+    without it a chunk of depths at a time (about ``INFERENCE_CHUNK_ELEMENTS`` in a chunk's warped source
+    views), each chunk's variance written into the output, so the working memory beside the output is about
+    two chunks (the same values: every element is computed alone).
     """
     dtype = volume_dtype(ref_feature.dtype)
     projections = torch.stack(src_projs, 1)
     if cpu_kernels.kernel_applies(ref_feature, dtype):
         sources = torch.stack([f.to(dtype) for f in src_features], 1)
-        return cpu_kernels.variance_volume(ref_feature.to(dtype), sources, projections, ref_proj, hypotheses)
+        depth_last = volumes_depth_last(ref_feature)
+        return cpu_kernels.variance_volume(
+            ref_feature.to(dtype), sources, projections, ref_proj, hypotheses, depth_last
+        )
     ref_feature = ref_feature.contiguous()  # the layout of the warped volumes it is combined with
     # (B, N, C, h, w) in grid_sample's layout (common.geometry.sampling_layout), made once for every chunk
     features = torch.stack([f.to(dtype) for f in src_features], 1)

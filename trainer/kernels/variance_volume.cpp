@@ -1,133 +1,224 @@
-// The variance cost volume of CasMVSNet without autograd on the CPU, in one pass: for every reference pixel
+// The variance cost volume of CasMVSNet on the CPU in one pass, and its backward: for every reference pixel
 // and depth hypothesis, each source view's feature is sampled (plane-sweep homography, bilinear, zeros
 // outside, align_corners=True, as common.geometry.homography_warp does) and the variance over all views is
-// written straight into the channels-last volume. No warped volumes are stored.
+// written straight into the channels-last volume. No warped volumes are stored; the backward samples again.
 //
-// Inputs (float32, CPU):
+// Inputs (float32 or float64, CPU):
 //   ref    (B, h, w, C)     reference features, contiguous (channels last)
 //   src    (B, N, h, w, C)  source features, contiguous (channels last)
 //   rot    (B, N, 3, 3)     rotation part of src_proj @ inverse(ref_proj) (pixels at the stage's size)
 //   trans  (B, N, 3)        its translation part
 //   hyp    (B, D, h, w)     depth hypotheses, any strides (stage 1 passes a broadcast view)
-// Output (B, D, h, w, C) contiguous: variance = (sum of squares - sum^2 / V) / V over the V = N + 1 views,
-// the operation order of trainer.model.accumulate_variance. Pixel centres are at integer coordinates; x is
-// the column, y the row. The arithmetic of the coordinates follows homography_warp and grid_sample.
+// Volume (B, D, h, w, C) contiguous, or (B, h, w, D, C) with depth_last: variance = (sum of squares -
+// sum^2 / V) / V over the V = N + 1 views, the operation order of trainer.model.accumulate_variance.
+// Backward: d var / d view_i = 2 (view_i - mean) / V; a source view's gradient goes back to its four taps
+// with their bilinear weights (per-thread buffers, summed in thread order: deterministic for a thread count).
+// Pixel centres are at integer coordinates; x is the column, y the row. The coordinates' arithmetic follows
+// homography_warp and grid_sample (compiled with -ffp-contract=off); a sample with non-finite coordinates
+// (a point on the source camera's plane) reads zeros, where grid_sample would give NaN.
+#include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
+#include <ATen/ops/zeros_like.h>
 #include <torch/library.h>
 
 #include <cmath>
+#include <tuple>
 #include <vector>
 
 namespace {
 
+template <typename scalar_t>
 struct Geometry {
   int64_t B, H, W, N, D;
   int64_t hyp_stride[4];
-  const float* ref;
-  const float* src;
-  const float* rot;
-  const float* trans;
-  const float* hyp;
-  float* out;
+  int64_t vol_stride[4];  // of the volume (and its gradient) in elements: b, d, y, x (C innermost)
+  const scalar_t* ref;
+  const scalar_t* src;
+  const scalar_t* rot;
+  const scalar_t* trans;
+  const scalar_t* hyp;
 };
 
-// The source pixel coordinates (ix, iy) that every pixel x of a row samples at its depth hypothesis, per
-// view: homography_warp's grid u / ((W - 1) / 2) - 1, unnormalised as grid_sample does, ((g + 1) / 2) * (W - 1).
-// rotated (W, N, 3): rot @ (x, y, 1); depth (W); ix, iy (N, W). A plain loop the compiler vectorises.
-void source_coordinates(const Geometry& g, int64_t b, const float* rotated, const float* depth, float* ix,
-                        float* iy) {
-  const float half_w = static_cast<float>((g.W - 1) / 2.0), half_h = static_cast<float>((g.H - 1) / 2.0);
-  const float size_w = static_cast<float>(g.W - 1), size_h = static_cast<float>(g.H - 1);
-  for (int64_t n = 0; n < g.N; ++n) {
-    const float* t = g.trans + (b * g.N + n) * 3;
-    const float t0 = t[0], t1 = t[1], t2 = t[2];
-    float* __restrict__ out_x = ix + n * g.W;
-    float* __restrict__ out_y = iy + n * g.W;
-    for (int64_t x = 0; x < g.W; ++x) {
-      const float* r = rotated + (x * g.N + n) * 3;
-      const float px = r[0] * depth[x] + t0, py = r[1] * depth[x] + t1, pz = r[2] * depth[x] + t2;
-      out_x[x] = ((px / pz / half_w - 1.0f + 1.0f) / 2.0f) * size_w;
-      out_y[x] = ((py / pz / half_h - 1.0f + 1.0f) / 2.0f) * size_h;
-    }
-  }
-}
+// The bilinear taps of every view for one row of the reference image at one depth: for pixel x and view n,
+// four pointers to C channel values (a zero vector outside the image) and four weights (0 outside).
+template <typename scalar_t, int C>
+class RowSampler {
+ public:
+  explicit RowSampler(const Geometry<scalar_t>& g)
+      : g_(g), rotated_(3 * g.N * g.W), depth_(g.W), ix_(g.N * g.W), iy_(g.N * g.W), zeros_(C, scalar_t(0)),
+        taps_(4 * g.N * g.W), weights_(4 * g.N * g.W) {}
 
-template <int C>
-void variance_rows(const Geometry& g, int64_t begin, int64_t end) {
-  const float views = static_cast<float>(g.N + 1);
-  const float neg_inv_views = -1.0f / views;
-  const float size_w = static_cast<float>(g.W - 1), size_h = static_cast<float>(g.H - 1);
-  const float zeros[C] = {};
-  std::vector<float> rotated(3 * g.N * g.W), depth(g.W), ix(g.N * g.W), iy(g.N * g.W);
-  for (int64_t row = begin; row < end; ++row) {
-    const int64_t b = row / g.H, y = row % g.H;
-    const float fy = static_cast<float>(y);
-    for (int64_t x = 0; x < g.W; ++x) {  // rot @ (x, y, 1) of every pixel of the row and view
-      const float fx = static_cast<float>(x);
-      for (int64_t n = 0; n < g.N; ++n) {
-        const float* m = g.rot + (b * g.N + n) * 9;
-        for (int i = 0; i < 3; ++i) rotated[(x * g.N + n) * 3 + i] = m[3 * i] * fx + m[3 * i + 1] * fy + m[3 * i + 2];
+  // rot @ (x, y, 1) of every pixel of row y and every view, once per row
+  void start_row(int64_t b, int64_t y) {
+    b_ = b;
+    y_ = y;
+    const scalar_t fy = static_cast<scalar_t>(y);
+    for (int64_t x = 0; x < g_.W; ++x) {
+      const scalar_t fx = static_cast<scalar_t>(x);
+      for (int64_t n = 0; n < g_.N; ++n) {
+        const scalar_t* m = g_.rot + (b * g_.N + n) * 9;
+        for (int i = 0; i < 3; ++i) rotated_[(x * g_.N + n) * 3 + i] = m[3 * i] * fx + m[3 * i + 1] * fy + m[3 * i + 2];
       }
     }
-    // depth by depth along the row: neighbouring pixels read neighbouring source taps
-    for (int64_t d = 0; d < g.D; ++d) {
-      const float* hyp = g.hyp + b * g.hyp_stride[0] + d * g.hyp_stride[1] + y * g.hyp_stride[2];
-      for (int64_t x = 0; x < g.W; ++x) depth[x] = hyp[x * g.hyp_stride[3]];
-      source_coordinates(g, b, rotated.data(), depth.data(), ix.data(), iy.data());
+  }
+
+  void sample_depth(int64_t d) {
+    const scalar_t* hyp = g_.hyp + b_ * g_.hyp_stride[0] + d * g_.hyp_stride[1] + y_ * g_.hyp_stride[2];
+    for (int64_t x = 0; x < g_.W; ++x) depth_[x] = hyp[x * g_.hyp_stride[3]];
+    coordinates();
+    const scalar_t size_w = static_cast<scalar_t>(g_.W - 1), size_h = static_cast<scalar_t>(g_.H - 1);
+    for (int64_t x = 0; x < g_.W; ++x) {
+      for (int64_t n = 0; n < g_.N; ++n) {
+        const scalar_t u = ix_[n * g_.W + x], v = iy_[n * g_.W + x];
+        const scalar_t x0 = std::floor(u), y0 = std::floor(v);
+        const bool finite = std::isfinite(x0) && std::isfinite(y0);
+        const scalar_t wx1 = u - x0, wx0 = (x0 + 1) - u, wy1 = v - y0, wy0 = (y0 + 1) - v;
+        const scalar_t tap_weight[4] = {wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1};  // nw, ne, sw, se
+        const scalar_t* base = g_.src + (b_ * g_.N + n) * g_.H * g_.W * C;
+        const int64_t slot = 4 * (x * g_.N + n);
+        for (int k = 0; k < 4; ++k) {
+          const scalar_t tx = x0 + static_cast<scalar_t>(k & 1), ty = y0 + static_cast<scalar_t>(k >> 1);
+          const bool inside = finite && tx >= 0 && tx <= size_w && ty >= 0 && ty <= size_h;
+          taps_[slot + k] =
+              inside ? base + (static_cast<int64_t>(ty) * g_.W + static_cast<int64_t>(tx)) * C : zeros_.data();
+          weights_[slot + k] = inside ? tap_weight[k] : scalar_t(0);
+        }
+      }
+    }
+  }
+
+  // view n's sample at pixel x (C values) into value
+  void value(int64_t x, int64_t n, scalar_t* __restrict__ value) const {
+    const int64_t slot = 4 * (x * g_.N + n);
+    const scalar_t* __restrict__ nw = taps_[slot];
+    const scalar_t* __restrict__ ne = taps_[slot + 1];
+    const scalar_t* __restrict__ sw = taps_[slot + 2];
+    const scalar_t* __restrict__ se = taps_[slot + 3];
+    const scalar_t w0 = weights_[slot], w1 = weights_[slot + 1], w2 = weights_[slot + 2], w3 = weights_[slot + 3];
+    for (int c = 0; c < C; ++c) value[c] = nw[c] * w0 + ne[c] * w1 + sw[c] * w2 + se[c] * w3;
+  }
+
+  // grad (C values) of view n's sample at pixel x, added to its taps in grad_src (the layout of src)
+  void scatter(int64_t x, int64_t n, const scalar_t* __restrict__ grad, scalar_t* grad_src) const {
+    const int64_t slot = 4 * (x * g_.N + n);
+    for (int k = 0; k < 4; ++k) {
+      if (taps_[slot + k] == zeros_.data()) continue;
+      scalar_t* __restrict__ target = grad_src + (taps_[slot + k] - g_.src);
+      const scalar_t weight = weights_[slot + k];
+      for (int c = 0; c < C; ++c) target[c] += weight * grad[c];
+    }
+  }
+
+ private:
+  // homography_warp's grid u / ((W - 1) / 2) - 1, unnormalised as grid_sample does: ((g + 1) / 2) * (W - 1);
+  // a plain loop over the row that the compiler vectorises
+  void coordinates() {
+    const scalar_t half_w = static_cast<scalar_t>((g_.W - 1) / 2.0), half_h = static_cast<scalar_t>((g_.H - 1) / 2.0);
+    const scalar_t size_w = static_cast<scalar_t>(g_.W - 1), size_h = static_cast<scalar_t>(g_.H - 1);
+    for (int64_t n = 0; n < g_.N; ++n) {
+      const scalar_t* t = g_.trans + (b_ * g_.N + n) * 3;
+      const scalar_t t0 = t[0], t1 = t[1], t2 = t[2];
+      scalar_t* __restrict__ out_x = ix_.data() + n * g_.W;
+      scalar_t* __restrict__ out_y = iy_.data() + n * g_.W;
+      const scalar_t* __restrict__ depth = depth_.data();
+      for (int64_t x = 0; x < g_.W; ++x) {
+        const scalar_t* r = rotated_.data() + (x * g_.N + n) * 3;
+        const scalar_t px = r[0] * depth[x] + t0, py = r[1] * depth[x] + t1, pz = r[2] * depth[x] + t2;
+        out_x[x] = ((px / pz / half_w - 1 + 1) / 2) * size_w;
+        out_y[x] = ((py / pz / half_h - 1 + 1) / 2) * size_h;
+      }
+    }
+  }
+
+  const Geometry<scalar_t>& g_;
+  int64_t b_ = 0, y_ = 0;
+  std::vector<scalar_t> rotated_, depth_, ix_, iy_, zeros_;
+  std::vector<const scalar_t*> taps_;
+  std::vector<scalar_t> weights_;
+};
+
+template <typename scalar_t, int C>
+void forward_rows(const Geometry<scalar_t>& g, scalar_t* volume, int64_t begin, int64_t end) {
+  const scalar_t views = static_cast<scalar_t>(g.N + 1);
+  const scalar_t neg_inv_views = -1 / views;
+  RowSampler<scalar_t, C> sampler(g);
+  scalar_t sum[C], sq[C], value[C];
+  for (int64_t row = begin; row < end; ++row) {
+    const int64_t b = row / g.H, y = row % g.H;
+    sampler.start_row(b, y);
+    for (int64_t d = 0; d < g.D; ++d) {  // depth by depth: neighbouring pixels read neighbouring taps
+      sampler.sample_depth(d);
       for (int64_t x = 0; x < g.W; ++x) {
-        const float* r = g.ref + ((b * g.H + y) * g.W + x) * C;
-        float sum[C], sq[C];
+        const scalar_t* r = g.ref + ((b * g.H + y) * g.W + x) * C;
         for (int c = 0; c < C; ++c) {
           sum[c] = r[c];
           sq[c] = r[c] * r[c];
         }
         for (int64_t n = 0; n < g.N; ++n) {
-          // bilinear taps nw, ne, sw, se; a tap outside the image reads zeros with weight 0
-          const float u = ix[n * g.W + x], v = iy[n * g.W + x];
-          const float x0 = std::floor(u), y0 = std::floor(v);
-          const bool finite = std::isfinite(x0) && std::isfinite(y0);
-          const float wx1 = u - x0, wx0 = (x0 + 1.0f) - u, wy1 = v - y0, wy0 = (y0 + 1.0f) - v;
-          const float tap_weight[4] = {wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1};
-          const float* base = g.src + (b * g.N + n) * g.H * g.W * C;
-          const float* tap[4];
-          float weight[4];
-          for (int k = 0; k < 4; ++k) {
-            const float tx = x0 + static_cast<float>(k & 1), ty = y0 + static_cast<float>(k >> 1);
-            const bool inside = finite && tx >= 0.0f && tx <= size_w && ty >= 0.0f && ty <= size_h;
-            tap[k] = inside ? base + (static_cast<int64_t>(ty) * g.W + static_cast<int64_t>(tx)) * C : zeros;
-            weight[k] = inside ? tap_weight[k] : 0.0f;
-          }
-          const float* __restrict__ nw = tap[0];
-          const float* __restrict__ ne = tap[1];
-          const float* __restrict__ sw = tap[2];
-          const float* __restrict__ se = tap[3];
+          sampler.value(x, n, value);
           for (int c = 0; c < C; ++c) {
-            const float value = nw[c] * weight[0] + ne[c] * weight[1] + sw[c] * weight[2] + se[c] * weight[3];
-            sum[c] += value;
-            sq[c] += value * value;
+            sum[c] += value[c];
+            sq[c] += value[c] * value[c];
           }
         }
-        float* out = g.out + (((b * g.D + d) * g.H + y) * g.W + x) * C;
+        scalar_t* out = volume + b * g.vol_stride[0] + d * g.vol_stride[1] + y * g.vol_stride[2] + x * g.vol_stride[3];
         for (int c = 0; c < C; ++c) out[c] = (sq[c] + neg_inv_views * sum[c] * sum[c]) / views;
       }
     }
   }
 }
 
-template <int C>
-void run(const Geometry& g) {
-  at::parallel_for(0, g.B * g.H, 1, [&](int64_t begin, int64_t end) { variance_rows<C>(g, begin, end); });
+template <typename scalar_t, int C>
+void backward_rows(const Geometry<scalar_t>& g, const scalar_t* grad, scalar_t* grad_ref, scalar_t* grad_src,
+                   int64_t begin, int64_t end) {
+  const scalar_t views = static_cast<scalar_t>(g.N + 1);
+  const scalar_t scale = 2 / views;
+  RowSampler<scalar_t, C> sampler(g);
+  std::vector<scalar_t> values(g.N * C);
+  scalar_t mean[C], scaled[C], part[C];
+  for (int64_t row = begin; row < end; ++row) {
+    const int64_t b = row / g.H, y = row % g.H;
+    sampler.start_row(b, y);
+    for (int64_t d = 0; d < g.D; ++d) {
+      sampler.sample_depth(d);
+      for (int64_t x = 0; x < g.W; ++x) {
+        const scalar_t* r = g.ref + ((b * g.H + y) * g.W + x) * C;
+        const scalar_t* up = grad + b * g.vol_stride[0] + d * g.vol_stride[1] + y * g.vol_stride[2] + x * g.vol_stride[3];
+        for (int c = 0; c < C; ++c) mean[c] = r[c];
+        for (int64_t n = 0; n < g.N; ++n) {
+          sampler.value(x, n, values.data() + n * C);
+          for (int c = 0; c < C; ++c) mean[c] += values[n * C + c];
+        }
+        for (int c = 0; c < C; ++c) {
+          mean[c] /= views;
+          scaled[c] = up[c] * scale;
+        }
+        if (grad_ref != nullptr) {
+          scalar_t* gr = grad_ref + ((b * g.H + y) * g.W + x) * C;
+          for (int c = 0; c < C; ++c) gr[c] += (r[c] - mean[c]) * scaled[c];
+        }
+        if (grad_src != nullptr) {
+          for (int64_t n = 0; n < g.N; ++n) {
+            for (int c = 0; c < C; ++c) part[c] = (values[n * C + c] - mean[c]) * scaled[c];
+            sampler.scatter(x, n, part, grad_src);
+          }
+        }
+      }
+    }
+  }
 }
 
-at::Tensor variance_volume(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& rot,
-                           const at::Tensor& trans, const at::Tensor& hyp) {
+template <typename scalar_t>
+Geometry<scalar_t> geometry(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& rot,
+                            const at::Tensor& trans, const at::Tensor& hyp, bool depth_last) {
   TORCH_CHECK(ref.dim() == 4 && src.dim() == 5 && rot.dim() == 4 && trans.dim() == 3 && hyp.dim() == 4,
               "variance_volume: expected ref (B,h,w,C), src (B,N,h,w,C), rot (B,N,3,3), trans (B,N,3), "
               "hyp (B,D,h,w)");
   for (const at::Tensor* t : {&ref, &src, &rot, &trans, &hyp}) {
-    TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == at::kFloat, "variance_volume: float32 CPU tensors");
+    TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == ref.scalar_type(),
+                "variance_volume: CPU tensors of one dtype");
   }
   TORCH_CHECK(ref.is_contiguous() && src.is_contiguous() && rot.is_contiguous() && trans.is_contiguous(),
               "variance_volume: ref, src, rot and trans must be contiguous");
@@ -139,22 +230,87 @@ at::Tensor variance_volume(const at::Tensor& ref, const at::Tensor& src, const a
   TORCH_CHECK(rot.size(0) == B && rot.size(1) == N && rot.size(2) == 3 && rot.size(3) == 3 && trans.size(0) == B &&
                   trans.size(1) == N && trans.size(2) == 3,
               "variance_volume: rot must be (B,N,3,3), trans (B,N,3)");
-  at::Tensor out = at::empty({B, D, H, W, C}, ref.options());
-  Geometry g{B, H, W, N, D, {hyp.stride(0), hyp.stride(1), hyp.stride(2), hyp.stride(3)},
-             ref.data_ptr<float>(), src.data_ptr<float>(), rot.data_ptr<float>(), trans.data_ptr<float>(),
-             hyp.data_ptr<float>(), out.data_ptr<float>()};
-  switch (C) {
-    case 8: run<8>(g); break;
-    case 16: run<16>(g); break;
-    case 32: run<32>(g); break;
-    default: TORCH_CHECK(false, "variance_volume: 8, 16 or 32 channels (CasMVSNet's), got ", C);
+  Geometry<scalar_t> g{B, H, W, N, D, {hyp.stride(0), hyp.stride(1), hyp.stride(2), hyp.stride(3)}, {}};
+  if (depth_last) {  // (B, h, w, D, C)
+    g.vol_stride[0] = H * W * D * C, g.vol_stride[1] = C, g.vol_stride[2] = W * D * C, g.vol_stride[3] = D * C;
+  } else {  // (B, D, h, w, C)
+    g.vol_stride[0] = D * H * W * C, g.vol_stride[1] = H * W * C, g.vol_stride[2] = W * C, g.vol_stride[3] = C;
   }
+  g.ref = ref.data_ptr<scalar_t>();
+  g.src = src.data_ptr<scalar_t>();
+  g.rot = rot.data_ptr<scalar_t>();
+  g.trans = trans.data_ptr<scalar_t>();
+  g.hyp = hyp.data_ptr<scalar_t>();
+  return g;
+}
+
+template <typename F>
+void with_channels(int64_t channels, F&& body) {
+  switch (channels) {
+    case 8: body(std::integral_constant<int, 8>{}); break;
+    case 16: body(std::integral_constant<int, 16>{}); break;
+    case 32: body(std::integral_constant<int, 32>{}); break;
+    default: TORCH_CHECK(false, "variance_volume: 8, 16 or 32 channels (CasMVSNet's), got ", channels);
+  }
+}
+
+std::vector<int64_t> volume_shape(const at::Tensor& ref, const at::Tensor& hyp, bool depth_last) {
+  const int64_t B = ref.size(0), H = ref.size(1), W = ref.size(2), C = ref.size(3), D = hyp.size(1);
+  return depth_last ? std::vector<int64_t>{B, H, W, D, C} : std::vector<int64_t>{B, D, H, W, C};
+}
+
+at::Tensor variance_volume(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& rot,
+                           const at::Tensor& trans, const at::Tensor& hyp, bool depth_last) {
+  at::Tensor out = at::empty(volume_shape(ref, hyp, depth_last), ref.options());
+  AT_DISPATCH_FLOATING_TYPES(ref.scalar_type(), "variance_volume", [&] {
+    const Geometry<scalar_t> g = geometry<scalar_t>(ref, src, rot, trans, hyp, depth_last);
+    scalar_t* volume = out.data_ptr<scalar_t>();
+    with_channels(ref.size(3), [&](auto channels) {
+      at::parallel_for(0, g.B * g.H, 1, [&](int64_t begin, int64_t end) {
+        forward_rows<scalar_t, decltype(channels)::value>(g, volume, begin, end);
+      });
+    });
+  });
   return out;
+}
+
+std::tuple<at::Tensor, at::Tensor> variance_volume_backward(const at::Tensor& grad, const at::Tensor& ref,
+                                                            const at::Tensor& src, const at::Tensor& rot,
+                                                            const at::Tensor& trans, const at::Tensor& hyp,
+                                                            bool depth_last, bool need_ref, bool need_src) {
+  TORCH_CHECK(grad.is_contiguous() && grad.sizes() == at::IntArrayRef(volume_shape(ref, hyp, depth_last)) &&
+                  grad.scalar_type() == ref.scalar_type(),
+              "variance_volume_backward: grad must be contiguous, shaped and typed as the volume");
+  at::Tensor grad_ref = need_ref ? at::zeros_like(ref) : at::Tensor();
+  at::Tensor grad_src = need_src ? at::zeros_like(src) : at::Tensor();
+  AT_DISPATCH_FLOATING_TYPES(ref.scalar_type(), "variance_volume_backward", [&] {
+    const Geometry<scalar_t> g = geometry<scalar_t>(ref, src, rot, trans, hyp, depth_last);
+    const int64_t threads = at::get_num_threads();
+    // one gradient buffer per thread for the source views (taps of rows of different threads overlap)
+    std::vector<at::Tensor> buffers;
+    if (need_src) {
+      for (int64_t t = 0; t < threads; ++t) buffers.push_back(t == 0 ? grad_src : at::zeros_like(src));
+    }
+    scalar_t* ref_out = need_ref ? grad_ref.data_ptr<scalar_t>() : nullptr;
+    with_channels(ref.size(3), [&](auto channels) {
+      at::parallel_for(0, g.B * g.H, 1, [&](int64_t begin, int64_t end) {
+        scalar_t* src_out = need_src ? buffers[at::get_thread_num()].data_ptr<scalar_t>() : nullptr;
+        backward_rows<scalar_t, decltype(channels)::value>(g, grad.data_ptr<scalar_t>(), ref_out, src_out, begin,
+                                                           end);
+      });
+    });
+    for (int64_t t = 1; t < static_cast<int64_t>(buffers.size()); ++t) grad_src.add_(buffers[t]);  // thread order
+  });
+  return {grad_ref, grad_src};
 }
 
 }  // namespace
 
 TORCH_LIBRARY(sda_mvs, m) {
-  m.def("variance_volume(Tensor ref, Tensor src, Tensor rot, Tensor trans, Tensor hyp) -> Tensor");
+  m.def("variance_volume(Tensor ref, Tensor src, Tensor rot, Tensor trans, Tensor hyp, bool depth_last) -> Tensor");
+  m.def(
+      "variance_volume_backward(Tensor grad, Tensor ref, Tensor src, Tensor rot, Tensor trans, Tensor hyp, "
+      "bool depth_last, bool need_ref, bool need_src) -> (Tensor, Tensor)");
   m.impl("variance_volume", c10::DispatchKey::CPU, &variance_volume);
+  m.impl("variance_volume_backward", c10::DispatchKey::CPU, &variance_volume_backward);
 }
