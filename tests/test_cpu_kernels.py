@@ -144,7 +144,7 @@ def test_the_model_uses_the_kernel_on_the_cpu(casmvsnet_fixture, monkeypatch: py
     assert calls == [True] * 3 + [False] * 3  # depth_last
 
 
-def test_without_a_compiler_inference_warns_and_runs_the_eager_code(tmp_path) -> None:
+def test_without_a_compiler_the_volume_comes_from_the_eager_code_after_a_warning(tmp_path) -> None:
     """A machine where the build fails (here: no such C++ compiler) gets one warning naming the kernel,
     and the variance volume from the eager code."""
     script = (

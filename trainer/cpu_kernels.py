@@ -67,8 +67,8 @@ def kernel_loaded() -> bool:
         )
     except Exception as error:  # no compiler, no ninja, an unknown -march: the eager code still works
         warnings.warn(
-            f"the compiled CPU variance kernel ({SOURCE.name}) is not available, so inference runs the slower"
-            f" eager code: {type(error).__name__}: {str(error).strip().splitlines()[-1] if str(error) else ''}",
+            f"the compiled CPU variance kernel ({SOURCE.name}) is not available, so the cost volumes come from"
+            f" the slower eager code: {type(error).__name__}: {(str(error).strip().splitlines() or [''])[-1]}",
             stacklevel=2,
         )
         return False
@@ -92,13 +92,13 @@ class KernelVariance(torch.autograd.Function):
     nothing but the inputs is saved). No gradient for the geometry (as in CasMVSNet)."""
 
     @staticmethod
-    def forward(ctx, ref, src, rot, trans, hypotheses, depth_last: bool):  # noqa: ANN001, ANN205
+    def forward(ctx, ref, src, rot, trans, hypotheses, depth_last: bool) -> torch.Tensor:
         ctx.save_for_backward(ref, src, rot, trans, hypotheses)
         ctx.depth_last = depth_last
         return torch.ops.sda_mvs.variance_volume(ref, src, rot, trans, hypotheses, depth_last)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor):  # noqa: ANN205
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         ref, src, rot, trans, hypotheses = ctx.saved_tensors
         need_ref, need_src = ctx.needs_input_grad[:2]
         grad_ref, grad_src = torch.ops.sda_mvs.variance_volume_backward(
