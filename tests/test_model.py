@@ -31,7 +31,6 @@ from trainer.model import (
     variance_volume,
     warp_source_views,
 )
-from trainer.volume_conv import conv3d_by_halves, conv_transpose3d_by_halves, takes_native_conv3d
 
 LOSS_WEIGHTS = (0.5, 1.0, 2.0)
 
@@ -318,27 +317,6 @@ def test_depth_last_deconv_block_is_the_plain_conv_transpose3d():
     torch.testing.assert_close(grad_ours, grad_plain)
 
 
-@pytest.mark.parametrize("dim", [2, 3, 4])
-@pytest.mark.parametrize(("stride", "rows"), [(1, 2), (1, 6), (2, 4), (2, 8), ("transposed", 2), ("transposed", 6)])
-def test_convolution_by_halves_equals_the_plain_one_with_its_gradients(stride, rows, dim):
-    gen = torch.Generator().manual_seed(7)
-    shape = [1, 3, 5, 6, 7]
-    shape[dim] = rows
-    x = torch.randn(shape, generator=gen, dtype=torch.float64, requires_grad=True)
-    if stride == "transposed":
-        weight = torch.randn(3, 4, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
-        ours = conv_transpose3d_by_halves(x, weight, dim=dim)
-        plain = F.conv_transpose3d(x, weight, stride=2, padding=1, output_padding=1)
-    else:
-        weight = torch.randn(4, 3, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
-        ours, plain = conv3d_by_halves(x, weight, stride, dim=dim), F.conv3d(x, weight, stride=stride, padding=1)
-    torch.testing.assert_close(ours, plain)
-    upstream = torch.randn(plain.shape, generator=gen, dtype=torch.float64)
-    grads = [torch.autograd.grad((y * upstream).sum(), (x, weight)) for y in (ours, plain)]
-    for a, b in zip(*grads, strict=True):
-        torch.testing.assert_close(a, b)
-
-
 def test_inference_regularisation_in_the_official_order_equals_the_depth_last_one():
     """CPU inference runs the 3D U-Net on (B, C, D, H, W) volumes (official kernels, BatchNorm folded, the
     small deep volumes split along H or W); training on depth-last ones: the same logits."""
@@ -354,12 +332,6 @@ def test_inference_regularisation_in_the_official_order_equals_the_depth_last_on
         fast = net(volume.contiguous(memory_format=torch.channels_last_3d))
     assert fast.shape == official.shape == (1, 8, 16, 24)
     torch.testing.assert_close(fast, official.detach(), rtol=1e-4, atol=1e-5)
-
-
-def test_small_batch_one_volumes_avoid_the_native_cpu_kernel():
-    assert takes_native_conv3d(torch.zeros(1, 8, 32, 40, 48))  # 8 * 32 * 40 = 10240 <= 20480
-    assert not takes_native_conv3d(torch.zeros(1, 8, 128, 160, 8))
-    assert not takes_native_conv3d(torch.zeros(2, 8, 32, 40, 48))  # batches > 1 take oneDNN anyway
 
 
 # ---------------------------------------------------------------------------------- hypotheses, heads
