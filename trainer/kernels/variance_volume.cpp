@@ -41,126 +41,108 @@ struct Geometry {
   const scalar_t* hyp;
 };
 
-// The bilinear taps of every view for one row of the reference image at one depth: for pixel x and view n,
-// four pointers to C channel values (a zero vector outside the image) and four weights (0 outside).
+// rot @ (x, y, 1) of every pixel x of row y and every view: rotated (W, N, 3)
+template <typename scalar_t>
+void rotate_row(const Geometry<scalar_t>& g, int64_t b, int64_t y, scalar_t* __restrict__ rotated) {
+  const scalar_t fy = static_cast<scalar_t>(y);
+  for (int64_t x = 0; x < g.W; ++x) {
+    const scalar_t fx = static_cast<scalar_t>(x);
+    for (int64_t n = 0; n < g.N; ++n) {
+      const scalar_t* m = g.rot + (b * g.N + n) * 9;
+      for (int i = 0; i < 3; ++i) rotated[(x * g.N + n) * 3 + i] = m[3 * i] * fx + m[3 * i + 1] * fy + m[3 * i + 2];
+    }
+  }
+}
+
+// The source coordinates (ix, iy) (N, W) every pixel of a row samples at its hypothesis: homography_warp's
+// grid u / ((W - 1) / 2) - 1, unnormalised as grid_sample does, ((g + 1) / 2) * (W - 1). depth (W): the
+// row's hypotheses at one plane. A plain loop the compiler vectorises.
+template <typename scalar_t>
+void row_coordinates(const Geometry<scalar_t>& g, int64_t b, const scalar_t* __restrict__ rotated,
+                     const scalar_t* __restrict__ depth, scalar_t* __restrict__ ix, scalar_t* __restrict__ iy) {
+  const scalar_t half_w = static_cast<scalar_t>((g.W - 1) / 2.0), half_h = static_cast<scalar_t>((g.H - 1) / 2.0);
+  const scalar_t size_w = static_cast<scalar_t>(g.W - 1), size_h = static_cast<scalar_t>(g.H - 1);
+  for (int64_t n = 0; n < g.N; ++n) {
+    const scalar_t* t = g.trans + (b * g.N + n) * 3;
+    const scalar_t t0 = t[0], t1 = t[1], t2 = t[2];
+    for (int64_t x = 0; x < g.W; ++x) {
+      const scalar_t* r = rotated + (x * g.N + n) * 3;
+      const scalar_t px = r[0] * depth[x] + t0, py = r[1] * depth[x] + t1, pz = r[2] * depth[x] + t2;
+      ix[n * g.W + x] = ((px / pz / half_w - scalar_t(1) + scalar_t(1)) / scalar_t(2)) * size_w;
+      iy[n * g.W + x] = ((py / pz / half_h - scalar_t(1) + scalar_t(1)) / scalar_t(2)) * size_h;
+    }
+  }
+}
+
+// The four bilinear taps (nw, ne, sw, se) of every view at pixel x: pointers to C channel values (zeros:
+// a zero vector, for taps outside the image) and weights (0 outside); taps, weights (N, 4).
 template <typename scalar_t, int C>
-class RowSampler {
- public:
-  explicit RowSampler(const Geometry<scalar_t>& g)
-      : g_(g), rotated_(3 * g.N * g.W), depth_(g.W), ix_(g.N * g.W), iy_(g.N * g.W), zeros_(C, scalar_t(0)),
-        taps_(4 * g.N * g.W), weights_(4 * g.N * g.W) {}
-
-  // rot @ (x, y, 1) of every pixel of row y and every view, once per row
-  void start_row(int64_t b, int64_t y) {
-    b_ = b;
-    y_ = y;
-    const scalar_t fy = static_cast<scalar_t>(y);
-    for (int64_t x = 0; x < g_.W; ++x) {
-      const scalar_t fx = static_cast<scalar_t>(x);
-      for (int64_t n = 0; n < g_.N; ++n) {
-        const scalar_t* m = g_.rot + (b * g_.N + n) * 9;
-        for (int i = 0; i < 3; ++i) rotated_[(x * g_.N + n) * 3 + i] = m[3 * i] * fx + m[3 * i + 1] * fy + m[3 * i + 2];
-      }
-    }
-  }
-
-  void sample_depth(int64_t d) {
-    const scalar_t* hyp = g_.hyp + b_ * g_.hyp_stride[0] + d * g_.hyp_stride[1] + y_ * g_.hyp_stride[2];
-    for (int64_t x = 0; x < g_.W; ++x) depth_[x] = hyp[x * g_.hyp_stride[3]];
-    coordinates();
-    const scalar_t size_w = static_cast<scalar_t>(g_.W - 1), size_h = static_cast<scalar_t>(g_.H - 1);
-    for (int64_t x = 0; x < g_.W; ++x) {
-      for (int64_t n = 0; n < g_.N; ++n) {
-        const scalar_t u = ix_[n * g_.W + x], v = iy_[n * g_.W + x];
-        const scalar_t x0 = std::floor(u), y0 = std::floor(v);
-        const bool finite = std::isfinite(x0) && std::isfinite(y0);
-        const scalar_t wx1 = u - x0, wx0 = (x0 + 1) - u, wy1 = v - y0, wy0 = (y0 + 1) - v;
-        const scalar_t tap_weight[4] = {wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1};  // nw, ne, sw, se
-        const scalar_t* base = g_.src + (b_ * g_.N + n) * g_.H * g_.W * C;
-        const int64_t slot = 4 * (x * g_.N + n);
-        for (int k = 0; k < 4; ++k) {
-          const scalar_t tx = x0 + static_cast<scalar_t>(k & 1), ty = y0 + static_cast<scalar_t>(k >> 1);
-          const bool inside = finite && tx >= 0 && tx <= size_w && ty >= 0 && ty <= size_h;
-          taps_[slot + k] =
-              inside ? base + (static_cast<int64_t>(ty) * g_.W + static_cast<int64_t>(tx)) * C : zeros_.data();
-          weights_[slot + k] = inside ? tap_weight[k] : scalar_t(0);
-        }
-      }
-    }
-  }
-
-  // view n's sample at pixel x (C values) into value
-  void value(int64_t x, int64_t n, scalar_t* __restrict__ value) const {
-    const int64_t slot = 4 * (x * g_.N + n);
-    const scalar_t* __restrict__ nw = taps_[slot];
-    const scalar_t* __restrict__ ne = taps_[slot + 1];
-    const scalar_t* __restrict__ sw = taps_[slot + 2];
-    const scalar_t* __restrict__ se = taps_[slot + 3];
-    const scalar_t w0 = weights_[slot], w1 = weights_[slot + 1], w2 = weights_[slot + 2], w3 = weights_[slot + 3];
-    for (int c = 0; c < C; ++c) value[c] = nw[c] * w0 + ne[c] * w1 + sw[c] * w2 + se[c] * w3;
-  }
-
-  // grad (C values) of view n's sample at pixel x, added to its taps in grad_src (the layout of src)
-  void scatter(int64_t x, int64_t n, const scalar_t* __restrict__ grad, scalar_t* grad_src) const {
-    const int64_t slot = 4 * (x * g_.N + n);
+void pixel_taps(const Geometry<scalar_t>& g, int64_t b, const scalar_t* ix, const scalar_t* iy, int64_t x,
+                const scalar_t* zeros, const scalar_t** taps, scalar_t* weights) {
+  const scalar_t size_w = static_cast<scalar_t>(g.W - 1), size_h = static_cast<scalar_t>(g.H - 1);
+  for (int64_t n = 0; n < g.N; ++n) {
+    const scalar_t u = ix[n * g.W + x], v = iy[n * g.W + x];
+    const scalar_t x0 = std::floor(u), y0 = std::floor(v);
+    const bool finite = std::isfinite(x0) && std::isfinite(y0);
+    const scalar_t wx1 = u - x0, wx0 = (x0 + 1) - u, wy1 = v - y0, wy0 = (y0 + 1) - v;
+    const scalar_t tap_weight[4] = {wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1};
+    const scalar_t* base = g.src + (b * g.N + n) * g.H * g.W * C;
     for (int k = 0; k < 4; ++k) {
-      if (taps_[slot + k] == zeros_.data()) continue;
-      scalar_t* __restrict__ target = grad_src + (taps_[slot + k] - g_.src);
-      const scalar_t weight = weights_[slot + k];
-      for (int c = 0; c < C; ++c) target[c] += weight * grad[c];
+      const scalar_t tx = x0 + static_cast<scalar_t>(k & 1), ty = y0 + static_cast<scalar_t>(k >> 1);
+      const bool inside = finite && tx >= 0 && tx <= size_w && ty >= 0 && ty <= size_h;
+      taps[4 * n + k] = inside ? base + (static_cast<int64_t>(ty) * g.W + static_cast<int64_t>(tx)) * C : zeros;
+      weights[4 * n + k] = inside ? tap_weight[k] : scalar_t(0);
     }
   }
+}
 
- private:
-  // homography_warp's grid u / ((W - 1) / 2) - 1, unnormalised as grid_sample does: ((g + 1) / 2) * (W - 1);
-  // a plain loop over the row that the compiler vectorises
-  void coordinates() {
-    const scalar_t half_w = static_cast<scalar_t>((g_.W - 1) / 2.0), half_h = static_cast<scalar_t>((g_.H - 1) / 2.0);
-    const scalar_t size_w = static_cast<scalar_t>(g_.W - 1), size_h = static_cast<scalar_t>(g_.H - 1);
-    for (int64_t n = 0; n < g_.N; ++n) {
-      const scalar_t* t = g_.trans + (b_ * g_.N + n) * 3;
-      const scalar_t t0 = t[0], t1 = t[1], t2 = t[2];
-      scalar_t* __restrict__ out_x = ix_.data() + n * g_.W;
-      scalar_t* __restrict__ out_y = iy_.data() + n * g_.W;
-      const scalar_t* __restrict__ depth = depth_.data();
-      for (int64_t x = 0; x < g_.W; ++x) {
-        const scalar_t* r = rotated_.data() + (x * g_.N + n) * 3;
-        const scalar_t px = r[0] * depth[x] + t0, py = r[1] * depth[x] + t1, pz = r[2] * depth[x] + t2;
-        out_x[x] = ((px / pz / half_w - 1 + 1) / 2) * size_w;
-        out_y[x] = ((py / pz / half_h - 1 + 1) / 2) * size_h;
-      }
-    }
+// Per-thread scratch of a row: its rotated pixels, one plane's hypotheses and coordinates, one pixel's taps.
+template <typename scalar_t, int C>
+struct RowScratch {
+  explicit RowScratch(const Geometry<scalar_t>& g)
+      : rotated(3 * g.N * g.W), depth(g.W), ix(g.N * g.W), iy(g.N * g.W), taps(4 * g.N), weights(4 * g.N) {}
+
+  void plane(const Geometry<scalar_t>& g, int64_t b, int64_t y, int64_t d) {
+    const scalar_t* hyp = g.hyp + b * g.hyp_stride[0] + d * g.hyp_stride[1] + y * g.hyp_stride[2];
+    for (int64_t x = 0; x < g.W; ++x) depth[x] = hyp[x * g.hyp_stride[3]];
+    row_coordinates(g, b, rotated.data(), depth.data(), ix.data(), iy.data());
   }
 
-  const Geometry<scalar_t>& g_;
-  int64_t b_ = 0, y_ = 0;
-  std::vector<scalar_t> rotated_, depth_, ix_, iy_, zeros_;
-  std::vector<const scalar_t*> taps_;
-  std::vector<scalar_t> weights_;
+  std::vector<scalar_t> rotated, depth, ix, iy;
+  std::vector<const scalar_t*> taps;
+  std::vector<scalar_t> weights;
+  scalar_t zeros[C] = {};
 };
 
 template <typename scalar_t, int C>
 void forward_rows(const Geometry<scalar_t>& g, scalar_t* volume, int64_t begin, int64_t end) {
   const scalar_t views = static_cast<scalar_t>(g.N + 1);
   const scalar_t neg_inv_views = -1 / views;
-  RowSampler<scalar_t, C> sampler(g);
-  scalar_t sum[C], sq[C], value[C];
-  for (int64_t row = begin; row < end; ++row) {
-    const int64_t b = row / g.H, y = row % g.H;
-    sampler.start_row(b, y);
-    for (int64_t d = 0; d < g.D; ++d) {  // depth by depth: neighbouring pixels read neighbouring taps
-      sampler.sample_depth(d);
+  RowScratch<scalar_t, C> row(g);
+  for (int64_t r_index = begin; r_index < end; ++r_index) {
+    const int64_t b = r_index / g.H, y = r_index % g.H;
+    rotate_row(g, b, y, row.rotated.data());
+    for (int64_t d = 0; d < g.D; ++d) {  // plane by plane: neighbouring pixels read neighbouring taps
+      row.plane(g, b, y, d);
       for (int64_t x = 0; x < g.W; ++x) {
+        pixel_taps<scalar_t, C>(g, b, row.ix.data(), row.iy.data(), x, row.zeros, row.taps.data(), row.weights.data());
         const scalar_t* r = g.ref + ((b * g.H + y) * g.W + x) * C;
+        scalar_t sum[C], sq[C];
         for (int c = 0; c < C; ++c) {
           sum[c] = r[c];
           sq[c] = r[c] * r[c];
         }
         for (int64_t n = 0; n < g.N; ++n) {
-          sampler.value(x, n, value);
+          const scalar_t* __restrict__ nw = row.taps[4 * n];
+          const scalar_t* __restrict__ ne = row.taps[4 * n + 1];
+          const scalar_t* __restrict__ sw = row.taps[4 * n + 2];
+          const scalar_t* __restrict__ se = row.taps[4 * n + 3];
+          const scalar_t w0 = row.weights[4 * n], w1 = row.weights[4 * n + 1], w2 = row.weights[4 * n + 2];
+          const scalar_t w3 = row.weights[4 * n + 3];
           for (int c = 0; c < C; ++c) {
-            sum[c] += value[c];
-            sq[c] += value[c] * value[c];
+            const scalar_t value = nw[c] * w0 + ne[c] * w1 + sw[c] * w2 + se[c] * w3;
+            sum[c] += value;
+            sq[c] += value * value;
           }
         }
         scalar_t* out = volume + b * g.vol_stride[0] + d * g.vol_stride[1] + y * g.vol_stride[2] + x * g.vol_stride[3];
@@ -175,34 +157,49 @@ void backward_rows(const Geometry<scalar_t>& g, const scalar_t* grad, scalar_t* 
                    int64_t begin, int64_t end) {
   const scalar_t views = static_cast<scalar_t>(g.N + 1);
   const scalar_t scale = 2 / views;
-  RowSampler<scalar_t, C> sampler(g);
+  RowScratch<scalar_t, C> row(g);
   std::vector<scalar_t> values(g.N * C);
-  scalar_t mean[C], scaled[C], part[C];
-  for (int64_t row = begin; row < end; ++row) {
-    const int64_t b = row / g.H, y = row % g.H;
-    sampler.start_row(b, y);
+  for (int64_t r_index = begin; r_index < end; ++r_index) {
+    const int64_t b = r_index / g.H, y = r_index % g.H;
+    rotate_row(g, b, y, row.rotated.data());
     for (int64_t d = 0; d < g.D; ++d) {
-      sampler.sample_depth(d);
+      row.plane(g, b, y, d);
       for (int64_t x = 0; x < g.W; ++x) {
+        pixel_taps<scalar_t, C>(g, b, row.ix.data(), row.iy.data(), x, row.zeros, row.taps.data(), row.weights.data());
         const scalar_t* r = g.ref + ((b * g.H + y) * g.W + x) * C;
         const scalar_t* up = grad + b * g.vol_stride[0] + d * g.vol_stride[1] + y * g.vol_stride[2] + x * g.vol_stride[3];
+        scalar_t mean[C], scaled[C];
         for (int c = 0; c < C; ++c) mean[c] = r[c];
-        for (int64_t n = 0; n < g.N; ++n) {
-          sampler.value(x, n, values.data() + n * C);
-          for (int c = 0; c < C; ++c) mean[c] += values[n * C + c];
+        for (int64_t n = 0; n < g.N; ++n) {  // the views' samples, as in the forward
+          const scalar_t* __restrict__ nw = row.taps[4 * n];
+          const scalar_t* __restrict__ ne = row.taps[4 * n + 1];
+          const scalar_t* __restrict__ sw = row.taps[4 * n + 2];
+          const scalar_t* __restrict__ se = row.taps[4 * n + 3];
+          const scalar_t w0 = row.weights[4 * n], w1 = row.weights[4 * n + 1], w2 = row.weights[4 * n + 2];
+          const scalar_t w3 = row.weights[4 * n + 3];
+          scalar_t* __restrict__ value = values.data() + n * C;
+          for (int c = 0; c < C; ++c) {
+            value[c] = nw[c] * w0 + ne[c] * w1 + sw[c] * w2 + se[c] * w3;
+            mean[c] += value[c];
+          }
         }
         for (int c = 0; c < C; ++c) {
           mean[c] /= views;
           scaled[c] = up[c] * scale;
         }
         if (grad_ref != nullptr) {
-          scalar_t* gr = grad_ref + ((b * g.H + y) * g.W + x) * C;
+          scalar_t* __restrict__ gr = grad_ref + ((b * g.H + y) * g.W + x) * C;
           for (int c = 0; c < C; ++c) gr[c] += (r[c] - mean[c]) * scaled[c];
         }
-        if (grad_src != nullptr) {
-          for (int64_t n = 0; n < g.N; ++n) {
-            for (int c = 0; c < C; ++c) part[c] = (values[n * C + c] - mean[c]) * scaled[c];
-            sampler.scatter(x, n, part, grad_src);
+        if (grad_src == nullptr) continue;
+        for (int64_t n = 0; n < g.N; ++n) {  // d var / d view = 2 (view - mean) / V, to the view's four taps
+          scalar_t part[C];
+          for (int c = 0; c < C; ++c) part[c] = (values[n * C + c] - mean[c]) * scaled[c];
+          for (int k = 0; k < 4; ++k) {
+            if (row.weights[4 * n + k] == scalar_t(0)) continue;  // outside the image (or a zero weight)
+            scalar_t* __restrict__ target = grad_src + (row.taps[4 * n + k] - g.src);
+            const scalar_t weight = row.weights[4 * n + k];
+            for (int c = 0; c < C; ++c) target[c] += weight * part[c];
           }
         }
       }
