@@ -96,6 +96,18 @@ void pixel_taps(const Geometry<scalar_t>& g, int64_t b, const scalar_t* ix, cons
   }
 }
 
+// View n's bilinear sample at the pixel whose taps pixel_taps wrote: C values into value.
+template <typename scalar_t, int C>
+inline void view_sample(const scalar_t* const* taps, const scalar_t* weights, int64_t n,
+                        scalar_t* __restrict__ value) {
+  const scalar_t* __restrict__ nw = taps[4 * n];
+  const scalar_t* __restrict__ ne = taps[4 * n + 1];
+  const scalar_t* __restrict__ sw = taps[4 * n + 2];
+  const scalar_t* __restrict__ se = taps[4 * n + 3];
+  const scalar_t w0 = weights[4 * n], w1 = weights[4 * n + 1], w2 = weights[4 * n + 2], w3 = weights[4 * n + 3];
+  for (int c = 0; c < C; ++c) value[c] = nw[c] * w0 + ne[c] * w1 + sw[c] * w2 + se[c] * w3;
+}
+
 // Per-thread scratch of a row: its rotated pixels, one plane's hypotheses and coordinates, one pixel's taps.
 template <typename scalar_t, int C>
 struct RowScratch {
@@ -133,16 +145,11 @@ void forward_rows(const Geometry<scalar_t>& g, scalar_t* volume, int64_t begin, 
           sq[c] = r[c] * r[c];
         }
         for (int64_t n = 0; n < g.N; ++n) {
-          const scalar_t* __restrict__ nw = row.taps[4 * n];
-          const scalar_t* __restrict__ ne = row.taps[4 * n + 1];
-          const scalar_t* __restrict__ sw = row.taps[4 * n + 2];
-          const scalar_t* __restrict__ se = row.taps[4 * n + 3];
-          const scalar_t w0 = row.weights[4 * n], w1 = row.weights[4 * n + 1], w2 = row.weights[4 * n + 2];
-          const scalar_t w3 = row.weights[4 * n + 3];
+          scalar_t value[C];
+          view_sample<scalar_t, C>(row.taps.data(), row.weights.data(), n, value);
           for (int c = 0; c < C; ++c) {
-            const scalar_t value = nw[c] * w0 + ne[c] * w1 + sw[c] * w2 + se[c] * w3;
-            sum[c] += value;
-            sq[c] += value * value;
+            sum[c] += value[c];
+            sq[c] += value[c] * value[c];
           }
         }
         scalar_t* out = volume + b * g.vol_stride[0] + d * g.vol_stride[1] + y * g.vol_stride[2] + x * g.vol_stride[3];
@@ -171,17 +178,9 @@ void backward_rows(const Geometry<scalar_t>& g, const scalar_t* grad, scalar_t* 
         scalar_t mean[C], scaled[C];
         for (int c = 0; c < C; ++c) mean[c] = r[c];
         for (int64_t n = 0; n < g.N; ++n) {  // the views' samples, as in the forward
-          const scalar_t* __restrict__ nw = row.taps[4 * n];
-          const scalar_t* __restrict__ ne = row.taps[4 * n + 1];
-          const scalar_t* __restrict__ sw = row.taps[4 * n + 2];
-          const scalar_t* __restrict__ se = row.taps[4 * n + 3];
-          const scalar_t w0 = row.weights[4 * n], w1 = row.weights[4 * n + 1], w2 = row.weights[4 * n + 2];
-          const scalar_t w3 = row.weights[4 * n + 3];
-          scalar_t* __restrict__ value = values.data() + n * C;
-          for (int c = 0; c < C; ++c) {
-            value[c] = nw[c] * w0 + ne[c] * w1 + sw[c] * w2 + se[c] * w3;
-            mean[c] += value[c];
-          }
+          scalar_t* value = values.data() + n * C;
+          view_sample<scalar_t, C>(row.taps.data(), row.weights.data(), n, value);
+          for (int c = 0; c < C; ++c) mean[c] += value[c];
         }
         for (int c = 0; c < C; ++c) {
           mean[c] /= views;
