@@ -4,6 +4,7 @@ against independent computations (stacked variance, per-pixel loops, plain conv3
 from __future__ import annotations
 
 import ast
+from collections.abc import Iterator
 
 import pytest
 import torch
@@ -217,14 +218,26 @@ def test_inference_features_are_channels_last_and_equal_the_official_layout():
         torch.testing.assert_close(ours, reference.detach(), rtol=1e-5, atol=1e-6)
 
 
-@pytest.fixture(params=["kernel", "eager"])
-def variance_code(request, monkeypatch):
-    """Runs a test with trainer.cpu_kernels' compiled kernel, then with the eager code (the kernel off)."""
-    if request.param == "eager":
+def use_variance_kernel(monkeypatch: pytest.MonkeyPatch, on: bool) -> Iterator[None]:
+    """trainer.cpu_kernels' compiled kernel on or off (``SDA_MVS_CPU_KERNELS``) for one test; afterwards
+    the switch is read again, from the environment as it was."""
+    if not on:
         monkeypatch.setenv(cpu_kernels.ENV_SWITCH, "0")
     cpu_kernels.kernel_loaded.cache_clear()
-    yield request.param
-    cpu_kernels.kernel_loaded.cache_clear()  # the switch is read again, as the environment was
+    yield
+    cpu_kernels.kernel_loaded.cache_clear()
+
+
+@pytest.fixture(params=["kernel", "eager"])
+def variance_code(request, monkeypatch):
+    """Runs a test with the compiled kernel, then with the eager code (the kernel off)."""
+    yield from use_variance_kernel(monkeypatch, request.param == "kernel")
+
+
+@pytest.fixture
+def eager_variance(monkeypatch):
+    """The eager variance code (CUDA's, or a CPU's without the kernel)."""
+    yield from use_variance_kernel(monkeypatch, False)
 
 
 def test_variance_volume_equals_the_stacked_variance_with_its_gradients(variance_code):
@@ -251,9 +264,7 @@ def test_variance_volume_equals_the_stacked_variance_with_its_gradients(variance
         torch.testing.assert_close(ours, reference, rtol=1e-4, atol=1e-5)
 
 
-def test_inference_variance_by_depth_chunks_equals_the_whole_volume(monkeypatch):
-    monkeypatch.setenv(cpu_kernels.ENV_SWITCH, "0")  # the eager code (CUDA's, or without the kernel)
-    cpu_kernels.kernel_loaded.cache_clear()
+def test_inference_variance_by_depth_chunks_equals_the_whole_volume(eager_variance, monkeypatch):
     gen = torch.Generator().manual_seed(4)
     feats, projs, hypotheses = small_views(gen)
     with torch.no_grad():
@@ -262,7 +273,6 @@ def test_inference_variance_by_depth_chunks_equals_the_whole_volume(monkeypatch)
         elements = 3 * b * (len(feats) - 1) * c * h * w
         monkeypatch.setattr(model_module, "INFERENCE_CHUNK_ELEMENTS", elements)  # chunks of 3 depths
         chunked = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
-    cpu_kernels.kernel_loaded.cache_clear()
     assert hypotheses.shape[1] % 3 != 0  # a last, shorter chunk too
     assert chunked.is_contiguous(memory_format=torch.channels_last_3d)
     torch.testing.assert_close(chunked, whole, rtol=0, atol=0)

@@ -48,7 +48,7 @@ Speed (same arithmetic as the official model, other memory layouts)
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import torch
@@ -137,6 +137,20 @@ def folded_batch_norm(
     return weight * scale.to(weight.dtype).view(shape), bn.bias - bn.running_mean * scale
 
 
+Convolution = Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None], torch.Tensor]  # (x, weight, bias)
+
+
+def conv_bn_relu(
+    conv: Convolution, x: torch.Tensor, weight: torch.Tensor, bn: nn.BatchNorm2d | nn.BatchNorm3d, out_dim: int = 0
+) -> torch.Tensor:
+    """ReLU(bn(conv(x, weight))) for a bias-free convolution: BatchNorm folded into the kernel and bias in
+    inference (:func:`folded_batch_norm`), else BatchNorm as it is, then an in-place ReLU."""
+    folded = folded_batch_norm(weight, bn, out_dim)
+    if folded is None:
+        return F.relu(bn(conv(x, weight, None)), inplace=True)
+    return conv(x, *folded).relu_()
+
+
 class ConvBnReLU2d(nn.Module):
     """Conv2d (no bias) + BatchNorm2d + ReLU; the official ``Conv2d`` block (attributes ``conv``, ``bn``)."""
 
@@ -146,10 +160,8 @@ class ConvBnReLU2d(nn.Module):
         self.bn = BatchNorm2d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        folded = folded_batch_norm(self.conv.weight, self.bn)
-        if folded is None:
-            return F.relu(self.bn(self.conv(x)), inplace=True)
-        return F.conv2d(x, *folded, self.conv.stride, self.conv.padding).relu_()
+        conv = self.conv
+        return conv_bn_relu(lambda v, w, b: F.conv2d(v, w, b, conv.stride, conv.padding), x, conv.weight, self.bn)
 
 
 class ConvBnReLU3d(nn.Module):
@@ -161,10 +173,8 @@ class ConvBnReLU3d(nn.Module):
         self.bn = BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        folded = folded_batch_norm(self.conv.weight, self.bn)
-        if folded is None:
-            return F.relu(self.bn(conv3d_volume(x, self.conv.weight, self.conv.stride[0])), inplace=True)
-        return conv3d_volume(x, folded[0], self.conv.stride[0], folded[1]).relu_()
+        stride = self.conv.stride[0]
+        return conv_bn_relu(lambda v, w, b: conv3d_volume(v, w, stride, b), x, self.conv.weight, self.bn)
 
 
 class DeconvBnReLU3d(nn.Module):
@@ -177,10 +187,7 @@ class DeconvBnReLU3d(nn.Module):
         self.bn = BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        folded = folded_batch_norm(self.conv.weight, self.bn, out_dim=1)
-        if folded is None:
-            return F.relu(self.bn(conv_transpose3d_volume(x, self.conv.weight)), inplace=True)
-        return conv_transpose3d_volume(x, *folded).relu_()
+        return conv_bn_relu(conv_transpose3d_volume, x, self.conv.weight, self.bn, out_dim=1)
 
 
 # ------------------------------------------------------------------------------------------ feature net
@@ -380,15 +387,14 @@ def variance_volume(
     """
     dtype = volume_dtype(ref_feature.dtype)
     projections = torch.stack(src_projs, 1)
+    features = torch.stack([f.to(dtype) for f in src_features], 1)  # (B, N, C, h, w)
     if cpu_kernels.kernel_applies(ref_feature, dtype):
-        sources = torch.stack([f.to(dtype) for f in src_features], 1)
         depth_last = volumes_depth_last(ref_feature)
         return cpu_kernels.variance_volume(
-            ref_feature.to(dtype), sources, projections, ref_proj, hypotheses, depth_last
+            ref_feature.to(dtype), features, projections, ref_proj, hypotheses, depth_last
         )
     ref_feature = ref_feature.contiguous()  # the layout of the warped volumes it is combined with
-    # (B, N, C, h, w) in grid_sample's layout (common.geometry.sampling_layout), made once for every chunk
-    features = torch.stack([f.to(dtype) for f in src_features], 1)
+    # in grid_sample's layout (common.geometry.sampling_layout), made once for every chunk
     features = sampling_layout(features.flatten(0, 1)).unflatten(0, features.shape[:2])
     if torch.is_grad_enabled():
         return VarianceVolume.apply(ref_feature, warp_source_views(features, projections, ref_proj, hypotheses))
