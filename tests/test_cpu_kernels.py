@@ -1,12 +1,14 @@
 """The compiled CPU variance kernel (trainer.cpu_kernels): against a float64 warp and torch.var, its gradients
 by gradcheck and against the float32 eager path (values too), determinism, its edge cases, its use by the
-model, and the fall-back when it cannot be built."""
+model, the fall-back when it cannot be built, and a build killed midway."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -167,3 +169,28 @@ def test_without_a_compiler_the_volume_comes_from_the_eager_code_after_a_warning
     loaded, shape, largest = first.split(" ", 1)[0], first.split(" ", 1)[1].rsplit(" ", 1)[0], first.rsplit(" ")[-1]
     assert (loaded, shape) == ("False", "(1, 8, 4, 8, 8)") and float(largest) < 1e-6  # identical views: 0
     assert "variance_volume.cpp" in messages and "eager code" in messages
+
+
+def test_a_build_killed_midway_blocks_no_later_process(tmp_path) -> None:
+    """A process SIGKILLed while it builds the kernel leaves torch's lock file in its build folder (which made
+    every later process wait for ever on it, CI included); the next process builds, loads and publishes the
+    kernel all the same, and the one after loads the published library without building."""
+    env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(tmp_path / "ext")}
+    env.pop(cpu_kernels.ENV_SWITCH, None)
+    command = [sys.executable, "-c", "from trainer import cpu_kernels as k; print(k.kernel_loaded(), k.library_path())"]
+    folder = tmp_path / "ext" / f"py{sys.version_info.major}{sys.version_info.minor}_cpu" / "sda_mvs_cpu_kernels"
+    first = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list(folder.glob(".build-*/lock")):  # torch holds its lock: the compiler runs
+        assert first.poll() is None and time.monotonic() < deadline, "the first build ended before it was killed"
+        time.sleep(0.02)
+    first.kill()
+    first.wait()
+    assert list(folder.glob(".build-*/lock")) and not list(folder.glob("*.so"))  # what the killed build left
+
+    second = subprocess.run(command, env=env, capture_output=True, text=True, check=True, timeout=300)
+    loaded, library = second.stdout.split()
+    assert loaded == "True" and Path(library).parent == folder and Path(library).is_file()
+    inode = Path(library).stat().st_ino
+    third = subprocess.run(command, env=env, capture_output=True, text=True, check=True, timeout=60)
+    assert third.stdout.split() == ["True", library] and Path(library).stat().st_ino == inode  # not rebuilt

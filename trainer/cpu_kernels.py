@@ -10,10 +10,12 @@ view's gradient to its four taps. No warped volume is stored. Float32 (and float
 32 channels (CasMVSNet's); float round-off apart the eager values and gradients.
 
 Built on first use with torch.utils.cpp_extension (needs a C++ compiler and ninja; about 15 s), optimised
-for the CPU it runs on (``-march=native``; the build folder is named after the source, the CPU's identity
-and the torch version, so a shared home on mixed machines keeps one build per kind), threads from torch's pool
-(``torch.set_num_threads``), ``-ffp-contract=off`` so that the coordinates are rounded as in PyTorch. The
-backward's source gradients go to one buffer per thread, summed in thread order: deterministic for a thread
+for the CPU it runs on (``-march=native``; the library is named after the source, the CPU's identity and the
+torch version, so a shared home on mixed machines keeps one build per kind), threads from torch's pool
+(``torch.set_num_threads``), ``-ffp-contract=off`` so that the coordinates are rounded as in PyTorch. Each
+build runs in a fresh folder of its own and publishes the library by an atomic rename, so a process killed
+while it builds (a SIGKILL leaves torch's ``lock`` file behind, on which every later ``load`` of that folder
+would wait for ever) blocks nobody: the next process builds again. The backward's source gradients go to one buffer per thread, summed in thread order: deterministic for a thread
 count. Where the build fails the eager code runs, with one warning naming the cause. ``SDA_MVS_CPU_KERNELS=0``
 turns the kernel off (for comparisons).
 """
@@ -24,6 +26,10 @@ import functools
 import hashlib
 import os
 import platform
+import shutil
+import sys
+import tempfile
+import time
 import warnings
 from pathlib import Path
 
@@ -34,13 +40,14 @@ from common.geometry import full_precision
 SOURCE = Path(__file__).with_name("kernels") / "variance_volume.cpp"
 ENV_SWITCH = "SDA_MVS_CPU_KERNELS"
 CHANNELS = (8, 16, 32)
+CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fopenmp")
 
 
 def build_identity() -> str:
-    """A short hash of what a build depends on: the kernel's source, the torch version and, for
+    """A short hash of what a build depends on: the kernel's source, its flags, the torch version and, for
     ``-march=native``, the machine and the CPU's model and feature flags (Linux: /proc/cpuinfo). Builds of
     other sources (another checkout) or CPUs keep folders of their own."""
-    parts = [SOURCE.read_text(), platform.machine(), platform.processor(), torch.__version__]
+    parts = [SOURCE.read_text(), *CFLAGS, platform.machine(), platform.processor(), torch.__version__]
     cpuinfo = Path("/proc/cpuinfo")
     if cpuinfo.is_file():
         lines = cpuinfo.read_text(errors="replace").splitlines()
@@ -48,23 +55,51 @@ def build_identity() -> str:
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:12]
 
 
-@functools.cache
-def kernel_loaded() -> bool:
-    """Whether ``torch.ops.sda_mvs.variance_volume`` is usable in this process: builds (or finds the build
-    of) the kernel once; False when ``SDA_MVS_CPU_KERNELS=0`` or the build fails (with a warning)."""
-    if os.environ.get(ENV_SWITCH, "1") == "0":
-        return False
-    try:
-        from torch.utils.cpp_extension import load
+def library_path() -> Path:
+    """Where the built kernel is published: ``$TORCH_EXTENSIONS_DIR`` (by default torch's
+    ``~/.cache/torch_extensions``) / ``py<major><minor>_cpu/sda_mvs_cpu_kernels/<name>.so``."""
+    from torch.utils.cpp_extension import get_default_build_root
 
+    root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root())
+    version = f"py{sys.version_info.major}{sys.version_info.minor}_cpu"
+    return root / version / "sda_mvs_cpu_kernels" / f"sda_mvs_cpu_kernels_{build_identity()}.so"
+
+
+def build_and_load(library: Path) -> None:
+    """Compiles the kernel in a fresh folder beside ``library``, loads it and publishes it there by an atomic
+    rename; first removes build folders that killed builds left behind (older than an hour)."""
+    from torch.utils.cpp_extension import load
+
+    library.parent.mkdir(parents=True, exist_ok=True)
+    for leftover in library.parent.glob(".build-*"):
+        if time.time() - leftover.stat().st_mtime > 3600:
+            shutil.rmtree(leftover, ignore_errors=True)
+    with tempfile.TemporaryDirectory(prefix=".build-", dir=library.parent) as build_dir:
         load(
-            name=f"sda_mvs_cpu_kernels_{build_identity()}",
+            name=library.stem,
             sources=[str(SOURCE)],
-            extra_cflags=["-O3", "-march=native", "-ffp-contract=off", "-fopenmp"],
+            extra_cflags=list(CFLAGS),
             extra_ldflags=["-fopenmp"],
+            build_directory=build_dir,
             is_python_module=False,
             verbose=False,
         )
+        os.replace(Path(build_dir) / library.name, library)  # loaded already; the mapping outlives the rename
+
+
+@functools.cache
+def kernel_loaded() -> bool:
+    """Whether ``torch.ops.sda_mvs.variance_volume`` is usable in this process: loads the published build of
+    the kernel, or builds it first (once per process); False when ``SDA_MVS_CPU_KERNELS=0`` or the build
+    fails (with a warning)."""
+    if os.environ.get(ENV_SWITCH, "1") == "0":
+        return False
+    try:
+        library = library_path()
+        if library.is_file():
+            torch.ops.load_library(str(library))
+        else:
+            build_and_load(library)
     except Exception as error:  # no compiler, no ninja, an unknown -march: the eager code still works
         warnings.warn(
             f"the compiled CPU variance kernel ({SOURCE.name}) is not available, so the cost volumes come from"
