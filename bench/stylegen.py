@@ -37,7 +37,8 @@ from common.options import parse_size
 from common.splits import make_split, write_split
 from common.synth.config import config_for
 from common.synth.generate import generate
-from stylegen.decoder import new_decoder, save_autoencoder
+from stylegen.autoencoder import save_autoencoder
+from stylegen.decoder import new_decoder
 from stylegen.options import parse_levels
 from stylegen.render import RenderInputs, RenderOptions
 from stylegen.render_run import run_render

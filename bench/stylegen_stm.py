@@ -20,7 +20,8 @@ from collections.abc import Callable
 import torch
 
 from bench.timing import timed
-from stylegen.decoder import Decoder, load_autoencoder, new_decoder
+from stylegen.autoencoder import load_autoencoder
+from stylegen.decoder import Decoder, new_decoder
 from stylegen.vgg import RGB_LEVEL, Encoder, random_encoder
 from stylegen.wct import DEFAULT_CONTENT_REG, style_taps, stylize, transfer
 

@@ -27,15 +27,8 @@ from common.json_values import canonical_json, same_json
 from common.options import bounded, check_bounds, select_device
 from common.outputs import lock_output_file
 from common.seeding import derive_seed, seeded_rng
-from stylegen.decoder import (
-    ENCODER_POOLING,
-    DecoderKind,
-    check_decoder_kind,
-    crop_sampler,
-    load_autoencoder,
-    reconstruction_psnr,
-    save_autoencoder,
-)
+from stylegen.autoencoder import load_autoencoder, save_autoencoder
+from stylegen.decoder import ENCODER_POOLING, DecoderKind, check_decoder_kind, crop_sampler, reconstruction_psnr
 from stylegen.decoder import train_decoders as run_decoder_training
 from stylegen.options import (
     PURPOSE_CROPS,

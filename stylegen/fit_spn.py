@@ -41,7 +41,8 @@ from common.json_values import same_json
 from common.options import bounded, check_bounds, select_device
 from common.seeding import derive_seed, seeded_rng
 from common.units import unit_id
-from stylegen.decoder import Decoder, content_skips, load_autoencoder
+from stylegen.autoencoder import load_autoencoder
+from stylegen.decoder import Decoder, content_skips
 from stylegen.options import (
     PURPOSE_HELD_OUT,
     PURPOSE_INIT,

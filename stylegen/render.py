@@ -46,7 +46,7 @@ from common.seeding import seeded_rng
 from common.shards import StyleSample, sample_name
 from common.splits import check_split, read_split, split_fingerprint
 from common.units import unit_id
-from stylegen.decoder import AutoEncoder, load_autoencoder
+from stylegen.autoencoder import AutoEncoder, load_autoencoder
 from stylegen.options import list_option, parse_levels, settings_from_profile, stm_levels
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256

@@ -15,7 +15,8 @@ from common.io import read_image, to_uint8
 from common.shards import Manifest, ShardWriter, StyleSample, sha256_file, shard_name, write_manifest
 from common.splits import Split, make_split, split_fingerprint, write_split
 from common.threads import intra_op_threads
-from stylegen.decoder import crop_sampler, save_autoencoder, train_decoders
+from stylegen.autoencoder import save_autoencoder
+from stylegen.decoder import crop_sampler, train_decoders
 from stylegen.spn import SPN, save_spn
 from stylegen.vgg import choose_encoder
 

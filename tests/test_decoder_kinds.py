@@ -10,16 +10,15 @@ import pytest
 import torch
 
 from common.errors import DataError
+from stylegen.autoencoder import load_autoencoder, save_autoencoder
 from stylegen.decoder import (
     Decoder,
     check_pairing,
     content_skips,
     crop_sampler,
-    load_autoencoder,
     max_unpool,
     new_decoder,
     reconstruction_psnr,
-    save_autoencoder,
     train_decoders,
 )
 from stylegen.fit_spn import reconstruct

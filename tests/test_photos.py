@@ -20,8 +20,8 @@ from common.errors import DataError
 from common.fitting_size import fitting_size, nearest_multiple
 from common.io import read_cam, read_image, read_pair, read_pfm, read_ply
 from common.middlebury import SCENE, convert
+from stylegen.autoencoder import load_autoencoder
 from stylegen.cli import app
-from stylegen.decoder import load_autoencoder
 from stylegen.options import open_datasets
 
 REPO = Path(__file__).resolve().parents[1]

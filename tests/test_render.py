@@ -26,8 +26,8 @@ from common.shards import MANIFEST_NAME, VERIFIED_NAME, ShardReader, read_manife
 from common.splits import Split, make_split, read_split, split_fingerprint, write_split
 from common.threads import intra_op_threads
 from common.units import unit_id
+from stylegen.autoencoder import load_autoencoder
 from stylegen.cli import app
-from stylegen.decoder import load_autoencoder
 from stylegen.measure import (
     GABOR_BANK,
     lab_statistics,

@@ -18,8 +18,9 @@ from typer.testing import CliRunner
 
 from common.errors import DataError
 from common.profiles import profile_names, read_profile
+from stylegen.autoencoder import load_autoencoder
 from stylegen.cli import app
-from stylegen.decoder import load_autoencoder, new_decoder
+from stylegen.decoder import new_decoder
 from stylegen.fit_ae import AESettings
 from stylegen.fit_spn import ReconstructionCache, SPNSettings, crop_correspondences, reconstruct
 from stylegen.options import parse_levels, stm_levels

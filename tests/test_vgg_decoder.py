@@ -1,4 +1,5 @@
-"""STM encoder (stylegen.vgg) and decoders (stylegen.decoder): loading, taps, training, AE.pt."""
+"""STM encoder (stylegen.vgg) and decoders (stylegen.decoder): loading, taps, training; AE.pt
+(stylegen.autoencoder)."""
 
 from __future__ import annotations
 
@@ -11,16 +12,15 @@ import torch
 import torch.nn.functional as F
 
 from common.errors import DataError
+from stylegen.autoencoder import load_autoencoder, save_autoencoder
 from stylegen.decoder import (
     Decoder,
     batch_stream,
     crop_sampler,
     fit_output_conv,
-    load_autoencoder,
     new_decoder,
     reconstruction_loss,
     reconstruction_psnr,
-    save_autoencoder,
     train_decoders,
 )
 from stylegen.vgg import CHANNELS, Encoder, choose_encoder, random_encoder, weights_sha256

@@ -15,8 +15,9 @@ from typer.testing import CliRunner
 
 from common.datasets import MVSDataset
 from common.splits import make_split, write_split
+from stylegen.autoencoder import save_autoencoder
 from stylegen.cli import app as stylegen_app
-from stylegen.decoder import crop_sampler, save_autoencoder, train_decoders
+from stylegen.decoder import crop_sampler, train_decoders
 from stylegen.spn import SPN, save_spn
 from stylegen.vgg import choose_encoder
 from trainer.cli import app as trainer_app
