@@ -302,8 +302,8 @@ def evaluate(
     import json
 
     from common.io import write_text_atomic
+    from trainer.evaluate import EvalSettings, evaluate_predictions, table_rows
     from trainer.metrics import format_table
-    from trainer.predict import EvalSettings, evaluate_predictions, table_rows
 
     with refuse_bad_input():
         check_output_file(out)
