@@ -15,9 +15,10 @@ torch version, so a shared home on mixed machines keeps one build per kind), thr
 (``torch.set_num_threads``), ``-ffp-contract=off`` so that the coordinates are rounded as in PyTorch. Each
 build runs in a fresh folder of its own and publishes the library by an atomic rename, so a process killed
 while it builds (a SIGKILL leaves torch's ``lock`` file behind, on which every later ``load`` of that folder
-would wait for ever) blocks nobody: the next process builds again. The backward's source gradients go to one buffer per thread, summed in thread order: deterministic for a thread
-count. Where the build fails the eager code runs, with one warning naming the cause. ``SDA_MVS_CPU_KERNELS=0``
-turns the kernel off (for comparisons).
+would wait for ever) blocks nobody: the next process builds again (the killed build's folder, about 0.5 MB,
+stays). The backward's source gradients go to one buffer per thread, summed in thread order: deterministic
+for a thread count. Where the build fails the eager code runs, with one warning naming the cause.
+``SDA_MVS_CPU_KERNELS=0`` turns the kernel off (for comparisons).
 """
 
 from __future__ import annotations
@@ -26,10 +27,8 @@ import functools
 import hashlib
 import os
 import platform
-import shutil
 import sys
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
@@ -67,13 +66,10 @@ def library_path() -> Path:
 
 def build_and_load(library: Path) -> None:
     """Compiles the kernel in a fresh folder beside ``library``, loads it and publishes it there by an atomic
-    rename; first removes build folders that killed builds left behind (older than an hour)."""
+    rename (processes building at once each build their own; the last rename wins, with the same file)."""
     from torch.utils.cpp_extension import load
 
     library.parent.mkdir(parents=True, exist_ok=True)
-    for leftover in library.parent.glob(".build-*"):
-        if time.time() - leftover.stat().st_mtime > 3600:
-            shutil.rmtree(leftover, ignore_errors=True)
     with tempfile.TemporaryDirectory(prefix=".build-", dir=library.parent) as build_dir:
         load(
             name=library.stem,
