@@ -144,8 +144,8 @@ def load_autoencoder(
     """Read AE.pt (see :func:`save_autoencoder`) onto ``device``. A pretrained encoder is loaded from
     ``vgg_weights``, else the recorded path, else its family's default place, and must match the recorded
     sha256 and normalisation, and pools as the decoders' kind needs (:data:`ENCODER_POOLING`). A file
-    without ``decoder_kind`` (written before decoders had kinds) holds "upsample" decoders. DataError names the file if it is unreadable, of another format/version, of an
-    unknown decoder kind, or inconsistent."""
+    without ``decoder_kind`` (written before decoders had kinds) holds "upsample" decoders. DataError names
+    the file if it is unreadable, of another format/version, of an unknown decoder kind, or inconsistent."""
     path = Path(path)
     record = load_torch_safely(path, what="STM auto-encoder file")
     if not isinstance(record, dict) or record.get("format") != AE_FORMAT:
