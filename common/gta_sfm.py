@@ -35,7 +35,15 @@ import numpy as np
 from tqdm import tqdm
 
 from common.errors import DataError
-from common.io import Camera, write_bytes_atomic, write_cam, write_pair, write_pfm, write_text_atomic
+from common.io import (
+    Camera,
+    camera_problem,
+    write_bytes_atomic,
+    write_cam,
+    write_pair,
+    write_pfm,
+    write_text_atomic,
+)
 from common.view_selection import angle_score, best_sources, range_camera
 
 SPLITS = ("train", "test")
@@ -65,8 +73,8 @@ def _suffix(encoded: bytes, path: Path, key: str) -> str:
 
 
 def read_sequence(path: str | Path) -> list[GtaView]:
-    """The views of one published sequence file, in index order; a missing key, a bad shape or a pose that
-    is not rigid is a DataError naming the file and the key."""
+    """The views of one published sequence file, in index order; a missing key, a bad shape, a pose that is
+    not rigid or a K that is no camera's (:func:`_check_camera`) is a DataError naming the file and the key."""
     path = Path(path)
     try:
         h5 = h5py.File(path, "r")
@@ -89,12 +97,10 @@ def read_sequence(path: str | Path) -> list[GtaView]:
             if depth.ndim != 2:
                 raise DataError(path, f"depth_{i} has shape {depth.shape}, expected (H, W)")
             pose = np.asarray(arrays[f"pose_{i}"], dtype=np.float64)
-            rotation = pose[:3, :3]
-            if not (np.allclose(pose[3], [0, 0, 0, 1]) and np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4)):
-                raise DataError(path, f"pose_{i} is not a rigid camera -> world transform: {pose.tolist()}")
             k = np.asarray(arrays[f"K_{i}"], dtype=np.float64).copy()
             k[0, 2] += PIXEL_CENTRE_SHIFT
             k[1, 2] += PIXEL_CENTRE_SHIFT
+            _check_camera(path, i, pose, k, depth.shape[::-1])
             encoded = np.asarray(arrays[f"image_{i}"], dtype=np.uint8).tobytes()
             views.append(
                 GtaView(
@@ -106,6 +112,16 @@ def read_sequence(path: str | Path) -> list[GtaView]:
                 )
             )
     return views
+
+
+def _check_camera(path: Path, i: int, pose: np.ndarray, k: np.ndarray, size: tuple[int, int]) -> None:
+    """DataError naming the file and the keys unless ``pose_{i}`` is a rigid camera -> world transform and
+    ``K_{i}`` (ours) a camera's K for the ``size`` (W, H) images (:func:`common.io.camera_problem`)."""
+    if not np.allclose(pose[3], [0, 0, 0, 1]):
+        raise DataError(path, f"pose_{i} is not a rigid camera -> world transform: {pose.tolist()}")
+    problem = camera_problem(pose, k, size, tolerance=1e-4)  # R and its inverse R^T pass or fail alike
+    if problem is not None:
+        raise DataError(path, f"pose_{i}, K_{i}: {problem}")
 
 
 def _points(view: GtaView, stride: int) -> np.ndarray:

@@ -182,6 +182,11 @@ def read_cam(path: str | Path, depth_format: DepthFormat = "interval", check_dep
     about, never silently reinterpreted. Depth fields must be finite. ``check_depth``: the depth range must
     also make sense (:func:`depth_range_problem`), else DataError naming the file and the depth line. It is
     off by default because a pose with an unusable range still serves as a source view (BlendedMVS quirk).
+
+    The camera must be one: a proper rotation (:func:`rotation_problem`: orthonormal, determinant +1), K of
+    the form ``[fx s cx; 0 fy cy; 0 0 1]`` with positive focal lengths (:func:`intrinsic_problem`), and
+    nothing but whitespace after the depth line; each refusal names the file and the line. The principal
+    point needs the image size, so :mod:`common.scene_checks` checks it (:func:`principal_point_problem`).
     """
     path = Path(path)
     try:
@@ -192,15 +197,21 @@ def read_cam(path: str | Path, depth_format: DepthFormat = "interval", check_dep
     intrinsic, k_line, i = _matrix_block(path, lines, "intrinsic", 3, 3, search_from=after_e)
     if not np.allclose(extrinsic[3], [0, 0, 0, 1], atol=1e-6):
         raise DataError(path, f"extrinsic last row must be 0 0 0 1, found {extrinsic[3].tolist()}", e_line + 3)
-    rot = extrinsic[:3, :3]
-    if abs(np.linalg.det(rot)) < 1e-6 or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-2):
-        raise DataError(path, "extrinsic rotation (first 3 rows, 3 columns) is singular or not orthonormal", e_line)
+    problem = rotation_problem(extrinsic[:3, :3])
+    if problem is not None:
+        raise DataError(path, f"extrinsic {problem}", e_line)
     if abs(np.linalg.det(intrinsic)) < 1e-9:
         raise DataError(path, "intrinsic matrix K is singular", k_line)
+    found = intrinsic_problem(intrinsic)
+    if found is not None:
+        raise DataError(path, found[1], k_line + found[0])
     depth_lines = [(j, ln) for j, ln in enumerate(lines[i:], start=i) if ln.strip()]
     if not depth_lines:
         raise DataError(path, "missing depth line 'DEPTH_MIN DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]]'", i + 1)
     j, line = depth_lines[0]
+    if len(depth_lines) > 1:
+        extra, text = depth_lines[1]
+        raise DataError(path, f"text after the depth line (line {j + 1}): {text.strip()[:60]!r}", extra + 1)
     fields = _numbers(path, j + 1, line, None, "DEPTH_MIN DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]]")
     if not 2 <= len(fields) <= 4 or not np.isfinite(fields).all():
         raise DataError(path, f"expected 2 to 4 finite depth fields, found {line.strip()!r}", j + 1)
@@ -235,6 +246,84 @@ def depth_range_problem(cam: Camera) -> str | None:
     if cam.depth_max is not None and cam.depth_max <= cam.depth_min:
         return f"DEPTH_MAX {cam.depth_max} must exceed DEPTH_MIN {cam.depth_min}"
     return None
+
+
+ROTATION_TOLERANCE = 1e-2  # R R^T = I to within this: cam files print rotations to about 6 digits
+
+
+def rotation_problem(rotation: np.ndarray, tolerance: float = ROTATION_TOLERANCE) -> str | None:
+    """Why a 3x3 matrix is not a proper rotation, or None. Orthonormal to ``tolerance`` (``R R^T = I``; the
+    default suits printed cam files, stored floats can be held to less) and determinant +1: an orthonormal matrix of determinant -1 is a reflection, a flipped axis
+    (a converter's bug), that no camera has."""
+    rotation = np.asarray(rotation, dtype=np.float64)
+    det = float(np.linalg.det(rotation))
+    if abs(det) < 1e-6 or not np.allclose(rotation @ rotation.T, np.eye(3), atol=tolerance):
+        return "rotation (first 3 rows, 3 columns) is singular or not orthonormal"
+    if det < 0:
+        return f"rotation (first 3 rows, 3 columns) has determinant {det:.4f}: a reflection (a flipped axis), not a rotation"
+    return None
+
+
+def intrinsic_problem(intrinsic: np.ndarray) -> tuple[int, str] | None:
+    """(row 0..2, why) when K is not of the form ``[fx s cx; 0 fy cy; 0 0 1]`` with fx, fy > 0, else None.
+    The zeros and the 1 are checked to 1e-6 (files print them exactly); the skew s may be any number."""
+    k = np.asarray(intrinsic, dtype=np.float64)
+    if k[0, 0] <= 0:
+        return 0, f"focal length fx (K[0][0]) must be positive, found {k[0, 0]}"
+    if abs(k[1, 0]) > 1e-6 or k[1, 1] <= 0:
+        return 1, f"intrinsic row 2 must be '0 fy cy' with fy > 0, found {k[1].tolist()}"
+    if not np.allclose(k[2], [0, 0, 1], rtol=0, atol=1e-6):
+        return 2, f"intrinsic last row must be 0 0 1, found {k[2].tolist()}"
+    return None
+
+
+class PrincipalPointWarning(UserWarning):
+    """A cam's principal point lies outside its image (by less than the image's size): an off-axis crop of a
+    larger photo has one, so it is read, with this warning."""
+
+
+def principal_point_problem(intrinsic: np.ndarray, size: tuple[int, int]) -> tuple[int, str, bool] | None:
+    """(row of K: 0 for cx, 1 for cy; why; refused) when the principal point of K lies outside the image of
+    ``size`` (W, H) in K's pixels (centres at integers: the image spans -0.5 .. W - 0.5), else None.
+    Outside by less than the image's size: a warning (:class:`PrincipalPointWarning`; off-axis crops);
+    farther: refused, a K for another image size (a missed rescale) or another image."""
+    for row, (centre, extent, name) in enumerate(zip(intrinsic[:2, 2], size, ("cx", "cy"), strict=True)):
+        beyond = max(-0.5 - centre, centre - (extent - 0.5), 0.0)
+        if beyond > 0:
+            refused = beyond > extent
+            what = "is K for another image size?" if refused else "read as an off-axis crop"
+            why = (
+                f"principal point {name} = {centre:g} lies {beyond:g} px outside the {size[0]}x{size[1]} image ({what})"
+            )
+            return row, why, refused
+    return None
+
+
+def camera_problem(
+    extrinsic: np.ndarray, intrinsic: np.ndarray, size: tuple[int, int], tolerance: float = ROTATION_TOLERANCE
+) -> str | None:
+    """The first reason a world -> camera ``extrinsic`` and K for images of ``size`` (W, H) are refused, or
+    None: for converters that make cams (no file lines to name). The rotation (:func:`rotation_problem`,
+    ``tolerance``), K's form (:func:`intrinsic_problem`), a principal point far outside the image
+    (:func:`principal_point_problem`; just outside passes, the dataset's reader warns when it opens)."""
+    problem = rotation_problem(extrinsic[:3, :3], tolerance)
+    found, centre = intrinsic_problem(intrinsic), principal_point_problem(intrinsic, size)
+    if problem is None and found is not None:
+        problem = found[1]
+    if problem is None and centre is not None and centre[2]:
+        problem = centre[1]
+    return problem
+
+
+def cam_matrix_line(path: str | Path, header: str, row: int) -> int:
+    """The 1-based line of row ``row`` (0-based) of block ``header`` ("extrinsic" or "intrinsic") of a cam file
+    that :func:`read_cam` has read, for messages about a value there."""
+    path = Path(path)
+    lines = path.read_text().splitlines()
+    _, first_row, _ = _matrix_block(path, lines, "extrinsic", 4, 4)
+    if header == "intrinsic":
+        _, first_row, _ = _matrix_block(path, lines, header, 3, 3, search_from=first_row + 3)
+    return first_row + row
 
 
 def write_cam(path: str | Path, cam: Camera) -> None:

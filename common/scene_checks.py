@@ -6,7 +6,11 @@ layout and content (a second entry for a view, a view among its own sources, an 
 (DEPTH_MIN <= 0, DEPTH_INTERVAL <= 0, DEPTH_MAX <= DEPTH_MIN: :func:`common.io.depth_range_problem`); the
 existence, header and size of every image, GT depth map and mask (:mod:`common.headers`, no decoding).
 Every problem is collected and raised as one :class:`DataError` naming each file (and line); with
-``skip_bad`` the pair.txt entries, views and scenes concerned are dropped with a warning instead.
+``skip_bad`` the pair.txt entries, views and scenes concerned are dropped with a warning instead, one per
+scene, counting the views it drops. A cam must also be a camera (:func:`common.io.read_cam`: a proper
+rotation, K ``[fx s cx; 0 fy cy; 0 0 1]`` with fx, fy > 0, nothing after the depth line) whose principal
+point lies in the scene's images: just outside, it is read with a :class:`common.io.PrincipalPointWarning`
+(off-axis crops); farther than the image's size, the view is refused (K for another image size).
 ``SDA_MVS_SKIP_BAD`` (:data:`SKIP_BAD_ENV`, "1" = skip) sets ``skip_bad`` for every command of both stages
 (the Makefile's ``SKIP_BAD=1``), so they all see the same scenes. A view whose cam is bad is dropped as a
 reference and as a source. (Earlier versions let a view with an unusable range serve as a source, calling it
@@ -24,7 +28,16 @@ from pathlib import Path
 
 from common.errors import DataError
 from common.headers import check_image_header, check_pfm_file, read_image_header
-from common.io import Camera, DepthFormat, PairEntry, read_cam, read_pair
+from common.io import (
+    Camera,
+    DepthFormat,
+    PairEntry,
+    PrincipalPointWarning,
+    cam_matrix_line,
+    principal_point_problem,
+    read_cam,
+    read_pair,
+)
 from common.layouts import DatasetLayout, DepthGrid, SceneFiles
 
 SIZE_MULTIPLE = 32
@@ -166,6 +179,7 @@ def _check_scene(
     native, size_problem = _native_size(files.images[(next(iter(pairs)), lights[0])], settings.size)
     if size_problem is not None:
         return None, [*problems, _Problem(scene, size_problem)]
+    problems += _principal_point_problems(scene, files, cams, native)
     problems += _file_problems(scene, files, pairs, lights, native, settings.expects_depth)
     pairs = _usable_pairs(entries, problems)
     if not pairs:
@@ -211,6 +225,34 @@ def _check_view(
     if missing:
         what = f"no image ({layout.image_pattern}) for view {view}, light(s) {missing}"
         problems.append(_Problem(scene, DataError(files.image_dir, what), view))
+    return problems
+
+
+def _principal_point_problems(
+    scene: str, files: SceneFiles, cams: dict[int, Camera], native: tuple[int, int]
+) -> list[_Problem]:
+    """The views whose principal point lies far outside the scene's images (refused), and one
+    :class:`common.io.PrincipalPointWarning` naming the cams whose point lies just outside (read).
+    ``cams`` are at the native image size (:func:`common.io.principal_point_problem`)."""
+    problems, outside = [], []
+    for view, cam in sorted(cams.items()):
+        found = principal_point_problem(cam.intrinsic, native)
+        if found is None:
+            continue
+        row, why, refused = found
+        error = DataError(files.cams[view], why, cam_matrix_line(files.cams[view], "intrinsic", row))
+        if refused:
+            problems.append(_Problem(scene, error, view))
+        else:
+            outside.append(str(error))
+    if outside:
+        shown = "\n".join(f"  {line}" for line in outside[:10]) + ("\n  ..." if len(outside) > 10 else "")
+        warnings.warn(
+            f"scene {scene}: {len(outside)} cam(s) with the principal point outside the image, read as off-axis "
+            f"crops:\n{shown}",
+            PrincipalPointWarning,
+            stacklevel=5,
+        )
     return problems
 
 
@@ -280,8 +322,18 @@ def _report(root: Path, problems: list[_Problem], skip_bad: bool) -> None:
             f"{len(problems)} problem(s) in {len(scenes)} scene(s) (SDA_MVS_SKIP_BAD=1, make SKIP_BAD=1, drops them with a warning):\n{lines}",
         )
     for scene in dict.fromkeys(p.scene for p in problems):
-        lines = "\n".join(f"  {p.error} -> {_consequence(p)}" for p in problems if p.scene == scene)
-        warnings.warn(f"{root}: scene {scene}:\n{lines}", stacklevel=5)
+        found = [p for p in problems if p.scene == scene]
+        lines = "\n".join(f"  {p.error} -> {_consequence(p)}" for p in found)
+        warnings.warn(f"{root}: scene {scene}: {_drop_count(found)}:\n{lines}", stacklevel=5)
+
+
+def _drop_count(problems: list[_Problem]) -> str:
+    """What one scene's problems drop, counted: the scene, or its views (some as a reference only)."""
+    if any(p.view is None for p in problems):
+        return "scene dropped"
+    views = {p.view for p in problems if not p.reference_only}
+    refs = {p.view for p in problems if p.reference_only} - views
+    return f"{len(views)} view(s) dropped" + (f", {len(refs)} more as a reference only" if refs else "")
 
 
 def _consequence(problem: _Problem) -> str:

@@ -49,6 +49,7 @@ from common.errors import DataError
 from common.io import (
     Camera,
     PairEntry,
+    camera_problem,
     read_image,
     write_cam,
     write_image,
@@ -173,6 +174,13 @@ class _Work:
         tmp.rename(final)
         write_text_atomic(self.folder / f"{step}.json", json.dumps({"key": key}))
 
+    def kept(self) -> str:
+        """What a refusal after some steps says about this folder: it is kept, and what a rerun does."""
+        return (
+            f"the work so far is kept in {self.folder} (a rerun redoes only the steps whose inputs changed; "
+            "delete it to start afresh)"
+        )
+
 
 def _run_step(step: str, request: dict, log: Path, bar: tqdm, count: Callable[[], int]) -> None:
     """Run one worker step, updating ``bar`` with ``count()`` twice a second; RuntimeError on failure."""
@@ -236,7 +244,9 @@ def _mapping(work: _Work, images: Path, names: list[str], options: PrepareOption
     _run_step("mapping", request, log, bar, lambda: _registered_count(log))
     shutil.rmtree(tmp / "models", ignore_errors=True)
     if not any((tmp / "model").glob("images.*")):
-        raise DataError(images, f"COLMAP registered none of the {len(names)} images (no model; see {log})")
+        raise DataError(
+            images, f"COLMAP registered none of the {len(names)} images (no model; see {log}); {work.kept()}"
+        )
     work.finish("mapping", key)
 
 
@@ -338,15 +348,16 @@ def _pairs(model: _Model, seen: list[np.ndarray]) -> list[PairEntry]:
     return best_sources(score)
 
 
-def _check_registered(images: Path, names: list[str], registered: list[str]) -> tuple[str, ...]:
-    """The images left out (warned about); too few registered is a DataError naming them."""
+def _check_registered(work: _Work, images: Path, names: list[str], registered: list[str]) -> tuple[str, ...]:
+    """The images left out (warned about); too few registered is a DataError naming them (and the kept work)."""
     done = set(registered)
     left_out = tuple(n for n in names if n not in done)
     if len(registered) < MIN_REGISTERED:
         raise DataError(
             images,
             f"only {len(registered)} of {len(names)} images registered ({', '.join(registered) or 'none'}); a scene "
-            f"needs {MIN_REGISTERED}. Not registered: {', '.join(left_out)}. Photos need overlapping, textured views",
+            f"needs {MIN_REGISTERED}. Not registered: {', '.join(left_out)}. Photos need overlapping, textured "
+            f"views; {work.kept()}",
         )
     if left_out:
         warnings.warn(
@@ -354,6 +365,15 @@ def _check_registered(images: Path, names: list[str], registered: list[str]) -> 
             stacklevel=3,
         )
     return left_out
+
+
+def _check_cameras(work: _Work, images: Path, model: _Model) -> None:
+    """DataError naming the photo (and the kept work) unless every view's camera passes the checks every cam
+    file gets (:func:`common.io.camera_problem`) for the written images' size."""
+    for source, k, e in zip(model.sources, model.intrinsics, model.extrinsics, strict=True):
+        problem = camera_problem(e, k, model.size)
+        if problem is not None:
+            raise DataError(images / source, f"COLMAP's camera of this photo is no camera: {problem}; {work.kept()}")
 
 
 def _write_scene(out: Path, scene: str, model: _Model, sparse: Path, record: dict, progress: bool) -> None:
@@ -435,7 +455,8 @@ def prepare_scene(
         steps_run.append("undistort")
     done = work.folder / "undistort"
     model = _read_export(done / "export.npz", done / "undistorted" / "images")
-    left_out = _check_registered(images, names, model.sources)
+    left_out = _check_registered(work, images, names, model.sources)
+    _check_cameras(work, images, model)
     scene_key = _key("scene", undistort_key)
     record = {
         "key": scene_key,
