@@ -49,7 +49,8 @@ Bad data is reported when the dataset is opened (:func:`common.scene_checks.chec
 depth range included), pair.txt content, file headers and sizes. ``size`` is refused when one sample's
 image buffers alone cannot fit in the available memory (:func:`common.resources.check_memory`). A GT map
 without one valid pixel (BlendedMVS has empty renders) can only be seen when read: that sample is returned
-with an all-zero mask and a warning.
+with an all-zero mask and a warning. :meth:`MVSDataset.check_labels` reads every reference's GT once, for
+a trainer to refuse labels with no usable pixel at all, and warn about the units without one, before training.
 """
 
 from __future__ import annotations
@@ -90,6 +91,10 @@ _PADDING_REPORTED: set[tuple[Path, int, str]] = set()  # (root, num_views, scene
 
 class SourcePaddingWarning(UserWarning):
     """Some reference views have fewer sources than ``num_views - 1``; their best source is repeated."""
+
+
+class UnusableLabelWarning(UserWarning):
+    """Some labeled units have GT with no usable pixel (:meth:`MVSDataset.check_labels`); they teach nothing."""
 
 
 class SampleKey(NamedTuple):
@@ -413,6 +418,20 @@ class MVSDataset(Dataset):
         self, scene: str, ref: int, size: tuple[int, int]
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """Per-stage GT depth (scene units, rescaled) and 0/1 mask, nearest-resized to the stage sizes."""
+        path, depth, valid = self._native_ground_truth(scene, ref)
+        if not valid.any():
+            warnings.warn(
+                f"{path}: no valid GT depth pixel; sample {unit_id(scene, ref)} gets an all-zero mask", stacklevel=2
+            )
+        depths, masks = {}, {}
+        for stage, s in STAGE_FRACTIONS.items():
+            stage_size = (int(size[0] * s), int(size[1] * s))
+            depths[stage] = torch.from_numpy(np.ascontiguousarray(_resize_nearest(depth, stage_size)))
+            masks[stage] = torch.from_numpy(_resize_nearest(valid.astype(np.float32), stage_size))
+        return depths, masks
+
+    def _native_ground_truth(self, scene: str, ref: int) -> tuple[Path, np.ndarray, np.ndarray]:
+        """The GT file, its depth (rescaled units, 0 where invalid) and validity on the native image grid."""
         meta = self._scenes[scene]
         files = meta.files
         path = files.depths[ref]
@@ -431,13 +450,38 @@ class MVSDataset(Dataset):
         depth = np.where(valid, depth * meta.depth_factor, 0.0).astype(np.float32)
         if files.depth_grid == "halve_crop":
             depth, valid = (halve_and_crop(a, *meta.native_size) for a in (depth, valid))
-        if not valid.any():
-            warnings.warn(
-                f"{path}: no valid GT depth pixel; sample {unit_id(scene, ref)} gets an all-zero mask", stacklevel=2
-            )
-        depths, masks = {}, {}
-        for stage, s in STAGE_FRACTIONS.items():
-            stage_size = (int(size[0] * s), int(size[1] * s))
-            depths[stage] = torch.from_numpy(np.ascontiguousarray(_resize_nearest(depth, stage_size)))
-            masks[stage] = torch.from_numpy(_resize_nearest(valid.astype(np.float32), stage_size))
-        return depths, masks
+        return path, depth, valid
+
+    def check_labels(self) -> None:
+        """Refuse or warn about GT that cannot teach, before any training (reads every sampled reference's GT
+        once, whatever its lights). A unit teaches where its GT has a usable pixel: valid (the module doc's
+        mask) and inside its reference cam's hypothesis range (``depth_values``' first to last). One
+        :class:`UnusableLabelWarning` names the units with none (GT file, cam file, why) and counts them;
+        a DataError naming the root when no unit has one. ValueError without GT (``has_depth`` False)."""
+        if not self.has_depth:
+            raise ValueError(f"{self.root}: check_labels needs GT depth (opened with load_depth=False or none)")
+        refs = sorted({(key.scene, key.ref) for key in self.keys})
+        unusable = []
+        for scene, ref in refs:
+            path, depth, valid = self._native_ground_truth(scene, ref)
+            hypotheses = depth_hypotheses(self.camera(scene, ref), self._opts.num_depths, self._opts.interval_scale)
+            low, high = float(hypotheses[0]), float(hypotheses[-1])
+            if not valid.any():
+                why = "no valid pixel"
+            elif not (valid & (depth >= low) & (depth <= high)).any():
+                found = depth[valid]
+                why = f"valid depths {found.min():g}..{found.max():g}, all outside the cam's range {low:g}..{high:g}"
+            else:
+                continue
+            unusable.append(f"{path} ({self._scenes[scene].files.cams[ref]}): {why}")
+        if not unusable:
+            return
+        shown = "\n".join(f"  {line}" for line in unusable[:10]) + ("\n  ..." if len(unusable) > 10 else "")
+        if len(unusable) == len(refs):
+            raise DataError(self.root, f"none of the {len(refs)} labeled unit(s) has a usable GT pixel:\n{shown}")
+        warnings.warn(
+            f"{self.root}: {len(unusable)} of {len(refs)} labeled unit(s) have GT that cannot teach (L_sup is 0 on "
+            f"them):\n{shown}",
+            UnusableLabelWarning,
+            stacklevel=2,
+        )

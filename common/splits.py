@@ -17,7 +17,7 @@ import hashlib
 import json
 import math
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -144,8 +144,10 @@ def read_split(path: str | Path) -> Split:
     )
 
 
-def check_split(split: Split, fingerprint: str, path: str | Path) -> None:
-    """DataError (naming the split file ``path``) unless ``split`` was made for the dataset ``fingerprint``."""
+def check_split(split: Split, fingerprint: str, path: str | Path, units: Iterable[str] | None = None) -> None:
+    """DataError (naming the split file ``path``) unless ``split`` was made for the dataset ``fingerprint`` and,
+    when the dataset's ``units`` are given, names only units it has (a hand-edited file keeps its fingerprint:
+    an unknown scene or view is refused here, naming the split file and the units, not the dataset)."""
     if split.fingerprint != fingerprint:
         made_for = f"{split.fingerprint} ({split.dataset})" if split.dataset else split.fingerprint
         raise DataError(
@@ -153,6 +155,21 @@ def check_split(split: Split, fingerprint: str, path: str | Path) -> None:
             f"split was made for dataset {made_for}, this dataset is {fingerprint}; "
             "make a new split for it ('trainer split')",
         )
+    if units is None:
+        return
+    known = set(units)
+    for key, listed in (("labeled", split.labeled), ("unlabeled", split.unlabeled)):
+        unknown = [u for u in listed if u not in known]
+        if unknown:
+            scenes = {parse_unit(u)[0] for u in known}
+            what = ", ".join(
+                f"{u} ({'unknown view' if parse_unit(u)[0] in scenes else 'unknown scene'})" for u in unknown[:5]
+            )
+            raise DataError(
+                path,
+                f"{key!r} names {len(unknown)} unit(s) the dataset does not have: {what}"
+                f"{' ...' if len(unknown) > 5 else ''}; was the file edited? make a new split ('trainer split')",
+            )
 
 
 _FIELD_TYPES: dict[str, tuple[type, ...]] = {

@@ -4,9 +4,11 @@ The labeled stream (GT depth; with the style term, each sample also carries a st
 the shards) and the unlabeled stream (GT not loaded) follow the label mode: ``split`` (a `trainer split`
 file: its labeled and unlabeled units), ``all`` (every sample labeled) or ``none`` (every sample
 unlabeled); ``unlabeled_data`` adds the unlabeled stream to ``all`` (domain adaptation; refused with
-``split``, whose unlabeled units are the stream, and with ``none``). Bad input (a split of another dataset,
-labeled samples without GT, shards that do not fit the run) is refused here, before any training, with a
-DataError naming the file; a setting the streams cannot serve with a ValueError.
+``split``, whose unlabeled units are the stream, and with ``none``). Bad input (a split of another dataset
+or naming units it lacks, labeled samples without GT or with no usable GT pixel at all, shards that do not
+fit the run) is refused here, before any training, with a DataError naming the file; labeled units whose GT
+cannot teach are warned about (:meth:`common.datasets.MVSDataset.check_labels`); a setting the streams cannot
+serve, or terms all weighted zero, with a ValueError.
 
 Shards fit a run when they were rendered for its labeled set (the same split; or, for ``all``, every sample
 of the same dataset, ``stylegen render --labels all``) at its size and views, and, when the run has
@@ -94,7 +96,7 @@ def open_training_data(config: FitConfig) -> TrainingData:
             raise ValueError("--labels split needs --split SPLIT.json (made by `trainer split`)")
         split = read_split(config.split)
         everything = MVSDataset(config.data, load_depth=False, **source)
-        check_split(split, everything.fingerprint(), config.split)
+        check_split(split, everything.fingerprint(), config.split, everything.units())
         labeled = MVSDataset(config.data, units=split.labeled, **source)
         unlabeled = everything.subset(split.unlabeled)
         dataset_fingerprint = everything.fingerprint()
@@ -120,6 +122,8 @@ def open_training_data(config: FitConfig) -> TrainingData:
     shards = open_shards(config, split, labeled, dataset_fingerprint, styles_wanted) if terms.style else None
     if config.shards is not None and not terms.style:
         raise ValueError("--shards is only read by the style term; add style to --terms or drop --shards")
+    if terms.sup or terms.style:  # the terms that read GT; last, as it reads every labeled GT map
+        labeled.check_labels()
     fingerprints = {
         "dataset": dataset_fingerprint,
         "unlabeled_dataset": unlabeled_fingerprint,
@@ -142,7 +146,30 @@ def check_label_mode(config: FitConfig) -> None:
 
 def resolve_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> Terms:
     """The terms to train with: ``config.terms``, or every term the label mode allows (style: with --labels
-    split, or with --shards); ValueError for a term the streams cannot feed."""
+    split, or with --shards); ValueError for a term the streams cannot feed, and for terms all weighted zero
+    (:func:`check_weighted`)."""
+    terms = _chosen_terms(config, has_labeled, has_unlabeled)
+    check_weighted(config, terms)
+    return terms
+
+
+def check_weighted(config: FitConfig, terms: Terms) -> None:
+    """ValueError naming the weights when every term of ``terms`` is weighted zero (its weight, or all the
+    stage weights it sums over: --stage-weights for sup and style, --photo-stage-weights for photo; consis
+    reads stage 1 alone): such a run would learn nothing."""
+    weights = {
+        "sup": (config.sup_weight * sum(config.stage_weights), "--sup-weight, --stage-weights"),
+        "photo": (config.photo_weight * sum(config.photo_stage_weights), "--photo-weight, --photo-stage-weights"),
+        "consis": (config.consis_weight, "--consis-weight"),
+        "style": (config.style_weight * sum(config.stage_weights), "--style-weight, --stage-weights"),
+    }
+    chosen = [weights[name] for name in terms.names()]
+    if all(weight == 0 for weight, _ in chosen):
+        flags = "; ".join(flags for _, flags in chosen)
+        raise ValueError(f"every loss term of this run ({terms}) is weighted zero ({flags}): it would learn nothing")
+
+
+def _chosen_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> Terms:
     why_not = {
         "sup": None if has_labeled else f"--labels {config.labels} has no labeled samples",
         "style": None if has_labeled else f"--labels {config.labels} has no labeled samples to style",
