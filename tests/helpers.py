@@ -81,3 +81,36 @@ def settings(root: Path, out: Path, **overrides: object) -> dict:
 
 def read_log(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+
+
+# ------------------------------------------------------------------ independent readers (no common.io)
+
+
+def pfm_by_hand(path: Path) -> tuple[np.ndarray, float]:
+    """A 1-channel PFM file read with nothing but the format's definition: the "Pf" line, "W H", the scale
+    line (negative: little-endian float32), then the rows bottom to top. Returns ((H, W) top row first, scale)."""
+    data = Path(path).read_bytes()
+    header, dims, scale, body = data.split(b"\n", 3)
+    assert header == b"Pf", header
+    width, height = (int(d) for d in dims.split())
+    scale = float(scale)
+    rows = np.frombuffer(body, dtype="<f4" if scale < 0 else ">f4", count=width * height).reshape(height, width)
+    return rows[::-1].astype(np.float32), scale
+
+
+def image_by_hand(path: Path) -> np.ndarray:
+    """(H, W, 3) float32 RGB in [0, 1]: the file's decoded bytes / 255, channels reversed from OpenCV's BGR."""
+    import cv2
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert bgr is not None and bgr.dtype == np.uint8 and bgr.shape[2] == 3, path
+    return bgr[:, :, ::-1].astype(np.float32) / 255.0
+
+
+def cam_by_hand(path: Path) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """(extrinsic 4x4, intrinsic 3x3, the depth line's numbers) of an MVSNet cam.txt, read line by line."""
+    lines = [line.strip() for line in Path(path).read_text().splitlines()]
+    assert lines[0] == "extrinsic" and lines[6] == "intrinsic", path
+    extrinsic = np.array([[float(x) for x in lines[1 + r].split()] for r in range(4)])
+    intrinsic = np.array([[float(x) for x in lines[7 + r].split()] for r in range(3)])
+    return extrinsic, intrinsic, [float(x) for x in lines[11].split()]

@@ -97,13 +97,21 @@ def test_supervised_loss_refuses_bad_arguments():
         supervised_loss(outputs, gt, mask)
 
 
-def test_style_loss_is_the_supervised_loss_of_the_style_outputs():
+def test_style_loss_is_eq12_per_pixel():
+    """L_style (Eq. 12) against a per-pixel loop: per stage, the mean over the valid pixels of the batch of
+    smooth-L1 (0.5 d^2 where |d| < 1, else |d| - 0.5) or d^2 between the style outputs' depth and the labeled
+    sample's GT, weighted per stage and summed."""
     outputs, gt, mask = depth_maps(torch.Generator().manual_seed(4))
-    for kind in ("smooth_l1", "l2"):
-        style_total, style_parts = style_loss(outputs, gt, mask, weights=(1.0, 2.0, 3.0), kind=kind)
-        sup_total, sup_parts = supervised_loss(outputs, gt, mask, weights=(1.0, 2.0, 3.0), kind=kind)
-        assert torch.equal(style_total, sup_total)
-        assert all(torch.equal(style_parts[s], sup_parts[s]) for s in STAGES)
+    penalties = {"smooth_l1": lambda d: 0.5 * d * d if abs(d) < 1 else abs(d) - 0.5, "l2": lambda d: d * d}
+    for kind, penalty in penalties.items():
+        total, parts = style_loss(outputs, gt, mask, weights=(1.0, 2.0, 3.0), kind=kind)
+        expected_total = 0.0
+        for stage, weight in zip(STAGES, (1.0, 2.0, 3.0), strict=True):
+            est, ref, valid = (t.double().numpy() for t in (outputs[stage]["depth"], gt[stage], mask[stage]))
+            errors = [penalty(est[i] - ref[i]) for i in np.ndindex(est.shape) if valid[i] > 0.5]
+            assert parts[stage].item() == pytest.approx(sum(errors) / len(errors), rel=1e-5), (kind, stage)
+            expected_total += weight * sum(errors) / len(errors)
+        assert total.item() == pytest.approx(expected_total, rel=1e-5), kind
 
 
 def test_supervised_loss_reproduces_the_fixture_training_loss(casmvsnet_fixture):

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import cam_by_hand, image_by_hand, pfm_by_hand
 from typer.testing import CliRunner
 
 from common.errors import DataError
@@ -222,3 +223,52 @@ def test_a_run_directory_resolves_to_its_newest_checkpoint(tmp_path):
         torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "global_step": step}, empty / name)
     assert resolve_checkpoint(empty) == empty / "last.ckpt"
     assert resolve_checkpoint(empty / "model_000000.ckpt") == empty / "model_000000.ckpt"
+
+
+@pytest.fixture(scope="module")
+def sharp(checkpoints: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The random checkpoint with its probability heads x 300: a peaked cost volume whose depth varies over
+    the image (the plain random model predicts a near-constant depth, blind to a flipped or shifted map)."""
+    record = torch.load(checkpoints["ours"], weights_only=True)
+    for stage in range(3):
+        record["model"][f"cost_regularization.{stage}.prob.weight"] *= 300.0
+    path = tmp_path_factory.mktemp("sharp") / "model_000003.ckpt"
+    torch.save(record, path)
+    return path
+
+
+def test_written_depth_and_confidence_equal_the_model_on_the_files(data: Path, sharp: Path, tmp_path: Path):
+    """The PFMs, read by the format's definition (rows bottom to top, little-endian for a negative scale),
+    equal CasMVSNet of the same checkpoint run here on a sample built by hand from the files (the reference
+    and its first two pair.txt sources, the PNGs /255, K scaled per stage, 192 hypotheses from the cam's
+    depth line at the generic layout's interval scale 1.06), pixel for pixel, in the same orientation."""
+    assert _predict_cli(data, sharp, tmp_path).exit_code == 0
+    model = CascadeMVSNet()
+    model.load_state_dict(torch.load(sharp, weights_only=True)["model"])
+    model.eval()
+    lines = (data / SCENE / "pair.txt").read_text().split("\n")
+    for view in VIEWS:
+        sources = [int(x) for x in lines[2 + 2 * lines[1::2].index(str(view))].split()[1::2]]
+        views = [view, *sources[:2]]
+        imgs = np.stack([image_by_hand(data / SCENE / "images" / f"{v:08d}_0.png") for v in views])
+        cams = [cam_by_hand(data / SCENE / "cams" / f"{v:08d}_cam.txt") for v in views]
+        proj = {}
+        for stage, scale in (("stage1", 0.25), ("stage2", 0.5), ("stage3", 1.0)):
+            matrices = np.zeros((1, len(views), 2, 4, 4), dtype=np.float32)
+            for i, (extrinsic, intrinsic, _) in enumerate(cams):
+                matrices[0, i, 0], matrices[0, i, 1] = extrinsic, np.eye(4)
+                matrices[0, i, 1, :3, :3] = np.diag([scale, scale, 1]) @ intrinsic
+            proj[stage] = torch.from_numpy(matrices)
+        depth_min, interval = cams[0][2][:2]
+        hypotheses = torch.from_numpy((depth_min + interval * 1.06 * np.arange(192)).astype(np.float32))[None]
+        with torch.no_grad():
+            outputs = model(torch.from_numpy(imgs).permute(0, 3, 1, 2)[None], proj, hypotheses)
+        paths = view_outputs(tmp_path, SCENE, view)
+        for path, expected in ((paths.depth, outputs["depth"]), (paths.confidence, outputs["photometric_confidence"])):
+            expected = expected[0].numpy()
+            written, scale = pfm_by_hand(path)
+            assert scale == -1.0 and written.shape == (64, 64)
+            tolerance = 1e-3 * interval if path == paths.depth else 1e-5  # round-off: measured 3e-4 and 3e-7
+            np.testing.assert_allclose(written, expected, rtol=0, atol=tolerance)
+            for moved in (expected[:, ::-1], expected[::-1], np.roll(expected, 1, axis=1)):  # the test sees these
+                assert np.abs(moved - expected).max() > 20 * tolerance

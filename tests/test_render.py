@@ -6,6 +6,7 @@ computations."""
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import time
 from pathlib import Path
 
 import cv2
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -22,7 +24,7 @@ from typer.testing import CliRunner
 from common.datasets import MVSDataset
 from common.io import to_uint8
 from common.outputs import LOCK_NAME
-from common.shards import MANIFEST_NAME, VERIFIED_NAME, ShardReader, read_manifest, shard_name
+from common.shards import MANIFEST_NAME, VERIFIED_NAME, ShardReader, read_manifest, sha256_file, shard_name
 from common.splits import Split, make_split, read_split, split_fingerprint, write_split
 from common.threads import intra_op_threads
 from common.units import unit_id
@@ -138,8 +140,11 @@ def test_render_manifest_is_what_the_trainer_reads(inputs: RenderInputs, rendere
     assert manifest.config["identity"]["levels"] == [2, 1] and manifest.config["identity"]["gpm"] is True
 
 
-def test_rendered_samples_equal_a_direct_eq9_eq11_computation(inputs: RenderInputs, rendered: Path) -> None:
-    """Two samples, both variants, against Eq. 9 + 11 computed from the dataset's images, style drawn as planned."""
+def test_rendered_samples_are_the_gpm_of_the_stm_of_the_planned_style(inputs: RenderInputs, rendered: Path) -> None:
+    """The render's wiring, for two samples and both variants: each stored sample is the SPN (Eq. 11) of
+    ``stylize`` (Eq. 9) of the labeled sample's own views with the style image its plan draws from the
+    split's unlabeled units, clamped and quantised. It runs the same stylize() and SPN as the renderer: the
+    transforms themselves are checked against independent computations in test_wct.py and test_spn.py."""
     split, labeled, reader = trainer_view(inputs, rendered)
     ae = load_autoencoder(inputs.ae)
     spn = load_spn(inputs.spn, "cpu", expected_ae_id=ae.ae_id).spn
@@ -381,3 +386,32 @@ def test_verdicts_say_plainly_when_a_module_does_not_do_its_job() -> None:
     assert "does NOT clearly move it" in bad[0] and "does NOT keep most" in bad[2]
     harmful = verdicts(figures(0.3, {"original": 100, "rgb": 90, "stm": 100, "stm+gpm": 10}))
     assert "the GPM LOSES geometry" in harmful[2]
+
+
+def test_resume_renders_only_the_missing_shards_and_keeps_the_finished_ones_as_they_are(
+    inputs: RenderInputs, tmp_path: Path
+) -> None:
+    """An interrupted render (manifest not yet written, the last shard missing) whose first shard was changed
+    on purpose (its pixels, not its sample names): the resumed render renders the missing shard's samples
+    only, as the uninterrupted render did, and keeps the first shard byte for byte, changes included."""
+    reference, interrupted = tmp_path / "reference", tmp_path / "interrupted"
+    render = options(variants=1, samples_per_shard=4)
+    with intra_op_threads(1):
+        first = run_render(inputs, render, reference, measure=False, progress=False, echo=lambda _: None)
+    entries = read_manifest(reference).shards
+    assert first.rendered == sum(len(e["samples"]) for e in entries) and len(entries) >= 2
+    shutil.copytree(reference, interrupted)
+    (interrupted / MANIFEST_NAME).unlink()
+    (interrupted / entries[-1]["name"]).unlink()
+    with h5py.File(interrupted / entries[0]["name"], "r+") as shard:
+        images = shard[entries[0]["samples"][0]]["images"]
+        images[...] = 255 - images[()]
+    changed = sha256_file(interrupted / entries[0]["name"])
+    assert changed != entries[0]["sha256"]
+
+    with intra_op_threads(1):
+        resumed = run_render(inputs, render, interrupted, measure=False, progress=False, echo=lambda _: None)
+    assert not resumed.complete and resumed.rendered == len(entries[-1]["samples"])
+    expected = [(e["name"], e["sha256"]) for e in entries]
+    expected[0] = (entries[0]["name"], changed)
+    assert hashes(interrupted) == expected

@@ -1,10 +1,13 @@
-"""`trainer fit --resume` with real processes: a run SIGKILLed mid-epoch and resumed ends with the same bits
-(model and optimizer) and the same log.jsonl (timings aside) as an uninterrupted run."""
+"""`trainer fit --resume` with real processes: a run SIGKILLed mid-epoch and resumed starts at its checkpoint's
+step + 1 and trains no step twice (its log says so), and ends with the same bits (model and optimizer) and the
+same log.jsonl (timings aside) as an uninterrupted run; a resume really loads the checkpoint (one whose
+weights were changed on purpose ends elsewhere)."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,9 +16,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import read_log, split_and_shards
+from helpers import read_log, settings, split_and_shards
 
 from trainer.checkpoint import LAST_CHECKPOINT
+from trainer.config import build_config
+from trainer.loop import fit
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -33,9 +38,10 @@ def start(args: list[str]) -> subprocess.Popen:
     return subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def finish(process: subprocess.Popen) -> None:
+def finish(process: subprocess.Popen) -> str:
     output, _ = process.communicate(timeout=300)
     assert process.returncode == 0, output
+    return output
 
 
 @pytest.fixture(scope="module")
@@ -57,8 +63,17 @@ def test_sigkilled_run_resumes_to_the_same_bits(synth_root, inputs, tmp_path):
     assert victim.returncode == -signal.SIGKILL
     reached = torch.load(killed / LAST_CHECKPOINT, weights_only=True)["global_step"]
     assert reached < 6, "killed too late to test a resume"
-    finish(start(command(synth_root, split_path, shards, killed, "--resume")))
+    before = (killed / "log.jsonl").read_text().splitlines()  # the killed process's steps, with its timings
+    assert len(before) >= reached
+    output = finish(start(command(synth_root, split_path, shards, killed, "--resume")))
+    assert f"resuming {killed / LAST_CHECKPOINT} at step {reached + 1} of 6" in output
     finish(uninterrupted)
+    after = (killed / "log.jsonl").read_text().splitlines()
+    # Steps up to the checkpoint are the killed process's records, byte for byte (their "seconds" included):
+    # not trained again. The steps after it are new records: trained once, by the resumed process.
+    assert after[:reached] == before[:reached]
+    assert [json.loads(line)["step"] for line in after] == [1, 2, 3, 4, 5, 6]
+    assert all(new != old for new, old in zip(after[reached:], before[reached:], strict=False))
 
     a = torch.load(whole / LAST_CHECKPOINT, weights_only=True)
     b = torch.load(killed / LAST_CHECKPOINT, weights_only=True)
@@ -77,3 +92,23 @@ def test_sigkilled_run_resumes_to_the_same_bits(synth_root, inputs, tmp_path):
     assert len(timeless(killed)) == 6 and timeless(killed) == timeless(whole)
     resumed, reference = (json.loads((run / "config.json").read_text()) for run in (killed, whole))
     assert resumed.pop("out") == str(killed) and reference.pop("out") == str(whole) and resumed == reference
+
+
+def test_a_resume_loads_the_checkpoint_it_names(synth_root, inputs, tmp_path, one_thread):
+    """Two copies of a 2-step run, one with its checkpoint's weights changed on purpose, both resumed to 4
+    steps: they end with other weights (a resume that ignored the checkpoint would train both alike), and
+    the changed one still carries its change's trace."""
+    split_path, shards = inputs
+    run = settings(synth_root, tmp_path / "kept", split=str(split_path), shards=str(shards), batch_size=2)
+    fit(build_config(cli={**run, "max_steps": 2}))
+    shutil.copytree(tmp_path / "kept", tmp_path / "changed")
+    record = torch.load(tmp_path / "changed" / LAST_CHECKPOINT, weights_only=True)
+    name = "feature.conv0.0.conv.weight"
+    record["model"][name] += 0.5
+    torch.save(record, tmp_path / "changed" / LAST_CHECKPOINT)
+    ends = {}
+    for copy in ("kept", "changed"):
+        result = fit(build_config(cli={**run, "out": str(tmp_path / copy), "max_steps": 4}), resume=True)
+        assert result.global_step == 4
+        ends[copy] = torch.load(tmp_path / copy / LAST_CHECKPOINT, weights_only=True)["model"]
+    assert (ends["changed"][name] - ends["kept"][name]).mean() > 0.4  # Adam moves each weight <= ~lr a step

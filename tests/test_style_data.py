@@ -9,10 +9,23 @@ import dataclasses
 import json
 from pathlib import Path
 
+import cv2
+import h5py
 import numpy as np
 import pytest
 import torch
-from helpers import SIZE, read_log, settings, split_and_shards, write_render_models
+from helpers import (
+    SIZE,
+    cam_by_hand,
+    image_by_hand,
+    pfm_by_hand,
+    read_log,
+    settings,
+    split_and_shards,
+    write_render_models,
+    write_style_shards,
+    write_test_split,
+)
 from typer.testing import CliRunner
 
 from common.datasets import MVSDataset
@@ -25,6 +38,7 @@ from stylegen.render import RenderInputs, RenderOptions, StyleKey, open_renderer
 from stylegen.render_run import prepare_out_dir
 from trainer.config import build_config
 from trainer.loop import fit
+from trainer.objective import LABELED_GROUPS, SemiSupervisedObjective
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -154,7 +168,8 @@ def test_labels_all_with_unlabeled_target_and_target_styled_shards_trains_all_fo
     for record in read_log(tmp_path):
         assert {"sup", "photo", "consis", "style"} <= set(record)
         assert all(np.isfinite(record[name]) for name in ("sup", "photo", "consis", "style", "total"))
-        assert record["style"] > 0
+        # the same labeled samples and GT, other images: the target-styled ones, not the samples' own
+        assert record["style"] > 0 and record["style"] != pytest.approx(record["sup"], rel=1e-3)
 
 
 def expect_refusal(config_settings: dict, error: type[Exception], match: str, path: Path | None = None) -> None:
@@ -222,3 +237,57 @@ def copy_manifest(shards: Path, folder: Path, identity: dict | None = None, **ch
     (folder / MANIFEST_NAME).write_text(json.dumps(body))
     assert (folder / shard_name(0)).exists()
     return folder
+
+
+# ------------------------------------------------------------------- what the objective is handed
+
+
+def test_the_objective_receives_the_dataset_files_and_the_shards_bytes(synth_root, tmp_path, monkeypatch):
+    """A real 4-term run at the images' own 64x64 (no resize): every tensor the objective's forward receives
+    (images, cameras, GT depth and mask, style images) equals what the files hold, read by hand: the PNGs,
+    the cam.txt lines, the depth PFMs and mask PNGs, and each sample's group in the shard HDF5 file."""
+    split = write_test_split(synth_root, tmp_path / "split.json")
+    shards = write_style_shards(synth_root, split, tmp_path / "shards", (64, 64))
+    seen: list[tuple[str, dict]] = []
+    forward = SemiSupervisedObjective.forward
+
+    def recording(self, group, batch, augmented=None, target=None):
+        seen.append((group, batch))
+        return forward(self, group, batch, augmented, target)
+
+    monkeypatch.setattr(SemiSupervisedObjective, "forward", recording)
+    run = settings(synth_root, tmp_path / "run", size="64x64", split=str(tmp_path / "split.json"))
+    fit(build_config(cli={**run, "shards": str(shards), "max_steps": 2}))
+
+    labeled_units, unlabeled_units = set(split.labeled), set(split.unlabeled)
+    streams = {"labeled": 0, "unlabeled": 0}
+    for group, batch in seen:
+        stream = "labeled" if group in LABELED_GROUPS else "unlabeled"
+        streams[stream] += 1
+        for b, scene in enumerate(batch["scene"]):
+            ref, light = int(batch["ref_view"][b]), int(batch["light"][b])
+            views = [ref, *batch["src_views"][b].tolist()]
+            assert batch["unit_id"][b] in (labeled_units if stream == "labeled" else unlabeled_units)
+            folder = synth_root / scene
+            for v, view in enumerate(views):
+                image = image_by_hand(folder / "images" / f"{view:08d}_{light}.png")
+                np.testing.assert_array_equal(batch["imgs"][b, v].permute(1, 2, 0).numpy(), image)
+                extrinsic, intrinsic, _ = cam_by_hand(folder / "cams" / f"{view:08d}_cam.txt")
+                for stage, scale in (("stage1", 0.25), ("stage2", 0.5), ("stage3", 1.0)):
+                    matrices = batch["proj_matrices"][stage][b, v].double().numpy()
+                    np.testing.assert_allclose(matrices[0], extrinsic, rtol=1e-6, atol=1e-5)
+                    np.testing.assert_allclose(matrices[1, :3, :3], np.diag([scale, scale, 1]) @ intrinsic, rtol=1e-6)
+            if stream == "unlabeled":
+                continue
+            depth, _ = pfm_by_hand(folder / "depths" / f"{ref:08d}.pfm")
+            mask = cv2.imread(str(folder / "masks" / f"{ref:08d}.png"), cv2.IMREAD_GRAYSCALE) > 127
+            valid = mask & np.isfinite(depth) & (depth > 0)
+            np.testing.assert_array_equal(batch["mask"]["stage3"][b].numpy(), valid.astype(np.float32))
+            np.testing.assert_array_equal(batch["depth"]["stage3"][b].numpy(), np.where(valid, depth, 0))
+            with h5py.File(shards / shard_name(0), "r") as shard:
+                variants = [g for name, g in shard.items() if name.startswith(f"{scene}|{ref:08d}|{light}|")]
+                stored = [g["images"][()] for g in variants]
+            received = np.rint(batch["style_imgs"][b].permute(0, 2, 3, 1).numpy() * 255).astype(np.uint8)
+            assert any(np.array_equal(received, images[: len(views)]) for images in stored), (scene, ref, light)
+            assert not np.array_equal(received / 255.0, batch["imgs"][b].permute(0, 2, 3, 1).numpy())
+    assert streams["labeled"] >= 2 and streams["unlabeled"] >= 2

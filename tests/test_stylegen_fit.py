@@ -120,6 +120,33 @@ def test_fit_ae_rerun_is_skipped_same_seed_repeats_and_a_changed_option_retrains
     assert load_autoencoder(copy).ae_id != first.ae_id
 
 
+def test_fit_ae_rerun_trains_nothing_and_a_changed_ae_is_trained_again_to_the_same_bits(
+    synth_root: Path, runs: dict[str, Path], tmp_path: Path
+) -> None:
+    """A rerun on a finished AE.pt logs no training step (it reads the file and stops); an AE.pt whose decoder
+    weights were changed on purpose is not reused but trained again, to the bits of the first training."""
+    copy, log = tmp_path / "AE.pt", tmp_path / "AE.pt.log.jsonl"
+    shutil.copy(runs["ae"], copy)
+    shutil.copy(runs["ae"].with_name("AE.pt.log.jsonl"), log)
+    ok(fit_ae(synth_root, copy))
+    assert log.read_text() == runs["ae"].with_name("AE.pt.log.jsonl").read_text()  # nothing trained, nothing logged
+
+    record = torch.load(copy, weights_only=True)
+    level, state = next(iter(record["decoders"].items()))
+    name = next(k for k, v in state.items() if v.is_floating_point())
+    state[name] += 0.25
+    torch.save(record, copy)
+    again = fit_ae(synth_root, copy)
+    ok(again)
+    assert "training again" in again.stdout
+    assert any(event["event"] == "step" for event in log_events(log)[-5:])
+    first, second = load_autoencoder(runs["ae"]), load_autoencoder(copy)
+    assert second.ae_id == first.ae_id  # the changed weights are gone: retrained, and deterministically
+    for k in first.decoders:
+        for key, value in first.decoders[k].state_dict().items():
+            assert torch.equal(value, second.decoders[k].state_dict()[key]), (level, key)
+
+
 def test_fit_ae_refuses_a_vgg_file_of_the_wrong_shape_naming_it(synth_root: Path, tmp_path: Path) -> None:
     bad = tmp_path / "vgg19-bad.pth"
     torch.save({"features.0.weight": torch.zeros(64, 3, 5, 5), "features.0.bias": torch.zeros(64)}, bad)

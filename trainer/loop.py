@@ -8,7 +8,8 @@ The run is assembled here from its parts: the streams (:mod:`trainer.data`), the
   steps in a row stop the run (:class:`NonFiniteLoss`), keeping the last checkpoint written before the streak.
 - Checkpoints: ``model_{epoch:06d}.ckpt`` at each epoch end, ``last.ckpt`` every ``checkpoint_every`` steps
   and at the run's last step when that is not an epoch end; none during a non-finite streak. ``resume``
-  continues from the newest (highest global step) after checking that it belongs to this run, and truncates
+  continues from the newest (highest global step) after checking that it belongs to this run, prints
+  "resuming CHECKPOINT at step N of TOTAL" (N: its step + 1, the first one trained now) and truncates
   log.jsonl after it; on the CPU the resumed run is bit-identical to an uninterrupted one (CUDA kernels need
   not be deterministic). Without ``resume`` a run directory holding checkpoints is refused.
 - Distributed: under torchrun (WORLD_SIZE > 1 in the environment) the objective runs in
@@ -143,6 +144,8 @@ def _fit(config: FitConfig, resume: bool, process: Process) -> FitResult:
     state = RunState()
     if checkpoint is not None:
         state = restore(checkpoint, config, data, plan, epoch_steps, schedule, model, optimizer, scaler)
+        if process.is_main:
+            print(f"resuming {checkpoint} at step {state.global_step + 1} of {total_steps}", flush=True)
     module: nn.Module = objective
     if process.world_size > 1:
         module = nn.parallel.DistributedDataParallel(
