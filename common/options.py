@@ -3,6 +3,7 @@ check of enum-like settings (:func:`check_choice`, for any ``Literal`` of string
 
 from __future__ import annotations
 
+import math
 import re
 import typing
 from dataclasses import MISSING, field, fields
@@ -63,14 +64,26 @@ def bounds_of(cls: type, name: str) -> dict[str, float | None]:
     return {"min": spec.metadata.get("min"), "max": spec.metadata.get("max")}
 
 
+def bound_problem(value: Any, metadata: Any) -> str | None:
+    """Why ``value`` lies outside the range a field's ``metadata`` declares, or None: ``min`` (excluded too
+    when ``min_open`` is set) and ``max``; a bounded float must also be finite (NaN compares as inside any
+    range). None, meaning "not set", passes."""
+    low, high, low_open = metadata.get("min"), metadata.get("max"), metadata.get("min_open", False)
+    if value is None or (low is None and high is None):
+        return None
+    if isinstance(value, float) and not math.isfinite(value):
+        return f"must be a finite number, got {value}"
+    if low is not None and (value <= low if low_open else value < low):
+        return f"must be {'>' if low_open else '>='} {low}, got {value}"
+    if high is not None and value > high:
+        return f"must be <= {high}, got {value}"
+    return None
+
+
 def check_bounds(settings: Any) -> None:
-    """ValueError naming the first field of dataclass instance ``settings`` outside its declared range (None
-    values, meaning "not set", pass)."""
+    """ValueError naming the first field of dataclass instance ``settings`` outside its declared range
+    (:func:`bound_problem`)."""
     for spec in fields(settings):
-        value, low, high = getattr(settings, spec.name), spec.metadata.get("min"), spec.metadata.get("max")
-        if value is None:
-            continue
-        if low is not None and value < low:
-            raise ValueError(f"{spec.name} must be >= {low}, got {value}")
-        if high is not None and value > high:
-            raise ValueError(f"{spec.name} must be <= {high}, got {value}")
+        problem = bound_problem(getattr(settings, spec.name), spec.metadata)
+        if problem is not None:
+            raise ValueError(f"{spec.name} {problem}")

@@ -83,7 +83,7 @@ K GPUs: torchrun --nproc_per_node K -m trainer.cli fit ...; one GPU, same global
 def _fit_options() -> list[inspect.Parameter]:
     """One typer option per FitConfig field (default None = not given, so profiles and files can set it)."""
     from common.profiles import profile_values, shown_value
-    from trainer.config import CONFIG_FIELDS, FitConfig, field_type
+    from trainer.config import CONFIG_FIELDS, FitConfig, field_type, flag_of
 
     defaults = FitConfig()
     parameters = []
@@ -91,7 +91,7 @@ def _fit_options() -> list[inspect.Parameter]:
         if not spec.metadata["cli"]:
             continue
         kind = field_type(name)
-        flag = spec.metadata["flag"] or "--" + name.replace("_", "-")
+        flag = flag_of(name)
         declared = f"{flag}/--no-{flag[2:]}" if kind is bool else flag
         literal = typing.get_origin(kind) is Literal
         annotation = kind if literal else {bool: bool, int: int, float: float}.get(kind, str)
@@ -99,7 +99,9 @@ def _fit_options() -> list[inspect.Parameter]:
         text = spec.metadata["help"] + ("" if default is None else f" (default {shown_value(name, default)})")
         in_profiles = profile_values("fit", name)
         text += f" (profiles: {in_profiles})" if in_profiles else ""
-        limits = {"min": spec.metadata["min"], "max": spec.metadata["max"]} if kind in (int, float) else {}
+        # a range with its minimum excluded is left to trainer.config.check_value (exit 1, naming the flag)
+        ranged = kind in (int, float) and not spec.metadata["min_open"]
+        limits = {"min": spec.metadata["min"], "max": spec.metadata["max"]} if ranged else {}
         callback = checked(check_device_name) if name == "device" else None
         option = typer.Option(
             None,

@@ -4,8 +4,11 @@ Precedence: :class:`FitConfig`'s defaults < a packaged profile's ``[fit]`` table
 :mod:`common.profiles`) < a config file (``--config FILE``) < options given explicitly on the command line. A config
 file holds top-level keys named like the fields (``lr = 1e-3``, ``size = [640, 512]``, ``milestones = [10, 12, 14]``) and an optional
 ``[augment]`` table of :class:`trainer.augment.AugmentConfig` fields; unknown keys and wrong types are refused.
-A field's range is declared once, in :func:`option` (``min``/``max``): the option's --help states it, the command
-line refuses values outside it, and :func:`validate` checks it for values from profiles and files.
+A field's range is declared once, in :func:`option` (``min``/``max``/``min_open``): the option's --help states
+it, the command line refuses values outside it, and :func:`check_value` checks every value where it comes from,
+so a refusal names its source (the flag, or the profile's or config file's path and key). Limits that would make
+a run learn nothing are among them: lr > 0 and finite, non-negative loss weights (every term weighted zero is
+refused once the terms are known, :func:`trainer.data.resolve_terms`).
 
 The defaults are the paper's and CasMVSNet's recipe: Adam lr 1e-3, 16 epochs, lr halved after epochs 10, 12
 and 14, a 500-step linear warm-up from lr/3 (stepped per iteration), 3 views at 640x512, batch 1, smooth-L1
@@ -21,7 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from common.errors import DataError
-from common.options import Layout, check_bounds, check_choice, check_device_name, parse_size, select_device
+from common.options import Layout, bound_problem, check_choice, check_device_name, parse_size, select_device
 from common.precision import check_amp_device
 from common.profiles import profile_table, read_toml
 from trainer.choices import AmpMode, LabelMode, PassBatching, SupKind
@@ -38,11 +41,13 @@ def option(
     cli: bool = True,
     min: float | None = None,
     max: float | None = None,
+    min_open: bool = False,
 ) -> Any:
     """A FitConfig field: its default, the --help panel and text, the CLI flag (default ``--field-name``),
-    its range (``min``/``max``, None: unbounded; see :func:`common.options.check_bounds`); ``cli=False`` for
+    its range (``min``/``max``, None: unbounded; ``min_open``: ``min`` itself excluded, which the command line
+    cannot check, :func:`check_value` does; see :func:`common.options.bound_problem`); ``cli=False`` for
     settings only a config file can hold."""
-    metadata = {"panel": panel, "help": text, "flag": flag, "cli": cli, "min": min, "max": max}
+    metadata = {"panel": panel, "help": text, "flag": flag, "cli": cli, "min": min, "max": max, "min_open": min_open}
     if isinstance(default, dict):
         return field(default_factory=lambda: dict(default), metadata=metadata)
     return field(default=default, metadata=metadata)
@@ -82,10 +87,16 @@ class FitConfig:
         min=2,
     )
     size: tuple[int, int] = option((640, 512), DATA, "Input size WxH, multiples of 32 (DTU 640x512).")
-    num_depths: int = option(192, DATA, "Depth hypotheses of the dataset range (CasMVSNet: 192).", min=1)
-    interval_scale: float | None = option(None, DATA, "Depth interval scale; default the layout's (DTU 1.06).")
+    num_depths: int = option(192, DATA, "Depth hypotheses of the dataset range (CasMVSNet: 192).", min=2)
+    interval_scale: float | None = option(
+        None, DATA, "Depth interval scale, > 0; default the layout's (DTU 1.06).", min=0.0, min_open=True
+    )
     rescale_depth_min: float | None = option(
-        None, DATA, "Rescale each scene's units so its depth_min is this (BlendedMVS loaders use 100); off."
+        None,
+        DATA,
+        "Rescale each scene's units so its depth_min is this, > 0 (BlendedMVS loaders use 100); off.",
+        min=0.0,
+        min_open=True,
     )
 
     terms: str | None = option(
@@ -102,13 +113,15 @@ class FitConfig:
         OBJECTIVE,
         "Stage weights of the photometric loss (images resized to each stage); 0,0,1 = stage 3 only.",
     )
-    sup_weight: float = option(1.0, OBJECTIVE, "Weight of L_sup in Eq. 13.")
-    photo_weight: float = option(1.0, OBJECTIVE, "Weight of L_photo in Eq. 13.")
-    consis_weight: float = option(0.1, OBJECTIVE, "lambda1, weight of L_consis in Eq. 13.")
-    style_weight: float = option(1.0, OBJECTIVE, "lambda2, weight of L_style in Eq. 13.")
+    sup_weight: float = option(1.0, OBJECTIVE, "Weight of L_sup in Eq. 13.", min=0.0)
+    photo_weight: float = option(1.0, OBJECTIVE, "Weight of L_photo in Eq. 13.", min=0.0)
+    consis_weight: float = option(0.1, OBJECTIVE, "lambda1, weight of L_consis in Eq. 13.", min=0.0)
+    style_weight: float = option(1.0, OBJECTIVE, "lambda2, weight of L_style in Eq. 13.", min=0.0)
     consis_detach: bool = option(True, OBJECTIVE, "No gradient through the clean prediction in L_consis (VAT).")
-    ssim_weight: float = option(0.0, OBJECTIVE, "Weight of the optional SSIM part of L_photo (paper: 0).")
-    smooth_weight: float = option(0.0, OBJECTIVE, "Weight of the optional smoothness part of L_photo (paper: 0).")
+    ssim_weight: float = option(0.0, OBJECTIVE, "Weight of the optional SSIM part of L_photo (paper: 0).", min=0.0)
+    smooth_weight: float = option(
+        0.0, OBJECTIVE, "Weight of the optional smoothness part of L_photo (paper: 0).", min=0.0
+    )
     augment: dict[str, Any] = option(
         {}, OBJECTIVE, "AugmentConfig fields (config file [augment] table only).", cli=False
     )
@@ -116,12 +129,12 @@ class FitConfig:
     epochs: int = option(
         16, OPTIM, "Epochs; an epoch is one pass over the larger stream (see trainer.schedule).", min=1
     )
-    lr: float = option(1e-3, OPTIM, "Adam learning rate.")
+    lr: float = option(1e-3, OPTIM, "Adam learning rate, > 0.", min=0.0, min_open=True)
     milestones: tuple[float, ...] = option((10, 12, 14), OPTIM, "Epochs after which the lr is multiplied by gamma.")
-    lr_gamma: float = option(0.5, OPTIM, "lr factor at each milestone.")
+    lr_gamma: float = option(0.5, OPTIM, "lr factor at each milestone, > 0.", min=0.0, min_open=True)
     warmup_steps: int = option(500, OPTIM, "Linear warm-up steps (from lr * warmup_factor).", min=0)
-    warmup_factor: float = option(1.0 / 3.0, OPTIM, "lr factor at step 0 of the warm-up.")
-    weight_decay: float = option(0.0, OPTIM, "Adam weight decay.")
+    warmup_factor: float = option(1.0 / 3.0, OPTIM, "lr factor at step 0 of the warm-up.", min=0.0)
+    weight_decay: float = option(0.0, OPTIM, "Adam weight decay.", min=0.0)
     batch_size: int = option(1, OPTIM, "Samples per stream per micro-batch on each process.", min=1)
     accumulate: int = option(1, OPTIM, "Micro-batches accumulated per optimizer step (emulates more GPUs).", min=1)
     seed: int = option(0, OPTIM, "Seed of the model init, every shuffle, style choice and augmentation.")
@@ -162,9 +175,14 @@ RESUMABLE_CHANGES = frozenset(
 
 
 def augment_config(table: dict[str, Any]) -> AugmentConfig:
-    """AugmentConfig from a table of its fields (lists become tuples); TypeError/ValueError if bad."""
+    """AugmentConfig from a table of its fields (lists become tuples); ValueError naming an unknown key (and
+    the known ones), AugmentConfig's own for a value out of range, TypeError for a wrong type."""
     from trainer.augment import AugmentConfig  # imported late: torch is slow to import and --help is not
 
+    known = [spec.name for spec in fields(AugmentConfig)]
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown} in the [augment] table; known: {', '.join(known)}")
     return AugmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in table.items()})
 
 
@@ -176,15 +194,26 @@ def field_type(name: str) -> Any:
     return hint
 
 
-def coerce(name: str, value: Any) -> Any:
-    """A value from TOML or the command line as field ``name``'s type; ValueError saying what was expected.
-    Sizes read ``"WxH"`` or [W, H]; number tuples ``"a,b,c"`` or a list; ints are accepted for floats."""
+def flag_of(name: str) -> str:
+    """The command-line flag of setting ``name`` (``--list`` for list_name, else ``--field-name``)."""
+    return CONFIG_FIELDS[name].metadata["flag"] or "--" + name.replace("_", "-")
+
+
+def coerce(name: str, value: Any, called: str | None = None) -> Any:
+    """A value from TOML or the command line as field ``name``'s type, checked by :func:`check_value`;
+    ValueError saying what was expected, naming ``called`` (default ``name``: a file's key; the command line
+    passes the flag). Sizes read ``"WxH"`` or [W, H]; number tuples ``"a,b,c"`` or a list; ints are accepted
+    for floats."""
+    return check_value(name, _typed(name, value, called or name), called)
+
+
+def _typed(name: str, value: Any, called: str) -> Any:
     kind = field_type(name)
     if value is None:
         return None
     if typing.get_origin(kind) is Literal:
         if isinstance(value, str):
-            return check_choice(name, value, kind)
+            return value
     elif kind is bool:
         if isinstance(value, bool):
             return value
@@ -216,7 +245,40 @@ def coerce(name: str, value: Any) -> Any:
         want = "one of " + ", ".join(typing.get_args(kind))
     if want is None:
         want = "a table" if typing.get_origin(kind) is dict else "WxH or [W, H]" if name == "size" else "numbers"
-    raise ValueError(f"{name} must be {want}, got {value!r}")
+    raise ValueError(f"{called} must be {want}, got {value!r}")
+
+
+def check_value(name: str, value: Any, called: str | None = None) -> Any:
+    """``value`` when setting ``name`` allows it on its own (None, "not set", passes): a listed choice, the
+    range its :func:`option` declares, a device name, a valid size, known loss terms, 3 non-negative stage
+    weights, an [augment] table AugmentConfig takes. ValueError naming ``called`` (default ``name``)."""
+    called = called or name
+    if value is None:
+        return None
+    kind = field_type(name)
+    problem = bound_problem(value, CONFIG_FIELDS[name].metadata)
+    if problem is None and name in ("stage_weights", "photo_stage_weights") and (len(value) != 3 or min(value) < 0):
+        problem = f"needs 3 non-negative stage weights, got {value}"
+    if problem is not None:
+        raise ValueError(f"{called} {problem}")
+    if typing.get_origin(kind) is Literal:
+        return check_choice(called, value, kind)
+    try:
+        if name == "device":
+            check_device_name(value)
+        elif name == "size":
+            from common.scene_checks import check_size
+
+            check_size(value)
+        elif name == "terms":
+            from trainer.losses import parse_terms
+
+            parse_terms(value)
+        elif name == "augment":
+            augment_config(value)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{called}: {error}") from None
+    return value
 
 
 def known_setting(name: str, value: Any) -> Any:
@@ -227,58 +289,47 @@ def known_setting(name: str, value: Any) -> Any:
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
-    """The settings of a TOML file, typed; DataError naming the file for bad TOML, unknown keys or types."""
+    """The settings of a TOML file, typed and checked (:func:`coerce`); DataError naming the file (and the key)
+    for bad TOML, unknown keys, wrong types and values out of range."""
     path = Path(path)
     raw = read_toml(path, "config file")
     unknown = sorted(set(raw) - set(CONFIG_FIELDS))
     if unknown:
         raise DataError(path, f"unknown setting(s) {unknown}; known: {sorted(CONFIG_FIELDS)}")
     try:
-        settings = {name: coerce(name, value) for name, value in raw.items()}
-        augment_config(settings.get("augment", {}))
-    except (TypeError, ValueError) as error:
+        return {name: coerce(name, value) for name, value in raw.items()}
+    except ValueError as error:
         raise DataError(path, str(error)) from None
-    return settings
 
 
 def build_config(
     profile: str | None = None, config_file: str | Path | None = None, cli: dict[str, Any] | None = None
 ) -> FitConfig:
     """Defaults < profile's [fit] table < config file < ``cli`` (explicit options; None values count as not
-    given). The result is checked with :func:`validate`."""
+    given). Each value is checked where it comes from, so a refusal names its source: the profile's file and
+    key, the config file and key, or the option's flag; the result is then checked with :func:`validate`."""
     settings: dict[str, Any] = {}
     if profile is not None:
         settings.update(profile_table(profile, "fit", known_setting))
     if config_file is not None:
         settings.update(read_config_file(config_file))
-    settings.update({name: coerce(name, value) for name, value in (cli or {}).items() if value is not None})
+    settings.update(
+        {name: coerce(name, value, flag_of(name)) for name, value in (cli or {}).items() if value is not None}
+    )
     config = replace(FitConfig(), **settings)
     validate(config)
     return config
 
 
 def validate(config: FitConfig) -> None:
-    """ValueError for a setting out of its declared range or inconsistent with the others (data-dependent
+    """ValueError for a setting :func:`check_value` refuses or one inconsistent with the others (data-dependent
     checks are the loop's)."""
-    from common.scene_checks import check_size
-    from trainer.losses import parse_terms
-
-    for name in ("labels", "amp", "pass_batching", "sup_kind", "layout", "unlabeled_layout"):
-        check_choice(name, getattr(config, name), field_type(name))
-    check_device_name(config.device)
+    for name in CONFIG_FIELDS:
+        check_value(name, getattr(config, name))
     for name in ("data", "out"):
         if not getattr(config, name):
             raise ValueError(f"--{name} is required (on the command line or in the config file)")
-    check_size(config.size)
-    if config.terms is not None:
-        parse_terms(config.terms)
-    check_bounds(config)
-    for name in ("stage_weights", "photo_stage_weights"):
-        weights = getattr(config, name)
-        if len(weights) != 3 or min(weights) < 0:
-            raise ValueError(f"{name} needs 3 non-negative stage weights, got {weights}")
     check_amp_device(config.amp, select_device(config.device))  # also --device auto without CUDA
-    config.augment_config()
 
 
 def to_record(config: FitConfig) -> dict[str, Any]:
