@@ -64,7 +64,7 @@ TRAINER  := $(BIN)/trainer
 
 ABLATION := $(WORK)/ablation
 
-.PHONY: all ablation evidence evidence-quick evidence-sweep venv demo-data weights check-data test test-all lint format clean bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict
+.PHONY: all ablation evidence evidence-quick evidence-sweep venv demo-data weights check-data test test-all mutation-check lint format clean bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict
 
 ifeq ($(LABELED),synthetic)
 all: $(ZERO_LABEL_DONE)
@@ -274,6 +274,11 @@ test: $(STAMP) lint weights
 
 test-all: $(STAMP) lint weights
 	$(BIN)/pytest -q -m ''
+
+# Deliberate bugs (tests/mutations.py) applied one at a time to a scratch copy of the working tree; each must
+# make its tests fail (tests/mutation_check.py; results in work/mutation-check.md). Outside CI, a few minutes.
+mutation-check: $(STAMP)
+	$(PY) tests/mutation_check.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

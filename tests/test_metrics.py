@@ -229,6 +229,15 @@ def test_depth_counts_by_hand():
     assert c["within"] == pytest.approx([0.25, 0.5, 0.75])
 
 
+def test_an_error_exactly_at_a_threshold_is_within_it():
+    """An error counts as within a threshold when |error| <= threshold: errors 2, 4 and 8 (exact in float) sit
+    on the thresholds 2, 4 and 8."""
+    gt = np.array([[100.0, 200.0], [300.0, 400.0]])
+    pred = gt + np.array([[2.0, -4.0], [8.0, 8.5]])
+    c = depth_counts(pred, gt, None, [2.0, 4.0, 8.0]).as_dict()
+    assert c["within_counts"] == [1, 2, 3] and c["mae"] == pytest.approx(22.5 / 4)
+
+
 def test_unit_mismatch_is_detected(tmp_path):
     pred, gt, mask = _gt_and_pred()
     path = tmp_path / "depth_est" / "00000000.pfm"

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
 
 from common.errors import DataError
 from common.shards import (
+    VERIFIED_NAME,
     Manifest,
     ShardReader,
     ShardWriter,
@@ -72,7 +74,7 @@ def test_identical_content_gives_identical_bytes(tmp_path):
 
 def test_failed_write_leaves_nothing(tmp_path):
     rng = np.random.default_rng(0)
-    with pytest.raises(RuntimeError), ShardWriter(tmp_path / shard_name(0), 0) as writer:
+    with pytest.raises(RuntimeError, match="killed"), ShardWriter(tmp_path / shard_name(0), 0) as writer:
         writer.add(_sample(rng, "s", 0, 0))
         raise RuntimeError("killed")
     assert list(tmp_path.iterdir()) == []
@@ -98,3 +100,22 @@ def test_manifest_errors_name_the_file(tmp_path):
     with pytest.raises(DataError, match="missing"):
         ShardReader(tmp_path)
     assert manifest.shards[0]["samples"] == ["s|00000000|1|0"]
+
+
+def test_a_shard_changed_after_verification_is_hashed_again(tmp_path):
+    """The verified-hash cache remembers a shard by (size, mtime_ns): a shard rewritten after a successful
+    verification (same size, other bytes, a later mtime; or truncated) is hashed again and refused."""
+    _write_dir(tmp_path, [_sample(np.random.default_rng(0), "s", 0, 0)])
+    ShardReader(tmp_path, verify=True).close()
+    assert (tmp_path / VERIFIED_NAME).is_file()
+    path = tmp_path / shard_name(0)
+    data = bytearray(path.read_bytes())
+    stat = path.stat()
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
+    with pytest.raises(DataError, match="does not match the manifest's sha256"):
+        ShardReader(tmp_path, verify=True)
+    path.write_bytes(bytes(data[:-100]))
+    with pytest.raises(DataError, match="does not match the manifest's sha256"):
+        ShardReader(tmp_path, verify=True)

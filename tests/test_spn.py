@@ -215,6 +215,24 @@ def test_sparse_term_against_hand_sum_and_off_image_points_dropped():
     torch.testing.assert_close(value, expected)
 
 
+def test_sparse_points_count_within_half_a_pixel_of_the_outer_centres():
+    """On a 6 x 8 image (centres u 0..7, v 0..5) a point is on the image up to half a pixel beyond the outer
+    centres, 7.5 / 5.5 and -0.5 included, and off it a quarter pixel further; on it, it takes the border value."""
+    gen = torch.Generator().manual_seed(8)
+    images, filtered = torch.rand(2, 3, 6, 8, generator=gen), torch.rand(2, 3, 6, 8, generator=gen)
+    on = [(7.5, 2.0), (-0.5, 3.0), (3.0, 5.5), (4.0, -0.5)]
+    off = [(7.75, 2.0), (-0.75, 3.0), (3.0, 5.75), (4.0, -0.75), (7.9, 5.9)]
+    src = torch.tensor(on + off)
+    ref = torch.full_like(src, 2.5)
+    value, count = sparse_consistency(filtered, images, SparseCorrespondences((ref,), (src,)))
+    assert count == len(on)
+    target = _bilinear_by_hand(images[0], 2.5, 2.5)
+    expected = sum(
+        (target - _bilinear_by_hand(filtered[1], min(max(u, 0), 7), min(max(v, 0), 5))).square().sum() for u, v in on
+    ) / len(on)
+    torch.testing.assert_close(value, expected)
+
+
 def _linear_views(height: int, width: int, shift: tuple[float, float]) -> torch.Tensor:
     """Two views of a linear colour ramp, the second translated by ``shift`` (du, dv) pixels."""
     v, u = torch.meshgrid(
