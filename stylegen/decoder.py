@@ -37,7 +37,10 @@ higher PSNR than 1 or 0 after short training. Plain Adam on the whole deep decod
    b. ``"joint"`` phase: the whole decoder on the Eq. 8 loss, at ``JOINT_LR_FACTOR`` (0.1) times the lr:
       it fine-tunes a warm-started decoder (at the full lr it disturbed the copied stages and lost
       0.5-1.2 dB at levels 2-4 on the demo data);
-   without a decoder k-1 to start from, all steps are joint, at the full lr;
+   without a decoder k-1 to start from, the output conv is first fit in closed form (as in 3.) and all steps
+   are joint, at the full lr. The fit sets the output's scale: a fresh decoder fed a pretrained VGG's
+   features (caffe-scaled inputs: HED's relu2_1 has an RMS near 66, a random VGG's near 1) starts with
+   outputs ~65x too large, and Adam at lr 1e-3 kills its ReLUs before it can bring them down;
 3. the output conv refit in closed form to the pixel term given the rest (it is linear, so this is the
    exact optimum of the pixel term for the trained features).
 
@@ -397,7 +400,7 @@ def train_decoders(
     ``images``: batches (B, 3, h, w) float RGB in [0, 1], a callable or an iterable (e.g.
     :func:`crop_sampler`); ``steps_per_level``: optimiser steps for each level >= 2 (level 1 is closed
     form); ``log`` receives one dict per step (level, phase, step, steps, loss, lr, ...) and one per
-    closed-form fit (phase "lsq", mse); ``kind``: the decoders' (module docstring; ``encoder`` must pool
+    closed-form fit (phase "lsq"; "lsq-init" before a level trained without the one below; mse); ``kind``: the decoders' (module docstring; ``encoder`` must pool
     as it needs, :func:`check_pairing`). Returns {level: decoder} in eval mode on ``device``.
     """
     check_pairing(encoder, kind)
@@ -431,17 +434,27 @@ def _train_level(
             stage = list(decoder.stages[str(level)].parameters())
             _run_phase("stage", level, stage, lambda im: (_stage_loss(encoder, decoder, im), {}), stream,
                        stage_steps, cfg.lr, cfg)  # fmt: skip
+        else:
+            _fit_and_log_output_conv(encoder, decoder, stream, cfg, "lsq-init")
+            decoder.train()
 
         def joint(im: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
             total, pixel, feature = reconstruction_loss(encoder, decoder, im, cfg.feature_weight)
             return total, {"pixel": pixel.item(), "feature": feature.item()}
 
         _run_phase("joint", level, list(decoder.parameters()), joint, stream, steps - stage_steps, joint_lr, cfg)
+    _fit_and_log_output_conv(encoder, decoder, stream, cfg, "lsq")
+    return decoder.requires_grad_(False)
+
+
+def _fit_and_log_output_conv(
+    encoder: Encoder, decoder: Decoder, stream: Iterator[torch.Tensor], cfg: _Settings, phase: str
+) -> None:
+    """:func:`fit_output_conv` in eval mode (the decoder is left in it), logged as ``phase``."""
     decoder.eval()
     mse = fit_output_conv(encoder, decoder, stream, LSQ_BATCHES, cfg.device)
     if cfg.log is not None:
-        cfg.log({"level": level, "phase": "lsq", "mse": mse})
-    return decoder.requires_grad_(False)
+        cfg.log({"level": decoder.level, "phase": phase, "mse": mse})
 
 
 @torch.no_grad()

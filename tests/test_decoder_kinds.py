@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from common.errors import DataError
+from common.io import read_image
 from stylegen.autoencoder import load_autoencoder, save_autoencoder
 from stylegen.decoder import (
     Decoder,
@@ -241,3 +242,26 @@ def test_wavelet_decoders_pair_with_haar_encoders_only(tmp_path: Path, encoder: 
     content, style = torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32)
     torch.testing.assert_close(stylize(ae.encoder, ae.decoders, content, style, (2, 1)),
                                stylize(haar, decoders, content, style, (2, 1)))  # fmt: skip
+
+
+def test_a_level_trained_without_the_one_below_starts_from_the_closed_form_output_conv(synth_root: Path) -> None:
+    """HED's VGG16 (caffe-scaled features, relu2_1 RMS ~66) and a level-2 decoder with no level 1 to start
+    from: the output conv is fit in closed form before the first step, so the first joint step's pixel MSE
+    is that of the fit (images in [0, 1]: below their variance, < 0.1), not the thousands of a fresh
+    decoder's outputs ~65x too large, which Adam at lr 1e-3 never brought back (13 dB after 480 steps)."""
+    from stylegen.vgg import choose_encoder, converted_vgg16_path
+
+    if not converted_vgg16_path().is_file():
+        pytest.skip(f"converted HED weights absent ({converted_vgg16_path()}): run `make weights`")
+    hed, _ = choose_encoder("vgg16", None, 0)
+    images = [read_image(p) for p in sorted(synth_root.glob("scene000/images/*.png"))]
+    records: list[dict] = []
+    train_decoders(hed, crop_sampler(images, (32, 32), 2, seed=0), [2], 2, log=records.append)
+    phases = [r["phase"] for r in records]
+    assert phases == ["lsq-init", "joint", "joint", "lsq"]
+    assert records[1]["pixel"] < min(0.1, 2 * records[0]["mse"] + 0.01)
+    fresh = new_decoder(2, 0, hed.family)
+    batch = crop_sampler(images, (32, 32), 2, seed=0)()
+    with torch.no_grad():
+        taps = hed.taps(batch, {2: fresh})
+        assert (fresh(taps[2], (32, 32)) - batch).square().mean() > 100  # what the fit saves it from
