@@ -186,5 +186,6 @@ def test_no_noise_is_drawn_when_the_config_has_none():
     ],
 )
 def test_config_refuses_bad_magnitudes(bad):
-    with pytest.raises(ValueError):
+    (name,) = bad
+    with pytest.raises(ValueError, match=f"^{name} must "):
         AugmentConfig(**bad)

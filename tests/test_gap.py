@@ -52,9 +52,9 @@ def test_identical_sets_give_zero_and_shifted_sets_clearly_more() -> None:
     same = mmd(a[:50], a[50:], sigma)  # two samples of one distribution
     shifted = [mmd(a, a + shift, sigma) for shift in (0.5, 1.0, 3.0)]
     assert shifted[0] > 2 * same and shifted == sorted(shifted) and shifted[-1] > 0.5
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="embeddings of different sizes"):
         mmd(a, rng.normal(size=(3, 4)))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="all embeddings coincide"):
         median_bandwidth(np.ones((4, 3)))
 
 

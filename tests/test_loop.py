@@ -279,7 +279,7 @@ def test_non_finite_steps_are_skipped_then_stop_the_run_keeping_the_last_good_ch
     kept = torch.load(tmp_path / LAST_CHECKPOINT, weights_only=True)
     assert kept["global_step"] == 1 and kept["nonfinite"] == {"skipped_total": 0, "in_a_row": 0}
     assert all(torch.isfinite(v).all() for v in kept["model"].values() if v.is_floating_point())
-    with pytest.raises(NonFiniteLoss):
+    with pytest.raises(NonFiniteLoss, match="non-finite steps in a row .*lower --lr"):
         fit(build_config(cli=settings(synth_root, tmp_path, labels="all", lr=1e30, max_nonfinite=3)), resume=True)
 
 

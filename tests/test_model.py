@@ -150,7 +150,7 @@ def test_load_checkpoint_names_what_does_not_fit(casmvsnet_fixture, tmp_path):
     state["cost_regularization.0.conv0.conv.weight"] = torch.zeros(8, 16, 3, 3, 3)
     path = tmp_path / "other.ckpt"
     torch.save({"model": state}, path)
-    with pytest.raises(DataError) as error:
+    with pytest.raises(DataError, match="missing keys: feature.out1.weight") as error:
         load_checkpoint(path)
     message = str(error.value)
     assert str(path) in message

@@ -92,7 +92,7 @@ def test_colorize_against_the_opencv_lookup_table():
     out = colorize(values, 400.0, 600.0, cv2.COLORMAP_TURBO, valid=values != 450.0)
     expected = [[lut[0], lut[128], lut[255]], [lut[255], (0, 0, 0), (0, 0, 0)]]  # 500 -> 127.5 -> 128, clipped
     np.testing.assert_array_equal(out, np.array(expected, dtype=np.uint8))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="colour range needs high > low"):
         colorize(values, 1.0, 1.0)
 
 

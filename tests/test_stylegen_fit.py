@@ -180,8 +180,8 @@ def test_fit_ae_without_pretrained_weights_stops_naming_make_weights(
 def test_parse_levels() -> None:
     assert parse_levels("5,4,3,2,1") == (5, 4, 3, 2, 1)
     assert parse_levels("1, rgb,3") == (3, 1, 0)
-    for bad in ("6", "1,1", "", "x"):
-        with pytest.raises(ValueError):
+    for bad, message in (("6", "comma-separated list"), ("1,1", "levels repeat one"), ("", "comma"), ("x", "comma")):
+        with pytest.raises(ValueError, match=message):
             parse_levels(bad)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -370,8 +371,15 @@ def test_deterministic_and_rerun_is_a_noop(tmp_path: Path) -> None:
 
 
 def test_config_validation() -> None:
-    for bad in ({"width": 100}, {"height": 16}, {"scenes": 2}, {"views": 50}, {"lights": 0}, {"layout": "x"}):
-        with pytest.raises(ValueError):
+    for bad, message in (
+        ({"width": 100}, "image size must be multiples of 32"),
+        ({"height": 16}, "image size must be multiples of 32"),
+        ({"scenes": 2}, "scenes must be >= 3"),
+        ({"views": 50}, re.escape("views must be in 2..49")),
+        ({"lights": 0}, re.escape("lights must be in 1..16")),
+        ({"layout": "x"}, "layout must be 'generic' or 'dtu'"),
+    ):
+        with pytest.raises(ValueError, match=message):
             dataclasses.replace(TEST, **bad)
     with pytest.raises(ValueError, match="unknown profile"):
         config_for("huge")
@@ -406,7 +414,7 @@ def test_textures_are_rich_and_deterministic() -> None:
         assert high.std() > 0.02, family  # fine detail everywhere
         seen.append(tex)
     assert all(np.abs(a - b).mean() > 0.05 for i, a in enumerate(seen) for b in seen[i + 1 :])
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown texture family 'plaid'"):
         make_texture("plaid", 64, 1.0, palette, np.random.default_rng(0))
     noise = fractal_noise(64, np.random.default_rng(0), beta=2.0, channels=2)
     assert noise.shape == (2, 64, 64) and np.allclose(noise.mean(axis=(1, 2)), 0, atol=1e-5)

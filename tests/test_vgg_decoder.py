@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -160,7 +161,7 @@ def test_decoders_mirror_the_encoder_and_restore_odd_sizes(encoder: Encoder) -> 
         assert len(convs) == len(enc_convs)
         if level > 1:  # decoder k = stage k + decoder k-1, same parameter names (the warm start)
             assert set(Decoder(level - 1).state_dict()) < set(decoder.state_dict())
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=re.escape("decoders exist for levels 1..5, got 0")):
         Decoder(0)
 
 
@@ -199,7 +200,7 @@ def test_crop_sampler_and_batch_stream(images: list[np.ndarray]) -> None:
         crop_sampler(images, (64, 64), 1, 0)
     stream = batch_stream([torch.zeros(1), torch.ones(1)])
     assert [float(next(stream)) for _ in range(5)] == [0, 1, 0, 1, 0]
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="yielded no batch"):
         next(batch_stream([]))
 
 
@@ -241,7 +242,7 @@ def test_autoencoder_round_trip_and_refusals(tmp_path: Path, hub_dir: Path) -> N
     torch.testing.assert_close(
         stylize(ae.encoder, ae.decoders, image, style, levels=(2, 1)), stylize(encoder, decoders, image, style, (2, 1))
     )
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="object is not a plain value"):
         save_autoencoder(tmp_path / "x.pt", info, decoders, {"bad": object()}, {})
 
     edited = torch.load(path, weights_only=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -62,7 +64,7 @@ def test_alpha_blends_with_the_content() -> None:
     torch.testing.assert_close(wct(fc, fs, alpha=0.0), fc, atol=1e-6, rtol=0)
     full = wct(fc, fs, alpha=1.0)
     torch.testing.assert_close(wct(fc, fs, alpha=0.3), 0.3 * full + 0.7 * fc, atol=1e-4, rtol=1e-5)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=re.escape("alpha must be in [0, 1], got 1.5")):
         wct(fc, fs, alpha=1.5)
 
 
@@ -84,7 +86,7 @@ def test_batched_shapes_and_per_sample_styles() -> None:
     torch.testing.assert_close(cl, shared, atol=1e-5, rtol=1e-5)
     # precomputed statistics give the same as the one-call form
     torch.testing.assert_close(transfer(content, style_statistics(style_one)), shared)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="do not fit content of shape"):
         wct(content, torch.rand(1, 5, 4, 4))
 
 
