@@ -343,7 +343,7 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
     if split is None:
         labeled, styles = keys, []
     else:
-        check_split(split, samples.fingerprint(), inputs.split, samples.units())
+        check_split(split, samples.fingerprint(), inputs.split)
         labeled_units, unlabeled_units = set(split.labeled), set(split.unlabeled)
         labeled = [k for k in keys if unit_id(k.scene, k.ref_view) in labeled_units]
         styles = [k for k in keys if unit_id(k.scene, k.ref_view) in unlabeled_units]
