@@ -288,6 +288,7 @@ def principal_point_problem(intrinsic: np.ndarray, size: tuple[int, int]) -> tup
     Outside by less than the image's size: a warning (:class:`PrincipalPointWarning`; off-axis crops);
     farther: refused, a K for another image size (a missed rescale) or another image."""
     for row, (centre, extent, name) in enumerate(zip(intrinsic[:2, 2], size, ("cx", "cy"), strict=True)):
+        centre = float(centre)
         beyond = max(-0.5 - centre, centre - (extent - 0.5), 0.0)
         if beyond > 0:
             refused = beyond > extent

@@ -74,9 +74,9 @@ def bound_problem(value: Any, metadata: Any) -> str | None:
     if isinstance(value, float) and not math.isfinite(value):
         return f"must be a finite number, got {value}"
     if low is not None and (value <= low if low_open else value < low):
-        return f"must be {'>' if low_open else '>='} {low}, got {value}"
+        return f"must be {'>' if low_open else '>='} {low:g}, got {value}"
     if high is not None and value > high:
-        return f"must be <= {high}, got {value}"
+        return f"must be <= {high:g}, got {value}"
     return None
 
 

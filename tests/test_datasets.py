@@ -12,9 +12,9 @@ import pytest
 import torch
 from torch.utils.data import default_collate
 
-from common.datasets import MVSDataset, detect_layout, halve_and_crop
+from common.datasets import MVSDataset, UnusableLabelWarning, detect_layout, halve_and_crop
 from common.errors import DataError
-from common.io import Camera, PairEntry, write_cam, write_image, write_pair, write_pfm
+from common.io import Camera, PairEntry, PrincipalPointWarning, write_cam, write_image, write_pair, write_pfm
 
 RNG = np.random.default_rng(0)
 
@@ -527,3 +527,53 @@ def test_synth_layouts_read_back_identically(synth_root: Path, tmp_path: Path) -
         for stage in ("stage1", "stage2", "stage3"):
             torch.testing.assert_close(a["proj_matrices"][stage], b["proj_matrices"][stage], rtol=0, atol=1e-4)
             assert torch.equal(a["depth"][stage], b["depth"][stage]) and torch.equal(a["mask"][stage], b["mask"][stage])
+
+
+# ------------------------------------------------------------------------------ cam sanity and usable GT
+
+
+def test_every_layout_reads_its_cams_without_a_principal_point_warning(tmp_path: Path) -> None:
+    """DTU (K at a quarter of the images), BlendedMVS and generic cams, centred or off centre, are cameras."""
+    write_dtu(tmp_path / "dtu")
+    write_blended(tmp_path / "blended")
+    write_generic_scene(tmp_path / "generic" / "s")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PrincipalPointWarning)
+        for root, list_name in (("dtu", "train"), ("blended", "train"), ("generic", None)):
+            assert len(MVSDataset(tmp_path / root, list_name, skip_bad=False)) > 0
+
+
+def with_principal_point(root: Path, view: int, cx: float) -> Path:
+    path = root / "s" / "cams" / f"{view:08d}_cam.txt"
+    cam = make_cam(view, 96, 64)
+    cam.intrinsic[0, 2] = cx
+    write_cam(path, cam)
+    return path
+
+
+def test_a_principal_point_just_outside_is_warned_about_far_outside_refused(tmp_path: Path) -> None:
+    write_generic_scene(tmp_path / "s")
+    near = with_principal_point(tmp_path, 1, 120.0)  # 96 px wide: 24.5 px outside, an off-axis crop
+    with pytest.warns(PrincipalPointWarning, match=rf"1 cam\(s\) .*\n  {re.escape(str(near))}:8: principal point cx"):
+        assert len(MVSDataset(tmp_path, None)) == 4
+    far = with_principal_point(tmp_path, 2, 400.0)  # K for an image 4x larger
+    with pytest.raises(DataError, match=rf"{re.escape(str(far))}:8: principal point cx = 400 lies 304.5 px outside"):
+        MVSDataset(tmp_path, None, skip_bad=False)
+    with pytest.warns(UserWarning, match=r"scene s: 1 view\(s\) dropped:\n.*00000002_cam\.txt:8: .* -> view 2 dropped"):
+        assert [k.ref for k in MVSDataset(tmp_path, None, skip_bad=True).keys] == [0, 1, 3]
+
+
+def test_check_labels_warns_about_units_that_cannot_teach_and_refuses_when_none_can(tmp_path: Path) -> None:
+    write_generic_scene(tmp_path / "s")  # GT 500 + view, inside each cam's range 425 .. 425 + 2.5 * 1.06 * 191
+    MVSDataset(tmp_path, None).check_labels()
+    empty = tmp_path / "s" / "depths" / "00000001.pfm"
+    write_pfm(empty, np.zeros((64, 96), np.float32))
+    with pytest.warns(UnusableLabelWarning, match=r"1 of 4 labeled unit\(s\) have GT that cannot teach") as record:
+        MVSDataset(tmp_path, None).check_labels()
+    assert f"{empty} ({tmp_path / 's' / 'cams' / '00000001_cam.txt'}): no valid pixel" in str(record[0].message)
+    for view in range(4):
+        write_pfm(tmp_path / "s" / "depths" / f"{view:08d}.pfm", np.full((64, 96), 5000.0, np.float32))
+    with pytest.raises(DataError, match=r"none of the 4 labeled unit\(s\) has a usable GT pixel:\n.*all outside"):
+        MVSDataset(tmp_path, None).check_labels()
+    with pytest.raises(ValueError, match="check_labels needs GT depth"):
+        MVSDataset(tmp_path, None, load_depth=False).check_labels()

@@ -15,7 +15,10 @@ from common.io import (
     Camera,
     PairEntry,
     atomic_path,
+    camera_problem,
     depth_range_problem,
+    intrinsic_problem,
+    principal_point_problem,
     read_cam,
     read_image,
     read_mask,
@@ -23,6 +26,7 @@ from common.io import (
     read_pfm,
     read_pfm_header,
     read_ply,
+    rotation_problem,
     to_uint8,
     write_cam,
     write_image,
@@ -162,6 +166,125 @@ def test_cam_singular_intrinsic(tmp_path: Path) -> None:
     lines[7:10] = ["361.5 0 82.9", "0 0 66.4", "0 0 1"]
     e = cam_error(tmp_path, lines)
     assert e.line == 8 and "intrinsic matrix K is singular" in str(e)
+
+
+def test_cam_reflection_is_refused_naming_the_rotation(tmp_path: Path) -> None:
+    """A flipped axis (det -1, still orthonormal), as a buggy converter writes it."""
+    lines = cam_lines()
+    lines[2] = " ".join(repr(-float(v)) for v in EXTRINSIC[1, :3]) + f" {float(EXTRINSIC[1, 3])!r}"
+    e = cam_error(tmp_path, lines)
+    assert e.line == 2 and "determinant -1.0000: a reflection (a flipped axis)" in str(e)
+
+
+@pytest.mark.parametrize(
+    "row, text, line, expected",
+    [
+        (7, "-361.54125 0 82.900625", 8, "focal length fx (K[0][0]) must be positive, found -361.54125"),
+        (8, "0 -360.3975 66.383875", 9, "intrinsic row 2 must be '0 fy cy' with fy > 0"),
+        (8, "0.5 360.3975 66.383875", 9, "intrinsic row 2 must be '0 fy cy'"),
+        (9, "0 0 2", 10, "intrinsic last row must be 0 0 1, found [0.0, 0.0, 2.0]"),
+        (9, "0.001 0 1", 10, "intrinsic last row must be 0 0 1"),
+    ],
+)
+def test_cam_intrinsic_must_be_a_pinhole_k(tmp_path: Path, row: int, text: str, line: int, expected: str) -> None:
+    lines = cam_lines()
+    lines[row] = text
+    e = cam_error(tmp_path, lines)
+    assert e.line == line and expected in str(e)
+
+
+def test_cam_skew_and_an_off_centre_principal_point_are_read(tmp_path: Path) -> None:
+    """K's skew may be any number; cx, cy anywhere (the image size is the scene checks' to know)."""
+    lines = cam_lines()
+    lines[7] = "361.54125 0.75 150.5"
+    assert read_cam(write_lines(tmp_path / "cam.txt", lines)).intrinsic[0, 1] == 0.75
+
+
+def test_cam_text_after_the_depth_line_is_refused_whitespace_is_not(tmp_path: Path) -> None:
+    e = cam_error(tmp_path, [*cam_lines(), "", "192 extra"])
+    assert e.line == 14 and "text after the depth line (line 12): '192 extra'" in str(e)
+    read_cam(write_lines(tmp_path / "spaces.txt", [*cam_lines(), "   ", "", "\t"]))
+
+
+# The published conventions, each read as is: DTU (a MVSNet training cam, K at 160x128: EXTRINSIC and
+# INTRINSIC above), BlendedMVS (768x576, K centred at (383.5, 287.5), 4 depth fields; values in its format
+# and precision, not one released file), a COLMAP-derived cam (colmap2mvsnet's file: the principal point
+# far off centre, as a cropped or decentred sensor gives, pixel centres at integers).
+BLENDEDMVS = [
+    "extrinsic",
+    "-0.951916 0.303618 -0.040997 -15.4539",
+    "-0.270396 -0.898233 -0.346532 42.5054",
+    "-0.141028 -0.317818 0.937603 11.8698",
+    "0.0 0.0 0.0 1.0",
+    "",
+    "intrinsic",
+    "596.886 0.0 383.5",
+    "0.0 596.886 287.5",
+    "0.0 0.0 1.0",
+    "",
+    "60.1226 0.403532 192 137.599",
+]
+COLMAP = [
+    "extrinsic",
+    "0.999848 0.0 0.0174524 -0.52",
+    "0.0 1.0 0.0 0.13",
+    "-0.0174524 0.0 0.999848 4.2",
+    "0 0 0 1",
+    "",
+    "intrinsic",
+    "1158.4 0 1210.7",
+    "0 1161.9 380.2",
+    "0 0 1",
+    "",
+    "1.25 0.021 192 5.3",
+]
+
+
+@pytest.mark.parametrize(
+    "lines, size", [(cam_lines(), (160, 128)), (BLENDEDMVS, (768, 576)), (COLMAP, (1920, 1080))],
+    ids=["dtu", "blendedmvs", "colmap-off-centre"],
+)  # fmt: skip
+def test_published_cams_are_read_and_pass_every_check(tmp_path: Path, lines: list[str], size: tuple[int, int]) -> None:
+    cam = read_cam(write_lines(tmp_path / "cam.txt", lines), check_depth=True)
+    assert principal_point_problem(cam.intrinsic, size) is None
+    assert camera_problem(cam.extrinsic, cam.intrinsic, size) is None
+
+
+def test_the_official_casmvsnet_fixture_cams_pass_every_check(casmvsnet_fixture: dict) -> None:
+    height, width = casmvsnet_fixture["imgs"].shape[-2:]
+    for views in casmvsnet_fixture["proj_matrices"]["stage3"].double().numpy():
+        for matrices in views:
+            assert camera_problem(matrices[0], matrices[1, :3, :3], (width, height)) is None
+
+
+def test_rotation_problem_tells_a_reflection_from_a_non_rotation() -> None:
+    flip = np.diag([1.0, -1.0, 1.0])
+    assert rotation_problem(EXTRINSIC[:3, :3]) is None
+    assert "a reflection" in rotation_problem(EXTRINSIC[:3, :3] @ flip)
+    assert "singular or not orthonormal" in rotation_problem(EXTRINSIC[:3, :3] * 1.1)
+    assert rotation_problem(EXTRINSIC[:3, :3], tolerance=1e-9) is not None  # printed to 6 digits only
+    assert intrinsic_problem(INTRINSIC) is None
+
+
+@pytest.mark.parametrize(
+    "cx, cy, expected",
+    [
+        (82.9, 66.38, None),
+        (-0.5, 127.5, None),  # the image's edges (pixel centres at integers)
+        (170.0, 66.0, (0, "principal point cx = 170 lies 10.5 px outside the 160x128 image", False)),
+        (80.0, -20.0, (1, "principal point cy = -20 lies 19.5 px outside the 160x128 image", False)),
+        (331.6, 66.0, (0, "principal point cx = 331.6 lies", True)),  # K at 4x the image: a missed rescale
+    ],
+)
+def test_principal_point_inside_warned_just_outside_refused_far_outside(
+    cx: float, cy: float, expected: tuple | None
+) -> None:
+    k = np.array([[361.5, 0, cx], [0, 360.4, cy], [0, 0, 1]])
+    found = principal_point_problem(k, (160, 128))
+    if expected is None:
+        assert found is None
+    else:
+        assert found[0] == expected[0] and found[1].startswith(expected[1]) and found[2] is expected[2], found
 
 
 def test_cam_missing_depth_line(tmp_path: Path) -> None:

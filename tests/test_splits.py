@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -319,3 +320,17 @@ def test_split_command_refuses_bad_input_with_one_line(synth_root: Path, tmp_pat
     assert not out.exists()
     made = CliRunner().invoke(app, ["split", "--data", str(synth_root), "--out", str(out), "--ratio", "0.5"])
     assert made.exit_code == 0 and out.exists(), made.output
+
+
+def test_check_split_names_the_split_file_for_units_the_dataset_lacks(tmp_path: Path) -> None:
+    """A hand-edited split keeps its fingerprint: an unknown scene or view is refused naming the split file."""
+    split = make_split(UNITS, FINGERPRINT, dataset="/data/dtu")
+    check_split(split, FINGERPRINT, tmp_path / "split.json", UNITS)
+    scene = parse_unit(split.labeled[0])[0]
+    for unit, what in ((unit_id("nosuchscene", 0), "unknown scene"), (unit_id(scene, 9999), "unknown view")):
+        edited = dataclasses.replace(split, labeled=tuple(sorted({*split.labeled[1:], unit})))
+        with pytest.raises(DataError) as info:
+            check_split(edited, FINGERPRINT, tmp_path / "split.json", UNITS)
+        message = str(info.value)
+        assert message.startswith(f"{tmp_path / 'split.json'}: 'labeled' names 1 unit(s) the dataset does not have")
+        assert f"{unit} ({what})" in message
