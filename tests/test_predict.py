@@ -16,7 +16,17 @@ from helpers import cam_by_hand, image_by_hand, pfm_by_hand
 from typer.testing import CliRunner
 
 from common.errors import DataError
-from common.io import PairEntry, read_cam, read_image, read_pair, read_pfm, write_cam, write_image, write_pair
+from common.io import (
+    PairEntry,
+    read_cam,
+    read_image,
+    read_pair,
+    read_pfm,
+    write_cam,
+    write_image,
+    write_pair,
+    write_pfm,
+)
 from common.outputs import LOCK_NAME
 from common.profiles import profile_names, read_profile
 from trainer.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
@@ -272,3 +282,19 @@ def test_written_depth_and_confidence_equal_the_model_on_the_files(data: Path, s
             np.testing.assert_allclose(written, expected, rtol=0, atol=tolerance)
             for moved in (expected[:, ::-1], expected[::-1], np.roll(expected, 1, axis=1)):  # the test sees these
                 assert np.abs(moved - expected).max() > 20 * tolerance
+
+
+def test_a_rerun_predicts_exactly_the_incomplete_scenes_again_to_the_same_bits(data: Path, checkpoints, tmp_path: Path):
+    """A complete scene is skipped as it stands (a depth map changed on purpose stays changed: nothing is
+    predicted twice); once one of its files is missing, the scene is predicted again, to the first run's bits."""
+    settings = PredictSettings(num_views=3)
+    predict_dataset(data, checkpoints["ours"], tmp_path, settings, progress=False)
+    paths = view_outputs(tmp_path, SCENE, VIEWS[0])
+    first = paths.depth.read_bytes()
+    write_pfm(paths.depth, read_pfm(paths.depth) + 1.0)
+    changed = paths.depth.read_bytes()
+    results = predict_dataset(data, checkpoints["ours"], tmp_path, settings, progress=False)
+    assert [r.skipped for r in results] == [True] and paths.depth.read_bytes() == changed
+    paths.confidence.unlink()
+    results = predict_dataset(data, checkpoints["ours"], tmp_path, settings, progress=False)
+    assert [r.skipped for r in results] == [False] and paths.depth.read_bytes() == first
