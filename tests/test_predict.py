@@ -218,9 +218,9 @@ def test_profiles_and_their_overrides():
     assert resolve_views_and_size("tnt", 3, (64, 32)) == (3, (64, 32))  # explicit options override
     assert resolve_views_and_size(None, None, None) == (5, None)  # native size
     assert {n for n in profile_names() if "predict" in read_profile(n)} == {"demo", "dtu", "blendedmvs", "gta", "tnt"}
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="no profile 'eth3d'; packaged: blendedmvs, demo, dtu, gta, tnt"):
         resolve_views_and_size("eth3d", None, None)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"need at least 2 views \(reference \+ 1 source\), got 1"):
         resolve_views_and_size(None, 1, None)
 
 
