@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import typing
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -87,10 +88,15 @@ def settings_from_profile(cls: type[S], command: Command, profile: str | None, g
 
 
 def check_positive(**values: float) -> None:
-    """ValueError naming every value that is not > 0."""
-    bad = {k: v for k, v in values.items() if not v > 0}
+    """ValueError naming, as its command-line option (``lr`` -> ``--lr``), every value that is not > 0 or
+    not finite (NaN passes any comparison but this one)."""
+    bad = [
+        f"--{k.replace('_', '-')} must be a finite number > 0, got {v}"
+        for k, v in values.items()
+        if not 0 < v < math.inf
+    ]
     if bad:
-        raise ValueError(f"must be > 0: {bad}")
+        raise ValueError("; ".join(bad))
 
 
 # ---------------------------------------------------------------------------------------------- dataset

@@ -109,6 +109,18 @@ def fit_with(*extra: object, culprit: str) -> Callable[[Probe, Path], tuple]:
     return make
 
 
+def stylegen_lr(command: str, value: str) -> Callable[[Probe, Path], tuple]:
+    """``stylegen fit-ae`` / ``fit-spn`` with ``--lr value``; the option must be named."""
+
+    def make(probe: Probe, tmp: Path) -> tuple:
+        out = tmp / "out.pt"
+        models = ["--ae", probe.ae, "--sparse", tmp / "sparse"] if command == "fit-spn" else ["--encoder", "random"]
+        args = [command, "--data", probe.data, "--out", out, *models, "--lr", value]
+        return "stylegen", [str(a) for a in args], "--lr", out
+
+    return make
+
+
 def config_file(text: str) -> Callable[[Probe, Path], tuple]:
     """fit with ``--config`` a file holding ``text``; the file must be named."""
 
@@ -140,6 +152,11 @@ CASES: dict[str, Case] = {
     "fit-lr-negative": Case(fit_with("--lr", "-0.001", culprit="--lr"), "must be > 0"),
     "fit-lr-nan": Case(fit_with("--lr", "nan", culprit="--lr"), "must be a finite number"),
     "fit-lr-inf": Case(fit_with("--lr", "inf", culprit="--lr"), "must be a finite number"),
+    **{
+        f"{command}-lr-{value}": Case(stylegen_lr(command, value), "must be a finite number > 0")
+        for command in ("fit-ae", "fit-spn")
+        for value in ("0", "-0.001", "nan")
+    },
     "fit-weights-all-zero": Case(fit_with("--sup-weight", "0", culprit="--sup-weight"), "weighted zero"),
     "fit-stage-weights-all-zero": Case(
         fit_with("--stage-weights", "0,0,0", culprit="--stage-weights"), "weighted zero"
