@@ -87,3 +87,21 @@ def check_bounds(settings: Any) -> None:
         problem = bound_problem(getattr(settings, spec.name), spec.metadata)
         if problem is not None:
             raise ValueError(f"{spec.name} {problem}")
+
+
+def check_positive(value: float) -> None:
+    """ValueError unless ``value`` is a finite number > 0 (NaN passes any other comparison); for a typer
+    callback (:func:`common.cli_options.checked`), which names the option."""
+    if not 0 < value < math.inf:
+        raise ValueError(f"must be a finite number > 0, got {value}")
+
+
+def require_positive(**values: float | None) -> None:
+    """:func:`check_positive` of each value given (not None), the ValueError naming it as its command-line
+    option (``lr`` -> ``--lr``): for settings that may come from a profile as well as from the flag."""
+    for name, value in values.items():
+        if value is not None:
+            try:
+                check_positive(value)
+            except ValueError as error:
+                raise ValueError(f"--{name.replace('_', '-')} {error}") from None

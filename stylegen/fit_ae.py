@@ -24,7 +24,7 @@ from common.datasets import MVSDataset
 from common.errors import DataError
 from common.io import read_image
 from common.json_values import canonical_json, same_json
-from common.options import bounded, check_bounds, select_device
+from common.options import bounded, check_bounds, require_positive, select_device
 from common.outputs import lock_output_file
 from common.seeding import derive_seed, seeded_rng
 from stylegen.autoencoder import load_autoencoder, save_autoencoder
@@ -36,7 +36,6 @@ from stylegen.options import (
     PURPOSE_HELD_OUT,
     PURPOSE_POOL,
     FitOutcome,
-    check_positive,
     default_log,
     jsonl_log,
     open_dataset,
@@ -79,7 +78,7 @@ class AESettings:
 
     def __post_init__(self) -> None:
         check_bounds(self)
-        check_positive(lr=self.lr)
+        require_positive(lr=self.lr)
         check_decoder_kind(self.decoder)
 
 

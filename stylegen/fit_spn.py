@@ -38,7 +38,7 @@ from tqdm import tqdm
 from common.errors import DataError
 from common.io import read_image
 from common.json_values import same_json
-from common.options import bounded, check_bounds, select_device
+from common.options import bounded, check_bounds, require_positive, select_device
 from common.seeding import derive_seed, seeded_rng
 from common.units import unit_id
 from stylegen.autoencoder import load_autoencoder
@@ -50,7 +50,6 @@ from stylegen.options import (
     DatasetUnion,
     FitOutcome,
     LogWriter,
-    check_positive,
     default_log,
     jsonl_log,
     open_datasets,
@@ -100,7 +99,7 @@ class SPNSettings:
 
     def __post_init__(self) -> None:
         check_bounds(self)
-        check_positive(lr=self.lr)
+        require_positive(lr=self.lr)
         if self.levels is not None and (not self.levels or len(set(self.levels)) != len(self.levels)):
             raise ValueError(f"levels must be distinct, at least one, got {self.levels}")
 

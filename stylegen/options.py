@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import math
 import typing
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -85,18 +84,6 @@ def settings_from_profile(cls: type[S], command: Command, profile: str | None, g
     ``levels`` are read as :func:`parse_levels` reads them; DataError naming the profile file for a bad key."""
     table = {} if profile is None else profile_table(profile, command, settings_converter(cls))
     return cls(**{**table, **{k: v for k, v in given.items() if v is not None}})
-
-
-def check_positive(**values: float) -> None:
-    """ValueError naming, as its command-line option (``lr`` -> ``--lr``), every value that is not > 0 or
-    not finite (NaN passes any comparison but this one)."""
-    bad = [
-        f"--{k.replace('_', '-')} must be a finite number > 0, got {v}"
-        for k, v in values.items()
-        if not 0 < v < math.inf
-    ]
-    if bad:
-        raise ValueError("; ".join(bad))
 
 
 # ---------------------------------------------------------------------------------------------- dataset

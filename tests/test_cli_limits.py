@@ -89,34 +89,27 @@ BOUNDS = (
     Bound("trainer", "fit", "--threads", ("1",), ("0",)),
     Bound("trainer", "predict", "--views", ("2",), ("1",)),
     Bound("trainer", "predict", "--light", ("0",), ("-1",)),
-    Bound("trainer", "fuse", "--conf", ("0", "0.99"), ("-0.1", "1.1")),  # a probability threshold
+    Bound("trainer", "fuse", "--conf", ("0", "0.99"), ("-0.1", "1", "1.1")),  # kept: confidence > conf
     Bound("trainer", "fuse", "--min-views", ("1",), ("0",)),
-    Bound("trainer", "fuse", "--pixel-threshold", ("0.01",), ("0", "-0.5")),  # 0 px: nothing is consistent
+    Bound("trainer", "fuse", "--pixel-threshold", ("0.01",), ("0", "-0.5", "nan")),  # 0 px: nothing is consistent
     Bound("trainer", "fuse", "--depth-threshold", ("0.0001",), ("0", "-0.5")),
-    Bound("trainer", "evaluate", "--tau", ("0.01",), ("-0.1",)),
+    Bound("trainer", "evaluate", "--tau", ("0.01",), ("0", "-0.1")),
     Bound("trainer", "evaluate", "--spacing", ("0",), ("-0.1",)),  # 0: no thinning
-    Bound("trainer", "evaluate", "--cap", ("0.1",), ("-0.1",)),
+    Bound("trainer", "evaluate", "--cap", ("0.1",), ("0", "-0.1")),  # 0: every distance an outlier
     Bound("trainer", "render-cloud", "--view", ("0",), ("-1",)),
     Bound("trainer", "render-cloud", "--point-radius", ("0",), ("-1",)),  # 0: one pixel per point
 )
 
+
 # Refused, but by a message that does not name the option (``error: fusion thresholds must be positive``):
 # trainer/cli.py checks these in FusionConfig, not on the option. Strict: passes once the message names it.
-UNNAMED_REFUSALS = {("--pixel-threshold", "0"), ("--depth-threshold", "0")}
-
-
 def _cases(kind: str) -> list:
     """pytest params (app, command, flag, value) of every ``kind`` ("accepted" or "refused") value of BOUNDS."""
     cases = []
     for bound in BOUNDS:
         for value in getattr(bound, kind):
-            marks = ()
-            if kind == "refused" and (bound.flag, value) in UNNAMED_REFUSALS:
-                marks = pytest.mark.xfail(strict=True, reason="refused without naming the option")
             cases.append(
-                pytest.param(
-                    bound.app, bound.command, bound.flag, value, marks=marks, id=f"{bound.command} {bound.flag} {value}"
-                )
+                pytest.param(bound.app, bound.command, bound.flag, value, id=f"{bound.command} {bound.flag} {value}")
             )
     return cases
 

@@ -23,7 +23,7 @@ from common.cli_options import (
     size_option,
 )
 from common.errors import refuse_bad_input
-from common.options import Layout, check_device_name
+from common.options import Layout, check_device_name, check_positive
 from common.outputs import check_output_dir, check_output_file
 from common.profiles import profile_values
 from common.splits import SplitMode
@@ -227,6 +227,12 @@ FUSE_PROFILE_KEYS = {
 }
 
 
+def check_confidence_threshold(value: float) -> None:
+    """ValueError unless 0 <= ``value`` < 1: fusion keeps the pixels whose confidence (<= 1) exceeds it."""
+    if not 0 <= value < 1:
+        raise ValueError(f"must lie in [0, 1) (pixels whose confidence exceeds it are kept), got {value}")
+
+
 @app.command()
 def fuse(
     depths: Path = typer.Option(..., help="Prediction folder (trainer predict --out)."),
@@ -239,13 +245,20 @@ def fuse(
         f"(default casmvsnet; profiles: {profile_values('fuse', 'preset')}).",
     ),
     conf: float | None = typer.Option(
-        None, min=0.0, max=1.0, help="Confidence threshold (default: the preset's, 0.9 casmvsnet, 0.8 mvsnet)."
+        None,
+        callback=checked(check_confidence_threshold),
+        help="Confidence threshold, in [0, 1): pixels above it are kept (default: the preset's, 0.9 casmvsnet, "
+        "0.8 mvsnet).",
     ),
     min_views: int | None = typer.Option(
         None, min=1, help="Consistent source views needed (default: the preset's, 5 casmvsnet, 3 mvsnet)."
     ),
-    pixel_threshold: float | None = typer.Option(None, min=0.0, help="Reprojection error limit, px (default: 1)."),
-    depth_threshold: float | None = typer.Option(None, min=0.0, help="Relative depth error limit (default: 0.01)."),
+    pixel_threshold: float | None = typer.Option(
+        None, callback=checked(check_positive), help="Reprojection error limit, px, > 0 (default: 1)."
+    ),
+    depth_threshold: float | None = typer.Option(
+        None, callback=checked(check_positive), help="Relative depth error limit, > 0 (default: 0.01)."
+    ),
     scenes: str | None = typer.Option(None, help="Comma-separated scenes (default: every scene folder)."),
     force: bool = force_option("Fuse scenes whose PLY exists again."),
     device: str = device_option(),
@@ -294,10 +307,12 @@ def evaluate(
     protocol: EvalProtocol = typer.Option(
         "auto", help="Cloud protocol (auto: DTU where the GT has an ObsMask; T&T with --tau)."
     ),
-    tau: float | None = typer.Option(None, min=0.0, help="T&T distance threshold, world units."),
+    tau: float | None = typer.Option(
+        None, callback=checked(check_positive), help="T&T distance threshold, world units, > 0."
+    ),
     dtu_gt: Path | None = typer.Option(None, help="Official DTU 'MVS Data' folder (Points/stl, ObsMask)."),
     spacing: float = typer.Option(0.2, min=0.0, help="DTU thinning of the prediction, world units (mm)."),
-    cap: float = typer.Option(20.0, min=0.0, help="DTU outlier cap, world units (mm)."),
+    cap: float = typer.Option(20.0, callback=checked(check_positive), help="DTU outlier cap, world units (mm), > 0."),
     scenes: str | None = typer.Option(None, help="Comma-separated scenes (default: every scene folder of PRED)."),
 ) -> None:
     """Depth-map metrics (MAE, % within 0.8/1.6/3.2 intervals) and point-cloud metrics; table and JSON."""
