@@ -328,7 +328,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         'sample["style_imgs"] = style_images(self.shards, sample, variant)',
         'sample["style_imgs"] = sample["imgs"].clone()',
         "LabeledSamples hands back the sample's own images as style_imgs (L_style trains on unstyled images)",
-        ("tests/test_style_data.py",),
+        ("tests/test_style_data.py::test_the_objective_receives_the_dataset_files_and_the_shards_bytes",),
     ),
     Mutation(
         "predict-depth-mirrored",
@@ -336,6 +336,14 @@ MUTATIONS: tuple[Mutation, ...] = (
         "write_pfm(paths.depth, depth)",
         "write_pfm(paths.depth, depth[:, ::-1])",
         "predict writes each depth map mirrored left-right",
-        ("tests/test_predict.py",),
+        ("tests/test_predict.py::test_written_depth_and_confidence_equal_the_model_on_the_files",),
+    ),
+    Mutation(
+        "render-resume-redoes-finished-shards",
+        "stylegen/render_run.py",
+        "            return list(f.keys()) == [job.name for job in jobs]",
+        "            return list(f.keys()) == [job.name for job in jobs] and False",
+        "a resumed render renders its finished shards again (work done twice, finished files replaced)",
+        ("tests/test_render.py::test_resume_renders_only_the_missing_shards_and_keeps_the_finished_ones_as_they_are",),
     ),
 )
