@@ -10,6 +10,7 @@ file exists and that matches the request (:func:`common.json_values.same_json`) 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import typing
@@ -23,6 +24,7 @@ from torch.utils.data import Dataset
 
 from common.datasets import MVSDataset
 from common.errors import DataError, OutputError
+from common.options import bound_problem, check_positive
 from common.profiles import Command, convert_value, profile_table
 from stylegen.vgg import CHANNELS, RGB_LEVEL
 
@@ -67,13 +69,22 @@ def list_option(name: str) -> str | None:
 
 def settings_converter(cls: type) -> Callable[[str, Any], Any]:
     """The profile-table converter of settings dataclass ``cls`` (:func:`common.profiles.profile_table`): values
-    typed by its fields' hints, ``levels`` read as :func:`parse_levels` reads them; KeyError for another key."""
+    typed by its fields' hints, ``levels`` read as :func:`parse_levels` reads them, each checked against its
+    field's declared range (and ``lr`` > 0), so that the refusal names the profile file and key; KeyError for
+    another key."""
     hints = typing.get_type_hints(cls)
+    ranges = {spec.name: spec.metadata for spec in dataclasses.fields(cls)}
 
     def convert(key: str, value: Any) -> Any:
         if key == "levels" and key in hints:
             return parse_levels(",".join(map(str, value)) if isinstance(value, list) else str(value))
-        return convert_value(hints[key], value)
+        converted = convert_value(hints[key], value)
+        problem = bound_problem(converted, ranges[key])
+        if problem is not None:
+            raise ValueError(problem)
+        if key == "lr":
+            check_positive(converted)
+        return converted
 
     return convert
 

@@ -252,3 +252,24 @@ def test_a_profile_value_out_of_range_names_the_profile_file_and_key(tmp_path: P
     with pytest.raises(DataError) as info:
         profile_table("mine", "fit", known_setting, directory=tmp_path)
     assert str(info.value) == f"{tmp_path / 'mine.toml'}: {says}, got {table.split(' = ')[1]}"
+
+
+@pytest.mark.parametrize(
+    "table, says",
+    [
+        ("steps_per_level = 0", "[fit-ae] steps_per_level: must be >= 2, got 0"),
+        ("lr = 0.0", "[fit-ae] lr: must be a finite number > 0, got 0.0"),
+    ],
+)
+def test_a_stylegen_profile_value_out_of_range_names_the_profile_file_and_key(
+    tmp_path: Path, table: str, says: str
+) -> None:
+    from common.errors import DataError
+    from common.profiles import profile_table
+    from stylegen.fit_ae import AESettings
+    from stylegen.options import settings_converter
+
+    (tmp_path / "mine.toml").write_text(f"[fit-ae]\n{table}\n")
+    with pytest.raises(DataError) as info:
+        profile_table("mine", "fit-ae", settings_converter(AESettings), directory=tmp_path)
+    assert str(info.value) == f"{tmp_path / 'mine.toml'}: {says}"
