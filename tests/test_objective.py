@@ -1,7 +1,7 @@
-"""trainer.objective's step against an independent reference: the four passes of Eq. 13 in turn (clean,
-augmented, style variant, labeled sample), each with its own backward, computed here from the model and the
-loss functions. At batch 1 the step batches them (trainer.model.per_sample_batch_norm); either way it must give
-the same terms, parameter gradients and BatchNorm running statistics, float round-off apart (float64: float32
+"""trainer.objective's step against an independent reference (trainer.pass_reference, shared with
+bench.gpu_check): the four passes of Eq. 13 in turn (clean, augmented, style variant, labeled sample), each
+with its own backward, computed from the model and the loss functions. At batch 1 the step batches them
+(trainer.model.per_sample_batch_norm); either way it must give the same terms, parameter gradients and BatchNorm running statistics, float round-off apart (float64: float32
 round-off of batched convolutions is visible in the gradients); and training must stay bit-deterministic on
 the CPU."""
 
@@ -9,96 +9,22 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 
 import pytest
 import torch
 from helpers import SIZE
 
-from common.datasets import MVSDataset
-from trainer.augment import AugmentConfig, augment_views
 from trainer.config import FitConfig
-from trainer.losses import (
-    Terms,
-    consistency_loss,
-    parse_terms,
-    photometric_loss,
-    split_cameras,
-    style_loss,
-    supervised_loss,
-)
-from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet
-from trainer.objective import MicroBatch, SemiSupervisedObjective, batches_labeled_passes, stage_images, train_step
+from trainer.losses import parse_terms
+from trainer.model import CascadeMVSNet
+from trainer.objective import SemiSupervisedObjective, batches_labeled_passes, train_step
+from trainer.pass_reference import micro_batches as sized_micro_batches
+from trainer.pass_reference import sequential_reference
+
+micro_batches = functools.partial(sized_micro_batches, size=SIZE)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-def cast(value: object, dtype: torch.dtype) -> object:
-    """Floating tensors of a (nested) sample dict in ``dtype``."""
-    if isinstance(value, dict):
-        return {key: cast(item, dtype) for key, item in value.items()}
-    return value.to(dtype) if isinstance(value, torch.Tensor) and value.is_floating_point() else value
-
-
-def micro_batches(synth_root, count: int, dtype: torch.dtype, batch: int = 1) -> list[MicroBatch]:
-    """``count`` micro-batches of ``batch`` samples per stream from the synthetic dataset: labeled samples
-    with a tinted style variant, others as the unlabeled ones (no GT) and their augmented images."""
-    dataset = MVSDataset(synth_root, size=SIZE)
-    batches = []
-    for index in range(count):
-        first = 2 * batch * index
-        labeled = torch.utils.data.default_collate([dataset[first + k] for k in range(batch)])
-        labeled["style_imgs"] = (labeled["imgs"] * torch.tensor([0.8, 1.0, 1.2])[:, None, None]).clamp(0, 1)
-        unlabeled = torch.utils.data.default_collate([dataset[first + batch + k] for k in range(batch)])
-        del unlabeled["depth"], unlabeled["mask"]
-        augmented = augment_views(unlabeled["imgs"], AugmentConfig(), torch.Generator().manual_seed(index))
-        batches.append(MicroBatch(cast(labeled, dtype), cast(unlabeled, dtype), augmented.to(dtype)))
-    return batches
-
-
-def sequential_reference(
-    model: CascadeMVSNet, terms: Terms, config: FitConfig, batches: list[MicroBatch]
-) -> dict[str, float]:
-    """Mean terms over ``batches``; leaves in ``model``'s .grad the gradient of the Eq. 13 loss divided by the
-    number of micro-batches, from four passes per micro-batch (of its batch size), each with its own backward.
-    Passes whose outputs only L_consis reads (the augmented one, a no-grad clean target) run stage 1 alone."""
-
-    def run(imgs: torch.Tensor, batch: dict, num_stages: int = 3) -> dict:
-        return model(imgs, batch["proj_matrices"], batch["depth_values"], num_stages=num_stages)
-
-    def backward(name: str, value: torch.Tensor) -> None:
-        sums[name] = sums.get(name, 0.0) + value.item() / len(batches)
-        (getattr(config, f"{name}_weight") * value / len(batches)).backward(retain_graph=True)
-
-    sums: dict[str, float] = {}
-    model.zero_grad(set_to_none=True)
-    for micro in batches:
-        lab, unl = micro.labeled, micro.unlabeled
-        if terms.photo or terms.consis:
-            with torch.set_grad_enabled(terms.photo or not config.consis_detach):
-                clean = run(unl["imgs"], unl, 3 if terms.photo else 1)
-            if terms.photo:
-                photo = 0.0
-                for stage, scale, weight in zip(STAGES, STAGE_SCALES, config.photo_stage_weights, strict=True):
-                    imgs = stage_images(unl["imgs"], scale)
-                    cameras = split_cameras(unl["proj_matrices"][stage])
-                    depth = clean[stage]["depth"]
-                    loss, _ = photometric_loss(
-                        imgs[:, 0], imgs[:, 1:], depth, *cameras, config.ssim_weight, config.smooth_weight
-                    )
-                    photo = photo + weight * loss
-                backward("photo", photo)
-            if terms.consis:
-                augmented = run(micro.augmented, unl, 1)
-                backward("consis", consistency_loss(clean, augmented, detach_clean=config.consis_detach))
-        if terms.style:
-            styled = run(lab["style_imgs"], lab)
-            backward("style", style_loss(styled, lab["depth"], lab["mask"], config.stage_weights, config.sup_kind)[0])
-        if terms.sup:
-            outputs = run(lab["imgs"], lab)
-            backward(
-                "sup", supervised_loss(outputs, lab["depth"], lab["mask"], config.stage_weights, config.sup_kind)[0]
-            )
-    return sums
 
 
 @pytest.mark.parametrize(
