@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import torch
 
+from common.datasets import MVSDataset
 from common.errors import DataError
 from common.geometry import backproject, project
 from common.io import Camera, read_cam, read_image, read_mask, read_pair, read_pfm, read_ply
@@ -377,7 +378,7 @@ def test_config_validation() -> None:
         ({"scenes": 2}, "scenes must be >= 3"),
         ({"views": 50}, re.escape("views must be in 2..49")),
         ({"lights": 0}, re.escape("lights must be in 1..16")),
-        ({"layout": "x"}, "layout must be 'generic' or 'dtu'"),
+        ({"layout": "x"}, "layout must be 'generic', 'dtu' or 'blendedmvs'"),
     ):
         with pytest.raises(ValueError, match=message):
             dataclasses.replace(TEST, **bad)
@@ -442,3 +443,33 @@ def test_every_family_gives_sift_matches() -> None:
         _, inliers = cv2.findFundamentalMat(p0, p1, cv2.FM_RANSAC, 1.0, 0.999)
         assert inliers is not None and inliers.sum() >= 30, scene.style.family
     assert families == set(FAMILIES)
+
+
+def test_blendedmvs_layout_holds_the_same_data_and_reads_as_blendedmvs(tmp_path: Path) -> None:
+    """The one-light generic data in the BlendedMVS low-res layout: same cams, pairs and depth bit for bit,
+    the images as JPEG; training_list.txt holds the train scenes, validation_list.txt val and test; the
+    dataset reader takes it as BlendedMVS."""
+    config = dataclasses.replace(TEST, layout="blendedmvs", lights=1)
+    generic, root = tmp_path / "generic", tmp_path / "bmvs"
+    generate(generic, dataclasses.replace(config, layout="generic"), progress=False)
+    generate(root, config, progress=False)
+    lists = {name: (generic / "lists" / f"{name}.txt").read_text().split() for name in ("train", "val", "test")}
+    pid = {f"scene{s:03d}": f"{0x5A0000000000000000000000 + s:024x}" for s in range(TEST.scenes)}
+    assert (root / "training_list.txt").read_text().split() == [pid[s] for s in lists["train"]]
+    assert (root / "validation_list.txt").read_text().split() == [pid[s] for s in lists["val"] + lists["test"]]
+    for scene, name in pid.items():
+        folder = root / name
+        assert (folder / "cams" / "pair.txt").read_bytes() == (generic / scene / "pair.txt").read_bytes()
+        for view in range(TEST.views):
+            cam = f"{view:08d}_cam.txt"
+            assert (folder / "cams" / cam).read_bytes() == (generic / scene / "cams" / cam).read_bytes()
+            depth = read_pfm(folder / "rendered_depth_maps" / f"{view:08d}.pfm")
+            np.testing.assert_array_equal(depth, read_pfm(generic / scene / "depths" / f"{view:08d}.pfm"))
+            png = cv2.imread(str(generic / scene / "images" / f"{view:08d}_0.png"))
+            jpeg = (folder / "blended_images" / f"{view:08d}.jpg").read_bytes()
+            assert jpeg == cv2.imencode(".jpg", png)[1].tobytes()  # the same pixels, JPEG-coded (OpenCV's quality 95)
+    dataset = MVSDataset(root, layout="auto", list_name="train", num_views=3)
+    assert dataset.layout == "blendedmvs" and len(dataset) == len(lists["train"]) * TEST.views
+    assert dataset[0]["depth"]["stage3"].shape == (TEST.height, TEST.width)
+    with pytest.raises(ValueError, match="the blendedmvs layout has one image per view: lights must be 1, got 2"):
+        dataclasses.replace(TEST, layout="blendedmvs", lights=2)

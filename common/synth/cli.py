@@ -39,7 +39,9 @@ def main(
     size: str | None = typer.Option(None, help="Image size WxH, multiples of 32 (default: the profile's)."),
     seed: int | None = typer.Option(None, help="Seed of every random choice (default: 0)."),
     layout: str | None = typer.Option(
-        None, help="'generic' (per-scene folders) or 'dtu' (DTU training layout) (default: generic)."
+        None,
+        help="'generic' (per-scene folders), 'dtu' (DTU training layout) or 'blendedmvs' (the BlendedMVS low-res"
+        " layout; one light) (default: generic).",
     ),  # fmt: skip
     domain: str | None = typer.Option(
         None,

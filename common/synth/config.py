@@ -20,7 +20,7 @@ BACKDROP_Y = 230.0
 BACKDROP_TOP = 400.0
 TEXTURE_PERIOD = 576.0  # mm; textures repeat at least this far apart
 
-SynthLayout = Literal["generic", "dtu"]  # the on-disk layouts the generator writes (common.synth.writers)
+SynthLayout = Literal["generic", "dtu", "blendedmvs"]  # the on-disk layouts the generator writes (common.synth.writers)
 
 
 @dataclass(frozen=True)
@@ -45,8 +45,10 @@ class SynthConfig:
             raise ValueError(f"lights must be in 1..16, got {self.lights}")
         if self.width < 32 or self.height < 32 or self.width % 32 or self.height % 32:
             raise ValueError(f"image size must be multiples of 32, got {self.width}x{self.height}")
-        if self.layout not in ("generic", "dtu"):
-            raise ValueError(f"layout must be 'generic' or 'dtu', got {self.layout!r}")
+        if self.layout not in ("generic", "dtu", "blendedmvs"):
+            raise ValueError(f"layout must be 'generic', 'dtu' or 'blendedmvs', got {self.layout!r}")
+        if self.layout == "blendedmvs" and self.lights != 1:
+            raise ValueError(f"the blendedmvs layout has one image per view: lights must be 1, got {self.lights}")
         if self.domain not in DOMAINS:
             raise ValueError(f"unknown domain {self.domain!r}; expected one of {', '.join(DOMAINS)}")
 

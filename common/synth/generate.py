@@ -140,8 +140,7 @@ def generate(out: Path, config: SynthConfig, progress: bool = True) -> None:
     writer.write_rig(rig, depth_range, select_pairs(rig, np.mean([s.fractions for s in summaries], axis=0)),
                      config.scenes)  # fmt: skip
     splits = split_scenes(config)
-    for name, indices in splits.items():
-        write_text_atomic(out / "lists" / f"{name}.txt", "".join(f"{writer.scene_name(i)}\n" for i in indices))
+    writer.write_lists(splits)
     split_of = {i: name for name, indices in splits.items() for i in indices}
     record = {
         **_stamp(config),

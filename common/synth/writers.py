@@ -1,14 +1,17 @@
-"""The on-disk layouts of a synthetic dataset (``generic`` and ``dtu``, see :mod:`common.synth`) and the
-byte-stable ``.npz`` writer.
+"""The on-disk layouts of a synthetic dataset (``generic``, ``dtu`` and ``blendedmvs``, see :mod:`common.synth`)
+and the byte-stable ``.npz`` writer.
 
 Every file is written atomically (temp + rename) by :mod:`common.io`; file names use 8-digit view ids
-(``generic``) or DTU's own patterns (``dtu``: ``rect_{vid+1:03d}``, ``depth_map_{vid:04d}``).
+(``generic``), DTU's own patterns (``dtu``: ``rect_{vid+1:03d}``, ``depth_map_{vid:04d}``) or the BlendedMVS
+low-res release's (``blendedmvs``: ``{PID}/blended_images/{vid:08d}.jpg``, ``cams/``, ``rendered_depth_maps/``,
+``training_list.txt`` / ``validation_list.txt``; one image per view, so one light).
 """
 
 from __future__ import annotations
 
 import io as _io
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Protocol
@@ -16,7 +19,7 @@ from typing import ClassVar, Protocol
 import cv2
 import numpy as np
 
-from common.io import Camera, PairEntry, atomic_path, write_cam, write_image, write_pair, write_pfm
+from common.io import Camera, PairEntry, atomic_path, write_cam, write_image, write_pair, write_pfm, write_text_atomic
 from common.synth.config import SynthLayout
 from common.synth.render import ViewRender
 from common.synth.rig import NUM_DEPTHS, DepthRange, Rig
@@ -31,6 +34,13 @@ class LayoutWriter(Protocol):
     def write_view(self, index: int, view: int, render: ViewRender, raw: np.ndarray | None) -> None: ...
     def gt_dir(self, index: int) -> Path: ...
     def write_rig(self, rig: Rig, depth_range: DepthRange, pairs: list[PairEntry], scenes: int) -> None: ...
+    def write_lists(self, lists: dict[str, list[int]]) -> None: ...
+
+
+def _write_list_files(out: Path, lists: dict[str, list[int]], name_of: Callable[[int], str]) -> None:
+    """``out/lists/{train,val,test}.txt``: one scene name per line (the generic and DTU layouts' lists)."""
+    for name, indices in lists.items():
+        write_text_atomic(out / "lists" / f"{name}.txt", "".join(f"{name_of(i)}\n" for i in indices))
 
 
 def _mask_png(depth: np.ndarray) -> np.ndarray:
@@ -71,6 +81,9 @@ class GenericWriter:
             for view in range(len(rig)):
                 write_cam(root / "cams" / f"{view:08d}_cam.txt", _camera(rig, view, depth_range, True))
 
+    def write_lists(self, lists: dict[str, list[int]]) -> None:
+        _write_list_files(self.out, lists, self.scene_name)
+
 
 @dataclass(frozen=True)
 class DtuWriter:
@@ -102,10 +115,50 @@ class DtuWriter:
             cam = _camera(rig, view, depth_range, False).scaled(0.25, 0.25)
             write_cam(self.out / "Cameras" / "train" / f"{view:08d}_cam.txt", cam)
 
+    def write_lists(self, lists: dict[str, list[int]]) -> None:
+        _write_list_files(self.out, lists, self.scene_name)
 
-def writer_for(out: Path, layout: SynthLayout) -> GenericWriter | DtuWriter:
+
+BLENDEDMVS_PID_BASE = 0x5A0000000000000000000000  # scene names: 24 hex digits, as the release's PIDs
+
+
+@dataclass(frozen=True)
+class BlendedMvsWriter:
+    """The BlendedMVS low-res layout (see the module docstring): per scene ``blended_images/`` (JPEG, light 0
+    only), ``cams/{vid:08d}_cam.txt`` (four-field depth line) with ``cams/pair.txt``, ``rendered_depth_maps/``."""
+
+    out: Path
+    needs_raw: ClassVar[bool] = False
+
+    def scene_name(self, index: int) -> str:
+        return f"{BLENDEDMVS_PID_BASE + index:024x}"
+
+    def write_view(self, index: int, view: int, render: ViewRender, raw: np.ndarray | None) -> None:
+        root = self.out / self.scene_name(index)
+        write_image(root / "blended_images" / f"{view:08d}.jpg", render.images[0])
+        write_pfm(root / "rendered_depth_maps" / f"{view:08d}.pfm", render.depth)
+
+    def gt_dir(self, index: int) -> Path:
+        return self.out / self.scene_name(index) / "gt"
+
+    def write_rig(self, rig: Rig, depth_range: DepthRange, pairs: list[PairEntry], scenes: int) -> None:
+        for index in range(scenes):
+            root = self.out / self.scene_name(index)
+            write_pair(root / "cams" / "pair.txt", pairs)
+            for view in range(len(rig)):
+                write_cam(root / "cams" / f"{view:08d}_cam.txt", _camera(rig, view, depth_range, True))
+
+    def write_lists(self, lists: dict[str, list[int]]) -> None:
+        """training_list.txt (train) and validation_list.txt (val and test: the release has no test list,
+        and its validation list is what is predicted and evaluated)."""
+        for file, names in (("training_list.txt", ("train",)), ("validation_list.txt", ("val", "test"))):
+            scenes = [self.scene_name(i) for name in names for i in lists.get(name, [])]
+            write_text_atomic(self.out / file, "".join(f"{scene}\n" for scene in scenes))
+
+
+def writer_for(out: Path, layout: SynthLayout) -> LayoutWriter:
     """The writer of ``layout`` into ``out``."""
-    return GenericWriter(out) if layout == "generic" else DtuWriter(out)
+    return {"generic": GenericWriter, "dtu": DtuWriter, "blendedmvs": BlendedMvsWriter}[layout](out)
 
 
 def write_npz(path: Path, **arrays: np.ndarray) -> None:
