@@ -26,8 +26,8 @@ EVAL_ARGS ?=
 # SKIP_BAD=1: every stage drops bad scenes/views with a warning instead of refusing the data.
 SKIP_BAD  ?=
 # LABELED=synthetic: DATA is unlabeled (your photos); the labeled source is generated (see "Zero labels" below)
-# with SYNTH_ARGS; AE_ARGS, SPN_ARGS, FIT_ARGS, FUSE_ARGS go to its fit-ae, fit-spn (e.g. --crop 64 for photos
-# smaller than the profile's crop), trainer fit (e.g. --max-steps 100) and trainer fuse.
+# with SYNTH_ARGS. AE_ARGS, SPN_ARGS, FIT_ARGS go to fit-ae, fit-spn (e.g. --crop 64 for photos smaller than the
+# profile's crop) and trainer fit (e.g. --max-steps 100) in both chains; FUSE_ARGS to trainer fuse (LABELED=synthetic).
 LABELED    ?=
 SYNTH_ARGS ?= --profile demo
 AE_ARGS    ?=
@@ -64,7 +64,7 @@ TRAINER  := $(BIN)/trainer
 
 ABLATION := $(WORK)/ablation
 
-.PHONY: all ablation evidence evidence-quick evidence-sweep venv demo-data weights check-data test test-all mutation-check lint format clean bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict
+.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights check-data test test-all mutation-check lint format clean bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict
 
 ifeq ($(LABELED),synthetic)
 all: $(ZERO_LABEL_DONE)
@@ -183,14 +183,15 @@ $(SPLIT): | $(STAMP) $(DATA_READY)
 	$(TRAINER) split --data $(DATA) --out $@ --ratio $(RATIO) --mode $(MODE) --seed $(SEED)
 
 $(AE): | $(STAMP) $(DATA_READY) $(VGG16_HED)
-	$(STYLEGEN) fit-ae --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED)
+	$(STYLEGEN) fit-ae --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED) $(AE_ARGS)
 
 $(SPARSE)/.done: | $(STAMP) $(DATA_READY)
 	$(STYLEGEN) sparse --data $(DATA) --out $(SPARSE)
 	touch $@
 
 $(SPN): $(AE) $(SPARSE)/.done
-	$(STYLEGEN) fit-spn --data $(DATA) --ae $(AE) --sparse $(SPARSE) --out $@ --profile $(PROFILE) --seed $(SEED)
+	$(STYLEGEN) fit-spn --data $(DATA) --ae $(AE) --sparse $(SPARSE) --out $@ --profile $(PROFILE) --seed $(SEED) \
+		$(SPN_ARGS)
 
 $(SHARDS)/manifest.json: $(SPLIT) $(AE) $(SPN)
 	$(STYLEGEN) render --data $(DATA) --split $(SPLIT) --ae $(AE) --spn $(SPN) --out $(SHARDS) \
@@ -198,7 +199,7 @@ $(SHARDS)/manifest.json: $(SPLIT) $(AE) $(SPN)
 
 $(RUN)/.done: $(SPLIT) $(SHARDS)/manifest.json
 	$(TRAINER) fit --data $(DATA) --split $(SPLIT) --shards $(SHARDS) --out $(RUN) --profile $(PROFILE) \
-		--seed $(SEED) --resume
+		--seed $(SEED) --resume $(FIT_ARGS)
 	touch $@
 
 $(PRED)/.done: $(RUN)/.done
@@ -266,6 +267,16 @@ evidence-quick: | $(STAMP) weights
 evidence-sweep: | $(STAMP) weights
 	$(PY) -m evidence run --tables sweep $(EVIDENCE_ARGS)
 	@cat $(EVIDENCE)/results.md
+
+# -------------------------------------------------------------------------------------------- paper scale
+
+# The real PROFILE=dtu and PROFILE=blendedmvs chains on paper-sized synthetic data, with step caps, each stage
+# timed and its peak memory taken; the cost extrapolated to the full training sets (bench/paper_check.py).
+# Reports: work/paper-check/{dtu,blendedmvs}/report.md. PAPER_ARGS go to both runs.
+PAPER_ARGS ?=
+paper-check: | $(STAMP) weights
+	$(PY) -m bench.paper_check --profile dtu $(PAPER_ARGS)
+	$(PY) -m bench.paper_check --profile blendedmvs --fit-steps 1 $(PAPER_ARGS)
 
 # ---------------------------------------------------------------------------------------------- tests
 
