@@ -93,6 +93,9 @@ BOUNDS = (
     Bound("trainer", "fuse", "--min-views", ("1",), ("0",)),
     Bound("trainer", "fuse", "--pixel-threshold", ("0.01",), ("0", "-0.5", "nan")),  # 0 px: nothing is consistent
     Bound("trainer", "fuse", "--depth-threshold", ("0.0001",), ("0", "-0.5")),
+    Bound("trainer", "gt-cloud", "--min-views", ("1",), ("0",)),
+    Bound("trainer", "gt-cloud", "--pixel-threshold", ("0.01",), ("0", "-0.5", "nan")),
+    Bound("trainer", "gt-cloud", "--depth-threshold", ("0.0001",), ("0", "-0.5")),
     Bound("trainer", "evaluate", "--tau", ("0.01",), ("0", "-0.1")),
     Bound("trainer", "evaluate", "--spacing", ("0",), ("-0.1",)),  # 0: no thinning
     Bound("trainer", "evaluate", "--cap", ("0.1",), ("0", "-0.1")),  # 0: every distance an outlier

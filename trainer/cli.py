@@ -29,6 +29,9 @@ from common.profiles import profile_values
 from common.splits import SplitMode
 from trainer.choices import AmpMode, Background, EvalProtocol, FusePreset, FusionMethod
 
+if typing.TYPE_CHECKING:
+    from trainer.fusion import FusionConfig
+
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
@@ -233,65 +236,96 @@ def check_confidence_threshold(value: float) -> None:
         raise ValueError(f"must lie in [0, 1) (pixels whose confidence exceeds it are kept), got {value}")
 
 
+def _method_option() -> typing.Any:
+    return typer.Option(None, help="Fusion method (default: the preset's).")
+
+
+def _preset_option() -> typing.Any:
+    return typer.Option(
+        None,
+        help="casmvsnet (conf 0.9, 5 views), mvsnet (0.8, 3) or dynamic "
+        f"(default casmvsnet; profiles: {profile_values('fuse', 'preset')}).",
+    )
+
+
+def _min_views_option() -> typing.Any:
+    return typer.Option(
+        None, min=1, help="Consistent source views needed (default: the preset's, 5 casmvsnet, 3 mvsnet)."
+    )
+
+
+def _pixel_threshold_option() -> typing.Any:
+    return typer.Option(None, callback=checked(check_positive), help="Reprojection error limit, px, > 0 (default: 1).")
+
+
+def _depth_threshold_option() -> typing.Any:
+    return typer.Option(None, callback=checked(check_positive), help="Relative depth error limit, > 0 (default: 0.01).")
+
+
+def _fusion_config(
+    profile: str | None,
+    preset: FusePreset | None,
+    method: FusionMethod | None,
+    conf: float | None,
+    min_views: int | None,
+    pixel_threshold: float | None,
+    depth_threshold: float | None,
+) -> FusionConfig:
+    """The options given (None: not given) over the profile's [fuse] table over the preset (default
+    casmvsnet): the settings trainer fuse and trainer gt-cloud (``conf`` None) fuse with."""
+    from dataclasses import replace
+
+    from common.profiles import profile_table
+    from trainer.fusion import PRESETS
+
+    given = {
+        "preset": preset,
+        "method": method,
+        "conf": conf,
+        "min_views": min_views,
+        "pixel_threshold": pixel_threshold,
+        "depth_threshold": depth_threshold,
+    }
+    chosen = {"preset": "casmvsnet", **(profile_table(profile, "fuse", FUSE_PROFILE_KEYS) if profile else {})}
+    chosen.update({k: v for k, v in given.items() if v is not None})
+    overrides = {
+        "method": chosen.get("method"),
+        "confidence_threshold": chosen.get("conf"),
+        "min_consistent_views": chosen.get("min_views"),
+        "pixel_threshold": chosen.get("pixel_threshold"),
+        "relative_depth_threshold": chosen.get("depth_threshold"),
+    }
+    return replace(PRESETS[chosen["preset"]], **{k: v for k, v in overrides.items() if v is not None})
+
+
 @app.command()
 def fuse(
     depths: Path = typer.Option(..., help="Prediction folder (trainer predict --out)."),
     out: Path = typer.Option(..., help="Folder for the clouds: OUT/SCENE.ply."),
     data: Path | None = typer.Option(None, help="Dataset root, for its pair.txt (default: DEPTHS/SCENE/pair.txt)."),
-    method: FusionMethod | None = typer.Option(None, help="Fusion method (default: the preset's)."),
-    preset: FusePreset | None = typer.Option(
-        None,
-        help="casmvsnet (conf 0.9, 5 views), mvsnet (0.8, 3) or dynamic "
-        f"(default casmvsnet; profiles: {profile_values('fuse', 'preset')}).",
-    ),
+    method: FusionMethod | None = _method_option(),
+    preset: FusePreset | None = _preset_option(),
     conf: float | None = typer.Option(
         None,
         callback=checked(check_confidence_threshold),
         help="Confidence threshold, in [0, 1): pixels above it are kept (default: the preset's, 0.9 casmvsnet, "
         "0.8 mvsnet).",
     ),
-    min_views: int | None = typer.Option(
-        None, min=1, help="Consistent source views needed (default: the preset's, 5 casmvsnet, 3 mvsnet)."
-    ),
-    pixel_threshold: float | None = typer.Option(
-        None, callback=checked(check_positive), help="Reprojection error limit, px, > 0 (default: 1)."
-    ),
-    depth_threshold: float | None = typer.Option(
-        None, callback=checked(check_positive), help="Relative depth error limit, > 0 (default: 0.01)."
-    ),
+    min_views: int | None = _min_views_option(),
+    pixel_threshold: float | None = _pixel_threshold_option(),
+    depth_threshold: float | None = _depth_threshold_option(),
     scenes: str | None = typer.Option(None, help="Comma-separated scenes (default: every scene folder)."),
     force: bool = force_option("Fuse scenes whose PLY exists again."),
     device: str = device_option(),
     profile: str | None = profile_option("fuse"),
 ) -> None:
     """Fuse each scene's depth maps into one binary PLY (geometric-consistency filter, colours from images/)."""
-    from dataclasses import replace
-
     from common.options import select_device
-    from common.profiles import profile_table
-    from trainer.fusion import PRESETS
     from trainer.predict import fuse_predictions
 
     with refuse_bad_input():
         check_output_dir(out)
-        given = {
-            "preset": preset,
-            "method": method,
-            "conf": conf,
-            "min_views": min_views,
-            "pixel_threshold": pixel_threshold,
-            "depth_threshold": depth_threshold,
-        }
-        chosen = {"preset": "casmvsnet", **(profile_table(profile, "fuse", FUSE_PROFILE_KEYS) if profile else {})}
-        chosen.update({k: v for k, v in given.items() if v is not None})
-        overrides = {
-            "method": chosen.get("method"),
-            "confidence_threshold": chosen.get("conf"),
-            "min_consistent_views": chosen.get("min_views"),
-            "pixel_threshold": chosen.get("pixel_threshold"),
-            "relative_depth_threshold": chosen.get("depth_threshold"),
-        }
-        config = replace(PRESETS[chosen["preset"]], **{k: v for k, v in overrides.items() if v is not None})
+        config = _fusion_config(profile, preset, method, conf, min_views, pixel_threshold, depth_threshold)
         torch_device = select_device(device)
         counts = fuse_predictions(depths, out, config, data, _scene_list(scenes), force=force, device=torch_device)
     for scene, count in counts.items():
@@ -311,6 +345,11 @@ def evaluate(
         None, callback=checked(check_positive), help="T&T distance threshold, world units, > 0."
     ),
     dtu_gt: Path | None = typer.Option(None, help="Official DTU 'MVS Data' folder (Points/stl, ObsMask)."),
+    gt_clouds: Path | None = typer.Option(
+        None,
+        help="Folder of GT clouds SCENE.ply from `trainer gt-cloud`, for scenes whose dataset ships no cloud "
+        "(a shipped gt/points.ply or --dtu-gt is used first).",
+    ),
     spacing: float = typer.Option(0.2, min=0.0, help="DTU thinning of the prediction, world units (mm)."),
     cap: float = typer.Option(20.0, callback=checked(check_positive), help="DTU outlier cap, world units (mm), > 0."),
     scenes: str | None = typer.Option(None, help="Comma-separated scenes (default: every scene folder of PRED)."),
@@ -324,7 +363,7 @@ def evaluate(
 
     with refuse_bad_input():
         check_output_file(out)
-        settings = EvalSettings(clouds, protocol, tau, dtu_gt, spacing, cap, _scene_list(scenes))
+        settings = EvalSettings(clouds, protocol, tau, dtu_gt, spacing, cap, _scene_list(scenes), gt_clouds)
         report = evaluate_predictions(pred, data, settings, log=lambda note: typer.echo(note, err=True))
         rows = table_rows(report)
         if not rows:
@@ -335,6 +374,55 @@ def evaluate(
         typer.echo(f"Depth maps: {report['depth']['note']}.\n")
     typer.echo(format_table(rows))
     typer.echo(f"\nwrote {out}")
+
+
+@app.command("gt-cloud")
+def gt_cloud(
+    data: Path = data_option(
+        "Dataset root with GT depth maps: generic (GTA-SfM as common.gta_sfm converts it), dtu_train, blendedmvs."
+    ),
+    out: Path = typer.Option(
+        ..., help="Folder for the GT clouds, OUT/SCENE.ply (binary PLY); give it to trainer evaluate --gt-clouds."
+    ),
+    layout: Layout = layout_option(),
+    list_name: str = list_option("Scene list of the dataset (BlendedMVS: val)", default="test"),
+    scenes: str | None = typer.Option(None, help="Comma-separated scenes of the list (default: all of them)."),
+    size: str | None = size_option("Size to read the GT depth and cams at (default: each scene's image size)"),
+    method: FusionMethod | None = _method_option(),
+    preset: FusePreset | None = _preset_option(),
+    min_views: int | None = _min_views_option(),
+    pixel_threshold: float | None = _pixel_threshold_option(),
+    depth_threshold: float | None = _depth_threshold_option(),
+    force: bool = force_option("Build scenes whose OUT/SCENE.ply exists again."),
+    device: str = device_option(),
+    profile: str | None = profile_option("fuse"),
+) -> None:
+    """Fuse each scene's GT depth maps into its GT point cloud, for trainer evaluate --gt-clouds OUT.
+
+    Same geometric-consistency filter and settings as trainer fuse (preset, the profile's fuse table,
+    threshold options); there is no confidence for GT, the GT validity mask takes its place. Every view with
+    GT is a reference, its pair.txt sources with GT its sources. Finished scenes are skipped (--force: built
+    again); each PLY is written atomically, so a rerun resumes. The dataset is never written to: a cloud it
+    ships stays as it is, and trainer evaluate uses that one for its scene."""
+    from common.options import parse_size, select_device
+    from trainer.evaluate import synthetic_gt_dir
+    from trainer.gt_cloud import GtCloudSettings, build_gt_clouds, gt_cloud_path
+
+    with refuse_bad_input():
+        check_output_dir(out)
+        config = _fusion_config(profile, preset, method, None, min_views, pixel_threshold, depth_threshold)
+        settings = GtCloudSettings(
+            layout=layout,
+            list_name=None if list_name == "all" else list_name,
+            size=None if size is None else parse_size(size),
+            scenes=_scene_list(scenes),
+        )
+        counts = build_gt_clouds(data, out, config, settings, force=force, device=select_device(device))
+    for scene, count in counts.items():
+        state = "exists, skipped" if count is None else f"{count} points"
+        shipped = synthetic_gt_dir(data, scene)
+        note = "" if shipped is None else f" (the dataset ships {shipped / 'points.ply'}: trainer evaluate uses that)"
+        typer.echo(f"{gt_cloud_path(out, scene)}: {state}{note}")
 
 
 @app.command("render-cloud")

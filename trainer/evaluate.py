@@ -4,9 +4,11 @@ layout, clouds from ``trainer fuse``) against the dataset's ground truth, every 
 Depth maps against the dataset's GT depth, which the dataset resizes to the prediction's size
 by nearest neighbour; thresholds 0.8 / 1.6 / 3.2 depth intervals (2 / 4 / 8 mm on DTU, whose interval is
 2.5 mm), a scene's interval being the median of its reference cams' DEPTH_INTERVAL. Clouds ``CLOUDS/{scene}.ply``
-against the scene's GT cloud: the official DTU data (``dtu_gt``, scan number from the scene name
-``scan{N}``) or the synthetic data's ``SCENE/gt/`` (``{scene}_gt/`` in its DTU layout), with the DTU protocol
-where an observation mask exists and the Tanks and Temples protocol at ``tau``.
+against the scene's GT cloud, the first of: the official DTU data (``dtu_gt``, scan number from the scene
+name ``scan{N}``); the cloud the dataset ships, the synthetic data's ``SCENE/gt/`` (``{scene}_gt/`` in its
+DTU layout); ``GT_CLOUDS/{scene}.ply`` (``gt_clouds``, written by ``trainer gt-cloud`` from the GT depth
+maps, :mod:`trainer.gt_cloud`). The DTU protocol where an observation mask exists, the Tanks and Temples
+protocol at ``tau``. Each cloud result names its GT (``"gt"``: the cloud file, or the ``dtu_gt`` folder).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from common.errors import DataError
 from common.io import read_pfm_header
 from trainer.choices import EvalProtocol
 from trainer.fusion import prediction_paths
+from trainer.gt_cloud import gt_cloud_path
 from trainer.metrics import (
     GroundTruth,
     evaluate_depth_scene,
@@ -43,7 +46,8 @@ class EvalSettings:
     """What ``trainer evaluate`` runs with (see the module doc). ``tau`` and ``spacing``/``cap`` are in world
     units (mm on DTU). ``protocol`` "auto": DTU where the GT has an observation mask, T&T where ``tau`` is
     given (both may apply). ``clouds`` None: the prediction folder; a missing PLY there only skips the
-    scene's cloud metrics, a missing PLY in an explicit ``clouds`` folder is an error."""
+    scene's cloud metrics, a missing PLY in an explicit ``clouds`` folder is an error. ``gt_clouds``: the
+    ``trainer gt-cloud`` output, used for the scenes whose dataset ships no cloud (and no ``dtu_gt``)."""
 
     clouds: Path | None = None
     protocol: EvalProtocol = "auto"
@@ -52,6 +56,7 @@ class EvalSettings:
     spacing: float = 0.2
     cap: float = 20.0
     scenes: tuple[str, ...] | None = None
+    gt_clouds: Path | None = None
 
 
 def evaluate_predictions(
@@ -130,19 +135,35 @@ def synthetic_gt_dir(data: Path, scene: str) -> Path | None:
     return None
 
 
-def _load_ground_truth(data: Path, scene: str, dtu_gt: Path | None) -> GroundTruth:
-    """The scene's GT cloud (and observation mask when there is one); DataError when it has none."""
-    if dtu_gt is not None:
+def _ground_truth_cloud(data: Path, scene: str, settings: EvalSettings) -> tuple[Path, bool]:
+    """The GT cloud file of ``scene`` by the module doc's precedence and whether it is the synthetic data's
+    (with its ``obs_mask.npz`` beside it); DataError naming the file to make when there is none."""
+    if settings.dtu_gt is not None:
+        return settings.dtu_gt, False
+    folder = synthetic_gt_dir(data, scene)
+    if folder is not None:
+        return folder / "points.ply", True
+    build = "build it from the GT depth maps with `trainer gt-cloud --data DATA --out DIR`"
+    if settings.gt_clouds is None:
+        why = f"scene {scene!r} has no GT cloud: the dataset ships none (gt/points.ply); {build}, pass --gt-clouds DIR"
+        raise DataError(data / scene / "gt" / "points.ply", f"missing: {why}")
+    path = gt_cloud_path(settings.gt_clouds, scene)
+    if not path.is_file():
+        raise DataError(path, f"missing: the GT cloud of scene {scene!r} (the dataset ships none); {build}")
+    return path, False
+
+
+def _load_ground_truth(data: Path, scene: str, settings: EvalSettings) -> GroundTruth:
+    """The scene's GT cloud (``_ground_truth_cloud``) and observation mask when there is one."""
+    path, synthetic = _ground_truth_cloud(data, scene, settings)
+    if settings.dtu_gt is not None:
         m = re.fullmatch(r"scan(\d+)", scene)
         if not m:
-            raise DataError(dtu_gt, f"scene {scene!r} is not named scan{{N}}: no DTU scan to compare it with")
-        return load_dtu_ground_truth(dtu_gt, int(m[1]))
-    folder = synthetic_gt_dir(data, scene)
-    if folder is None:
-        raise DataError(data / scene / "gt", f"missing: scene {scene!r} has no GT cloud (gt/points.ply)")
-    if (folder / "obs_mask.npz").is_file():
-        return load_synthetic_ground_truth(folder)
-    return GroundTruth(read_points(folder / "points.ply"), None)
+            raise DataError(path, f"scene {scene!r} is not named scan{{N}}: no DTU scan to compare it with")
+        return load_dtu_ground_truth(path, int(m[1]))
+    if synthetic and (path.parent / "obs_mask.npz").is_file():
+        return load_synthetic_ground_truth(path.parent)
+    return GroundTruth(read_points(path), None)
 
 
 def _plan_clouds(
@@ -162,7 +183,10 @@ def _plan_clouds(
             log(f"{ply}: no fused cloud (run trainer fuse); point-cloud metrics of {scene} skipped")
             continue
         read_points(ply)  # checked now (it has points), loaded again by the job: one cloud in memory at a time
-        gt = _load_ground_truth(data, scene, settings.dtu_gt)
+        gt = _load_ground_truth(data, scene, settings)
+        built = None if settings.gt_clouds is None else gt_cloud_path(settings.gt_clouds, scene)
+        if built is not None and built.is_file() and _ground_truth_cloud(data, scene, settings)[0] != built:
+            log(f"{built}: not used; scene {scene} is measured against the GT the dataset ships (or --dtu-gt)")
         dtu = settings.protocol == "dtu" or (settings.protocol == "auto" and gt.obs is not None)
         tnt = settings.protocol == "tnt" or (settings.protocol == "auto" and settings.tau is not None)
         if dtu and gt.obs is None:
@@ -177,13 +201,14 @@ def _cloud_job(
     ply: Path, data: Path, scene: str, dtu: bool, tnt: bool, settings: EvalSettings
 ) -> Callable[[], list[dict]]:
     def job() -> list[dict]:
-        points, gt = read_points(ply), _load_ground_truth(data, scene, settings.dtu_gt)
+        points, gt = read_points(ply), _load_ground_truth(data, scene, settings)
         results = []
         if dtu:
             results.append(evaluate_dtu(points, gt, scene, spacing=settings.spacing, outlier_cap=settings.cap))
         if tnt:
             results.append(evaluate_tnt(points, gt.points, settings.tau, scene))
-        return results
+        source = str(_ground_truth_cloud(data, scene, settings)[0])
+        return [{**result, "gt": source} for result in results]
 
     return job
 

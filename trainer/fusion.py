@@ -4,7 +4,8 @@ UniMVSNet and MVSTER fusion scripts, "dypcd").
 
 Input: the MVSNet inference layout ``DEPTH_DIR/SCENE/{depth_est,confidence}/{id:08d}.pfm`` and
 ``DEPTH_DIR/SCENE/cams/{id:08d}_cam.txt`` (K at the depth map's size), the scene's pair.txt entries and a
-callable giving each view's reference image.
+callable giving each view's reference image. :func:`fuse_views` runs the same rule on views from any source
+(:mod:`trainer.gt_cloud` fuses a dataset's GT depth maps with it).
 
 Per reference view (all of it vectorised in torch, batched over the source views):
 
@@ -38,7 +39,7 @@ reference's maps and the depth maps of its sources are held; pixels are processe
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -130,8 +131,11 @@ class ViewFusion:
 
 
 @dataclass(frozen=True)
-class _View:
-    depth: np.ndarray  # (H, W) float32, 0 where non-finite
+class DepthView:
+    """One view as fusion reads it: depth (H, W) float32 in the cam's units, 0 where unknown (never NaN);
+    camera with K at the depth map's size and K's last row 0 0 1."""
+
+    depth: np.ndarray
     camera: Camera
 
 
@@ -168,7 +172,7 @@ def check_inputs(depth_dir: str | Path, scene: str, pair: Sequence[PairEntry], c
                 )
 
 
-def _load_view(depth_dir: str | Path, scene: str, view: int) -> _View:
+def _load_view(depth_dir: str | Path, scene: str, view: int) -> DepthView:
     paths = prediction_paths(depth_dir, scene, view)
     depth = read_pfm(paths.depth)
     if depth.ndim != 2:
@@ -176,7 +180,7 @@ def _load_view(depth_dir: str | Path, scene: str, view: int) -> _View:
     camera = read_cam(paths.cam)
     if not np.allclose(camera.intrinsic[2], [0, 0, 1]):
         raise DataError(paths.cam, f"intrinsic last row must be 0 0 1, found {camera.intrinsic[2].tolist()}")
-    return _View(np.where(np.isfinite(depth), depth, 0).astype(np.float32), camera)
+    return DepthView(np.where(np.isfinite(depth), depth, 0).astype(np.float32), camera)
 
 
 def _reference_colours(image: np.ndarray, view: int, shape: tuple[int, int]) -> np.ndarray:
@@ -209,7 +213,7 @@ class _SourceStack:
     on K's last row being 0 0 1).
     """
 
-    def __init__(self, ref: _View, sources: Sequence[_View], device: torch.device, dtype: torch.dtype) -> None:
+    def __init__(self, ref: DepthView, sources: Sequence[DepthView], device: torch.device, dtype: torch.dtype) -> None:
         hp = max(s.depth.shape[0] for s in sources)
         wp = max(s.depth.shape[1] for s in sources)
         tall = np.zeros((len(sources), hp + 2, wp + 2), dtype=np.float32)
@@ -304,8 +308,8 @@ def _select(
 
 
 def _fuse_view(
-    ref: _View,
-    sources: Sequence[_View],
+    ref: DepthView,
+    sources: Sequence[DepthView],
     colours: np.ndarray,
     view: int,
     confidence: np.ndarray,
@@ -345,6 +349,48 @@ def _fuse_view(
     return ViewFusion(view, photo_mask, mask.reshape(h, w), xyz, rgb)
 
 
+def fuse_views(
+    pairs: Mapping[int, Sequence[int]],
+    load: Callable[[int], DepthView],
+    confidence: Callable[[int, tuple[int, int]], np.ndarray],
+    images: ImageSource,
+    config: FusionConfig = FusionConfig(),
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float32,
+    on_view: Callable[[ViewFusion], None] | None = None,
+    threads: int | None = 1,
+) -> PointCloud:
+    """Fuse views whatever their source. ``pairs``: reference view -> its sources best first (pair.txt's
+    entries, references in its order; the first ``config.num_src`` sources are used, a reference without
+    any is skipped). ``load(view)`` gives a view's :class:`DepthView`, ``confidence(view, (H, W))`` its
+    (H, W) confidence map; ``images``, ``config`` .. ``threads`` as in :func:`fuse_scene`. Inputs are not
+    checked here (the caller checks its files first). Only the current reference's views are held; a view is
+    loaded again when a later reference needs it after a gap. An empty cloud when no reference has a source."""
+    device = torch.device(device)
+    cache: dict[int, DepthView] = {}
+    xyz, rgb = [], []
+    with intra_op_threads(threads):
+        for ref_view, sources in pairs.items():
+            srcs = tuple(sources[: config.num_src])
+            if not srcs:
+                continue
+            cache = {k: cache[k] for k in (ref_view, *srcs) if k in cache}  # hold only this reference's views
+            for view in (ref_view, *srcs):
+                if view not in cache:
+                    cache[view] = load(view)
+            ref = cache[ref_view]
+            conf = confidence(ref_view, ref.depth.shape)
+            colours = _reference_colours(images(ref_view), ref_view, ref.depth.shape)
+            result = _fuse_view(ref, [cache[s] for s in srcs], colours, ref_view, conf, config, device, dtype)
+            if on_view is not None:
+                on_view(result)
+            xyz.append(result.xyz)
+            rgb.append(result.rgb)
+    if not xyz:
+        return PointCloud(np.zeros((0, 3), dtype=np.float32), np.zeros((0, 3), dtype=np.uint8))
+    return PointCloud(np.concatenate(xyz), np.concatenate(rgb))
+
+
 def fuse_scene(
     depth_dir: str | Path,
     scene: str,
@@ -367,31 +413,20 @@ def fuse_scene(
     than 1 (each step waits for a descheduled thread), hence the default 1.
     Inputs are checked first (``check_inputs``); points come out reference by reference, row-major.
     """
-    device = torch.device(device)
     check_inputs(depth_dir, scene, pair, config)
-    cache: dict[int, _View] = {}
-    xyz, rgb = [], []
-    with intra_op_threads(threads):
-        for entry in pair:
-            srcs = _sources(entry, config)
-            if not srcs:
-                continue
-            cache = {k: cache[k] for k in (entry.ref, *srcs) if k in cache}  # hold only this reference's views
-            for view in (entry.ref, *srcs):
-                if view not in cache:
-                    cache[view] = _load_view(depth_dir, scene, view)
-            ref = cache[entry.ref]
-            conf_path = prediction_paths(depth_dir, scene, entry.ref).confidence
-            confidence = read_pfm(conf_path, ref.depth.shape)
-            if confidence.ndim != 2:
-                raise DataError(conf_path, f"a confidence map must have 1 channel, found shape {confidence.shape}")
-            colours = _reference_colours(images(entry.ref), entry.ref, ref.depth.shape)
-            result = _fuse_view(ref, [cache[s] for s in srcs], colours, entry.ref, confidence, config, device, dtype)
-            if on_view is not None:
-                on_view(result)
-            xyz.append(result.xyz)
-            rgb.append(result.rgb)
-    return PointCloud(np.concatenate(xyz), np.concatenate(rgb))
+
+    def confidence(view: int, shape: tuple[int, int]) -> np.ndarray:
+        path = prediction_paths(depth_dir, scene, view).confidence
+        conf = read_pfm(path, shape)
+        if conf.ndim != 2:
+            raise DataError(path, f"a confidence map must have 1 channel, found shape {conf.shape}")
+        return conf
+
+    def load(view: int) -> DepthView:
+        return _load_view(depth_dir, scene, view)
+
+    pairs = {entry.ref: entry.sources for entry in pair}
+    return fuse_views(pairs, load, confidence, images, config, device, dtype, on_view, threads)
 
 
 def fuse_scene_to_ply(
