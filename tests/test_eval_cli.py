@@ -1,6 +1,7 @@
 """`trainer fuse` and `trainer evaluate` on the synthetic data, with the GT depth maps as a perfect
 "prediction" (confidence 1) and a noisy copy of them: perfect depth metrics, small cloud errors, noise
-scoring worse, the JSON and the tables, and the input errors naming their file."""
+scoring worse, the JSON and the tables, the input errors naming their file, and the GT cloud's source: the
+dataset's shipped cloud first, else `trainer gt-cloud`'s output (--gt-clouds), else refused naming gt-cloud."""
 
 from __future__ import annotations
 
@@ -177,3 +178,46 @@ def test_depth_in_other_units_is_detected(runs, synth_root, tmp_path):
         write_pfm(path, read_pfm(path) / 1000.0)  # metres instead of mm
     result = _evaluate(pred, synth_root, tmp_path / "m.json")
     assert result.exit_code == 1 and "different units" in result.stderr
+
+
+def _gt_cloud(data: Path, out: Path):
+    args = ["gt-cloud", "--data", str(data), "--out", str(out), "--list", "all", "--min-views", "2", "--device", "cpu"]
+    return CliRunner().invoke(app, [*args, "--scenes", ",".join(SCENES)])
+
+
+def test_without_a_shipped_cloud_the_gt_cloud_output_is_used(runs, synth_root, tmp_path):
+    """A copy of the data without gt/: refused naming gt-cloud, then measured against its output. The perfect
+    prediction's cloud is the GT depth fused by the same filter as gt-cloud's, so the two clouds are the same:
+    precision and recall 100 exactly."""
+    data = tmp_path / "data"
+    for scene in SCENES:
+        shutil.copytree(synth_root / scene, data / scene, ignore=shutil.ignore_patterns("gt"))
+    pred, metrics, gt = runs["perfect"]["pred"], tmp_path / "m.json", tmp_path / "gt_clouds"
+    args = ("--clouds", str(runs["perfect"]["clouds"]), "--tau", "2")
+    refused = _evaluate(pred, data, metrics, *args)
+    assert refused.exit_code == 1 and "trainer gt-cloud" in refused.stderr and "--gt-clouds" in refused.stderr
+    assert str(data / "scene000" / "gt" / "points.ply") in refused.stderr
+    missing = _evaluate(pred, data, metrics, *args, "--gt-clouds", str(gt))
+    assert missing.exit_code == 1 and str(gt / "scene000.ply") in missing.stderr and "gt-cloud" in missing.stderr
+    assert not metrics.exists()
+    assert _gt_cloud(data, gt).exit_code == 0
+    result = _evaluate(pred, data, metrics, *args, "--gt-clouds", str(gt))
+    assert result.exit_code == 0, result.output
+    report = json.loads(metrics.read_text())
+    assert {r["protocol"] for r in report["clouds"]["scenes"]} == {"tnt"}  # no observation mask: no DTU protocol
+    for scene in SCENES:
+        tnt = _cloud(report, "tnt", scene)
+        assert tnt["gt"] == str(gt / f"{scene}.ply") and tnt["precision"] == tnt["recall"] == 100.0
+    assert report["settings"]["gt_clouds"] == str(gt)
+
+
+def test_a_shipped_cloud_is_used_before_the_gt_cloud_output(runs, synth_root, tmp_path):
+    gt = tmp_path / "gt_clouds"
+    assert _gt_cloud(synth_root, gt).exit_code == 0
+    metrics = tmp_path / "m.json"
+    args = ("--clouds", str(runs["perfect"]["clouds"]), "--gt-clouds", str(gt))
+    result = _evaluate(runs["perfect"]["pred"], synth_root, metrics, *args)
+    assert result.exit_code == 0 and f"{gt / 'scene000.ply'}: not used" in result.stderr
+    report = json.loads(metrics.read_text())
+    assert _cloud(report, "dtu", "scene000")["gt"] == str(synth_root / "scene000" / "gt" / "points.ply")
+    assert _cloud(report, "dtu", "scene000") == _cloud(runs["perfect"]["report"], "dtu", "scene000")
