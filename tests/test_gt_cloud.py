@@ -1,11 +1,13 @@
 """`trainer gt-cloud` on the synthetic data: the GT-depth cloud lies on the shipped GT surface cloud, its
 points are back-projections of GT pixels (checked by hand from the cam.txt and PFM files), its filter keeps
 exactly the pixels `trainer fuse` keeps on the same depth maps with confidence 1, reruns skip and --force
-rewrites, and bad input is refused naming the file before anything is written."""
+rewrites, bad input is refused naming the file before anything is written, and the DTU-train and BlendedMVS
+layouts fuse too (the DTU one to the generic scenes' very cloud)."""
 
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +18,8 @@ from typer.testing import CliRunner
 
 from common.datasets import MVSDataset
 from common.io import read_mask, read_pair, read_ply
+from common.synth.config import config_for
+from common.synth.generate import generate
 from trainer.cli import app
 from trainer.fusion import FusionConfig, ViewFusion, fuse_scene
 from trainer.gt_cloud import GtCloudSettings, build_gt_clouds, fuse_gt_scene, gt_cloud_path
@@ -151,3 +155,19 @@ def test_bad_input_is_refused_naming_the_file_before_work(synth_root, tmp_path):
     shutil.copytree(synth_root / "scene000", no_depth / "scene000", ignore=shutil.ignore_patterns("depths"))
     result = _gt_cloud(no_depth, tmp_path / "out", "--scenes", "scene000")
     assert result.exit_code == 1 and "no GT depth" in result.stderr and str(no_depth) in result.stderr
+
+
+@pytest.mark.parametrize("layout", ["dtu", "blendedmvs"])
+def test_other_layouts(synth_root, tmp_path, layout):
+    """The generator's DTU-train layout (GT from Depths_raw, halved and cropped) holds the generic scenes'
+    geometry: the same cloud. BlendedMVS's (one light, its own file names) fuses too."""
+    config = config_for("test")
+    root = tmp_path / layout
+    generate(root, replace(config, layout=layout, lights=config.lights if layout == "dtu" else 1), progress=False)
+    counts = build_gt_clouds(root, tmp_path / "out", CONFIG, GtCloudSettings(list_name=None), progress=False)
+    assert len(counts) == 4 and min(counts.values()) > 0.5 * 5 * 64 * 64
+    if layout == "dtu":
+        generic = build_gt_clouds(synth_root, tmp_path / "generic", CONFIG, ALL, progress=False)
+        ours, theirs = gt_cloud_path(tmp_path / "out", "scan1"), gt_cloud_path(tmp_path / "generic", "scene000")
+        assert counts["scan1"] == generic["scene000"]
+        np.testing.assert_allclose(read_ply(ours).xyz, read_ply(theirs).xyz, rtol=0, atol=1e-3)
