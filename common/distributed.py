@@ -38,12 +38,17 @@ class Process:
         return self.rank == 0
 
 
+def launched_world_size() -> int:
+    """The number of processes torchrun started this one among (WORLD_SIZE; 1 without torchrun)."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
 def start_process(device_choice: str) -> Process:
     """Pick the device (``auto``: CUDA when available) and, under torchrun (WORLD_SIZE > 1), join the
     process group (nccl on CUDA, gloo on CPU; env:// initialisation, default timeout). The caller ends the
     group (``torch.distributed.destroy_process_group``) when ``world_size > 1``."""
     use_cuda = select_device(device_choice).type == "cuda"
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    world_size = launched_world_size()
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = torch.device("cuda", local_rank) if use_cuda else torch.device("cpu")
     if use_cuda:

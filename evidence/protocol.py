@@ -159,8 +159,9 @@ class Scale:
 # "Does it work?"): sup 0.37, photo 0.39, sup+photo+consis 1.19, with style 1.32; both tables over 3 seeds,
 # with each seed's style artefacts and the 8 test scenes, are within the 90 min budget on a 2-core machine
 # with two runs at once (JOBS=2); the README gives the measured wall times.
-# Paper-scale profiles keep their own size and epochs and train one GPU at the paper's global batch of 8
-# (8 GPUs x batch 1): --accumulate 8.
+# Paper-scale profiles keep their own size and epochs and train one process at the paper's global batch of 8
+# (8 GPUs x batch 1): --accumulate 8, what their [fit] global_batch = 8 makes it on one process (trainer fit
+# refuses the two when they disagree).
 DEMO_SCALE = Scale((96, 64), 150)
 PAPER_SCALE = Scale(None, None, accumulate=8)
 

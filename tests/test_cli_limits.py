@@ -82,6 +82,7 @@ BOUNDS = (
     Bound("trainer", "fit", "--weight-decay", ("0",), ("-0.5",)),
     Bound("trainer", "fit", "--batch-size", ("1",), ("0",)),
     Bound("trainer", "fit", "--accumulate", ("1",), ("0",)),
+    Bound("trainer", "fit", "--global-batch", ("1",), ("0",)),
     Bound("trainer", "fit", "--max-nonfinite", ("1",), ("0",)),
     Bound("trainer", "fit", "--max-steps", ("1",), ("0",)),
     Bound("trainer", "fit", "--checkpoint-every", ("0",), ("-1",)),  # 0: only the final checkpoint

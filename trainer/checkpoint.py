@@ -39,7 +39,8 @@ LAST_CHECKPOINT = "last.ckpt"
 class Checkpoint:
     """Everything a `trainer fit` checkpoint holds. ``epoch`` is the 0-based epoch of the step
     ``global_step`` (steps done) ended in; ``scheduler`` is :meth:`LrSchedule.record` plus "last_step"
-    (= ``global_step``); ``config`` is :func:`trainer.config.to_record` of the run's config."""
+    (= ``global_step``); ``config`` is :func:`trainer.loop.run_record` of the run's config (its settings with
+    the effective accumulate and global batch, and the process count)."""
 
     epoch: int
     model: dict[str, torch.Tensor]
@@ -114,7 +115,8 @@ class Checkpoint:
         if (self.global_batch, self.steps_per_epoch) != (global_batch, steps_per_epoch):
             raise DataError(
                 path, f"global batch {self.global_batch} and {self.steps_per_epoch} steps per epoch; this run "
-                f"has {global_batch} and {steps_per_epoch} (batch size x accumulate x processes must match)"
+                f"has {global_batch} and {steps_per_epoch} (--global-batch, or batch size x accumulate x processes, "
+                "must match)"
             )  # fmt: skip
         expected = {**schedule.record(), "last_step": self.global_step}
         differing = [

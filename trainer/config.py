@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from common.errors import DataError
 from common.options import Layout, bound_problem, check_choice, check_device_name, parse_size, select_device
 from common.precision import check_amp_device
-from common.profiles import profile_table, read_toml
+from common.profiles import profile_path, profile_table, read_toml
 from trainer.choices import AmpMode, LabelMode, PassBatching, SupKind
 
 if TYPE_CHECKING:
@@ -136,7 +136,21 @@ class FitConfig:
     warmup_factor: float = option(1.0 / 3.0, OPTIM, "lr factor at step 0 of the warm-up.", min=0.0)
     weight_decay: float = option(0.0, OPTIM, "Adam weight decay.", min=0.0)
     batch_size: int = option(1, OPTIM, "Samples per stream per micro-batch on each process.", min=1)
-    accumulate: int = option(1, OPTIM, "Micro-batches accumulated per optimizer step (emulates more GPUs).", min=1)
+    global_batch: int | None = option(
+        None,
+        OPTIM,
+        "Samples per stream per optimizer step over all processes: each of N processes accumulates "
+        "global_batch / (N x batch_size) micro-batches (the paper's 8 GPUs x batch 1: 8, so one GPU accumulates "
+        "8); refused when N x batch_size does not divide it. Default: batch_size x accumulate x N.",
+        min=1,
+    )
+    accumulate: int | None = option(
+        None,
+        OPTIM,
+        "Micro-batches accumulated per optimizer step on each process (emulates more GPUs); default 1, or what "
+        "--global-batch makes it (a value that disagrees with it is refused).",
+        min=1,
+    )
     seed: int = option(0, OPTIM, "Seed of the model init, every shuffle, style choice and augmentation.")
     init: str | None = option(None, OPTIM, "Initial weights: a CasMVSNet checkpoint (official or ours).")
     max_nonfinite: int = option(10, OPTIM, "Stop after this many non-finite steps in a row.", min=1)
@@ -170,8 +184,8 @@ CONFIG_FIELDS = {f.name: f for f in fields(FitConfig)}
 # Settings a resumed run may change: where things are (fingerprints are checked instead) and how it runs.
 RESUMABLE_CHANGES = frozenset(
     {"data", "out", "split", "shards", "unlabeled_data", "init", "epochs", "max_steps", "checkpoint_every"}
-    | {"device", "workers", "threads", "tensorboard", "max_nonfinite", "accumulate"}
-)
+    | {"device", "workers", "threads", "tensorboard", "max_nonfinite", "accumulate", "global_batch"}
+)  # the global batch a checkpoint was trained at is checked from its own record, whatever the process count
 
 
 def augment_config(table: dict[str, Any]) -> AugmentConfig:
@@ -307,17 +321,30 @@ def build_config(
 ) -> FitConfig:
     """Defaults < profile's [fit] table < config file < ``cli`` (explicit options; None values count as not
     given). Each value is checked where it comes from, so a refusal names its source: the profile's file and
-    key, the config file and key, or the option's flag; the result is then checked with :func:`validate`."""
+    key, the config file and key, or the option's flag; the result is then checked with :func:`validate`,
+    and its batch settings against the process count torchrun announces (WORLD_SIZE; 1 without torchrun:
+    :meth:`trainer.schedule.BatchPlan.for_run`, which :func:`trainer.loop.fit` applies again), so a global
+    batch the processes cannot split is refused before any work, naming where it was set."""
     settings: dict[str, Any] = {}
+    called: dict[str, str] = {}  # how a refusal names a setting that did not come from the command line
     if profile is not None:
-        settings.update(profile_table(profile, "fit", known_setting))
+        table = profile_table(profile, "fit", known_setting)
+        settings.update(table)
+        called.update({name: f"{profile_path(profile)} [fit] {name}" for name in table})
     if config_file is not None:
-        settings.update(read_config_file(config_file))
-    settings.update(
-        {name: coerce(name, value, flag_of(name)) for name, value in (cli or {}).items() if value is not None}
-    )
+        file_settings = read_config_file(config_file)
+        settings.update(file_settings)
+        called.update({name: f"{config_file} {name}" for name in file_settings})
+    given = {name: coerce(name, value, flag_of(name)) for name, value in (cli or {}).items() if value is not None}
+    settings.update(given)
+    for name in given:
+        called.pop(name, None)
     config = replace(FitConfig(), **settings)
     validate(config)
+    from common.distributed import launched_world_size  # imported late: torch is slow to import and --help is not
+    from trainer.schedule import BatchPlan
+
+    BatchPlan.for_run(config, launched_world_size(), lambda name: called.get(name) or flag_of(name))
     return config
 
 

@@ -17,6 +17,11 @@ The run is assembled here from its parts: the streams (:mod:`trainer.data`), the
   BatchNorm running buffers follow DDP's ``broadcast_buffers``: rank 0's are broadcast before each forward,
   so rank 0's (saved) buffers hold its own micro-batches' statistics only, while parameters are identical
   on all ranks. Rank 0 alone writes config.json, the log and checkpoints.
+- The global batch: ``global_batch`` (or batch size x accumulate x processes) is split over the processes
+  (:meth:`trainer.schedule.BatchPlan.for_run`); rank 0 prints the effective values at the start ("global
+  batch G = N process(es) x batch size B x accumulate A"), and config.json and every checkpoint's config
+  record them (accumulate, global_batch, processes). A resumed run must have the checkpoint's global batch,
+  however its processes reach it.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ import contextlib
 import json
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import repeat
 from pathlib import Path
 from typing import Any
@@ -122,8 +127,11 @@ def fit(config: FitConfig, resume: bool = False) -> FitResult:
 
 
 def _fit(config: FitConfig, resume: bool, process: Process) -> FitResult:
+    plan = BatchPlan.for_run(config, process.world_size)
+    config = replace(config, accumulate=plan.accumulate, global_batch=plan.global_batch)  # the effective values
+    if process.is_main:
+        print(plan.describe(), flush=True)
     data = open_training_data(config)
-    plan = BatchPlan(config.batch_size, config.accumulate, process.world_size)
     lengths = {"labeled": len(data.labeled or ()), "unlabeled": len(data.unlabeled or ())}
     epoch_steps = steps_per_epoch(lengths["labeled"], lengths["unlabeled"], plan.global_batch)
     schedule = LrSchedule.for_run(config, epoch_steps)
@@ -155,7 +163,7 @@ def _fit(config: FitConfig, resume: bool, process: Process) -> FitResult:
         )
     with lock_output_dir(run_dir) if process.is_main else contextlib.nullcontext():  # one writer per run dir
         if process.is_main:
-            write_text_atomic(run_dir / CONFIG_NAME, json.dumps(to_record(config), indent=1) + "\n")
+            write_text_atomic(run_dir / CONFIG_NAME, json.dumps(run_record(config, plan), indent=1) + "\n")
         log = RunLog(run_dir, state.global_step, process.is_main, config.tensorboard)
         loop = TrainingLoop(config, data, plan, process, module, objective, optimizer, scaler, epoch_steps, schedule)
         try:
@@ -163,6 +171,12 @@ def _fit(config: FitConfig, resume: bool, process: Process) -> FitResult:
         finally:
             log.close()
     return FitResult(model, state.global_step, state.global_step // epoch_steps, state.skipped_total, checkpoint)
+
+
+def run_record(config: FitConfig, plan: BatchPlan) -> dict[str, Any]:
+    """What config.json and a checkpoint's "config" hold: the settings with their effective accumulate and
+    global batch, and the process count ("processes") the run trained on."""
+    return {**to_record(config), "processes": plan.world_size}
 
 
 def restore(
@@ -320,7 +334,7 @@ class TrainingLoop:
             steps_per_epoch=self.epoch_steps,
             global_batch=self.plan.global_batch,
             rng=rng_states(),
-            config=to_record(self.config),
+            config=run_record(self.config, self.plan),
             fingerprints=dict(self.data.fingerprints),
             skipped_total=state.skipped_total,
             nonfinite_in_a_row=state.nonfinite_in_a_row,

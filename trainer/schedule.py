@@ -5,7 +5,9 @@ Streams and epochs
 - Two sample streams: the labeled one (GT depth, and a style variant from the shards when the style term is
   on) and the unlabeled one (no GT used). Either may be absent (``labels="none"``: no labeled stream;
   ``labels="all"``: no unlabeled stream unless ``unlabeled_data`` names one).
-- A step consumes one global batch of G = batch_size x accumulate x world_size samples from EACH stream.
+- A step consumes one global batch of G = batch_size x accumulate x world_size samples from EACH stream;
+  ``global_batch`` fixes G whatever the process count, and each process accumulates G / (world_size x
+  batch_size) micro-batches (:meth:`BatchPlan.for_run`).
   steps per epoch = ceil(max(len(labeled), len(unlabeled)) / G): an epoch is one pass over the larger stream.
   Within epoch e a stream is read as the concatenation of fresh shuffles (shuffle c of epoch e is
   ``torch.randperm`` under the seed (seed, stream, e, c)): the larger stream is read once (its last batch
@@ -27,14 +29,14 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 
 from common.seeding import derive_seed, seeded_generator
-from trainer.config import FitConfig
+from trainer.config import FitConfig, flag_of
 
 # ------------------------------------------------------------------------------------- streams, epochs
 
@@ -64,9 +66,40 @@ class BatchPlan:
     accumulate: int
     world_size: int
 
+    @classmethod
+    def for_run(cls, config: FitConfig, world_size: int, called: Callable[[str], str] = flag_of) -> BatchPlan:
+        """The plan of ``config`` on ``world_size`` processes: with ``global_batch`` set, each process
+        accumulates global_batch / (world_size x batch_size) micro-batches; without it, ``accumulate``
+        (default 1). ValueError, naming the settings as ``called`` names them (default: their flags), for a
+        global batch that world_size x batch_size does not divide and for an ``accumulate`` that gives
+        another global batch."""
+        if config.global_batch is None:
+            return cls(config.batch_size, config.accumulate or 1, world_size)
+        per_micro = world_size * config.batch_size
+        accumulate, left = divmod(config.global_batch, per_micro)
+        split = f"{world_size} process(es) x batch size {config.batch_size}"
+        if left:
+            raise ValueError(
+                f"{called('global_batch')} {config.global_batch} is not a multiple of {split} = {per_micro}: "
+                "the processes cannot accumulate a whole number of micro-batches each"
+            )
+        if config.accumulate is not None and config.accumulate != accumulate:
+            raise ValueError(
+                f"{called('accumulate')} {config.accumulate} disagrees with {called('global_batch')} "
+                f"{config.global_batch}, which makes it {accumulate} on {split}; give only one of them"
+            )
+        return cls(config.batch_size, accumulate, world_size)
+
     @property
     def global_batch(self) -> int:
         return self.batch_size * self.accumulate * self.world_size
+
+    def describe(self) -> str:
+        """The effective values, as a run prints them at its start."""
+        return (
+            f"global batch {self.global_batch} = {self.world_size} process(es) x batch size {self.batch_size} "
+            f"x accumulate {self.accumulate}"
+        )
 
     def slot(self, micro: int, rank: int) -> int:
         """The micro-batch's index within the global batch."""
