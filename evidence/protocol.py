@@ -102,6 +102,7 @@ _TABLE_ROWS = {
     "uda": (
         Row("source_only", "Source only", "source", "target", "all", "sup"),
         Row("pi_like", "Pi-like", "source", "target", "all", SEMI, unlabeled="target"),
+        Row("pi_model", "Pi-model", "source", "target", "all", "sup,pi", unlabeled="target"),  # paper Eq. 1
         Row("sda_uda", "SDA-MVS", "source", "target", "all", SEMI + ",style", unlabeled="target", shards="uda"),
         Row(
             "sda_uda_rgb",
@@ -132,12 +133,15 @@ TABLE_TITLES = {
     "sweep": "Label-percentage sweep (SDA-MVS, views split)",
 }
 
-# SDA-MVS minus its row without L_style, per seed: (with style, without style).
+# SDA-MVS minus the rows it is compared with, per seed: (SDA-MVS row, other row): its row without L_style and, in
+# the UDA table, the paper's Pi-model baseline (L_sup + L_pi, Eq. 1, on the same data).
 PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
-    "uda": (("sda_uda", "pi_like"), ("sda_uda_rgb", "pi_like")),
+    "uda": (("sda_uda", "pi_like"), ("sda_uda_rgb", "pi_like"), ("sda_uda", "pi_model")),
     "ssl": (("sda_10s", "consis_10s"), ("sda_10v", "consis_10v")),
     "sweep": (),
 }
+WITHOUT_STYLE = "SDA-MVS minus its row without L_style"
+PAIRS_TEXT = {"uda": WITHOUT_STYLE + " (Pi-like) and minus the Pi-model", "ssl": WITHOUT_STYLE, "sweep": WITHOUT_STYLE}
 
 
 def sweep_percent(row: Row) -> int:

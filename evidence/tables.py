@@ -1,5 +1,5 @@
 """The tables of results.md from the runs of results.json: per row, mean +- std over the seeds of each metric;
-per SDA-MVS row, the paired difference to its row without L_style.
+per SDA-MVS row, the paired difference to its row without L_style (and, in the UDA table, to the Pi-model).
 
 Conventions: std is the sample standard deviation (ddof=1; none for a single value); a run whose metric is
 None (an empty fused cloud) is left out of that metric, and each cell's n says how many runs it holds.
@@ -14,7 +14,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from evidence.protocol import PAIRS, TABLE_TITLES, TABLES, sweep_percent
+from evidence.protocol import PAIRS, PAIRS_TEXT, TABLE_TITLES, TABLES, sweep_percent
 
 
 @dataclass(frozen=True)
@@ -135,15 +135,15 @@ def table_lines(table: str, runs: Sequence[dict]) -> list[str]:
     lines += _table(["row", "runs", *map(column_title, metrics)], body)
     pairs = [(a, b) for a, b in PAIRS[table] if runs_of(runs, a) and runs_of(runs, b)]
     if pairs:
-        lines += ["", "Paired, SDA-MVS minus its row without L_style (same seed and split); better: seeds it wins.", ""]
+        lines += ["", f"Paired, {PAIRS_TEXT[table]} (same seed and split); better: seeds it wins.", ""]
         body = []
-        for with_style, without in pairs:
+        for sda, other in pairs:
             cells = []
             for m in metrics:
-                p = paired(runs, with_style, without, m)
+                p = paired(runs, sda, other, m)
                 n = 0 if p.difference is None else p.difference.n
                 cells.append(f"{format_spread(m, p.difference, signed=True)} ({p.better}/{n})")
-            body.append([f"{with_style} - {without}", *cells])
+            body.append([f"{sda} - {other}", *cells])
         lines += _table(["pair", *map(column_title, metrics)], body)
     return [*lines, ""]
 

@@ -74,6 +74,7 @@ BOUNDS = (
     Bound("trainer", "fit", "--photo-weight", ("0",), ("-0.5",)),
     Bound("trainer", "fit", "--consis-weight", ("0",), ("-0.5",)),
     Bound("trainer", "fit", "--style-weight", ("0",), ("-0.5",)),
+    Bound("trainer", "fit", "--pi-weight", ("0",), ("-0.5",)),
     Bound("trainer", "fit", "--ssim-weight", ("0",), ("-0.5",)),
     Bound("trainer", "fit", "--smooth-weight", ("0",), ("-0.5",)),
     Bound("trainer", "fit", "--epochs", ("1",), ("0",)),

@@ -79,6 +79,27 @@ def test_table_lines_hold_the_hand_computed_cells():
     assert table_lines("ssl", RUNS) == []
 
 
+def test_the_pi_model_row_sits_beside_pi_like_and_pairs_with_sda_mvs():
+    # by hand, SDA-MVS - Pi-model per seed: MAE -0.5, -0.5, +0.5 (mean -0.1667, std sqrt(0.6667 / 2) = 0.577,
+    # lower in 2 of 3); within +5, +10, -5 % (mean +3.3, std 7.6); overall -0.5, +0.5, 0 (1 better, a tie not)
+    pi_model = [
+        result("pi_model", seed, mae, 0.50, overall)
+        for seed, mae, overall in ((0, 1.5, 4.0), (1, 2.5, 3.0), (2, 3.0, 2.0))
+    ]
+    lines = table_lines("uda", [*RUNS, *pi_model])
+    rows = [line.split(" | ")[0] for line in lines if line.startswith("| ")]
+    assert rows[1:4] == ["| Pi-like", "| Pi-model", "| SDA-MVS"]
+    assert "| Pi-model | 3 | 2.33 +- 0.76 | 50.0 +- 0.0 | 3.000 +- 1.000 |" in lines
+    assert "| sda_uda - pi_model | -0.17 +- 0.58 (2/3) | +3.3 +- 7.6 (2/3) | +0.000 +- 0.500 (1/3) |" in lines
+    assert "Paired, SDA-MVS minus its row without L_style (Pi-like) and minus the Pi-model (same seed" in "\n".join(
+        lines
+    )
+    row = ROWS_BY_NAME["pi_model"]
+    assert (row.data, row.test, row.labels, row.terms, row.unlabeled, row.shards) == (
+        "source", "target", "all", "sup,pi", "target", None
+    )  # fmt: skip
+
+
 def test_results_markdown_names_the_scale_and_every_table_with_runs():
     document = {
         "settings": {"profile": "demo", "size": "96x64", "steps": 200, "accumulate": 1},
@@ -266,6 +287,21 @@ def test_one_row_end_to_end_then_skipped_when_complete(synth_root: Path, tmp_pat
     assert [p.stat().st_mtime_ns for p in logs] == mtimes  # no step ran again
     with pytest.raises(DataError, match="another command line"):
         Evidence(Settings(tmp_path, "demo", Scale((32, 32), 2), settings.data, threads=1)).run(row, 0, 0)
+
+
+def test_the_pi_model_row_plans_and_runs_end_to_end(synth_root: Path, tmp_path: Path):
+    """The Pi-model row's real chain at the tests' scale (1 step at 32x32): trained with L_sup on the source
+    and L_pi on the target as its unlabeled stream, then tested on the target."""
+    target = tmp_path / "target"
+    shutil.copytree(synth_root, target)
+    settings = Settings(tmp_path / "e", "demo", Scale((32, 32), 1), {"source": synth_root, "target": target}, threads=1)
+    done = Evidence(settings).run(ROWS_BY_NAME["pi_model"], seed=0, split_seed=0)
+    assert done["flags"] == ["--labels", "all", "--terms", "sup,pi", "--unlabeled-data", str(target)]
+    assert done["test"]["data"] == str(target) and done["metrics"]["mae"] > 0
+    (record,) = [
+        json.loads(line) for line in (tmp_path / "e/runs/pi_model/seed0/run/log.jsonl").read_text().splitlines()
+    ]
+    assert set(record) >= {"sup", "pi"} and "photo" not in record and record["pi"] > 0
 
 
 def test_runs_in_parallel_overlap_and_give_the_results_of_runs_alone(synth_root: Path, tmp_path: Path):

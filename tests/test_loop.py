@@ -8,6 +8,7 @@ import json
 import math
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -16,13 +17,15 @@ from typer.testing import CliRunner
 
 from common.datasets import MVSDataset
 from common.errors import DataError
+from common.seeding import seeded_generator
 from common.shards import MANIFEST_NAME, shard_name
 from common.splits import Split, read_split, write_split
+from trainer.augment import AugmentConfig, augment_views
 from trainer.checkpoint import CHECKPOINT_FORMAT, LAST_CHECKPOINT, epoch_checkpoint_name, newest_checkpoint
 from trainer.cli import app
 from trainer.config import build_config, read_config_file
 from trainer.data import LabeledSamples
-from trainer.loop import NonFiniteLoss, fit
+from trainer.loop import NonFiniteLoss, TrainingLoop, fit
 from trainer.losses import parse_terms
 from trainer.model import CascadeMVSNet, load_checkpoint
 from trainer.objective import LABELED_GROUPS, MicroBatch, SemiSupervisedObjective, stage_images
@@ -60,6 +63,7 @@ def shards(inputs: tuple[Path, Path]) -> Path:
         ("none", None, ("photo", "consis")),
         ("none", "photo", ("photo",)),
         ("all", None, ("sup",)),
+        ("split", "sup,pi", ("sup", "pi")),  # the Pi-model baseline
     ],
 )
 def test_label_modes_and_terms_train_and_log(synth_root, split_path, shards, tmp_path, labels, terms, expected):
@@ -74,7 +78,7 @@ def test_label_modes_and_terms_train_and_log(synth_root, split_path, shards, tmp
     for record in log:
         assert set(record) == {"step", "epoch", "lr", "total", "grad_norm", "seconds", "skipped", *expected}
         assert all(math.isfinite(record[name]) for name in (*expected, "total", "grad_norm"))
-        weights = {"sup": 1.0, "photo": 1.0, "consis": 0.1, "style": 1.0}
+        weights = {"sup": 1.0, "photo": 1.0, "consis": 0.1, "style": 1.0, "pi": 1.0}
         assert record["total"] == pytest.approx(sum(weights[n] * record[n] for n in expected), rel=1e-6)
         assert record["skipped"] is False
     assert json.loads((tmp_path / "config.json").read_text())["labels"] == labels
@@ -94,7 +98,7 @@ def test_each_pass_group_runs_only_the_passes_its_terms_need(synth_root, split_p
     lab = torch.utils.data.default_collate([labeled[(0, 0)]])
     lab["style_imgs"] = lab["imgs"].flip(2)
     unl = torch.utils.data.default_collate([unlabeled[0]])
-    micro = MicroBatch(lab, unl, unl["imgs"] * 0.9)
+    micro = MicroBatch(lab, unl, unl["imgs"] * 0.9, torch.stack([unl["imgs"] * 0.8, unl["imgs"] * 1.1]))
     cases = [
         ("sup", config, ["sup"], [(True, 1)]),
         ("sup,style", batched, ["labeled"], [(True, 2)]),  # one batch of two: the style variant and the sample
@@ -104,6 +108,8 @@ def test_each_pass_group_runs_only_the_passes_its_terms_need(synth_root, split_p
         ("photo,consis", config, ["photo", "consis"], [(True, 1), (True, 1)]),  # photo's pass is the target
         ("photo,consis", undetached, ["photo+consis"], [(True, 1), (True, 1)]),
         ("sup,photo,consis,style", batched, ["photo", "consis", "labeled"], [(True, 1), (True, 1), (True, 2)]),
+        ("sup,pi", config, ["pi", "sup"], [(True, 1), (True, 1), (True, 1)]),  # both augmented passes, one group
+        ("photo,pi", config, ["photo", "pi"], [(True, 1), (True, 1), (True, 1)]),
     ]
     for text, fit_config, groups, passes in cases:
         objective = SemiSupervisedObjective(model, parse_terms(text), fit_config, None)
@@ -113,11 +119,31 @@ def test_each_pass_group_runs_only_the_passes_its_terms_need(synth_root, split_p
         target = None
         for group in groups:
             batch = micro.labeled if group in LABELED_GROUPS else micro.unlabeled
-            result = objective(group, batch, micro.augmented, target)
+            result = objective(group, batch, micro.augmented_for(group), target)
             target = result.get("target")
             names |= set(result) - {"loss", "target"}
         assert names == set(text.split(","))
         assert calls == passes, text
+
+
+def test_the_augmentations_are_drawn_under_their_recorded_keys(synth_root):
+    """L_consis's copy under (seed, "augment", global step, slot), L_pi's two under (seed, "pi", global step,
+    slot, side 0 / 1): distinct draws, each reproduced from its key alone; None for a term that is off."""
+    config = build_config(cli=settings(synth_root, Path("unused"), seed=4))
+    imgs = torch.utils.data.default_collate([MVSDataset(synth_root, size=SIZE, load_depth=False)[0]])["imgs"]
+
+    def augmentations(terms: str) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        data = SimpleNamespace(terms=parse_terms(terms))  # all TrainingLoop.augmentations reads of the loop
+        return TrainingLoop.augmentations(SimpleNamespace(data=data, config=config), {"imgs": imgs}, 7, 3)
+
+    consis, pi = augmentations("photo,consis,pi")
+    drawn = [augment_views(imgs, AugmentConfig(), seeded_generator(4, *key)) for key in KEYS]
+    assert torch.equal(consis, drawn[0]) and torch.equal(pi, torch.stack(drawn[1:])) and pi.shape[0] == 2
+    assert not torch.equal(pi[0], pi[1]) and not torch.equal(pi[0], consis)
+    assert augmentations("sup,pi")[0] is None and augmentations("photo,consis")[1] is None
+
+
+KEYS = (("augment", 7, 3), ("pi", 7, 3, 0), ("pi", 7, 3, 1))  # global step 7, slot 3
 
 
 def test_checkpoints_official_layout_epochs_and_lr_schedule(synth_root, tmp_path):

@@ -19,6 +19,7 @@ from trainer.losses import (
     erode3x3,
     parse_terms,
     photometric_loss,
+    pi_model_loss,
     split_cameras,
     ssim_distance,
     style_loss,
@@ -369,6 +370,40 @@ def test_consistency_refuses_missing_or_mismatched_volumes():
         consistency_loss(stage1(logits), stage1(logits[:, :4]))
 
 
+# --------------------------------------------------------------------------------------------- Pi-model
+
+
+def test_pi_model_loss_is_eq1_per_pixel_on_the_final_depths():
+    """Eq. 1 by a loop: the squared difference of the two passes' stage-3 depths, pixel by pixel, averaged
+    over the batch's pixels; the earlier stages are not read."""
+    gen = torch.Generator().manual_seed(16)
+    first, _, _ = depth_maps(gen)
+    second, _, _ = depth_maps(gen)
+    est_a, est_b = first["stage3"]["depth"].numpy(), second["stage3"]["depth"].numpy()
+    total, count = 0.0, 0
+    for b in range(est_a.shape[0]):
+        for i in range(est_a.shape[1]):
+            for j in range(est_a.shape[2]):
+                total += (float(est_a[b, i, j]) - float(est_b[b, i, j])) ** 2
+                count += 1
+    assert pi_model_loss(first, second).item() == pytest.approx(total / count, rel=1e-6)
+    second["stage1"]["depth"] = second["stage1"]["depth"] + 100.0
+    assert pi_model_loss(first, second).item() == pytest.approx(total / count, rel=1e-6)
+    assert pi_model_loss(first, first).item() == 0.0
+
+
+def test_pi_model_gradient_flows_through_both_passes():
+    gen = torch.Generator().manual_seed(17)
+    first, _, _ = depth_maps(gen, requires_grad=True)
+    second, _, _ = depth_maps(gen, requires_grad=True)
+    pi_model_loss(first, second).backward()
+    a, b = first["stage3"]["depth"], second["stage3"]["depth"]
+    torch.testing.assert_close(a.grad, 2 * (a - b).detach() / a.numel())
+    torch.testing.assert_close(b.grad, -a.grad)
+    with pytest.raises(ValueError, match="differ in shape"):
+        pi_model_loss(first, {"stage3": {"depth": a[:, :4]}})
+
+
 # --------------------------------------------------------------------------------------------- overall
 
 
@@ -383,6 +418,9 @@ def test_total_loss_is_eq13_over_the_present_terms():
     assert total_loss({"photo": values["photo"]}).item() == pytest.approx(2.0)
     custom = LossWeights(sup=0.5, photo=0.0, consis=1.0, style=2.0)
     assert total_loss(values, custom).item() == pytest.approx(0.5 + 3.0 + 8.0)
+    pi_model = {"sup": values["sup"], "pi": torch.tensor(5.0)}  # the Pi-model baseline: L_sup + pi L_pi
+    assert total_loss(pi_model).item() == pytest.approx(6.0)
+    assert total_loss(pi_model, LossWeights(pi=0.2)).item() == pytest.approx(2.0)
     with pytest.raises(ValueError, match="unknown loss term"):
         total_loss({"smooth": values["sup"]})
     with pytest.raises(ValueError, match="at least one"):
@@ -392,6 +430,7 @@ def test_total_loss_is_eq13_over_the_present_terms():
 def test_parse_terms_gives_each_ablation_row():
     assert parse_terms("sup,photo,consis,style") == Terms(sup=True, photo=True, consis=True, style=True)
     assert parse_terms(" photo ") == Terms(photo=True)
+    assert parse_terms("sup,pi") == Terms(sup=True, pi=True) and str(parse_terms("pi,sup")) == "sup,pi"
     assert parse_terms("sup , consis,photo").names() == ("sup", "photo", "consis")
     for text in ("photo", "sup", "sup,photo,consis", "sup,photo,consis,style"):
         assert str(parse_terms(text)) == text

@@ -15,8 +15,9 @@ import pytest
 import torch
 from helpers import SIZE
 
+from trainer.augment import AugmentConfig, augment_views
 from trainer.config import FitConfig
-from trainer.losses import parse_terms
+from trainer.losses import parse_terms, pi_model_loss, supervised_loss
 from trainer.model import CascadeMVSNet
 from trainer.objective import SemiSupervisedObjective, batches_labeled_passes, train_step
 from trainer.pass_reference import micro_batches as sized_micro_batches
@@ -62,6 +63,48 @@ def test_batched_step_equals_four_sequential_passes(synth_root, text, detach, co
             torch.testing.assert_close(a.grad, b.grad, rtol=1e-6, atol=1e-9, msg=name)
     for (name, a), b in zip(batched.named_buffers(), reference.buffers(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12, msg=name)  # running statistics, in pass order
+
+
+def test_the_pi_group_is_eq1_over_two_augmented_passes_backpropagated_together(synth_root):
+    """--terms sup,pi (the Pi-model baseline): the step's terms, gradients and running statistics against the
+    passes written out here: the unlabeled sample under its two augmentations, every stage, L_pi of their
+    final depths backpropagated through both, then the labeled sample's L_sup (float64)."""
+    terms, config = parse_terms("sup,pi"), dataclasses.replace(FitConfig(), pi_weight=0.5)
+    (micro,) = micro_batches(synth_root, 1, torch.float64)
+    unlabeled, labeled = micro.unlabeled, micro.labeled
+    draws = [torch.Generator().manual_seed(side) for side in (10, 11)]
+    views = torch.stack([augment_views(unlabeled["imgs"], AugmentConfig(), draw) for draw in draws])
+    torch.manual_seed(3)
+    reference = CascadeMVSNet().double().train()
+    model = copy.deepcopy(reference)
+
+    def run(imgs: torch.Tensor, batch: dict) -> dict:
+        return reference(imgs, batch["proj_matrices"], batch["depth_values"])
+
+    pi = pi_model_loss(run(views[0], unlabeled), run(views[1], unlabeled))
+    (0.5 * pi).backward()
+    outputs = run(labeled["imgs"], labeled)
+    sup, _ = supervised_loss(outputs, labeled["depth"], labeled["mask"], config.stage_weights, config.sup_kind)
+    sup.backward()
+
+    objective = SemiSupervisedObjective(model, terms, config, None)
+    assert objective.groups() == ["pi", "sup"] and objective.last_group_uses_every_parameter()
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.0)
+    result = train_step(
+        objective,
+        objective,
+        optimizer,
+        torch.amp.GradScaler("cpu", enabled=False),
+        [dataclasses.replace(micro, pi_views=views)],
+    )
+    assert result.terms == pytest.approx({"sup": sup.item(), "pi": pi.item()}, rel=1e-9)
+    assert result.total == pytest.approx(sup.item() + 0.5 * pi.item(), rel=1e-6)  # summed in float32
+    for (name, a), b in zip(model.named_parameters(), reference.parameters(), strict=True):
+        assert (a.grad is None) == (b.grad is None), name
+        if b.grad is not None:
+            torch.testing.assert_close(a.grad, b.grad, rtol=1e-6, atol=1e-9, msg=name)
+    for (name, a), b in zip(model.named_buffers(), reference.buffers(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12, msg=name)  # both augmented passes, then sup
 
 
 def test_training_is_bit_deterministic_on_the_cpu(synth_root):

@@ -12,7 +12,7 @@ refused once the terms are known, :func:`trainer.data.resolve_terms`).
 
 The defaults are the paper's and CasMVSNet's recipe: Adam lr 1e-3, 16 epochs, lr halved after epochs 10, 12
 and 14, a 500-step linear warm-up from lr/3 (stepped per iteration), 3 views at 640x512, batch 1, smooth-L1
-stage weights 0.5 / 1 / 2, Eq. 13's weights 1 / 1 / 0.1 / 1.
+stage weights 0.5 / 1 / 2, Eq. 13's weights 1 / 1 / 0.1 / 1; the Pi-model baseline's L_pi (Eq. 1) weighs 1.
 """
 
 from __future__ import annotations
@@ -102,9 +102,9 @@ class FitConfig:
     terms: str | None = option(
         None,
         OBJECTIVE,
-        "Loss terms, some of sup,photo,consis,style; default every term the label mode allows "
+        "Loss terms, some of sup,photo,consis,style,pi; default every term of Eq. 13 the label mode allows "
         "(split: all four; none: photo,consis; all: sup, plus photo,consis with --unlabeled-data, plus style "
-        "with --shards).",
+        "with --shards). pi (never a default): L_pi of paper Eq. 1, the Pi-model baseline (sup,pi).",
     )
     sup_kind: SupKind = option("smooth_l1", OBJECTIVE, "Supervised loss: smooth_l1 (CasMVSNet) or l2 (paper Eq. 2).")
     stage_weights: tuple[float, ...] = option((0.5, 1.0, 2.0), OBJECTIVE, "Stage weights of sup and style.")
@@ -117,6 +117,13 @@ class FitConfig:
     photo_weight: float = option(1.0, OBJECTIVE, "Weight of L_photo in Eq. 13.", min=0.0)
     consis_weight: float = option(0.1, OBJECTIVE, "lambda1, weight of L_consis in Eq. 13.", min=0.0)
     style_weight: float = option(1.0, OBJECTIVE, "lambda2, weight of L_style in Eq. 13.", min=0.0)
+    pi_weight: float = option(
+        1.0,
+        OBJECTIVE,
+        "Weight of L_pi (paper Eq. 1: the L2 between the final depths of two augmented passes of an unlabeled "
+        "sample, scene units squared).",
+        min=0.0,
+    )
     consis_detach: bool = option(True, OBJECTIVE, "No gradient through the clean prediction in L_consis (VAT).")
     ssim_weight: float = option(0.0, OBJECTIVE, "Weight of the optional SSIM part of L_photo (paper: 0).", min=0.0)
     smooth_weight: float = option(
@@ -176,7 +183,8 @@ class FitConfig:
     tensorboard: bool = option(True, RUN, "Write TensorBoard events too, when tensorboard is installed.")
 
     def augment_config(self) -> AugmentConfig:
-        """The augmentation of L_consis: AugmentConfig defaults updated by the [augment] table."""
+        """The augmentation of L_consis and of L_pi's two passes: AugmentConfig defaults updated by the [augment]
+        table."""
         return augment_config(self.augment)
 
 

@@ -30,7 +30,7 @@ from common.errors import DataError
 from common.shards import MANIFEST_NAME, ShardReader
 from common.splits import Split, check_split, read_split, split_fingerprint
 from trainer.config import FitConfig
-from trainer.losses import TERM_NAMES, Terms, parse_terms
+from trainer.losses import SDA_TERMS, Terms, parse_terms
 
 
 class LabeledSamples(Dataset):
@@ -145,8 +145,8 @@ def check_label_mode(config: FitConfig) -> None:
 
 
 def resolve_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> Terms:
-    """The terms to train with: ``config.terms``, or every term the label mode allows (style: with --labels
-    split, or with --shards); ValueError for a term the streams cannot feed, and for terms all weighted zero
+    """The terms to train with: ``config.terms``, or every term of Eq. 13 the label mode allows (style: with
+    --labels split, or with --shards; never the Pi-model's pi); ValueError for a term the streams cannot feed, and for terms all weighted zero
     (:func:`check_weighted`)."""
     terms = _chosen_terms(config, has_labeled, has_unlabeled)
     check_weighted(config, terms)
@@ -156,12 +156,13 @@ def resolve_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> 
 def check_weighted(config: FitConfig, terms: Terms) -> None:
     """ValueError naming the weights when every term of ``terms`` is weighted zero (its weight, or all the
     stage weights it sums over: --stage-weights for sup and style, --photo-stage-weights for photo; consis
-    reads stage 1 alone): such a run would learn nothing."""
+    reads stage 1 alone, pi stage 3): such a run would learn nothing."""
     weights = {
         "sup": (config.sup_weight * sum(config.stage_weights), "--sup-weight, --stage-weights"),
         "photo": (config.photo_weight * sum(config.photo_stage_weights), "--photo-weight, --photo-stage-weights"),
         "consis": (config.consis_weight, "--consis-weight"),
         "style": (config.style_weight * sum(config.stage_weights), "--style-weight, --stage-weights"),
+        "pi": (config.pi_weight, "--pi-weight"),
     }
     chosen = [weights[name] for name in terms.names()]
     if all(weight == 0 for weight, _ in chosen):
@@ -170,15 +171,17 @@ def check_weighted(config: FitConfig, terms: Terms) -> None:
 
 
 def _chosen_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> Terms:
+    no_unlabeled = None if has_unlabeled else "there is no unlabeled stream (use --labels split or --unlabeled-data)"
     why_not = {
         "sup": None if has_labeled else f"--labels {config.labels} has no labeled samples",
         "style": None if has_labeled else f"--labels {config.labels} has no labeled samples to style",
-        "photo": None if has_unlabeled else "there is no unlabeled stream (use --labels split or --unlabeled-data)",
-        "consis": None if has_unlabeled else "there is no unlabeled stream (use --labels split or --unlabeled-data)",
+        "photo": no_unlabeled,
+        "consis": no_unlabeled,
+        "pi": no_unlabeled,
     }
     if config.terms is None:
         default_style = config.labels == "split" or config.shards is not None
-        terms = Terms(**{name: why_not[name] is None and (name != "style" or default_style) for name in TERM_NAMES})
+        terms = Terms(**{name: why_not[name] is None and (name != "style" or default_style) for name in SDA_TERMS})
         if terms.style and config.shards is None:
             raise ValueError(
                 "the default terms include style, which needs --shards DIR (`stylegen render`); "

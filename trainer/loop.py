@@ -288,13 +288,25 @@ class TrainingLoop:
             for micro in range(self.plan.accumulate):
                 labeled = to_device(next(loaders["labeled"]), self.process.device)
                 unlabeled = to_device(next(loaders["unlabeled"]), self.process.device)
-                augmented = None
-                if self.data.terms.consis:
-                    slot = self.plan.slot(micro, self.process.rank)
-                    generator = seeded_generator(self.config.seed, "augment", epoch * self.epoch_steps + step, slot)
-                    augmented = augment_views(unlabeled["imgs"], self.config.augment_config(), generator)
-                batches.append(MicroBatch(labeled, unlabeled, augmented))
+                key = (epoch * self.epoch_steps + step, self.plan.slot(micro, self.process.rank))
+                batches.append(MicroBatch(labeled, unlabeled, *self.augmentations(unlabeled, *key)))
             yield batches
+
+    def augmentations(
+        self, unlabeled: dict | None, global_step: int, slot: int
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The augmented copies of the unlabeled micro-batch in ``slot`` of ``global_step``: L_consis's
+        (B, V, 3, H, W), drawn under (seed, "augment", global step, slot), and L_pi's two stacked
+        (2, B, V, 3, H, W), drawn under (seed, "pi", global step, slot, side) for sides 0 and 1; None for a
+        term that is off. The keys are every draw's record: the same on any process count."""
+        terms, augment = self.data.terms, self.config.augment_config()
+
+        def augmented(*keys: str | int) -> torch.Tensor:
+            return augment_views(unlabeled["imgs"], augment, seeded_generator(self.config.seed, *keys))
+
+        consis = augmented("augment", global_step, slot) if terms.consis else None
+        pi = torch.stack([augmented("pi", global_step, slot, side) for side in (0, 1)]) if terms.pi else None
+        return consis, pi
 
     def step(self, state: RunState, epoch: int, batches: list[MicroBatch]) -> dict[str, Any]:
         """One optimizer step at ``state.global_step``; updates the counters and returns the log record

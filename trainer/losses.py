@@ -1,4 +1,5 @@
-"""The SDA-MVS objective (paper Eq. 2, 5, 6, 12, 13): each term is one function of model outputs and targets.
+"""The SDA-MVS objective (paper Eq. 2, 5, 6, 12, 13) and the Pi-model baseline's term (Eq. 1): each term is one
+function of model outputs and targets.
 
 Model outputs follow :mod:`trainer.model`: ``outputs[stage]`` for stage in "stage1".."stage3" holds "depth"
 (B, H_s, W_s) in scene units and "log_prob_volume" (B, D_s, H_s, W_s), the log-softmax over depth of the
@@ -7,7 +8,7 @@ K (B, 3, 3) at the image's own resolution, pixel centres at integer coordinates 
 
 Reductions: every term is a scalar; the masked ones (L_sup, L_style, L_photo) are means over the batch's
 pooled valid pixels (a batch is one big image, so an image with more valid pixels weighs more), L_consis a
-mean over all pixels of the batch. A masked term with no valid pixel is 0 (not NaN) and keeps the graph,
+mean over all pixels of the batch, L_pi too. A masked term with no valid pixel is 0 (not NaN) and keeps the graph,
 with a zero gradient.
 """
 
@@ -25,7 +26,8 @@ from trainer.model import STAGES
 
 CASMVSNET_STAGE_WEIGHTS = (0.5, 1.0, 2.0)  # the official cas_mvsnet_loss dlossw for stages 1..3
 SSIM_C1, SSIM_C2 = 0.01**2, 0.03**2  # SSIM constants for images in [0, 1]
-TERM_NAMES = ("sup", "photo", "consis", "style")
+SDA_TERMS = ("sup", "photo", "consis", "style")  # Eq. 13's, what a run trains by default
+TERM_NAMES = (*SDA_TERMS, "pi")  # and the Pi-model baseline's L_pi (Eq. 1), only when asked for
 
 
 # ------------------------------------------------------------------------------------------- supervised
@@ -238,28 +240,50 @@ def consistency_loss(clean_outputs: dict, augmented_outputs: dict, detach_clean:
     return (log_p.exp() * (log_p - log_q)).sum(1).mean()
 
 
+# --------------------------------------------------------------------------------------------- Pi-model
+
+
+def pi_model_loss(first_outputs: dict, second_outputs: dict) -> torch.Tensor:
+    """L_pi (Eq. 1, the Pi-model's consistency): mean over pixels (and the batch) of the squared difference of
+    the final-stage depths ``outputs["stage3"]["depth"]`` (B, H, W) of two passes over the same unlabeled
+    sample, each on its own random augmentation; scene units squared.
+
+    Eq. 1 is ``|| p(y | perturb(x); theta) - p(y | x; theta) ||^2`` for the model's prediction y: here the
+    depth map the model outputs (its last stage's, what predict writes). Both passes are augmented, as in
+    the Pi-model (two stochastic passes), and the gradient flows through both: Eq. 1 has the same theta on
+    either side and no stop-gradient (L_consis, by contrast, detaches its clean target as VAT does).
+    """
+    first, second = (outputs[STAGES[-1]]["depth"] for outputs in (first_outputs, second_outputs))
+    if first.shape != second.shape:
+        raise ValueError(f"the two passes' depths differ in shape: {tuple(first.shape)}, {tuple(second.shape)}")
+    return (first - second).square().mean()
+
+
 # ---------------------------------------------------------------------------------------------- overall
 
 
 @dataclass(frozen=True)
 class LossWeights:
     """Weights of Eq. 13, L = sup L_sup + photo L_photo + consis L_consis + style L_style; the paper's
-    lambda1 = consis = 0.1 and lambda2 = style = 1.0, the others 1."""
+    lambda1 = consis = 0.1 and lambda2 = style = 1.0, the others 1; and pi, L_pi's (Eq. 1 as it stands: 1)."""
 
     sup: float = 1.0
     photo: float = 1.0
     consis: float = 0.1
     style: float = 1.0
+    pi: float = 1.0
 
 
 @dataclass(frozen=True)
 class Terms:
-    """Which loss terms a run uses (a row of the paper's ablation), e.g. ``parse_terms("sup,photo,consis")``."""
+    """Which loss terms a run uses (a row of the paper's ablation), e.g. ``parse_terms("sup,photo,consis")``;
+    ``parse_terms("sup,pi")`` is the Pi-model baseline."""
 
     sup: bool = False
     photo: bool = False
     consis: bool = False
     style: bool = False
+    pi: bool = False
 
     def names(self) -> tuple[str, ...]:
         """The enabled term names, in the order of :data:`TERM_NAMES`."""
@@ -271,7 +295,7 @@ class Terms:
 
 
 def parse_terms(text: str) -> Terms:
-    """Comma-separated term names (any of "sup", "photo", "consis", "style"; spaces ignored) -> :class:`Terms`.
+    """Comma-separated term names (any of :data:`TERM_NAMES`; spaces ignored) -> :class:`Terms`.
     ValueError for an unknown name or no name at all."""
     names = [name.strip() for name in text.split(",") if name.strip()]
     unknown = [name for name in names if name not in TERM_NAMES]

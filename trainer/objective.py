@@ -1,15 +1,18 @@
 """The SDA-MVS objective (paper Eq. 13) and one optimizer step over a process's micro-batches.
 
-L = sup L_sup + photo L_photo + consis L_consis + style L_style
+L = sup L_sup + photo L_photo + consis L_consis + style L_style (+ pi L_pi, the Pi-model baseline's Eq. 1)
 - labeled batch -> model -> supervised_loss vs GT; its style variant (same cameras and GT, images from the
   shards) -> model -> style_loss; unlabeled batch -> model -> photometric_loss of each stage's depth (images
   box-filtered to the stage size, weights ``photo_stage_weights``; stage 1/2 would never learn from a
   stage-3-only term, their hypotheses being detached); its augmented copy -> model (stage 1 only) -> consistency_loss vs
-  the clean stage-1 volume. Switched-off terms cost nothing, nor do stages a term does not read.
+  the clean stage-1 volume; L_pi: the unlabeled batch under two augmentations -> model, twice (every stage)
+  -> pi_model_loss of their final depths. Switched-off terms cost nothing, nor do stages a term does not read.
 - Memory: each pass group is backpropagated right after its forward (gradients accumulate): the same gradient
   as one backward of the sum. Groups: "photo" (the clean pass; it hands its detached stage-1 log-probabilities
   to "consis"), "consis" (the augmented pass, plus a no-grad clean pass when photo is off), "photo+consis"
-  (one group when the clean target is not detached), then the style variant and the labeled sample: either
+  (one group when the clean target is not detached), "pi" (both augmented passes: L_pi's gradient flows
+  through both, so they are backpropagated together; peak memory two passes'), then the style variant and
+  the labeled sample: either
   "style" and "sup", one pass each, or, batched, "labeled", both as one batch of two (same cameras,
   hypotheses and GT) under :func:`trainer.model.per_sample_batch_norm`: each sample gets the BatchNorm
   statistics it would get alone at batch 1 (the paper's setting) and the running statistics the updates of
@@ -49,6 +52,7 @@ from trainer.losses import (
     Terms,
     consistency_loss,
     photometric_loss,
+    pi_model_loss,
     split_cameras,
     style_loss,
     supervised_loss,
@@ -68,15 +72,19 @@ def stage_images(imgs: torch.Tensor, scale: int) -> torch.Tensor:
 
 
 class SemiSupervisedObjective(nn.Module):
-    """The model and the enabled terms of Eq. 13; ``forward(group, batch, augmented, target)`` runs one pass
-    group (see the module doc) and returns {"loss": weighted group loss, term: unweighted value, and for the
-    "photo" group with consis on, "target": the detached clean stage-1 log-probabilities}."""
+    """The model and the enabled terms of Eq. 13 (and L_pi); ``forward(group, batch, augmented, target)`` runs
+    one pass group (see the module doc; ``augmented``: the consis group's augmented images (B, V, 3, H, W),
+    the pi group's two augmentations stacked (2, B, V, 3, H, W)) and returns {"loss": weighted group loss,
+    term: unweighted value, and for the "photo" group with consis on, "target": the detached clean stage-1
+    log-probabilities}."""
 
     def __init__(self, model: CascadeMVSNet, terms: Terms, config: FitConfig, amp_dtype: torch.dtype | None) -> None:
         super().__init__()
         self.model = model
         self.terms = terms
-        self.weights = LossWeights(config.sup_weight, config.photo_weight, config.consis_weight, config.style_weight)
+        self.weights = LossWeights(
+            config.sup_weight, config.photo_weight, config.consis_weight, config.style_weight, config.pi_weight
+        )
         self.stage_weights = tuple(config.stage_weights)
         self.photo_stage_weights = tuple(config.photo_stage_weights)
         self.sup_kind = config.sup_kind
@@ -95,12 +103,14 @@ class SemiSupervisedObjective(nn.Module):
             groups = ["photo+consis"]
         else:
             groups = [name for name in ("photo", "consis") if getattr(terms, name)]
+        groups += ["pi"] if terms.pi else []
         labeled = [name for name in ("style", "sup") if getattr(terms, name)]  # the running statistics' order
         return groups + (["labeled"] if self.batch_labeled and len(labeled) == 2 else labeled)
 
     def last_group_uses_every_parameter(self) -> bool:
         """Whether the last group's loss reaches every parameter (else DDP must look for unused ones):
-        sup and style do through all stages, photo when every stage weighs, consis never (stage 1 only)."""
+        sup and style do through all stages, photo when every stage weighs, consis never (stage 1 only), nor pi
+        (stage 3 only: the earlier stages' hypotheses reach it detached)."""
         last = self.groups()[-1]
         return last in LABELED_GROUPS or (last == "photo" and min(self.photo_stage_weights) > 0)
 
@@ -160,6 +170,9 @@ class SemiSupervisedObjective(nn.Module):
                 reference = clean if clean is not None else {"stage1": {"log_prob_volume": target}}
                 augmented_outputs = self.run_model(augmented, batch, num_stages=1)
                 result["consis"] = consistency_loss(reference, augmented_outputs, detach_clean=self.consis_detach)
+        elif group == "pi":
+            first, second = (self.run_model(views, batch) for views in augmented.unbind(0))
+            result["pi"] = pi_model_loss(first, second)
         elif group in LABELED_GROUPS:
             if group == "labeled":
                 names, passes = ("style", "sup"), self.run_pair(batch)
@@ -201,11 +214,18 @@ def sample_outputs(outputs: dict, index: int) -> dict:
 
 @dataclass
 class MicroBatch:
-    """One micro-batch of each stream (None where the stream is absent) and the augmented unlabeled images."""
+    """One micro-batch of each stream (None where the stream is absent), the augmented unlabeled images of
+    L_consis (B, V, 3, H, W) and the two augmentations of L_pi (2, B, V, 3, H, W), each None when its term
+    is off."""
 
     labeled: dict | None
     unlabeled: dict | None
     augmented: torch.Tensor | None = None
+    pi_views: torch.Tensor | None = None
+
+    def augmented_for(self, group: str) -> torch.Tensor | None:
+        """The augmented images pass group ``group`` reads."""
+        return self.pi_views if group == "pi" else self.augmented
 
 
 @dataclass
@@ -244,7 +264,7 @@ def train_step(
             synced = contextlib.nullcontext() if last or world_size == 1 else module.no_sync()
             batch = micro.labeled if group in LABELED_GROUPS else micro.unlabeled
             with synced:
-                result = module(group, batch, micro.augmented, target)
+                result = module(group, batch, micro.augmented_for(group), target)
                 scaler.scale(result["loss"] / len(batches)).backward()
             target = result.get("target")
             for k, name in enumerate(names):

@@ -19,8 +19,9 @@ Streams and epochs
 The lr is CasMVSNet's WarmupMultiStepLR as a pure function of the global step (0-based, skipped steps
 included), milestones given in epochs and turned into steps.
 
-Randomness: every shuffle, style-variant choice and augmentation is a pure function of (seed, stream,
-epoch/cycle, global step, micro-batch slot) through explicit generators (:func:`common.seeding.seeded_generator`), so a
+Randomness: every shuffle, style-variant choice and augmentation (L_consis's copy; L_pi's two, sides 0 and 1:
+:meth:`trainer.loop.TrainingLoop.augmentations`) is a pure function of (seed, stream or purpose, epoch/cycle,
+global step, micro-batch slot, side) through explicit generators (:func:`common.seeding.seeded_generator`), so a
 resumed run is exact by construction; the global RNG states are saved and restored as well (rank 0's,
 :mod:`trainer.checkpoint`).
 """
