@@ -113,6 +113,17 @@ def test_check_resumes_accepts_the_same_run_and_resumable_changes(checkpoint, tm
     checkpoint.check_resumes(tmp_path / "c", config, FINGERPRINTS, GLOBAL_BATCH, STEPS_PER_EPOCH, run_schedule(config))
 
 
+def test_a_checkpoint_older_than_a_setting_resumes_at_its_default(checkpoint, tmp_path):
+    """A record without pi_weight (written before the setting existed) continues a run at the default and
+    is refused with another value, naming the setting."""
+    older = dataclasses.replace(checkpoint, config={k: v for k, v in checkpoint.config.items() if k != "pi_weight"})
+    config = run_config()
+    older.check_resumes(tmp_path / "c", config, FINGERPRINTS, GLOBAL_BATCH, STEPS_PER_EPOCH, run_schedule(config))
+    other = run_config(pi_weight=0.5)
+    with pytest.raises(DataError, match="was written with other settings: pi_weight"):
+        older.check_resumes(tmp_path / "c", other, FINGERPRINTS, GLOBAL_BATCH, STEPS_PER_EPOCH, run_schedule(other))
+
+
 @pytest.mark.parametrize(
     ("change", "match"),
     [

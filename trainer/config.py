@@ -374,6 +374,9 @@ def to_record(config: FitConfig) -> dict[str, Any]:
 
 def changed_settings(saved: dict[str, Any], config: FitConfig) -> list[str]:
     """Settings that differ between a checkpoint's config record and ``config``, except
-    :data:`RESUMABLE_CHANGES`."""
-    now = to_record(config)
-    return sorted(name for name in now if name not in RESUMABLE_CHANGES and saved.get(name) != now[name])
+    :data:`RESUMABLE_CHANGES`. A setting the record lacks (a checkpoint older than the setting, e.g.
+    pi_weight) counts as its default: a new setting's default keeps the behaviour the code had before it."""
+    now, defaults = to_record(config), to_record(FitConfig())
+    return sorted(
+        name for name in now if name not in RESUMABLE_CHANGES and saved.get(name, defaults[name]) != now[name]
+    )
