@@ -64,7 +64,7 @@ TRAINER  := $(BIN)/trainer
 
 ABLATION := $(WORK)/ablation
 
-.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights check-data test test-all mutation-check lint format clean bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict
+.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights check-data test test-all mutation-check lint format clean bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check
 
 ifeq ($(LABELED),synthetic)
 all: $(ZERO_LABEL_DONE)
@@ -320,6 +320,14 @@ bench-eval: $(STAMP)
 
 bench-predict: $(STAMP)
 	$(PY) -m bench.predict --size 1152x864
+
+# Issue 27's GPU check (bench/gpu_check.py's doc: every stage on CUDA, CPU against CUDA, the batched step, DDP,
+# the timings; <= 8 min on one H100), everything it prints kept in $(GPU_CHECK_OUT); exit 1 if a part failed.
+# OFFICIAL=<the official CasMVSNet folder of alibaba/cascade-stereo> times the official code beside ours.
+GPU_CHECK_OUT ?= work/gpu-check.json
+OFFICIAL      ?=
+gpu-check: $(STAMP)
+	$(PY) -m bench.gpu_check --out $(GPU_CHECK_OUT) $(if $(OFFICIAL),--official $(OFFICIAL))
 
 clean:
 	rm -rf work
