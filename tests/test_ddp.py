@@ -105,6 +105,7 @@ def global_batch_8(synth_root, inputs, tmp_path_factory) -> tuple[dict, dict]:
     return run, {"parameters": parameters, "log": read_log(out / "single")}
 
 
+@torch.no_grad()
 def update_difference(after: dict[str, torch.Tensor], reference: dict[str, torch.Tensor], initial: dict) -> float:
     """||after - reference|| / ||reference - initial|| over every parameter."""
     assert after.keys() == reference.keys() == initial.keys()
