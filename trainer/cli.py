@@ -79,8 +79,10 @@ D is the dataset, S.json a split from `trainer split`, SHARDS the output of `sty
 
 100% supervised: trainer fit --data D --out runs/sup100 --labels all
 
-Settings come from the defaults < --profile NAME (common/profiles/NAME.toml, [fit]) < --config FILE < options.
-K GPUs: torchrun --nproc_per_node K -m trainer.cli fit ...; one GPU, same global batch: --accumulate K."""
+Settings come from the defaults < --profile NAME (common/profiles/NAME.toml, \\[fit]) < --config FILE < options.
+
+K GPUs: torchrun --nproc_per_node K -m trainer.cli fit ...; --global-batch G (dtu, blendedmvs, gta: 8)
+keeps the paper's global batch on any process count, each accumulating G / (K x batch size)."""
 
 
 def _fit_options() -> list[inspect.Parameter]:
