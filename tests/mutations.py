@@ -346,4 +346,38 @@ MUTATIONS: tuple[Mutation, ...] = (
         "a resumed render renders its finished shards again (work done twice, finished files replaced)",
         ("tests/test_render.py::test_resume_renders_only_the_missing_shards_and_keeps_the_finished_ones_as_they_are",),
     ),
+    # ---------------------------------------------------------------- paper scale (issue 27)
+    Mutation(
+        "pi-loss-detaches-a-pass",
+        "trainer/losses.py",
+        "    return (first - second).square().mean()",
+        "    return (first - second.detach()).square().mean()",
+        "L_pi stops the gradient of its second pass (Eq. 1 has none)",
+        ("tests/test_losses.py::test_pi_model_gradient_flows_through_both_passes",),
+    ),
+    Mutation(
+        "pi-loss-first-stage",
+        "trainer/losses.py",
+        'first, second = (outputs[STAGES[-1]]["depth"] for outputs in (first_outputs, second_outputs))',
+        'first, second = (outputs[STAGES[0]]["depth"] for outputs in (first_outputs, second_outputs))',
+        "L_pi compares the coarsest stage's depths instead of the final ones",
+        ("tests/test_losses.py::test_pi_model_loss_is_eq1_per_pixel_on_the_final_depths",),
+    ),
+    Mutation(
+        "global-batch-ignores-processes",
+        "trainer/schedule.py",
+        "        per_micro = world_size * config.batch_size",
+        "        per_micro = config.batch_size",
+        "each process accumulates the whole global batch (N processes train N x 8)",
+        ("tests/test_global_batch.py",),
+    ),
+    Mutation(
+        "gt-cloud-keeps-invalid-pixels",
+        "trainer/gt_cloud.py",
+        '        return DepthView(sample["depth"]["stage3"].numpy(), dataset.camera(scene, view))',
+        '        depth = sample["depth"]["stage3"].numpy()\n'
+        "        return DepthView(np.where(depth > 0, depth, 1.0).astype(np.float32), dataset.camera(scene, view))",
+        "the GT cloud fuses invalid GT pixels as depth 1 instead of leaving them out",
+        ("tests/test_gt_cloud.py",),
+    ),
 )

@@ -10,6 +10,7 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from helpers import cam_by_hand, pfm_by_hand
@@ -171,3 +172,24 @@ def test_other_layouts(synth_root, tmp_path, layout):
         ours, theirs = gt_cloud_path(tmp_path / "out", "scan1"), gt_cloud_path(tmp_path / "generic", "scene000")
         assert counts["scan1"] == generic["scene000"]
         np.testing.assert_allclose(read_ply(ours).xyz, read_ply(theirs).xyz, rtol=0, atol=1e-3)
+
+
+def test_pixels_without_valid_gt_never_enter_the_cloud(synth_root, tmp_path):
+    """The synthetic GT is valid everywhere, so a copy has the left half of view 0's mask blanked: those pixels
+    are out of view 0's entry mask (the GT validity, read by hand from the mask PNG and the PFM), and no point
+    of the cloud is back-projected from them (each point of view 0 lies at its pixel's GT depth)."""
+    data = tmp_path / "data"
+    shutil.copytree(synth_root / "scene000", data / "scene000")
+    mask_path = data / "scene000" / "masks" / "00000000.png"
+    mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
+    mask[:, : mask.shape[1] // 2] = 0
+    cv2.imwrite(str(mask_path), mask)
+    dataset = MVSDataset(data, list_name=None, num_views=2, lights=0)
+    views: list[ViewFusion] = []
+    fuse_gt_scene(dataset, "scene000", CONFIG, on_view=views.append)
+    first = next(v for v in views if v.view == 0)
+    depth, _ = pfm_by_hand(data / "scene000" / "depths" / "00000000.pfm")
+    valid = (cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) > 127) & (depth > 0)
+    assert not valid[:, : mask.shape[1] // 2].any() and valid.any()
+    np.testing.assert_array_equal(first.photo_mask, valid)
+    assert not (first.mask & ~valid).any()
