@@ -227,7 +227,8 @@ def report_markdown(profile: str, report: dict[str, Any]) -> str:
         f"{report['machine']['cpu']} ({report['machine']['cores']} cores), torch {report['machine']['torch']}, "
         f"commit {report['machine']['commit']}; data: {report['data']}.",
         "",
-        f"Chain wall time {report['wall_minutes']} min; caps {report['caps']}; peak memory of any stage "
+        f"Chain wall time {report['wall_minutes']} min (data generated in {report['generate_minutes']} min, 0 when "
+        f"it existed); caps {report['caps']}; peak memory of any stage "
         f"{report['peak_rss_gb']} GB.",
         "",
         "| stage | runs | seconds | CPU seconds | peak RSS (MB) | units measured | CPU hours, full scale |",
@@ -286,12 +287,16 @@ def main(
     if report_only:
         recorded = json.loads((out / "chain.json").read_text())
         train, test, wall = Path(recorded["train"]), Path(recorded["test"]), recorded["seconds"]
+        generating = recorded["generate_seconds"]
     else:
+        start = time.perf_counter()
         train, test = generate_data(profile, work, scenes, views, lights, test_views)
+        generating = time.perf_counter() - start
         if out.exists():
             shutil.rmtree(out)
         wall = run_chain(profile, train, test, out, caps)
-        write_text_atomic(out / "chain.json", json.dumps({"train": str(train), "test": str(test), "seconds": wall}))
+        record = {"train": str(train), "test": str(test), "seconds": wall, "generate_seconds": generating}
+        write_text_atomic(out / "chain.json", json.dumps(record))
     stages = stage_records(out)
     units = work_units(out, caps, read_profile(profile)["fit-ae"]["levels"])
     extrapolation = extrapolate(profile, stages, units)
@@ -301,6 +306,7 @@ def main(
         "caps": caps,
         "data": {"train": str(train), "test": str(test), "scenes": scenes, "views": views, "lights": lights},
         "wall_minutes": round(wall / 60, 1),
+        "generate_minutes": round(generating / 60, 1),
         "peak_rss_gb": round(max(s["peak_rss_mb"] for s in stages.values()) / 1024, 2),
         "stages": stages,
         "units": units,
