@@ -44,6 +44,7 @@ from typing import Any
 import torch
 import typer
 
+from common.errors import DataError, refuse_bad_input
 from common.io import write_text_atomic
 from common.profiles import read_profile
 from common.synth.config import config_for
@@ -106,7 +107,11 @@ def run_chain(profile: str, train: Path, test: Path, out: Path, caps: dict[str, 
     }
     start = time.perf_counter()
     command = ["make", "--no-print-directory", "all", *(f"{k}={v}" for k, v in variables.items())]
-    subprocess.run(command, cwd=REPO, check=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    returncode = subprocess.run(command, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"}).returncode
+    if returncode:
+        typer.echo(f"error: make all stopped (exit {returncode}) at the stage whose error is above; the finished "
+                   f"stages are in {out / 'stages.jsonl'}", err=True)  # fmt: skip
+        raise typer.Exit(1)
     return time.perf_counter() - start
 
 
@@ -281,45 +286,48 @@ def main(
     """Run the real chain of ``--profile`` on paper-sized synthetic data with step caps and report the cost."""
     if profile not in FULL_SCALE:
         raise typer.BadParameter(f"must be one of {', '.join(FULL_SCALE)}", param_hint="--profile")
-    views = views or (49 if profile == "dtu" else 16)
-    caps = {"ae": ae_steps, "spn": spn_steps, "fit": fit_steps}
-    out = work / profile
-    if report_only:
-        recorded = json.loads((out / "chain.json").read_text())
-        train, test, wall = Path(recorded["train"]), Path(recorded["test"]), recorded["seconds"]
-        generating = recorded["generate_seconds"]
-    else:
-        start = time.perf_counter()
-        train, test = generate_data(profile, work, scenes, views, lights, test_views)
-        generating = time.perf_counter() - start
-        if out.exists():
-            shutil.rmtree(out)
-        wall = run_chain(profile, train, test, out, caps)
-        record = {"train": str(train), "test": str(test), "seconds": wall, "generate_seconds": generating}
-        write_text_atomic(out / "chain.json", json.dumps(record))
-    stages = stage_records(out)
-    units = work_units(out, caps, read_profile(profile)["fit-ae"]["levels"])
-    extrapolation = extrapolate(profile, stages, units)
-    num_views = read_profile(profile)["fit"]["num_views"]
-    report = {
-        "profile": profile,
-        "caps": caps,
-        "data": {"train": str(train), "test": str(test), "scenes": scenes, "views": views, "lights": lights},
-        "wall_minutes": round(wall / 60, 1),
-        "generate_minutes": round(generating / 60, 1),
-        "peak_rss_gb": round(max(s["peak_rss_mb"] for s in stages.values()) / 1024, 2),
-        "stages": stages,
-        "units": units,
-        "extrapolation": extrapolation,
-        "gpu": gpu_figures(gpu_check, extrapolation, units["fit_global_batch"], num_views),
-        "machine": machine(),
-    }
-    write_text_atomic(out / "report.json", json.dumps(report, indent=1) + "\n")
-    text = report_markdown(profile, report)
-    write_text_atomic(out / "report.md", text)
-    if doc is not None:
-        write_text_atomic(Path(str(doc).format(profile=profile)), text)
-    typer.echo(text)
+    with refuse_bad_input():  # bad data or a run folder that is not one: one line naming it, exit 1
+        views = views or (49 if profile == "dtu" else 16)
+        caps = {"ae": ae_steps, "spn": spn_steps, "fit": fit_steps}
+        out = work / profile
+        if report_only:
+            if not (out / "chain.json").is_file():
+                raise DataError(out / "chain.json", "missing: no finished paper-check run to report on")
+            recorded = json.loads((out / "chain.json").read_text())
+            train, test, wall = Path(recorded["train"]), Path(recorded["test"]), recorded["seconds"]
+            generating = recorded["generate_seconds"]
+        else:
+            start = time.perf_counter()
+            train, test = generate_data(profile, work, scenes, views, lights, test_views)
+            generating = time.perf_counter() - start
+            if out.exists():
+                shutil.rmtree(out)
+            wall = run_chain(profile, train, test, out, caps)
+            record = {"train": str(train), "test": str(test), "seconds": wall, "generate_seconds": generating}
+            write_text_atomic(out / "chain.json", json.dumps(record))
+        stages = stage_records(out)
+        units = work_units(out, caps, read_profile(profile)["fit-ae"]["levels"])
+        extrapolation = extrapolate(profile, stages, units)
+        num_views = read_profile(profile)["fit"]["num_views"]
+        report = {
+            "profile": profile,
+            "caps": caps,
+            "data": {"train": str(train), "test": str(test), "scenes": scenes, "views": views, "lights": lights},
+            "wall_minutes": round(wall / 60, 1),
+            "generate_minutes": round(generating / 60, 1),
+            "peak_rss_gb": round(max(s["peak_rss_mb"] for s in stages.values()) / 1024, 2),
+            "stages": stages,
+            "units": units,
+            "extrapolation": extrapolation,
+            "gpu": gpu_figures(gpu_check, extrapolation, units["fit_global_batch"], num_views),
+            "machine": machine(),
+        }
+        write_text_atomic(out / "report.json", json.dumps(report, indent=1) + "\n")
+        text = report_markdown(profile, report)
+        write_text_atomic(out / "report.md", text)
+        if doc is not None:
+            write_text_atomic(Path(str(doc).format(profile=profile)), text)
+        typer.echo(text)
 
 
 if __name__ == "__main__":
