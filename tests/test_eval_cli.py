@@ -155,12 +155,16 @@ def test_a_missing_depth_file_is_named(runs, synth_root, tmp_path):
     assert fused.exit_code == 1 and str(missing) in fused.stderr
 
 
-def test_an_empty_cloud_is_named(runs, synth_root, tmp_path):
+def test_an_empty_cloud_is_named_and_its_cloud_metrics_skipped(runs, synth_root, tmp_path):
+    """A fused cloud without points is a result (fusion kept no pixel: an untrained model), not bad input: the
+    depth metrics are reported and the cloud is named in a note; a missing --clouds file is refused."""
     pred = _copy_scene(runs, tmp_path)
     empty = tmp_path / "clouds" / "scene000.ply"
     write_ply(empty, np.zeros((0, 3)))
     result = _evaluate(pred, synth_root, tmp_path / "m.json", "--clouds", str(tmp_path / "clouds"))
-    assert result.exit_code == 1 and str(empty) in result.stderr and "no points" in result.stderr
+    assert result.exit_code == 0 and f"{empty}: the fused cloud has no points" in result.stderr
+    report = json.loads((tmp_path / "m.json").read_text())
+    assert report["clouds"]["scenes"] == [] and report["depth"]["overall"]["mae"] == 0.0
     missing = _evaluate(pred, synth_root, tmp_path / "m.json", "--clouds", str(tmp_path / "nowhere"))
     assert missing.exit_code == 1 and "scene000.ply" in missing.stderr
 

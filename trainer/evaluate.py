@@ -22,7 +22,7 @@ import numpy as np
 
 from common.datasets import MVSDataset
 from common.errors import DataError
-from common.io import read_pfm_header
+from common.io import read_pfm_header, read_ply
 from trainer.choices import EvalProtocol
 from trainer.fusion import prediction_paths
 from trainer.gt_cloud import gt_cloud_path
@@ -182,7 +182,9 @@ def _plan_clouds(
                 raise DataError(ply, f"missing: the fused cloud of scene {scene!r}")
             log(f"{ply}: no fused cloud (run trainer fuse); point-cloud metrics of {scene} skipped")
             continue
-        read_points(ply)  # checked now (it has points), loaded again by the job: one cloud in memory at a time
+        if not len(read_ply(ply).xyz):  # read again by the job: one cloud in memory at a time
+            log(f"{ply}: the fused cloud has no points (fusion kept no pixel); point-cloud metrics of {scene} skipped")
+            continue
         gt = _load_ground_truth(data, scene, settings)
         built = None if settings.gt_clouds is None else gt_cloud_path(settings.gt_clouds, scene)
         if built is not None and built.is_file() and _ground_truth_cloud(data, scene, settings)[0] != built:
