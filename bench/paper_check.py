@@ -23,7 +23,8 @@ Extrapolation to the full training set (DTU: 79 scans x 49 views x 7 lights = 27
 low-res: 106 training scenes, 16,904 views): each stage's measured cost per unit of work (a decoder step, an
 SPN step, a rendered sample, a training step, a predicted view, a triangulated scan) times the profile's
 count of those units, on this CPU; fixed start-up costs are included in the per-unit figure, so small caps
-overstate it. GPU figures come from `make gpu-check`'s JSON (``--gpu-check``) when it has run on a GPU, and
+overstate it, except for render, whose own loop time per view (its manifest's figure) is used: its
+self-measurement and previews are a fixed cost. GPU figures come from `make gpu-check`'s JSON (``--gpu-check``) when it has run on a GPU, and
 are reported as not measured otherwise.
 """
 
@@ -145,9 +146,11 @@ def work_units(out: Path, caps: dict[str, int], levels: list[int]) -> dict[str, 
         "fit-ae": caps["ae"] * len([k for k in levels if k > 1]) or 1,
         "fit-spn": caps["spn"],
         "render": samples,
+        # render's own loop (manifest figure), without its self-measurement and previews (a fixed cost)
+        "render_seconds_per_view": manifest["figures"]["render_seconds_per_view"],
         "fit": len(steps),
         "predict": len(list((out / "pred").glob("*/depth_est/*.pfm"))),
-        "sparse": len([p for p in (out / "sparse").iterdir() if p.is_dir()]),
+        "sparse": len(list((out / "sparse").glob("*.npz"))),  # one point file per triangulated scene
         "shard_bytes": shard_bytes,
         "shard_bytes_per_sample": shard_bytes / max(samples, 1),
         "fit_step_median_seconds": statistics.median(r["seconds"] for r in steps),
@@ -169,12 +172,11 @@ def extrapolate(profile: str, stages: dict[str, dict[str, float]], units: dict[s
         "fit": recipe["fit"]["epochs"] * math.ceil(0.9 * steps_per_epoch),
         "predict": full.test_views,
     }
-    hours = {}
-    for stage, count in counts.items():
-        per_unit = (
-            units["fit_step_median_seconds"] if stage == "fit" else stages[stage]["seconds"] / max(units[stage], 1)
-        )
-        hours[stage] = round(per_unit * count / 3600, 1)
+    views = recipe["fit"]["num_views"]
+    per_unit = {stage: stages[stage]["seconds"] / max(units[stage], 1) for stage in counts}
+    per_unit["fit"] = units["fit_step_median_seconds"]
+    per_unit["render"] = units["render_seconds_per_view"] * views  # a sample is its reference and sources
+    hours = {stage: round(per_unit[stage] * count / 3600, 1) for stage, count in counts.items()}
     return {
         "full_scale": full.note,
         "labeled_samples": labeled,
