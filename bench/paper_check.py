@@ -85,7 +85,7 @@ def generate_data(profile: str, work: Path, scenes: int, views: int, lights: int
         return roots
     width, height = read_profile("blendedmvs")["fit"]["size"]
     config = replace(config_for("dtu"), scenes=scenes, views=views, lights=1, width=width, height=height)
-    root = work / "blendedmvs"
+    root = work / "blendedmvs_train"  # not work / profile: that is the run folder, started afresh
     generate(root, replace(config, layout="blendedmvs"), progress=True)
     return root, root
 
