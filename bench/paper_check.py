@@ -314,7 +314,13 @@ def main(
         report = {
             "profile": profile,
             "caps": caps,
-            "data": {"train": str(train), "test": str(test), "scenes": scenes, "views": views, "lights": lights},
+            "data": {
+                "train": str(train),
+                "test": str(test),
+                "scenes": scenes,
+                "views": views,
+                "lights": lights if profile == "dtu" else 1,
+            },
             "wall_minutes": round(wall / 60, 1),
             "generate_minutes": round(generating / 60, 1),
             "peak_rss_gb": round(max(s["peak_rss_mb"] for s in stages.values()) / 1024, 2),
