@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -100,8 +101,6 @@ def pfm_by_hand(path: Path) -> tuple[np.ndarray, float]:
 
 def image_by_hand(path: Path) -> np.ndarray:
     """(H, W, 3) float32 RGB in [0, 1]: the file's decoded bytes / 255, channels reversed from OpenCV's BGR."""
-    import cv2
-
     bgr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     assert bgr is not None and bgr.dtype == np.uint8 and bgr.shape[2] == 3, path
     return bgr[:, :, ::-1].astype(np.float32) / 255.0
