@@ -11,8 +11,8 @@ outputs) and the process's peak RSS (``ru_maxrss``), and the arithmetic: the for
 (torch's FlopCounterMode: convolutions and products; counted on the same network at a third of the size and
 scaled by the pixel count: counted at half the size instead, 1152x864 gives 332.7 rather than 332.3) and the
 rate the whole call achieved.
-Goal (issue 11): at most 5 s per view and 2 GB at 1152x864 on the project's 2-core CPU; the official
-CasMVSNet takes about 10.5-13.9 s per view there. The load average is printed with the figures: on a shared
+Goal (issue 11): at most 5 s per view and 2 GB at 1152x864 on the project's 2-core CPU (the official
+CasMVSNet's figures beside ours: docs/results/speed.md). The load average is printed with the figures: on a shared
 machine other processes slow the run down.
 """
 

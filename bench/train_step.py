@@ -6,8 +6,7 @@ A supervised step is forward + the official smooth-L1 loss (trainer.losses.super
 0.5 / 1 / 2) + backward + Adam step on a synthetic scene (random images, three cameras 5 degrees apart around a point 650 mm away, DTU-like
 hypotheses 425 + 2.65 k mm). Prints median, best and worst seconds per step after the warm-up steps, and the
 process's peak RSS (``ru_maxrss``, so run one size per process) and, on CUDA, the peak allocated memory.
-Reference on the project's 2-core CPU: the official CasMVSNet takes about 1.5 s (160x128) and 17 s with
-5.4 GB peak RSS (640x512). The semi-supervised step is benchmarked by bench.train_semi; bench.train runs both.
+The official CasMVSNet's figures on the same CPU, beside ours: docs/results/speed.md. The semi-supervised step is benchmarked by bench.train_semi; bench.train runs both.
 """
 
 from __future__ import annotations

@@ -34,9 +34,8 @@ SYNTH_DATASETS: dict[DatasetRole, SynthDataset] = {
     "ssl": SynthDataset("mixed", 103),
 }
 # The test sets of the demo scale: per test role, a dataset of the same domain with other scenes, tested on all
-# 8 (its lists are not used). One test scene made a run's figure that scene's: for the 33 runs of a fresh
-# `make evidence`, the MAE on these 8 scenes minus that on the training dataset's one test scene ranged from
-# -24.5 to +17.6 (README, "Does it work?").
+# 8 (its lists are not used). Not the training dataset's one test scene, which made a run's figure that
+# scene's (docs/method.md, "Evaluation protocol").
 SYNTH_TEST_DATASETS: dict[DatasetRole, SynthDataset] = {
     "target": SynthDataset("dusk", 202),
     "ssl": SynthDataset("mixed", 203),
@@ -62,8 +61,8 @@ class Row:
     """One row of a table: what `trainer fit` trains on and with which terms.
 
     ``shards``: uda = the source rendered with the target's styles (render --labels all --style-data TARGET);
-    uda_rgb = the same with ``--levels rgb`` (WCT on the pixels' colours, no auto-encoder: at the demo scale
-    the STM keeps little of the geometry, README "Does it work?"); split = the split's labeled units with
+    uda_rgb = the same with ``--levels rgb`` (WCT on the pixels' colours, no auto-encoder: the floor every
+    STM configuration must beat); split = the split's labeled units with
     its unlabeled units' styles; all = every ssl sample with styles of the ssl dataset itself (the 100% point
     with L_style)."""
 
@@ -159,10 +158,9 @@ class Scale:
     accumulate: int = 1
 
 
-# demo: 96x64 (the 160x128 data shrunk), 150 steps per run. Measured CPU seconds per step on one thread (README,
-# "Does it work?"): sup 0.37, photo 0.39, sup+photo+consis 1.19, with style 1.32; both tables over 3 seeds,
-# with each seed's style artefacts and the 8 test scenes, are within the 90 min budget on a 2-core machine
-# with two runs at once (JOBS=2); the README gives the measured wall times.
+# demo: 96x64 (the 160x128 data shrunk), 150 steps per run: sized so that both tables over 3 seeds, with each
+# seed's style artefacts and the 8 test scenes, fit the 90 min budget on a 2-core machine with two runs at once
+# (JOBS=2); why not more steps: docs/method.md, "Evaluation protocol"; the wall times: docs/results/speed.md.
 # Paper-scale profiles keep their own size and epochs and train one process at the paper's global batch of 8
 # (8 GPUs x batch 1): --accumulate 8, what their [fit] global_batch = 8 makes it on one process (trainer fit
 # refuses the two when they disagree).

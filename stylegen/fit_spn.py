@@ -62,12 +62,9 @@ from stylegen.vgg import RGB_LEVEL, Encoder
 
 FINAL_LOSS_SHARE = 10  # final losses: mean over the last 1/10 of the steps
 
-# SPN learning rate. The first gate head (tanh) saturated at +-1 within ~25 Adam steps at 1e-3 (pure propagation,
-# streaks); with bounded gates (stylegen.spn.bounded_gates) 1e-3 trains stably. Measured on the demo data, HED
-# encoder, STM levels 2,1, 150 steps, the detail-layer SPN (mean merge, gain 2): held-out PSNR 16.52 dB (AE
-# reconstruction) -> 17.59 dB (max merge, gain 1: 17.35); its gates end at the bound (sum |g| = 0.9 =
-# 1 - MIN_INPUT_WEIGHT) almost everywhere. The bound, measured with the max merge and gain 1 (render's 8 samples,
-# SIFT / COLMAP win-back): MIN_INPUT_WEIGHT 0.05: 0.45 / 0.60, 0.1: 0.45 / 0.55, 0.2: 0.40 / 0.44.
+# SPN learning rate (Adam's initial rate). Stable only because the gates are bounded (stylegen.spn.bounded_gates):
+# unbounded tanh gates saturate at this rate within a few dozen steps and the scan becomes pure propagation.
+# The figures behind it and behind MIN_INPUT_WEIGHT: docs/method.md, "The GPM's merge, gain and gate bound".
 SPN_LR = 1e-3
 
 

@@ -56,8 +56,8 @@ def lab_statistics(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _second_moments(features: np.ndarray) -> np.ndarray:
     """(C, C) float64 mean over N of outer products of (C, N) features. The product runs in torch (its
-    thread setting), not numpy's BLAS, whose own thread pool spin-waits badly beside torch's on a busy CPU
-    (measured: 120 ms for a 24 x 4096 Gram on the shared 2 cores, against 1 ms when idle)."""
+    thread setting), not numpy's BLAS, whose own thread pool spin-waits beside torch's on a busy CPU (a small
+    Gram then takes about 100x its idle time)."""
     f = torch.from_numpy(np.ascontiguousarray(features, dtype=np.float64))
     return (f @ f.T).numpy() / f.shape[1]
 

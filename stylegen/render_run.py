@@ -7,8 +7,9 @@ a temporary name renamed when complete. ``render-config.json`` (the run's identi
 contents depend on) is written before any shard and ``manifest.json`` last, once every shard exists. A re-run
 of the same configuration keeps the finished shards and redoes the rest, so an interrupted run (SIGKILL
 included) ends with the same files as an uninterrupted one; a finished one returns at once. Contents do not
-depend on the worker count (measured: bitwise equal outputs with 1 and 2 intra-op threads on CPU; the tests
-compare workers 1 and 2). The manifest's ``figures`` hold the self-measurement (:mod:`stylegen.measure`).
+depend on the worker count (the tests compare workers 1 and 2); 1 and 2 intra-op CPU threads gave bitwise
+equal outputs too (checked once, not tested). The manifest's ``figures`` hold the self-measurement
+(:mod:`stylegen.measure`).
 """
 
 from __future__ import annotations

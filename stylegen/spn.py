@@ -50,7 +50,7 @@ from common.json_values import canonical_json
 DIRECTIONS = ("LR", "RL", "TB", "BT")
 CHECKPOINT_FORMAT = "sda-mvs/spn"
 CHECKPOINT_VERSION = 4  # 4: directions merged by the mean, detail gain 2; 3: max merge; older files are refused
-# Least weight the input keeps in every scan step (bounded_gates); measured on the demo data, see stylegen.fit_spn.SPN_LR.
+# Least weight the input keeps in every scan step (bounded_gates); why 0.1: docs/method.md, "The GPM's merge, gain and gate bound".
 MIN_INPUT_WEIGHT = 0.1
 # Gain of the content's detail layer added to the stylised image, in training and in the render (SPN docstring).
 DETAIL_GAIN = 2.0
@@ -333,32 +333,20 @@ class SPN(nn.Module):
         g = grey_level(guide);   y = match_colour(x + k * (g - propagate(g, gates(guide))), x)
 
     The SPN propagates the content's grey level with gates from the content (a base layer that may follow the
-    content's edges; trained on the demo, the gates barely vary with the content: std 0.003 around 0.3);
-    ``g - propagate(g)`` is the content's structure (detail layer), added to every channel of the stylised
-    image with the gain ``k = detail_gain``; the result is then given back the stylised image's colour mean
-    and covariance (:func:`match_colour`), so the style's colours stay. Why not the propagation of x itself
-    (the first GPM): a propagation is a combination of its input's values, so on x it can only smooth the
-    stylised image and never bring back structure the STM lost. Measured on the demo (HED encoder, levels 2,1,
-    150 fit-spn steps, render's figures, STM -> STM+GPM): the first GPM: SIFT inliers kept 0.41 -> 0.35,
-    COLMAP points 0.57 -> 0.50, Lab-cov 0.30 -> 0.38; this form with the directions merged by the maximum and
-    k = 1: SIFT 0.41 -> 0.68, COLMAP 0.57 -> 0.81 (the GPM wins back 45% and 55% of what the STM loses).
+    content's edges); ``g - propagate(g)`` is the content's structure (detail layer), added to every channel of
+    the stylised image with the gain ``k = detail_gain``; the result is then given back the stylised image's
+    colour mean and covariance (:func:`match_colour`), so the style's colours stay. Why not the propagation of
+    x itself: a propagation is a combination of its input's values, so on x it can only smooth the stylised
+    image and never bring back structure the STM lost. The four directions are merged by their mean (Liu et
+    al.: the maximum), under which Eq. 10 spreads the gates over the three neighbours instead of driving one
+    diagonal to the bound. k is chosen by the render's figures, not by Eq. 10, which fits the detail to what
+    the auto-encoder's reconstruction lacks rather than to the STM's output; training uses the same k. Both are
+    our decisions where the paper is silent; the figures that chose them: docs/method.md, "The GPM's merge,
+    gain and gate bound".
 
-    Why the mean merge and k = 2 (our decision; the paper is silent): under the maximum, Eq. 10 drives every
-    gate to its bound with one diagonal neighbour dominating (e.g. LR g3 = 0.79 of 0.9) and the detail layer
-    is the smallest of the four one-sided residuals; under the mean the trained gates spread over the three
-    neighbours (about 0.3 each), a wider, more even base. And Eq. 10 fits the detail to what the auto-encoder's
-    reconstruction lacks, not to the STM's output; k is chosen by the render's figures (k = 2 is also the
-    value it trains with). Measured (same demo, 24 render
-    samples of render seed 1, fit-spn seeds 0 / 1; win-back share of SIFT inliers, of COLMAP points): max,
-    k = 1: 0.36, 0.38 (seed 0); mean, k = 1.5: 0.52 / 0.44, 0.55 / 0.48; k = 2: 0.58 / 0.52, 0.57 / 0.51;
-    k = 3: 0.46 / 0.53, 0.42 / 0.52. On 24 samples of render seed 0, fit-spn seeds 0 / 1, k = 2: 0.66 / 0.59,
-    0.70 / 0.58 (max, k = 1: 0.42, 0.47). The render's own 8 samples (make all's figures): SIFT kept 0.41 ->
-    0.84, COLMAP 0.57 -> 0.90 (72%, 77% won back), Lab-cov 0.30 -> 0.31, texture 0.71 -> 0.72, MMD ratio
-    0.45 -> 0.45.
-
-    Untrained (zero gate head) the detail layer is 0 and the SPN is the identity on x up to float rounding. ``width`` (the guidance network's base width),
-    ``min_input_weight`` (:func:`bounded_gates`: about 1 / m pixels of reach) and ``detail_gain`` are the
-    constructor arguments a checkpoint stores (:attr:`hparams`).
+    Untrained (zero gate head) the detail layer is 0 and the SPN is the identity on x up to float rounding.
+    ``width`` (the guidance network's base width), ``min_input_weight`` (:func:`bounded_gates`: about 1 / m
+    pixels of reach) and ``detail_gain`` are the constructor arguments a checkpoint stores (:attr:`hparams`).
     """
 
     def __init__(

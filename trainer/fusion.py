@@ -409,8 +409,8 @@ def fuse_scene(
     uint8, at any size (resized to the depth map's). ``on_view`` is called with each reference view's result
     (for masks, progress or statistics). ``dtype`` float64 is for checks; float32 is the normal choice.
     ``threads``: torch intra-op threads while fusing (restored afterwards; None keeps the caller's). The work
-    is many cache-sized element-wise steps: on a CPU shared with other jobs, 2 threads measured 20x slower
-    than 1 (each step waits for a descheduled thread), hence the default 1.
+    is many cache-sized element-wise steps: on a CPU shared with other jobs, 2 threads can be many times
+    slower than 1 (each step waits for a descheduled thread), hence the default 1.
     Inputs are checked first (``check_inputs``); points come out reference by reference, row-major.
     """
     check_inputs(depth_dir, scene, pair, config)

@@ -16,11 +16,10 @@ DTU (``"dtu"``), mirroring the official MATLAB evaluation (``BaseEvalMain_web.m`
 - the prediction is thinned to ``spacing`` (0.2 mm). ``thinning="random_greedy"`` (default) is the official
   ``reducePts_haa``: visit the points in a random order (seeded here) and keep a point unless a kept point
   lies within ``spacing``; computed exactly, in a few vectorised rounds over the pairs of points closer than
-  ``spacing`` (memory grows with their count; measured: 2 million points 0.07 mm apart, 15 million pairs,
-  8 s and 0.8 GB peak). ``thinning="grid"`` keeps the first point of every cubic
-  cell of side ``spacing`` instead: faster, but not the same statistic (it keeps more points, and fewer of
-  the isolated off-surface ones the greedy rule favours: on a noisy synthetic surface its accuracy came out
-  about 9% lower), so only for quick looks.
+  ``spacing`` (time and memory grow with their count: docs/results/speed.md). ``thinning="grid"`` keeps
+  the first point of every cubic cell of side ``spacing`` instead: faster, but not the same statistic (it
+  keeps more points, and fewer of the isolated off-surface ones the greedy rule favours: on a noisy synthetic
+  surface its accuracy came out about 9% lower), so only for quick looks.
 - accuracy: the mean distance from the thinned predicted points inside the observation mask to the nearest
   GT point; completeness: the mean distance from the GT points above the ground plane to the nearest thinned
   predicted point; both over distances < ``outlier_cap`` (20 mm) only; overall = their mean.

@@ -19,11 +19,10 @@ L = sup L_sup + photo L_photo + consis L_consis + style L_style (+ pi L_pi, the 
   the sequential passes, in the order clean, augmented, style, labeled; losses are taken per sample, so the
   result is that of batch-1 passes in turn, float round-off apart. Batched only at batch 1 and when
   ``pass_batching`` says so (:func:`batches_labeled_passes`: auto batches on accelerators, and on the CPU
-  only small images; the README's speed section). Peak memory: the largest group's graph (batched: two
-  passes').
+  only small images). Peak memory: the largest group's graph (batched: two passes').
   The clean and augmented passes are not batched: L_consis reads stage 1 only, so the augmented pass stops
-  there (a batch with the clean pass would pay its stages 2-3 forward and backward: the step 27 % slower on
-  the CPU, measured when the augmented pass still ran every stage).
+  there, and a batch with the clean pass (which runs every stage for L_photo) would pay the augmented copy's
+  stages 2-3 forward and backward (docs/method.md, "Training step").
 - Each micro-batch's losses are divided by ``accumulate``; DDP averages over ranks. One process
   sums whole micro-batch gradients (:func:`stash_gradients`), as DDP's all-reduce sums ranks, so (world 2,
   accumulate 1) and (world 1, accumulate 2) reach the same parameter bits on the CPU.
@@ -196,9 +195,10 @@ CPU_BATCHED_MAX_PIXELS = 160 * 128  # pass_batching "auto" on the CPU: the large
 def batches_labeled_passes(choice: PassBatching, device: torch.device, size: tuple[int, int]) -> bool:
     """Whether the style variant and the labeled sample (images of ``size`` (W, H)) run as one batch of two
     on ``device``: "batched", "sequential", or "auto": on accelerators, and on the CPU up to
-    ``CPU_BATCHED_MAX_PIXELS``, the largest size at which a batch of two measured as fast as two passes
-    (0.97x at 160x128; 1.10x at 320x256 and 1.23x at 640x512, with more memory). Batching there also keeps
-    the demo's and `make evidence`'s training bit-identical to the README's figures."""
+    ``CPU_BATCHED_MAX_PIXELS`` (W * H), above which a CPU batch of two is slower than two passes and needs
+    more memory (docs/method.md, "Training step"). Batched and sequential passes agree up to float round-off
+    only, so the threshold is part of a CPU run's arithmetic: moving it changes the bits of the runs at the
+    sizes it moves."""
     if choice != "auto":
         return choice == "batched"
     return device.type != "cpu" or size[0] * size[1] <= CPU_BATCHED_MAX_PIXELS
