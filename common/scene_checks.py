@@ -21,11 +21,11 @@ The input size rule lives here too: (W, H) multiples of :data:`SIZE_MULTIPLE` (C
 
 from __future__ import annotations
 
-import os
 import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from common import environment
 from common.errors import DataError
 from common.headers import check_image_header, check_pfm_file, read_image_header
 from common.io import (
@@ -41,7 +41,7 @@ from common.io import (
 from common.layouts import DatasetLayout, DepthGrid, SceneFiles
 
 SIZE_MULTIPLE = 32
-SKIP_BAD_ENV = "SDA_MVS_SKIP_BAD"
+SKIP_BAD_ENV = environment.SKIP_BAD_ENV
 
 
 def nearest_valid_sizes(n: int) -> tuple[int, int]:
@@ -363,8 +363,6 @@ def check_scenes(
 
 
 def skip_bad_from_env() -> bool:
-    """``SDA_MVS_SKIP_BAD``: unset, "" or "0" = refuse bad data, "1" = drop it with a warning; ValueError else."""
-    value = os.environ.get(SKIP_BAD_ENV, "").strip()
-    if value not in ("", "0", "1"):
-        raise ValueError(f"{SKIP_BAD_ENV} must be 0 or 1, got {value!r}")
-    return value == "1"
+    """``SDA_MVS_SKIP_BAD``: unset, "" or "0" = refuse bad data, "1" = drop it with a warning; ValueError else
+    (read by :func:`common.environment.skip_bad_data`)."""
+    return environment.skip_bad_data()

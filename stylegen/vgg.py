@@ -31,7 +31,6 @@ the seeded random VGG19 ablation, taken only when asked for). No weights are eve
 from __future__ import annotations
 
 import hashlib
-import os
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -41,6 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common import environment
 from common.errors import DataError
 from stylegen.wavelet import haar_pool
 
@@ -69,7 +69,7 @@ EncoderChoice = Literal["auto", "vgg19", "vgg16", "random"]
 ENCODER_CHOICES: tuple[EncoderChoice, ...] = get_args(EncoderChoice)
 NORMALISATION_KEY = "input_normalisation"
 CONVERTED_VGG16_NAME = "vgg16-hed.pth"
-WEIGHTS_DIR_ENV = "SDA_MVS_WEIGHTS"
+WEIGHTS_DIR_ENV = environment.WEIGHTS_ENV
 
 
 @dataclass(frozen=True)
@@ -272,7 +272,7 @@ def hub_vgg19_weights() -> Path | None:
 def converted_vgg16_path() -> Path:
     """Where ``make weights`` puts the VGG16-HED trunk: ``$SDA_MVS_WEIGHTS/vgg16-hed.pth``, the folder
     defaulting to ``work/weights`` (relative to the working directory, the repository root for make)."""
-    return Path(os.environ.get(WEIGHTS_DIR_ENV, "work/weights")) / CONVERTED_VGG16_NAME
+    return environment.weights_dir() / CONVERTED_VGG16_NAME
 
 
 def default_weights(family: Family) -> Path | None:

@@ -1,6 +1,7 @@
 """The compiled CPU variance kernel (trainer.cpu_kernels): against a float64 warp and torch.var, its gradients
 by gradcheck and against the float32 eager path (values too), determinism, its edge cases, its use by the
-model, the fall-back when it cannot be built, and a build killed midway."""
+model under each cost_volume setting (and that setting's checks and record), the fall-back when it cannot be
+built, and a build killed midway."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import torch
 
 from common.geometry import homography_warp, intrinsic_projection
 from trainer import cpu_kernels
+from trainer.config import RESUMABLE_CHANGES, FitConfig, build_config, changed_settings, flag_of, to_record
 from trainer.model import CascadeMVSNet, VarianceVolume, variance_volume, warp_source_views
 
 
@@ -133,17 +135,72 @@ def test_points_on_the_source_camera_plane_read_zeros() -> None:
 
 def test_the_model_uses_the_kernel_on_the_cpu(casmvsnet_fixture, monkeypatch: pytest.MonkeyPatch) -> None:
     """Every stage's volume comes from the kernel, in training (depth-last) and in inference (the official
-    order). The outputs' agreement with the official model is test_model's."""
+    order), with cost_volume auto and cpu-kernel; never with eager, nor with auto under SDA_MVS_CPU_KERNELS=0.
+    The outputs' agreement with the official model is test_model's, the backends' with each other too."""
     calls = []
     original = cpu_kernels.variance_volume
     monkeypatch.setattr(cpu_kernels, "variance_volume", lambda *a: calls.append(a[-1]) or original(*a))
-    torch.manual_seed(0)
-    model = CascadeMVSNet()
-    inputs = (casmvsnet_fixture["imgs"], casmvsnet_fixture["proj_matrices"], casmvsnet_fixture["depth_values"])
-    model(*inputs)
-    with torch.inference_mode():
-        model.eval()(*inputs)
-    assert calls == [True] * 3 + [False] * 3  # depth_last
+    inputs = (casmvsnet_fixture["imgs"][..., :64, :64], casmvsnet_fixture["proj_matrices"])
+    inputs += (casmvsnet_fixture["depth_values"],)
+
+    def kernel_calls(cost_volume: str) -> list[bool]:
+        calls.clear()
+        torch.manual_seed(0)
+        model = CascadeMVSNet(cost_volume=cost_volume)
+        model(*inputs)
+        with torch.inference_mode():
+            model.eval()(*inputs)
+        return list(calls)
+
+    assert kernel_calls("auto") == kernel_calls("cpu-kernel") == [True] * 3 + [False] * 3  # depth_last
+    assert kernel_calls("eager") == []
+    monkeypatch.setenv(cpu_kernels.ENV_SWITCH, "0")
+    assert kernel_calls("auto") == []
+
+
+def test_cpu_kernel_is_refused_where_it_cannot_run_and_auto_falls_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``cpu-kernel`` raises ValueError saying why (device, channels, SDA_MVS_CPU_KERNELS=0; a failed build:
+    the no-compiler test below) where ``auto`` takes the eager code and ``eager`` never the kernel."""
+    monkeypatch.delenv(cpu_kernels.ENV_SWITCH, raising=False)
+    elsewhere = torch.empty(1, 8, 4, 4, device="meta")
+    with pytest.raises(ValueError, match="cpu-kernel cannot compute this volume: it runs on the CPU only, not meta"):
+        cpu_kernels.kernel_applies(elsewhere, torch.float32, "cpu-kernel")
+    with pytest.raises(ValueError, match="it takes 8, 16, 32 channels, not 3"):
+        cpu_kernels.kernel_applies(torch.zeros(1, 3, 4, 4), torch.float32, "cpu-kernel")
+    assert not cpu_kernels.kernel_applies(elsewhere, torch.float32, "auto")
+    assert not cpu_kernels.kernel_applies(torch.zeros(1, 8, 4, 4), torch.float32, "eager")
+    assert cpu_kernels.kernel_applies(torch.zeros(1, 8, 4, 4), torch.float32, "cpu-kernel")
+    with pytest.raises(ValueError, match="cost_volume cpu-kernel cannot be used: it runs on the CPU only, not cuda"):
+        cpu_kernels.check_backend("cpu-kernel", "cuda")
+    assert [cpu_kernels.backend_used(b, "cpu") for b in ("auto", "eager", "cpu-kernel")] == [
+        "cpu-kernel",
+        "eager",
+        "cpu-kernel",
+    ]
+    assert cpu_kernels.backend_used("auto", "cuda") == "eager"
+    monkeypatch.setenv(cpu_kernels.ENV_SWITCH, "0")
+    assert cpu_kernels.backend_used("auto", "cpu") == "eager"
+    with pytest.raises(ValueError, match="cpu-kernel cannot be used: SDA_MVS_CPU_KERNELS=0 turns it off"):
+        cpu_kernels.check_backend("cpu-kernel", "cpu")
+    monkeypatch.setenv(cpu_kernels.ENV_SWITCH, "yes")
+    with pytest.raises(ValueError, match="SDA_MVS_CPU_KERNELS must be 0 or 1, got 'yes'"):
+        cpu_kernels.backend_used("auto", "cpu")
+    with pytest.raises(ValueError, match="cost_volume must be one of auto, eager, cpu-kernel, got 'fast'"):
+        cpu_kernels.check_backend("fast")
+
+
+def test_the_cost_volume_is_a_fit_setting_recorded_with_the_run() -> None:
+    """One FitConfig setting (its --cost-volume flag, config-file key and record), checked as a choice; a
+    resumed run may change it (the same values to round-off), and a checkpoint without it counts as auto."""
+    assert to_record(FitConfig())["cost_volume"] == "auto"
+    assert flag_of("cost_volume") == "--cost-volume"
+    config = build_config(cli={"data": "d", "out": "o", "cost_volume": "eager"})
+    assert config.cost_volume == "eager" and to_record(config)["cost_volume"] == "eager"
+    with pytest.raises(ValueError, match="--cost-volume must be one of auto, eager, cpu-kernel, got 'fast'"):
+        build_config(cli={"data": "d", "out": "o", "cost_volume": "fast"})
+    assert "cost_volume" in RESUMABLE_CHANGES
+    older = {key: value for key, value in to_record(FitConfig()).items() if key != "cost_volume"}
+    assert changed_settings(older, FitConfig()) == []
 
 
 def test_without_a_compiler_the_volume_comes_from_the_eager_code_after_a_warning(tmp_path) -> None:
@@ -161,14 +218,19 @@ def test_without_a_compiler_the_volume_comes_from_the_eager_code_after_a_warning
         "        volume = variance_volume(ref, [ref.clone()], proj, [proj], torch.ones(1, 4, 8, 8))\n"
         "print(cpu_kernels.kernel_loaded(), tuple(volume.shape), float(volume.abs().max()))\n"
         "print([str(w.message) for w in caught])\n"
+        "try:\n"
+        "    cpu_kernels.check_backend('cpu-kernel', 'cpu')\n"
+        "except ValueError as error:\n"
+        "    print(error)\n"
     )
     env = {**os.environ, "CXX": str(tmp_path / "no-such-c++"), "TORCH_EXTENSIONS_DIR": str(tmp_path / "ext")}
     env.pop(cpu_kernels.ENV_SWITCH, None)
     result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
-    first, messages = result.stdout.splitlines()[-2:]
+    first, messages, refusal = result.stdout.splitlines()[-3:]
     loaded, shape, largest = first.split(" ", 1)[0], first.split(" ", 1)[1].rsplit(" ", 1)[0], first.rsplit(" ")[-1]
     assert (loaded, shape) == ("False", "(1, 8, 4, 8, 8)") and float(largest) < 1e-6  # identical views: 0
     assert "variance_volume.cpp" in messages and "eager code" in messages
+    assert refusal.startswith("cost_volume cpu-kernel cannot be used: its build (variance_volume.cpp) failed: ")
 
 
 def test_a_build_killed_midway_blocks_no_later_process(tmp_path) -> None:

@@ -1,6 +1,7 @@
-"""common.huge_pages: importing trainer, stylegen or bench puts torch's large CPU tensors on transparent huge
-pages unless the environment says otherwise. Real subprocesses; the kernel's own accounting
-(/proc/self/smaps, AnonHugePages of the mapping that holds the tensor) is the judge."""
+"""common.huge_pages: a trainer command (from its start, before it imports torch) and importing stylegen or
+bench put torch's large CPU tensors on transparent huge pages unless the environment says otherwise; importing
+trainer alone changes nothing. Real subprocesses; the kernel's own accounting (/proc/self/smaps,
+AnonHugePages of the mapping that holds the tensor) is the judge."""
 
 from __future__ import annotations
 
@@ -11,13 +12,23 @@ from pathlib import Path
 
 import pytest
 
-from common.huge_pages import VARIABLE
+from common.environment import HUGE_PAGES_ENV as VARIABLE
 
 THP_MODE = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 
+# what runs before torch is imported: a trainer command starting (its --help still runs the CLI's callback)
+STARTS = {
+    "trainer command": "from trainer.cli import app\ntry:\n    app(['split', '--help'])\nexcept SystemExit:\n    pass",
+    "trainer import": "import trainer.cli",
+    "stylegen": "import stylegen",
+    "bench": "import bench",
+    "torch alone": "import json",
+}
+
 PROBE = """
-import importlib, os, sys
-importlib.import_module(sys.argv[1])
+import os, sys
+exec(sys.argv[1])
+assert "torch" not in sys.modules, "torch was imported before the probe's allocation"
 import torch
 tensor = torch.ones(16 << 20)  # 64 MB, every page touched
 address, huge_kb, inside = tensor.data_ptr(), None, False
@@ -39,14 +50,16 @@ def thp_mode() -> str:
     return text[text.index("[") + 1 : text.index("]")]
 
 
-def probe(module: str, value: str | None) -> tuple[str, int]:
-    """Import ``module`` in a fresh interpreter with ``THP_MEM_ALLOC_ENABLE`` set to ``value`` (None: unset),
-    then allocate a 64 MB tensor: (the variable afterwards, the tensor mapping's AnonHugePages in kB)."""
+def probe(start: str, value: str | None) -> tuple[str, int]:
+    """Run ``STARTS[start]`` in a fresh interpreter with ``THP_MEM_ALLOC_ENABLE`` set to ``value`` (None:
+    unset), then import torch and allocate a 64 MB tensor: (the variable afterwards, the tensor mapping's
+    AnonHugePages in kB)."""
     env = {k: v for k, v in os.environ.items() if k != VARIABLE}
     if value is not None:
         env[VARIABLE] = value
-    done = subprocess.run([sys.executable, "-c", PROBE, module], env=env, capture_output=True, text=True, check=True)
-    variable, huge_kb = done.stdout.split()
+    command = [sys.executable, "-c", PROBE, STARTS[start]]
+    done = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
+    variable, huge_kb = done.stdout.splitlines()[-1].split()  # after the help text a command prints
     return variable, int(huge_kb)
 
 
@@ -55,14 +68,15 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-@pytest.mark.parametrize("package", ["trainer", "stylegen", "bench"])
-def test_our_packages_put_large_tensors_on_huge_pages(package: str) -> None:
-    variable, huge_kb = probe(package, None)
+@pytest.mark.parametrize("start", ["trainer command", "stylegen", "bench"])
+def test_our_commands_put_large_tensors_on_huge_pages(start: str) -> None:
+    variable, huge_kb = probe(start, None)
     assert variable == "1"
     assert huge_kb >= 32 << 10  # at least half of the 64 MB in 2 MB pages
 
 
 @pytest.mark.skipif(THP_MODE.exists() and thp_mode() != "madvise", reason="'always' gives huge pages to all")
-def test_torch_alone_and_the_users_opt_out_keep_small_pages() -> None:
-    assert probe("json", None) == ("None", 0)  # torch without our packages: the kernel's madvise mode says no
-    assert probe("trainer", "0") == ("0", 0)  # the user's value is kept
+def test_torch_alone_importing_trainer_and_the_users_opt_out_keep_small_pages() -> None:
+    assert probe("torch alone", None) == ("None", 0)  # the kernel's madvise mode says no
+    assert probe("trainer import", None) == ("None", 0)  # no side effect at import
+    assert probe("trainer command", "0") == ("0", 0)  # the user's value is kept

@@ -4,7 +4,6 @@ against independent computations (stacked variance, per-pixel loops, plain conv3
 from __future__ import annotations
 
 import ast
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -12,7 +11,6 @@ import torch.nn.functional as F
 
 from common.errors import DataError
 from common.geometry import homography_warp
-from trainer import cpu_kernels
 from trainer import model as model_module
 from trainer.model import (
     STAGES,
@@ -41,9 +39,9 @@ def depth_last(volume: torch.Tensor) -> torch.Tensor:
     return volume.permute(0, 1, 3, 4, 2)
 
 
-def official_model(casmvsnet_fixture: dict, train: bool) -> CascadeMVSNet:
+def official_model(casmvsnet_fixture: dict, train: bool, cost_volume: str = "auto") -> CascadeMVSNet:
     """A fresh model with the fixture's weights (train-mode BatchNorm updates its statistics)."""
-    model = CascadeMVSNet()
+    model = CascadeMVSNet(cost_volume=cost_volume)
     model.load_state_dict(casmvsnet_fixture["model"], strict=True)
     return model.train(train)
 
@@ -123,6 +121,77 @@ def test_train_forward_loss_and_gradients_reproduce_the_official_model(casmvsnet
     assert abs(grad_norm.item() / train["grad_norm"].item() - 1) < 2e-3
 
 
+# ---------------------------------------------------------------------------------- hyper-parameters
+
+
+def test_the_defaults_are_the_official_hyper_parameters():
+    """ndepths=[48, 32, 8], depth_interals_ratio=[4, 2, 1], cr_base_chs=[8, 8, 8] (alibaba/cascade-stereo)."""
+    model = CascadeMVSNet()
+    assert (model.num_depths, model.interval_ratios, model.base_channels) == ((48, 32, 8), (4.0, 2.0, 1.0), (8, 8, 8))
+    assert model.cost_volume == "auto"
+    assert "num_depths=(48, 32, 8)" in repr(model)
+
+
+def test_num_depths_and_interval_ratios_set_each_stages_hypotheses_and_base_channels_the_u_nets(casmvsnet_fixture):
+    imgs, proj, depth_values = cropped_inputs(casmvsnet_fixture)  # 32x64
+    torch.manual_seed(0)
+    model = CascadeMVSNet(num_depths=(16, 8, 8), interval_ratios=(4, 3, 0.5), base_channels=(4, 8, 16)).eval()
+    shapes = {key: tuple(value.shape) for key, value in model.state_dict().items()}
+    default = {key: tuple(value.shape) for key, value in CascadeMVSNet().state_dict().items()}
+    assert shapes.keys() == default.keys()
+    changed = {key for key in shapes if shapes[key] != default[key]}
+    assert changed and all(key.startswith(("cost_regularization.0.", "cost_regularization.2.")) for key in changed)
+    assert shapes["cost_regularization.0.conv0.conv.weight"] == (4, 32, 3, 3, 3)
+    assert shapes["cost_regularization.2.prob.weight"] == (1, 16, 3, 3, 3)
+    with torch.no_grad():
+        out = model(imgs, proj, depth_values)
+    assert [out[stage]["depth_values"].shape[1] for stage in STAGES] == [16, 8, 8]
+    first, last = depth_values[:, 0], depth_values[:, -1]
+    stage1 = out["stage1"]["depth_values"]  # the whole range, whatever its ratio
+    torch.testing.assert_close(stage1[:, 0, 0, 0], first)
+    torch.testing.assert_close(stage1[:, -1, 0, 0], last)
+    # stage 3 (the image size: no resize): n hypotheses from d - n/2 r I to d + n/2 r I, spacing n r I / (n - 1)
+    interval = (last - first) / depth_values.shape[1]
+    spacing = out["stage3"]["depth_values"].diff(dim=1)
+    torch.testing.assert_close(
+        spacing, (8 * 0.5 * interval / 7).view(-1, 1, 1, 1).expand_as(spacing), rtol=1e-3, atol=0
+    )
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        ({"num_depths": (48, 32)}, "num_depths needs one value per stage"),
+        ({"num_depths": (48, 30, 8)}, "multiples of 8"),
+        ({"interval_ratios": (4, 0, 1)}, "interval_ratios must be positive"),
+        ({"base_channels": (8, 8, 0)}, "base_channels must be positive integers"),
+        ({"cost_volume": "fast"}, "cost_volume must be one of auto, eager, cpu-kernel, got 'fast'"),
+    ],
+)
+def test_hyper_parameters_outside_their_limits_are_refused(arguments, message):
+    with pytest.raises(ValueError, match=message):
+        CascadeMVSNet(**arguments)
+
+
+@pytest.mark.parametrize("grad", [True, False], ids=["autograd (depth-last volumes)", "inference mode"])
+def test_the_eager_and_cpu_kernel_cost_volumes_give_the_same_model_outputs(casmvsnet_fixture, grad):
+    """Eval mode (running BatchNorm statistics: well conditioned), with autograd and its gradients, and in
+    inference mode (as predict runs): the two backends agree to float round-off."""
+    inputs = cropped_inputs(casmvsnet_fixture, 64, 64)
+    results = {}
+    for backend in ("eager", "cpu-kernel"):
+        model = official_model(casmvsnet_fixture, train=False, cost_volume=backend)
+        with torch.inference_mode(not grad):
+            out = model(*inputs)
+        if grad:
+            out["depth"].mean().backward()
+        gradients = [p.grad.clone() for p in model.parameters() if p.grad is not None] if grad else []
+        results[backend] = [out[stage]["depth"].detach() for stage in STAGES] + gradients
+    assert len(results["eager"]) == len(results["cpu-kernel"]) > (len(STAGES) if grad else 0)
+    for eager, kernel in zip(results["eager"], results["cpu-kernel"], strict=True):
+        torch.testing.assert_close(kernel, eager, rtol=1e-4, atol=1e-5)
+
+
 # ---------------------------------------------------------------------------------------- checkpoints
 
 
@@ -177,8 +246,9 @@ def test_load_checkpoint_rejects_files_that_are_no_checkpoint(tmp_path):
 
 
 def small_views(gen: torch.Generator, dtype=torch.float32) -> tuple:
-    """Features of 3 views (B=2, C=3, 6x10), their projections (small rotations) and hypotheses (B, 4, 6, 10)."""
-    b, c, h, w = 2, 3, 6, 10
+    """Features of 3 views (B=2, C=8 (a channel count the compiled kernel takes), 6x10), their projections
+    (small rotations) and hypotheses (B, 4, 6, 10)."""
+    b, c, h, w = 2, 8, 6, 10
     feats = [torch.randn(b, c, h, w, generator=gen, dtype=dtype) for _ in range(3)]
     intrinsic = torch.tensor([[8.0, 0, 4.5], [0, 8.0, 2.5], [0, 0, 1]], dtype=dtype)
     projs = []
@@ -218,33 +288,17 @@ def test_inference_features_are_channels_last_and_equal_the_official_layout():
         torch.testing.assert_close(ours, reference.detach(), rtol=1e-5, atol=1e-6)
 
 
-def use_variance_kernel(monkeypatch: pytest.MonkeyPatch, on: bool) -> Iterator[None]:
-    """trainer.cpu_kernels' compiled kernel on or off (``SDA_MVS_CPU_KERNELS``) for one test; afterwards
-    the switch is read again, from the environment as it was."""
-    if not on:
-        monkeypatch.setenv(cpu_kernels.ENV_SWITCH, "0")
-    cpu_kernels.kernel_loaded.cache_clear()
-    yield
-    cpu_kernels.kernel_loaded.cache_clear()
+@pytest.fixture(params=["cpu-kernel", "eager"])
+def backend(request) -> str:
+    """Runs a test with the compiled kernel, then with the eager code (CUDA's)."""
+    return request.param
 
 
-@pytest.fixture(params=["kernel", "eager"])
-def variance_code(request, monkeypatch):
-    """Runs a test with the compiled kernel, then with the eager code (the kernel off)."""
-    yield from use_variance_kernel(monkeypatch, request.param == "kernel")
-
-
-@pytest.fixture
-def eager_variance(monkeypatch):
-    """The eager variance code (CUDA's, or a CPU's without the kernel)."""
-    yield from use_variance_kernel(monkeypatch, False)
-
-
-def test_variance_volume_equals_the_stacked_variance_with_its_gradients(variance_code):
+def test_variance_volume_equals_the_stacked_variance_with_its_gradients(backend):
     gen = torch.Generator().manual_seed(3)
     feats, projs, hypotheses = small_views(gen)
     with torch.inference_mode():  # CPU inference: the official order (B, C, D, H, W), stored channels-last
-        lean = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
+        lean = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses, backend)
     assert lean.is_contiguous(memory_format=torch.channels_last_3d)
     torch.testing.assert_close(lean, stacked_variance(feats, projs, hypotheses), rtol=1e-5, atol=1e-5)
 
@@ -255,7 +309,7 @@ def test_variance_volume_equals_the_stacked_variance_with_its_gradients(variance
         if fn is None:
             volume = depth_last(stacked_variance(leaves, projs, hypotheses))
         else:  # autograd: depth-last
-            volume = fn(leaves[0], leaves[1:], projs[0], projs[1:], hypotheses)
+            volume = fn(leaves[0], leaves[1:], projs[0], projs[1:], hypotheses, backend)
             assert volume.is_contiguous(memory_format=torch.channels_last_3d)
         torch.testing.assert_close(volume.detach(), depth_last(lean), rtol=1e-5, atol=1e-5)
         (volume * upstream).sum().backward()
@@ -264,15 +318,15 @@ def test_variance_volume_equals_the_stacked_variance_with_its_gradients(variance
         torch.testing.assert_close(ours, reference, rtol=1e-4, atol=1e-5)
 
 
-def test_inference_variance_by_depth_chunks_equals_the_whole_volume(eager_variance, monkeypatch):
+def test_inference_variance_by_depth_chunks_equals_the_whole_volume(monkeypatch):
     gen = torch.Generator().manual_seed(4)
     feats, projs, hypotheses = small_views(gen)
-    with torch.no_grad():
-        whole = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
+    with torch.no_grad():  # the eager code (the kernel needs no chunks)
+        whole = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses, "eager")
         b, c, h, w = feats[0].shape
         elements = 3 * b * (len(feats) - 1) * c * h * w
         monkeypatch.setattr(model_module, "INFERENCE_CHUNK_ELEMENTS", elements)  # chunks of 3 depths
-        chunked = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses)
+        chunked = variance_volume(feats[0], feats[1:], projs[0], projs[1:], hypotheses, "eager")
     assert hypotheses.shape[1] % 3 != 0  # a last, shorter chunk too
     assert chunked.is_contiguous(memory_format=torch.channels_last_3d)
     torch.testing.assert_close(chunked, whole, rtol=0, atol=0)

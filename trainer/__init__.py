@@ -1,5 +1,4 @@
-"""CasMVSNet trained semi-supervised (SDA-MVS objective); depth prediction, fusion and evaluation."""
+"""CasMVSNet trained semi-supervised (SDA-MVS objective); depth prediction, fusion and evaluation.
 
-from common.huge_pages import prefer_huge_pages
-
-prefer_huge_pages()  # before torch is imported: see common.huge_pages
+Importing it (or any of its modules) changes nothing in the process: a command sets what it needs at its
+start (:func:`trainer.cli.start`)."""

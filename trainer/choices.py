@@ -9,6 +9,7 @@ from typing import Literal
 LabelMode = Literal["split", "none", "all"]  # trainer fit --labels
 AmpMode = Literal["none", "bf16", "fp16"]  # mixed precision (bf16 on CUDA or the CPU, fp16 on CUDA only)
 PassBatching = Literal["auto", "batched", "sequential"]  # trainer fit --pass-batching (trainer.objective)
+CostVolume = Literal["auto", "eager", "cpu-kernel"]  # the variance cost volume's backend (trainer.cpu_kernels)
 SupKind = Literal["smooth_l1", "l2"]  # the supervised depth loss (trainer.losses)
 FusionMethod = Literal["normal", "dynamic"]  # trainer.fusion
 FusePreset = Literal["casmvsnet", "mvsnet", "dynamic"]  # the keys of trainer.fusion.PRESETS

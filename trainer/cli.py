@@ -27,7 +27,7 @@ from common.options import Layout, check_device_name, check_positive
 from common.outputs import check_output_dir, check_output_file
 from common.profiles import profile_values
 from common.splits import SplitMode
-from trainer.choices import AmpMode, Background, EvalProtocol, FusePreset, FusionMethod
+from trainer.choices import AmpMode, Background, CostVolume, EvalProtocol, FusePreset, FusionMethod
 
 if typing.TYPE_CHECKING:
     from trainer.fusion import FusionConfig
@@ -37,6 +37,15 @@ app = typer.Typer(
     no_args_is_help=True,
     help="Train CasMVSNet semi-supervised (SDA-MVS) and predict, fuse and evaluate depth.",
 )
+
+
+@app.callback()
+def start() -> None:
+    """What every command does first, before it imports torch (this module does not): PyTorch's
+    ``THP_MEM_ALLOC_ENABLE=1`` unless the environment has a value (:func:`common.environment.prefer_huge_pages`)."""
+    from common.environment import prefer_huge_pages
+
+    prefer_huge_pages()
 
 
 @app.command()
@@ -190,6 +199,11 @@ def predict(
         None, min=0, help="Light to predict with (default: each scene's lowest: 0 on DTU)."
     ),
     scenes: str | None = typer.Option(None, help="Comma-separated scenes (default: all of the list)."),
+    cost_volume: CostVolume = typer.Option(
+        "auto",
+        help="Code of the variance cost volume, the same values to round-off: auto (the compiled CPU kernel on "
+        "the CPU where it builds, else eager), eager or cpu-kernel (refused where it cannot run).",
+    ),
     profile: str | None = profile_option("predict"),
     force: bool = force_option("Predict complete scenes again."),
 ) -> None:
@@ -215,6 +229,7 @@ def predict(
             amp=amp,
             device=device,
             scenes=_scene_list(scenes),
+            cost_volume=cost_volume,
         )
         results = predict_dataset(data, checkpoint, out, settings, force=force)
     for r in results:

@@ -25,9 +25,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from common.errors import DataError
 from common.options import Layout, bound_problem, check_choice, check_device_name, parse_size, select_device
-from common.precision import check_amp_device
 from common.profiles import profile_path, profile_table, read_toml
-from trainer.choices import AmpMode, LabelMode, PassBatching, SupKind
+from trainer.choices import AmpMode, CostVolume, LabelMode, PassBatching, SupKind
 
 if TYPE_CHECKING:
     from trainer.augment import AugmentConfig
@@ -178,6 +177,13 @@ class FitConfig:
         "other (each backpropagated at once): the same losses and gradients to round-off. auto: batched on "
         "CUDA, and on the CPU up to 160x128 (larger: sequential, faster there and less memory). Batch size 1.",
     )
+    cost_volume: CostVolume = option(
+        "auto",
+        RUN,
+        "Code of the variance cost volume (trainer.cpu_kernels), the same values to round-off: auto (the "
+        "compiled CPU kernel on the CPU where it builds, else eager), eager (never the kernel) or cpu-kernel "
+        "(refused where it cannot run). SDA_MVS_CPU_KERNELS=0 makes auto eager.",
+    )
     workers: int | None = option(None, RUN, "DataLoader workers per stream; default 0 on CPU, 4 on CUDA.", min=0)
     threads: int | None = option(None, RUN, "torch CPU threads of each process; default torch's.", min=1)
     tensorboard: bool = option(True, RUN, "Write TensorBoard events too, when tensorboard is installed.")
@@ -192,7 +198,7 @@ CONFIG_FIELDS = {f.name: f for f in fields(FitConfig)}
 # Settings a resumed run may change: where things are (fingerprints are checked instead) and how it runs.
 RESUMABLE_CHANGES = frozenset(
     {"data", "out", "split", "shards", "unlabeled_data", "init", "epochs", "max_steps", "checkpoint_every"}
-    | {"device", "workers", "threads", "tensorboard", "max_nonfinite", "accumulate", "global_batch"}
+    | {"device", "workers", "threads", "tensorboard", "max_nonfinite", "accumulate", "global_batch", "cost_volume"}
 )  # the global batch a checkpoint was trained at is checked from its own record, whatever the process count
 
 
@@ -364,6 +370,8 @@ def validate(config: FitConfig) -> None:
     for name in ("data", "out"):
         if not getattr(config, name):
             raise ValueError(f"--{name} is required (on the command line or in the config file)")
+    from common.precision import check_amp_device  # imported late: torch is slow to import and --help is not
+
     check_amp_device(config.amp, select_device(config.device))  # also --device auto without CUDA
 
 

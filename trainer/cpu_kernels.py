@@ -17,8 +17,17 @@ build runs in a fresh folder of its own and publishes the library by an atomic r
 while it builds (a SIGKILL leaves torch's ``lock`` file behind, on which every later ``load`` of that folder
 would wait for ever) blocks nobody: the next process builds again (the killed build's folder, about 0.5 MB,
 stays). The backward's source gradients go to one buffer per thread, summed in thread order: deterministic
-for a thread count. Where the build fails the eager code runs, with one warning naming the cause.
-``SDA_MVS_CPU_KERNELS=0`` turns the kernel off (for comparisons).
+for a thread count.
+
+Which code computes a cost volume is one explicit setting, the model's ``cost_volume``
+(:data:`trainer.choices.CostVolume`; ``trainer fit --cost-volume``, ``trainer predict --cost-volume``):
+
+- ``auto`` (the default): the kernel where it applies (a CPU volume, float32 or float64, 8 / 16 / 32
+  channels), the kernel builds and ``SDA_MVS_CPU_KERNELS`` is not 0 (:mod:`common.environment`); else the
+  eager code, after one warning naming the cause when the build failed;
+- ``eager``: never the kernel (the code CUDA runs);
+- ``cpu-kernel``: always the kernel; a volume it cannot compute (another device, ``SDA_MVS_CPU_KERNELS=0``, a
+  failed build) is refused with a ValueError saying why (:func:`check_backend` says it before any work).
 """
 
 from __future__ import annotations
@@ -34,10 +43,13 @@ from pathlib import Path
 
 import torch
 
+from common import environment
 from common.geometry import full_precision
+from common.options import check_choice
+from trainer.choices import CostVolume
 
 SOURCE = Path(__file__).with_name("kernels") / "variance_volume.cpp"
-ENV_SWITCH = "SDA_MVS_CPU_KERNELS"
+ENV_SWITCH = environment.CPU_KERNELS_ENV
 CHANNELS = (8, 16, 32)
 CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fopenmp")
 
@@ -59,7 +71,7 @@ def library_path() -> Path:
     ``~/.cache/torch_extensions``) / ``py<major><minor>_cpu/sda_mvs_cpu_kernels/<name>.so``."""
     from torch.utils.cpp_extension import get_default_build_root
 
-    root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root())
+    root = environment.torch_extensions_dir() or Path(get_default_build_root())
     version = f"py{sys.version_info.major}{sys.version_info.minor}_cpu"
     return root / version / "sda_mvs_cpu_kernels" / f"sda_mvs_cpu_kernels_{build_identity()}.so"
 
@@ -84,37 +96,83 @@ def build_and_load(library: Path) -> None:
 
 
 @functools.cache
-def kernel_loaded() -> bool:
-    """Whether ``torch.ops.sda_mvs.variance_volume`` is usable in this process: loads the published build of
-    the kernel, or builds it first (once per process); False when ``SDA_MVS_CPU_KERNELS=0`` or the build
-    fails (with a warning)."""
-    if os.environ.get(ENV_SWITCH, "1") == "0":
-        return False
+def build_problem() -> str | None:
+    """None when ``torch.ops.sda_mvs.variance_volume`` is usable in this process: loads the published build of
+    the kernel, or builds it first (once per process); else why not (no compiler, no ninja, an unknown
+    -march: the build's last error line), said once in a warning too (``auto`` then runs the eager code)."""
     try:
         library = library_path()
         if library.is_file():
             torch.ops.load_library(str(library))
         else:
             build_and_load(library)
-    except Exception as error:  # no compiler, no ninja, an unknown -march: the eager code still works
+    except Exception as error:  # the eager code still works
+        problem = f"{type(error).__name__}: {(str(error).strip().splitlines() or [''])[-1]}"
         warnings.warn(
-            f"the compiled CPU variance kernel ({SOURCE.name}) is not available, so the cost volumes come from"
-            f" the slower eager code: {type(error).__name__}: {(str(error).strip().splitlines() or [''])[-1]}",
+            f"the compiled CPU variance kernel ({SOURCE.name}) is not available, so cost_volume auto computes the"
+            f" cost volumes with the slower eager code: {problem}",
             stacklevel=2,
         )
+        return problem
+    return None
+
+
+def kernel_loaded() -> bool:
+    """Whether ``auto`` may use the kernel in this process: ``SDA_MVS_CPU_KERNELS`` is not 0 and the kernel
+    is built (:func:`build_problem`)."""
+    return environment.cpu_kernels_allowed() and build_problem() is None
+
+
+def device_problem(device: torch.device | str) -> str | None:
+    """Why the kernel cannot compute cost volumes on ``device`` in this process (not the CPU,
+    ``SDA_MVS_CPU_KERNELS=0``, a failed build: built here first), or None."""
+    if torch.device(device).type != "cpu":
+        return f"it runs on the CPU only, not {device}"
+    if not environment.cpu_kernels_allowed():
+        return f"{ENV_SWITCH}=0 turns it off"
+    problem = build_problem()
+    return None if problem is None else f"its build ({SOURCE.name}) failed: {problem}"
+
+
+def kernel_problem(ref_feature: torch.Tensor, dtype: torch.dtype) -> str | None:
+    """Why the kernel cannot compute the volume of ``ref_feature`` (B, C, h, w) in ``dtype``, or None: it
+    takes float32 and float64 volumes of 8, 16 or 32 channels on the CPU (:func:`device_problem`)."""
+    if dtype not in (torch.float32, torch.float64):
+        return f"it computes float32 and float64 volumes only, not {dtype}"
+    if ref_feature.shape[1] not in CHANNELS:
+        return f"it takes {', '.join(map(str, CHANNELS))} channels, not {ref_feature.shape[1]}"
+    return device_problem(ref_feature.device)
+
+
+def check_backend(backend: str, device: torch.device | str | None = None) -> CostVolume:
+    """``backend`` when it is a :data:`trainer.choices.CostVolume` and, for ``cpu-kernel`` with ``device``
+    given, the kernel can run there (:func:`device_problem`, which builds it first); ValueError saying why
+    otherwise."""
+    check_choice("cost_volume", backend, CostVolume)
+    problem = None if backend != "cpu-kernel" or device is None else device_problem(device)
+    if problem is not None:
+        raise ValueError(f"cost_volume cpu-kernel cannot be used: {problem} (auto or eager can)")
+    return backend
+
+
+def backend_used(backend: str, device: torch.device | str) -> str:
+    """The code that ``backend`` computes CasMVSNet's float32 cost volumes on ``device`` with, ``cpu-kernel``
+    or ``eager`` (for records); ValueError as :func:`check_backend`."""
+    check_backend(backend, device)
+    return "eager" if backend == "eager" or device_problem(device) is not None else "cpu-kernel"
+
+
+def kernel_applies(ref_feature: torch.Tensor, dtype: torch.dtype, backend: str = "auto") -> bool:
+    """Whether :func:`variance_volume` computes this volume under ``backend`` (see the module doc): never for
+    ``eager``; where :func:`kernel_problem` finds none for ``auto``; always for ``cpu-kernel``, which raises
+    ValueError saying why where it cannot."""
+    check_choice("cost_volume", backend, CostVolume)
+    if backend == "eager":
         return False
-    return True
-
-
-def kernel_applies(ref_feature: torch.Tensor, dtype: torch.dtype) -> bool:
-    """Whether :func:`variance_volume` computes this volume: CPU, a float32 (or float64) volume, 8 / 16 / 32
-    channels, the kernel built."""
-    return (
-        ref_feature.device.type == "cpu"
-        and dtype in (torch.float32, torch.float64)
-        and ref_feature.shape[1] in CHANNELS
-        and kernel_loaded()
-    )
+    problem = kernel_problem(ref_feature, dtype)
+    if problem is not None and backend == "cpu-kernel":
+        raise ValueError(f"cost_volume cpu-kernel cannot compute this volume: {problem}")
+    return problem is None
 
 
 class KernelVariance(torch.autograd.Function):
@@ -152,11 +210,12 @@ def variance_volume(
     ref_feature (B, C, h, w), src_features (B, N, C, h, w) float32 or float64 (any memory layout); src_projs
     (B, N, 4, 4), ref_proj (B, 4, 4) projections at (h, w) (``[K 0; 0 1] @ E``, world->camera); hypotheses
     (B, D, h, w) (a broadcast view is fine). Returns the volume stored channels-last: (B, C, D, h, w), or
-    depth-last (B, C, h, w, D) with ``depth_last``. RuntimeError when the kernel is not available (see
-    :func:`kernel_applies`).
+    depth-last (B, C, h, w, D) with ``depth_last``. RuntimeError when the kernel does not build (callers
+    choose it by :func:`kernel_applies`).
     """
-    if not kernel_loaded():
-        raise RuntimeError(f"the compiled CPU variance kernel is not available ({ENV_SWITCH}=0 or its build failed)")
+    problem = build_problem()
+    if problem is not None:
+        raise RuntimeError(f"the compiled CPU variance kernel is not available: its build failed: {problem}")
     dtype = ref_feature.dtype
     with full_precision(ref_feature):  # the geometry in the features' precision, as homography_warp's
         relative = torch.matmul(src_projs.to(dtype), torch.inverse(ref_proj.to(dtype)).unsqueeze(1))  # (B, N, 4, 4)

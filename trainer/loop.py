@@ -58,6 +58,7 @@ from trainer.checkpoint import (
     rng_states,
 )
 from trainer.config import FitConfig, to_record
+from trainer.cpu_kernels import backend_used
 from trainer.data import TrainingData, open_training_data
 from trainer.losses import TERM_NAMES
 from trainer.model import CascadeMVSNet, load_checkpoint
@@ -107,7 +108,7 @@ def build_model(config: FitConfig, load_init: bool = True) -> CascadeMVSNet:
     when given and ``load_init`` (a resumed run takes its weights from its checkpoint instead)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
-        model = CascadeMVSNet()
+        model = CascadeMVSNet(cost_volume=config.cost_volume)
     if config.init is not None and load_init:
         model.load_state_dict(load_checkpoint(config.init), strict=True)
     return model
@@ -129,8 +130,10 @@ def fit(config: FitConfig, resume: bool = False) -> FitResult:
 def _fit(config: FitConfig, resume: bool, process: Process) -> FitResult:
     plan = BatchPlan.for_run(config, process.world_size)
     config = replace(config, accumulate=plan.accumulate, global_batch=plan.global_batch)  # the effective values
+    cost_volume = backend_used(config.cost_volume, process.device)  # ValueError for cpu-kernel where it cannot run
     if process.is_main:
         print(plan.describe(), flush=True)
+        print(f"cost volume: {cost_volume} (--cost-volume {config.cost_volume})", flush=True)
     data = open_training_data(config)
     lengths = {"labeled": len(data.labeled or ()), "unlabeled": len(data.unlabeled or ())}
     epoch_steps = steps_per_epoch(lengths["labeled"], lengths["unlabeled"], plan.global_batch)

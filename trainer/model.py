@@ -1,7 +1,8 @@
 """CasMVSNet (Gu et al., CVPR 2020), the SDA-MVS backbone, as published in alibaba/cascade-stereo:
 ``CascadeMVSNet(ndepths=[48, 32, 8], depth_interals_ratio=[4, 2, 1], cr_base_chs=[8, 8, 8], arch_mode="fpn")``
-without refinement. Parameter names, shapes and order equal the official ones, so its checkpoints load with
-``strict=True`` and ours load into the official code.
+without refinement; ours is ``CascadeMVSNet(num_depths=(48, 32, 8), interval_ratios=(4, 2, 1),
+base_channels=(8, 8, 8), cost_volume="auto")``, those defaults. Parameter names, shapes and order equal the
+official ones, so its checkpoints load with ``strict=True`` and ours load into the official code.
 
 Input convention (fixed, the official one)
 - ``imgs`` (B, V, 3, H, W) float in [0, 1] (8-bit images divided by 255); view 0 is the reference. H and W
@@ -11,9 +12,10 @@ Input convention (fixed, the official one)
   coordinates. Sampling is bilinear with ``align_corners=True`` (see :mod:`common.geometry`).
 - ``depth_values`` (B, D_total): the dataset's hypotheses (DTU: 192 from 425 mm in steps of 2.65 mm); only
   the first and last value and D_total are used. Base interval ``(last - first) / D_total`` (official code).
-- Hypotheses per stage: stage 1 spreads 48 planes evenly from first to last; stages 2 and 3 centre 32 and 8
-  per-pixel hypotheses on the previous stage's depth (detached, bilinearly upsampled to H x W with
-  ``align_corners=False``), from ``d - n/2 * r * interval`` to ``d + n/2 * r * interval`` (r = 2, 1) in n
+- Hypotheses per stage (``num_depths`` n, ``interval_ratios`` r; defaults 48 / 32 / 8 and 4 / 2 / 1):
+  stage 1 spreads n planes evenly from first to last (its ratio is unused, as in the official code); stages
+  2 and 3 centre n per-pixel hypotheses on the previous stage's depth (detached, bilinearly upsampled to
+  H x W with ``align_corners=False``), from ``d - n/2 * r * interval`` to ``d + n/2 * r * interval`` in n
   steps, no clamping, then trilinearly resized to the stage size (``align_corners=False``), as the official
   code does. One deviation: the base interval is taken per sample (official: sample 0's for the batch).
 
@@ -30,19 +32,24 @@ with batch 1 each), with the running statistics of sequential batch-1 passes.
 Precision: under ``torch.autocast`` (bf16 / fp16) the convolutions run in low precision while the warping,
 the variance cost volume, softmax, soft-argmin and confidence are computed in float32.
 
-Speed (same arithmetic as the official model, other memory layouts)
-- The 3D U-Nets run on depth-last volumes (B, C, H, W, D) in training and on other devices, in the official
-  order in CPU inference, stored channels-last, through oneDNN on the CPU (:mod:`trainer.volume_conv`).
-- The variance cost volume: on the CPU the compiled kernel of :mod:`trainer.cpu_kernels` (warp and variance
-  in one pass, forward and backward, no warped volume stored; float round-off apart the same values and
-  gradients). Elsewhere (CUDA, float16, or no compiler) one autograd Function with a fused backward
+Modes: the same arithmetic as the official model in every mode, in other memory layouts and orders of
+summation, so the outputs agree with it to float round-off, and each mode's bits are reproducible. What
+selects a mode, and nothing else does:
+- ``cost_volume`` (the constructor's, an attribute): which code computes the variance cost volume.
+  ``cpu-kernel``: the compiled kernel of :mod:`trainer.cpu_kernels` (warp and variance in one pass, forward
+  and backward, no warped volume stored); ``eager``: one autograd Function with a fused backward
   (:class:`VarianceVolume`), computed in the warped volumes' own (contiguous) layout and converted to
-  depth-last once (:func:`to_depth_last`); the source views are warped by one grid_sample call (its CPU
-  kernel parallelises over batch entries only), from channels_last feature maps
-  (:func:`common.geometry.sampling_layout`: the same bits, faster on the CPU).
-- Inference only (eval mode without autograd): every BatchNorm is folded into its convolution's kernel and
-  bias (:func:`folded_batch_norm`); on the CPU the feature pyramid runs channels_last; float round-off
-  apart, the same values.
+  depth-last once (:func:`to_depth_last`), the source views warped by one grid_sample call from
+  channels_last feature maps (:func:`common.geometry.sampling_layout`), by depth chunks without autograd;
+  ``auto`` (default): the kernel for CPU volumes where it builds (and ``SDA_MVS_CPU_KERNELS`` is not 0),
+  else eager (CUDA, float16).
+- Inference, that is eval mode with autograd off (``torch.no_grad`` or ``torch.inference_mode``): every
+  BatchNorm is folded into its convolution's kernel and bias (:func:`folded_batch_norm`); on the CPU the
+  feature pyramid runs channels_last. Training mode or autograd on: the official layout and BatchNorm.
+- ``torch.inference_mode`` on the CPU (as ``trainer predict`` runs): the 3D U-Nets read volumes in the
+  official order (B, C, D, H, W); otherwise (training, a no-grad pass inside training, other devices)
+  depth-last (B, C, H, W, D). Both stored channels-last, through oneDNN on the CPU
+  (:mod:`trainer.volume_conv`).
 """
 
 from __future__ import annotations
@@ -60,11 +67,13 @@ from common.checkpoints import load_torch_safely
 from common.errors import DataError
 from common.geometry import homography_warp, intrinsic_projection, sampling_layout
 from trainer import cpu_kernels
+from trainer.choices import CostVolume
 from trainer.volume_conv import conv3d_volume, conv_transpose3d_volume, volumes_depth_last
 
 STAGES = ("stage1", "stage2", "stage3")
-NUM_DEPTHS = (48, 32, 8)
-INTERVAL_RATIOS = (4.0, 2.0, 1.0)
+NUM_DEPTHS = (48, 32, 8)  # the official ndepths
+INTERVAL_RATIOS = (4.0, 2.0, 1.0)  # the official depth_interals_ratio
+BASE_CHANNELS = (8, 8, 8)  # the official cr_base_chs
 STAGE_SCALES = (4, 2, 1)  # image size / stage size
 
 
@@ -372,23 +381,25 @@ def variance_volume(
     ref_proj: torch.Tensor,
     src_projs: list[torch.Tensor],
     hypotheses: torch.Tensor,
+    backend: CostVolume = "auto",
 ) -> torch.Tensor:
     """Variance over all views (reference included) of the features warped onto the hypotheses.
 
     ref_feature, src_features[i] (B, C, h, w); ref_proj, src_projs[i] (B, 4, 4) projections at (h, w);
     hypotheses (B, D, h, w). Returns the cost volume, float32 at least, stored channels-last: depth-last
     (B, C, h, w, D) (see :func:`to_depth_last`), or (B, C, D, h, w) in CPU inference (see
-    :func:`volumes_depth_last`); accumulated view by view with a running sum and squared sum. On the CPU the
-    compiled kernel of :mod:`trainer.cpu_kernels` computes it in one pass, differentiably (float round-off
-    apart, the same values); elsewhere (or without the kernel) by :class:`VarianceVolume` with autograd, and
-    without it a chunk of depths at a time (about ``INFERENCE_CHUNK_ELEMENTS`` in a chunk's warped source
-    views), each chunk's variance written into the output, so the working memory beside the output is about
-    two chunks (the same values: every element is computed alone).
+    :func:`volumes_depth_last`); accumulated view by view with a running sum and squared sum. ``backend``
+    (:func:`trainer.cpu_kernels.kernel_applies`) chooses the code: the compiled kernel of
+    :mod:`trainer.cpu_kernels` computes it in one pass, differentiably (float round-off apart, the same
+    values); the eager code by :class:`VarianceVolume` with autograd, and without it a chunk of depths at a
+    time (about ``INFERENCE_CHUNK_ELEMENTS`` in a chunk's warped source views), each chunk's variance written
+    into the output, so the working memory beside the output is about two chunks (the same values: every
+    element is computed alone). ValueError for ``cpu-kernel`` where the kernel cannot run.
     """
     dtype = volume_dtype(ref_feature.dtype)
     projections = torch.stack(src_projs, 1)
     features = torch.stack([f.to(dtype) for f in src_features], 1)  # (B, N, C, h, w)
-    if cpu_kernels.kernel_applies(ref_feature, dtype):
+    if cpu_kernels.kernel_applies(ref_feature, dtype, backend):
         depth_last = volumes_depth_last(ref_feature)
         return cpu_kernels.variance_volume(
             ref_feature.to(dtype), features, projections, ref_proj, hypotheses, depth_last
@@ -493,13 +504,55 @@ def stage_projections(proj: torch.Tensor) -> list[torch.Tensor]:
 
 
 class CascadeMVSNet(nn.Module):
-    """CasMVSNet, three stages of 48 / 32 / 8 hypotheses with interval ratios 4 / 2 / 1 (see module doc)."""
+    """CasMVSNet with its hyper-parameters, the official ones by default (see the module doc).
 
-    def __init__(self) -> None:
+    - ``num_depths``: depth hypotheses per stage (official ``ndepths``), multiples of 8 (the 3D U-Net halves
+      the depth axis three times).
+    - ``interval_ratios``: each stage's hypothesis spacing in base intervals (official
+      ``depth_interals_ratio``), > 0; stage 1's is unused (its hypotheses span the whole range).
+    - ``base_channels``: base channels of each stage's 3D U-Net (official ``cr_base_chs``); other values
+      change parameter shapes, so the official checkpoints and :func:`load_checkpoint` need the default.
+    - ``cost_volume``: the variance cost volume's code, ``auto`` | ``eager`` | ``cpu-kernel``
+      (:mod:`trainer.cpu_kernels`; the same values, float round-off apart); ``cpu-kernel`` raises ValueError
+      in a forward on a device where the kernel cannot run.
+
+    Three stages at 1/4, 1/2 and 1 of the image size; the official model's other options are fixed to the
+    paper's: ``arch_mode="fpn"`` (feature base 8 channels), ``refine=False``, ``share_cr=False``,
+    ``grad_method="detach"``. ValueError for hyper-parameters outside these limits.
+    """
+
+    def __init__(
+        self,
+        num_depths: tuple[int, ...] = NUM_DEPTHS,
+        interval_ratios: tuple[float, ...] = INTERVAL_RATIOS,
+        base_channels: tuple[int, ...] = BASE_CHANNELS,
+        cost_volume: CostVolume = "auto",
+    ) -> None:
         super().__init__()
+        given = {"num_depths": num_depths, "interval_ratios": interval_ratios, "base_channels": base_channels}
+        for name, values in given.items():
+            if len(values) != len(STAGES):
+                raise ValueError(f"{name} needs one value per stage ({len(STAGES)}), got {tuple(values)}")
+        if not all(isinstance(n, int) and n > 0 and n % 8 == 0 for n in num_depths):
+            raise ValueError(f"num_depths must be positive multiples of 8, got {tuple(num_depths)}")
+        if not all(0 < r < float("inf") for r in interval_ratios):
+            raise ValueError(f"interval_ratios must be positive and finite, got {tuple(interval_ratios)}")
+        if not all(isinstance(c, int) and c > 0 for c in base_channels):
+            raise ValueError(f"base_channels must be positive integers, got {tuple(base_channels)}")
+        self.num_depths = tuple(num_depths)
+        self.interval_ratios = tuple(float(r) for r in interval_ratios)
+        self.base_channels = tuple(base_channels)
+        self.cost_volume = cpu_kernels.check_backend(cost_volume)
         self.feature = FeaturePyramid(base=8)
         self.cost_regularization = nn.ModuleList(
-            CostRegularization(channels, base=8) for channels in FeaturePyramid.out_channels
+            CostRegularization(channels, base=base)
+            for channels, base in zip(FeaturePyramid.out_channels, self.base_channels, strict=True)
+        )
+
+    def extra_repr(self) -> str:
+        return (
+            f"num_depths={self.num_depths}, interval_ratios={self.interval_ratios}, "
+            f"base_channels={self.base_channels}, cost_volume={self.cost_volume!r}"
         )
 
     def forward(
@@ -529,18 +582,20 @@ class CascadeMVSNet(nn.Module):
         outputs: dict = {}
         depth = None
         for index, stage in enumerate(STAGES[:num_stages]):
-            scale, num_depth = STAGE_SCALES[index], NUM_DEPTHS[index]
+            scale, num_depth = STAGE_SCALES[index], self.num_depths[index]
             size = (height // scale, width // scale)
             with record_function(f"{stage}.hypotheses"):
                 if depth is None:
                     hypotheses = full_range_hypotheses(depth_values, num_depth, size)
                 else:
-                    stage_interval = INTERVAL_RATIOS[index] * interval
+                    stage_interval = self.interval_ratios[index] * interval
                     hypotheses = local_hypotheses(depth, stage_interval, num_depth, (height, width), size)
             features = [view[index] for view in per_view]
             projections = stage_projections(proj_matrices[stage])
             with record_function(f"{stage}.variance"):
-                volume = variance_volume(features[0], features[1:], projections[0], projections[1:], hypotheses)
+                volume = variance_volume(
+                    features[0], features[1:], projections[0], projections[1:], hypotheses, self.cost_volume
+                )
             with record_function(f"{stage}.regularization"):
                 regularization = self.cost_regularization[index]
                 first_layer = regularization.conv0(volume)
@@ -563,7 +618,7 @@ class CascadeMVSNet(nn.Module):
 
 
 def count_parameters(model: nn.Module) -> int:
-    """Number of learnable parameters (934,304 for :class:`CascadeMVSNet`)."""
+    """Number of learnable parameters (934,304 for :class:`CascadeMVSNet` with its default base channels)."""
     return sum(p.numel() for p in model.parameters())
 
 
@@ -572,8 +627,9 @@ def count_parameters(model: nn.Module) -> int:
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
     """Read a CasMVSNet checkpoint, ``{"model": state_dict, ...}`` (official and ours) or a bare state_dict,
-    ``module.`` prefixes (DDP) removed. Returns the state_dict, checked against :class:`CascadeMVSNet`
-    (keys and shapes) so that ``load_state_dict(..., strict=True)`` succeeds. Raises DataError otherwise."""
+    ``module.`` prefixes (DDP) removed. Returns the state_dict, checked against :class:`CascadeMVSNet` with
+    its default base channels (keys and shapes) so that ``load_state_dict(..., strict=True)`` succeeds.
+    Raises DataError otherwise."""
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "checkpoint file not found")

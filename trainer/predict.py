@@ -10,7 +10,7 @@ Prediction folder (the MVSNet/CasMVSNet inference layout, which :mod:`trainer.fu
     DIR/SCENE/depth_png/{id:08d}.png        depth in TURBO over the scene's hypothesis range; black: no depth
     DIR/SCENE/confidence_png/{id:08d}.png   confidence in VIRIDIS over [0, 1]
     DIR/SCENE/pair.txt                      the dataset's pair.txt, copied
-    DIR/SCENE/predict.json                  the settings; written last, after every view
+    DIR/SCENE/predict.json                  the settings (and the cost-volume code used); written last
 
 A scene is complete, and skipped by a re-run, when predict.json records the same settings (checkpoint
 sha256, views, size, light, AMP) and every file of every view exists; every file is written atomically, so
@@ -18,7 +18,9 @@ a killed run leaves no half-written file. A complete scene with other settings i
 overwrites).
 
 Prediction: batch 1 under ``torch.inference_mode``, ``keep_prob_volumes=False``, nothing kept across views;
-AMP: ``torch.autocast`` in bf16 (CUDA or the CPU) or fp16 (CUDA only). A sample is the reference plus the
+AMP: ``torch.autocast`` in bf16 (CUDA or the CPU) or fp16 (CUDA only); the cost volume by ``cost_volume``
+(:mod:`trainer.cpu_kernels`: the same values to round-off, so it is not one of the settings that make a
+scene complete, as the device is not). A sample is the reference plus the
 first ``V - 1`` sources of its pair.txt entry (fewer are padded by repeating the best one, as CasMVSNet does);
 depth hypotheses are the dataset's (``MVSDataset`` with its layout's interval_scale: 1.06 generic and DTU, 1.0
 BlendedMVS). Scenes with several lights are predicted with one light: ``light``, or the scene's lowest light
@@ -61,6 +63,8 @@ from common.outputs import lock_output_dir
 from common.precision import Amp, amp_dtype, check_amp_device
 from common.profiles import profile_table
 from common.scene_checks import SIZE_MULTIPLE, skip_bad_from_env
+from trainer.choices import CostVolume
+from trainer.cpu_kernels import backend_used
 from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
 from trainer.model import CascadeMVSNet, load_checkpoint
 from trainer.pictures import CONFIDENCE_COLORMAP, DEPTH_COLORMAP, colorize
@@ -204,7 +208,8 @@ def chosen_scenes(available: Sequence[str], wanted: Sequence[str] | None, where:
 @dataclass(frozen=True)
 class PredictSettings:
     """What ``trainer predict`` runs with. size (W, H) None: each scene's own image size. list_name None: every
-    scene. light None: each scene's lowest light. scenes None: all of the list."""
+    scene. light None: each scene's lowest light. scenes None: all of the list. cost_volume: the model's
+    (:class:`trainer.model.CascadeMVSNet`)."""
 
     num_views: int = DEFAULT_VIEWS
     size: tuple[int, int] | None = None
@@ -213,6 +218,7 @@ class PredictSettings:
     amp: Amp = "none"
     device: str = "auto"
     scenes: tuple[str, ...] | None = None
+    cost_volume: CostVolume = "auto"
 
 
 @dataclass(frozen=True)
@@ -237,9 +243,10 @@ def resolve_checkpoint(checkpoint: str | Path) -> Path:
     return newest
 
 
-def load_model(checkpoint: str | Path, device: torch.device) -> CascadeMVSNet:
-    """CascadeMVSNet in eval mode on ``device`` with the checkpoint's weights (ours or official, strict)."""
-    model = CascadeMVSNet()
+def load_model(checkpoint: str | Path, device: torch.device, cost_volume: CostVolume = "auto") -> CascadeMVSNet:
+    """CascadeMVSNet (its cost volume by ``cost_volume``) in eval mode on ``device`` with the checkpoint's
+    weights (ours or official, strict)."""
+    model = CascadeMVSNet(cost_volume=cost_volume)
     model.load_state_dict(load_checkpoint(checkpoint, map_location="cpu"), strict=True)
     return model.to(device).eval()
 
@@ -297,7 +304,8 @@ def predict_dataset(
     checkpoint = resolve_checkpoint(checkpoint)
     device = select_device(settings.device)
     check_amp_device(settings.amp, device)
-    model = load_model(checkpoint, device)
+    cost_volume = backend_used(settings.cost_volume, device)  # ValueError for cpu-kernel where it cannot run
+    model = load_model(checkpoint, device, settings.cost_volume)
     checkpoint_sha = _sha256(Path(checkpoint))
     layout = detect_layout(data)
     interval_scale = LAYOUTS[layout].interval_scale
@@ -331,7 +339,13 @@ def predict_dataset(
                 _predict_view(model, dataset, index, device, settings.amp, out, depth_range)
             with atomic_path(out / scene / "pair.txt") as tmp:
                 shutil.copyfile(dataset_pair_path(data, scene), tmp)
-            payload = {"record": record, "checkpoint": str(checkpoint), "data": str(data), "device": str(device)}
+            payload = {
+                "record": record,
+                "checkpoint": str(checkpoint),
+                "data": str(data),
+                "device": str(device),
+                "cost_volume": {"setting": settings.cost_volume, "used": cost_volume},
+            }
             write_text_atomic(out / scene / SETTINGS_FILE, json.dumps(payload, indent=2) + "\n")
             results.append(SceneResult(scene, views, skipped=False))
     return results

@@ -25,8 +25,9 @@ def volumes_depth_last(tensor: torch.Tensor) -> bool:
     """Whether the cost volumes of a forward on ``tensor``'s device are depth-last (B, C, H, W, D): always,
     except in CPU inference (``torch.inference_mode``, as ``trainer predict`` runs), where they keep the
     official order (B, C, D, H, W) (both stored channels-last); a no-grad pass inside training keeps depth-last
-    and its round-off. Measured on the project's CPU at 1152x864 (inference): stage 3's first convolution
-    0.40 s depth-last against 0.16 s, its last transposed one 0.33 s against 0.07 s."""
+    and its round-off. The mode is ``torch.inference_mode`` itself (not an argument) because every layer of
+    the network must agree on it; in CPU inference oneDNN convolves the official order two to five times
+    faster."""
     return not (torch.is_inference_mode_enabled() and tensor.device.type == "cpu")
 
 
@@ -35,8 +36,8 @@ NATIVE_CONV3D_LIMIT = 20480  # PyTorch's CPU dispatch: batch 1 and N*C*size(2)*s
 
 def takes_native_conv3d(volume: torch.Tensor) -> bool:
     """Whether PyTorch's CPU dispatch would send a 3x3x3 convolution of ``volume`` (B, C, S2, S3, S4) to its
-    slow native kernel instead of oneDNN (forward and backward): CPU, batch 1 and B*C*S2*S3 at most 20480.
-    Measured on this project's CPU at 1x8x32x40x48, forward + backward 205 ms native vs 12 ms through oneDNN."""
+    slow native kernel instead of oneDNN (forward and backward): CPU, batch 1 and B*C*S2*S3 at most 20480
+    (the native kernel is an order of magnitude slower on such volumes)."""
     b, c, s2, s3 = volume.shape[:4]
     return volume.device.type == "cpu" and b == 1 and b * c * s2 * s3 <= NATIVE_CONV3D_LIMIT
 
