@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,7 @@ from common.options import Layout, bounds_of
 from common.outputs import check_output_dir, check_output_file
 from common.profiles import Command, profile_values, shown_value
 from stylegen.decoder import DecoderKind
-from stylegen.fit_ae import AESettings
+from stylegen.fit_ae import AESettings, DecoderInit
 from stylegen.fit_spn import SPNSettings
 from stylegen.render import RenderOptions
 from stylegen.vgg import EncoderChoice
@@ -115,7 +116,15 @@ def fit_ae(
         "PhotoWCT) or wavelet (Haar pooling, the content's high-frequency bands as skips, WCT2) "
         f"({_defaults('fit-ae', 'decoder', AE.decoder)}).",
     ),
-    steps_per_level: int | None = _ae_option("steps_per_level", "Adam steps per level (level 1 is closed form)"),
+    init: DecoderInit | None = typer.Option(
+        None,
+        help="Where the decoders start: universal (the shipped universal decoders of `make decoders`, fine-tuned "
+        "on this dataset's images), scratch (trained from random weights) or auto (universal when shipped for "
+        f"this encoder, kind and levels, else scratch) ({_defaults('fit-ae', 'init', AE.init)}).",
+    ),
+    steps_per_level: int | None = _ae_option(
+        "steps_per_level", "Adam steps per level (level 1 is closed form; fine-tuning steps with --init universal)"
+    ),
     crop: int | None = _ae_option("crop", "Square crop side in px"),
     batch: int | None = _ae_option("batch", "Crops per step"),
     max_images: int | None = _ae_option("max_images", "Training images drawn from the list's, 0 = all"),
@@ -145,7 +154,7 @@ def fit_ae(
         settings = AESettings.from_profile(
             profile, list_name=list_name, levels=None if levels is None else parse_levels(levels),
             steps_per_level=steps_per_level, crop=crop, batch=batch, max_images=max_images, held_out=held_out,
-            lr=lr, seed=seed, decoder=decoder,
+            lr=lr, seed=seed, decoder=decoder, init=init,
         )  # fmt: skip
         result = fit_autoencoder(data, out, settings, encoder, vgg_weights, layout, device, log, force, progress)
     metrics = result.metrics
@@ -354,6 +363,47 @@ def preview(
             device=device,
         )  # fmt: skip
         run_preview(RenderInputs(data, split, ae, spn), options, out, samples, echo=typer.echo)
+
+
+@app.command("fit-universal")
+def fit_universal(
+    out: Path = typer.Option(
+        Path("work/decoders"),
+        help="Work folder: corpus cache, checkpoint, log, trained file (one sub-folder per kind).",
+    ),
+    kind: DecoderKind = typer.Option("upsample", help="Decoder kind: upsample, unpool or wavelet."),
+    levels: str = typer.Option("5,4,3,2,1", help="Levels to train (1..5)."),
+    steps_per_level: int = typer.Option(1200, min=1, help="Adam steps of each level >= 2."),
+    crop: int = typer.Option(128, min=16, help="Square crop side in px."),
+    batch: int = typer.Option(6, min=1, help="Crops per step."),
+    seed: int = typer.Option(0, min=0, help=_FIT_SEED),
+    photos: Path = typer.Option(
+        ..., help="The pinned scikit-image 0.26.0 wheel whose photos join the corpus (`make decoders` fetches it)."
+    ),
+    ship: bool = typer.Option(
+        False, "--ship/--no-ship", help="Copy the result into stylegen/decoders/ and its manifest."
+    ),
+    device: str = device_option(),
+    progress: bool = _FIT_PROGRESS,
+) -> None:
+    """Train the universal STM decoders for the VGG16-HED encoder of `make weights` (`make decoders`).
+
+    The corpus is synthetic renders of every domain plus scikit-image's photos; held-out photos and scenes give
+    the PSNR per level. Resumes after an interrupt to the same result. Hours on a CPU.
+    """
+    from stylegen.options import parse_levels
+    from stylegen.universal import UniversalSettings
+    from stylegen.universal import fit_universal as run
+    from stylegen.universal import ship as ship_file
+    from stylegen.vgg import converted_vgg16_path
+
+    with refuse_bad_input():
+        settings = UniversalSettings(kind=kind, levels=tuple(sorted(parse_levels(levels))), steps_per_level=steps_per_level,
+                                     crop=crop, batch=batch, seed=seed)  # fmt: skip
+        report = run(converted_vgg16_path(), photos, out / "corpus", out / kind, settings, device, progress)
+    typer.echo(json.dumps(report["held_out_psnr_db"]))
+    if ship:
+        typer.echo(f"shipped {ship_file(out / kind / 'decoders.pt', kind, 'vgg16-hed')}")
 
 
 @app.command("convert-weights")

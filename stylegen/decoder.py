@@ -52,6 +52,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal, get_args
 
 import numpy as np
@@ -60,6 +61,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
+from common.checkpoints import save_torch_atomic
 from common.seeding import seeded_generator
 from stylegen.vgg import (
     CHANNELS,
@@ -242,28 +244,57 @@ def batch_stream(images: ImageBatches) -> Iterator[torch.Tensor]:
             raise ValueError("the image iterable yielded no batch")
 
 
-def crop_sampler(
-    images: Sequence[np.ndarray], crop: tuple[int, int], batch: int, seed: int
-) -> Callable[[], torch.Tensor]:
+class CropSampler:
     """Random (batch, 3, h, w) crops, ``crop`` = (h, w), of float RGB images (H, W, 3) in [0, 1] (as
-    ``common.io.read_image`` returns), image and offset drawn from a numpy Generator seeded by ``seed``."""
-    if not images:
-        raise ValueError("crop_sampler needs at least one image")
-    h, w = crop
-    small = [i for i, im in enumerate(images) if im.shape[0] < h or im.shape[1] < w]
-    if small:
-        raise ValueError(f"image {small[0]} of shape {images[small[0]].shape[:2]} is smaller than the crop {crop}")
-    rng = np.random.default_rng(seed)
+    ``common.io.read_image`` returns), image and offset drawn from a numpy Generator seeded by ``seed``.
 
-    def sample() -> torch.Tensor:
-        out = np.empty((batch, h, w, 3), dtype=np.float32)
-        for b in range(batch):
-            im = images[int(rng.integers(len(images)))]
-            y, x = int(rng.integers(im.shape[0] - h + 1)), int(rng.integers(im.shape[1] - w + 1))
+    ``groups``: index lists partitioning ``images`` (e.g. photos and synthetic renders); each crop then draws
+    its group uniformly first, so that a small group weighs as much as a large one. Without groups every
+    image is equally likely. Calling it returns the next batch; :meth:`state` / :meth:`restore` save and set
+    the generator's position, so that a resumed training draws the crops an uninterrupted one would."""
+
+    def __init__(
+        self,
+        images: Sequence[np.ndarray],
+        crop: tuple[int, int],
+        batch: int,
+        seed: int,
+        groups: Sequence[Sequence[int]] | None = None,
+    ) -> None:
+        if not images:
+            raise ValueError("CropSampler needs at least one image")
+        h, w = crop
+        small = [i for i, im in enumerate(images) if im.shape[0] < h or im.shape[1] < w]
+        if small:
+            raise ValueError(f"image {small[0]} of shape {images[small[0]].shape[:2]} is smaller than the crop {crop}")
+        if groups is not None and (not groups or any(not g for g in groups)):
+            raise ValueError("CropSampler groups must be non-empty lists of image indices")
+        self.images, self.crop, self.batch = images, (h, w), batch
+        self.groups = None if groups is None else [list(g) for g in groups]
+        self.rng = np.random.default_rng(seed)
+
+    def _pick(self) -> np.ndarray:
+        if self.groups is None:
+            return self.images[int(self.rng.integers(len(self.images)))]
+        group = self.groups[int(self.rng.integers(len(self.groups)))]
+        return self.images[group[int(self.rng.integers(len(group)))]]
+
+    def __call__(self) -> torch.Tensor:
+        h, w = self.crop
+        out = np.empty((self.batch, h, w, 3), dtype=np.float32)
+        for b in range(self.batch):
+            im = self._pick()
+            y, x = int(self.rng.integers(im.shape[0] - h + 1)), int(self.rng.integers(im.shape[1] - w + 1))
             out[b] = im[y : y + h, x : x + w, :3]
         return torch.from_numpy(out).permute(0, 3, 1, 2)
 
-    return sample
+    def state(self) -> dict[str, Any]:
+        """The generator's position (plain values)."""
+        return self.rng.bit_generator.state
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Continue from a position :meth:`state` returned."""
+        self.rng.bit_generator.state = dict(state)
 
 
 # ------------------------------------------------------------------------------------------ training
@@ -312,6 +343,74 @@ def _stage_loss(encoder: Encoder, decoder: Decoder, image: torch.Tensor) -> torc
     return _relative_mse(out, taps[k - 1])
 
 
+Evaluate = Callable[[int, "Decoder"], dict[str, float]]
+# The operations of one level, in order (positions in a training checkpoint): the closed-form start (a level
+# without one below), the stage phase, the joint phase, the final closed-form output conv.
+OP_LSQ_INIT, OP_STAGE, OP_JOINT, OP_LSQ = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class TrainingCheckpoint:
+    """Where :func:`train_decoders` keeps its progress so that an interrupted training resumes to the bits of an
+    uninterrupted one: ``path`` (a torch file, written atomically) after every closed-form fit, at the end of
+    every phase and every ``every`` optimiser steps. It holds the position (level, operation, steps done), the
+    decoders so far, the optimiser and schedule of the running phase and the crop sampler's position (the
+    sampler must be a :class:`CropSampler`). ``identity``: plain values naming what the training depends on;
+    resuming from a file made for another identity is a ValueError naming the file."""
+
+    path: Path
+    identity: Mapping[str, Any]
+    every: int = 100
+
+
+class _Progress:
+    """The saved position of a checkpointed training (none: a fresh start) and the saving of new ones."""
+
+    def __init__(self, checkpoint: TrainingCheckpoint | None, sampler: CropSampler | None) -> None:
+        self.checkpoint, self.sampler, self.saved = checkpoint, sampler, None
+        if checkpoint is None:
+            return
+        if sampler is None:
+            raise ValueError("a checkpointed decoder training needs its images as a CropSampler")
+        if checkpoint.path.exists():
+            saved = torch.load(checkpoint.path, map_location="cpu", weights_only=True)
+            if saved.get("identity") != dict(checkpoint.identity):
+                raise ValueError(
+                    f"{checkpoint.path}: a checkpoint of another decoder training; delete it to start over"
+                )
+            self.saved = saved
+            sampler.restore(saved["sampler"])
+
+    @property
+    def position(self) -> tuple[int, int, int]:
+        return (-1, -1, 0) if self.saved is None else tuple(self.saved["position"])  # type: ignore[return-value]
+
+    def steps_done(self, level: int, op: int) -> int:
+        """Steps of operation ``op`` of ``level`` the saved run completed (a large number when it is past it)."""
+        saved_level, saved_op, steps = self.position
+        if (level, op) < (saved_level, saved_op):
+            return 1 << 62
+        return steps if (level, op) == (saved_level, saved_op) else 0
+
+    def saved_state(self, key: str, level: int, op: int) -> Any:
+        """The saved optimiser or schedule state when the saved run stopped inside ``op`` of ``level``."""
+        return self.saved[key] if self.saved is not None and self.position[:2] == (level, op) else None
+
+    def save(self, level: int, op: int, steps: int, decoders: Mapping[int, Decoder],
+             optimiser: torch.optim.Optimizer | None = None, scheduler: Any = None) -> None:  # fmt: skip
+        if self.checkpoint is None or self.sampler is None:
+            return
+        self.saved = {
+            "identity": dict(self.checkpoint.identity),
+            "position": [level, op, steps],
+            "decoders": {k: {n: t.detach().cpu().clone() for n, t in d.state_dict().items()} for k, d in decoders.items()},
+            "optimiser": None if optimiser is None else optimiser.state_dict(),
+            "scheduler": None if scheduler is None else scheduler.state_dict(),
+            "sampler": self.sampler.state(),
+        }  # fmt: skip
+        save_torch_atomic(self.saved, self.checkpoint.path)
+
+
 @dataclass(frozen=True)
 class _Settings:
     lr: float
@@ -319,31 +418,65 @@ class _Settings:
     log: Log | None
     progress: bool
     feature_weight: float
+    evaluate: Evaluate | None
+    evaluate_every: int
+
+
+@dataclass(frozen=True)
+class _Phase:
+    name: str
+    op: int
+    params: list[nn.Parameter]
+    loss_fn: Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, float]]]
+    steps: int
+    lr: float
 
 
 def _run_phase(
-    name: str,
-    level: int,
-    params: list[nn.Parameter],
-    loss_fn: Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, float]]],
+    decoder: Decoder,
+    phase: _Phase,
     stream: Iterator[torch.Tensor],
-    steps: int,
-    lr: float,
     cfg: _Settings,
+    progress: _Progress,
+    decoders: Mapping[int, Decoder],
 ) -> None:
-    """``steps`` Adam steps on ``params`` from ``lr`` (warm-up + cosine schedule, grad norm clipped at 1)."""
-    optimiser = torch.optim.Adam(params, lr=lr)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, _schedule(steps))
-    for step in tqdm(range(steps), desc=f"level {level} {name}", disable=not cfg.progress, leave=False):
-        loss, parts = loss_fn(next(stream).to(cfg.device))
+    """``phase.steps`` Adam steps on its params from its lr (warm-up + cosine schedule, grad norm clipped at 1),
+    from where a saved run stopped; checkpointed and evaluated as ``cfg`` and ``progress`` say."""
+    level = decoder.level
+    start = min(progress.steps_done(level, phase.op), phase.steps)
+    if start == phase.steps:
+        return
+    optimiser = torch.optim.Adam(phase.params, lr=phase.lr)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, _schedule(phase.steps))
+    if (state := progress.saved_state("optimiser", level, phase.op)) is not None:
+        optimiser.load_state_dict(state)
+        scheduler.load_state_dict(progress.saved_state("scheduler", level, phase.op))
+    every = progress.checkpoint.every if progress.checkpoint is not None else 0
+    bar = tqdm(range(start, phase.steps), desc=f"level {level} {phase.name}", disable=not cfg.progress, leave=False)
+    for step in bar:
+        loss, parts = phase.loss_fn(next(stream).to(cfg.device))
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        torch.nn.utils.clip_grad_norm_(phase.params, 1.0)
         optimiser.step()
         if cfg.log is not None:
-            cfg.log({"level": level, "phase": name, "step": step, "steps": steps, "loss": loss.item(),
+            cfg.log({"level": level, "phase": phase.name, "step": step, "steps": phase.steps, "loss": loss.item(),
                      "lr": scheduler.get_last_lr()[0], **parts})  # fmt: skip
         scheduler.step()
+        done = step + 1
+        if cfg.evaluate is not None and cfg.evaluate_every and (done % cfg.evaluate_every == 0 or done == phase.steps):
+            _evaluate(decoder, cfg, phase.name, done)
+        if every and (done % every == 0 or done == phase.steps):
+            progress.save(level, phase.op, done, decoders, optimiser, scheduler)
+
+
+def _evaluate(decoder: Decoder, cfg: _Settings, phase: str, step: int) -> None:
+    """Log ``cfg.evaluate``'s figures for ``decoder`` (left in train mode)."""
+    decoder.eval()
+    figures = cfg.evaluate(decoder.level, decoder) if cfg.evaluate is not None else {}
+    decoder.train()
+    if cfg.log is not None:
+        cfg.log({"level": decoder.level, "phase": phase, "step": step, "event": "eval", **figures})
 
 
 @torch.no_grad()
@@ -393,25 +526,43 @@ def train_decoders(
     progress: bool = False,
     feature_weight: float = FEATURE_WEIGHT,
     kind: DecoderKind = "upsample",
+    init: Mapping[int, Decoder] | None = None,
+    checkpoint: TrainingCheckpoint | None = None,
+    evaluate: Evaluate | None = None,
+    evaluate_every: int = 0,
 ) -> dict[int, Decoder]:
     """Train one decoder per level in ``levels`` (level 0, RGB, needs none and is skipped), lowest first
     so each warm-starts from the one below (see the module docstring for the schedule).
 
     ``images``: batches (B, 3, h, w) float RGB in [0, 1], a callable or an iterable (e.g.
-    :func:`crop_sampler`); ``steps_per_level``: optimiser steps for each level >= 2 (level 1 is closed
+    :class:`CropSampler`); ``steps_per_level``: optimiser steps for each level >= 2 (level 1 is closed
     form); ``log`` receives one dict per step (level, phase, step, steps, loss, lr, ...) and one per
-    closed-form fit (phase "lsq"; "lsq-init" before a level trained without the one below; mse); ``kind``: the decoders' (module docstring; ``encoder`` must pool
-    as it needs, :func:`check_pairing`). Returns {level: decoder} in eval mode on ``device``.
+    closed-form fit (phase "lsq"; "lsq-init" before a level trained without the one below; mse); ``kind``:
+    the decoders' (module docstring; ``encoder`` must pool as it needs, :func:`check_pairing`).
+    ``init``: trained decoders (e.g. the shipped universal ones) to fine-tune instead: a level found there
+    starts from its weights and all its steps are joint, at ``JOINT_LR_FACTOR`` times ``lr``.
+    ``checkpoint``: save progress there and resume from it (:class:`TrainingCheckpoint`). ``evaluate``:
+    called as (level, decoder in eval mode) every ``evaluate_every`` steps of a phase and at its end; its
+    figures are logged with ``"event": "eval"``. Returns {level: decoder} in eval mode on ``device``.
     """
     check_pairing(encoder, kind)
-    cfg = _Settings(lr, torch.device(device), log, progress, feature_weight)
+    cfg = _Settings(lr, torch.device(device), log, progress, feature_weight, evaluate, evaluate_every)
     encoder = encoder.to(cfg.device)
+    saved = _Progress(checkpoint, images if isinstance(images, CropSampler) else None)
     stream = batch_stream(images)
     decoders: dict[int, Decoder] = {}
     for level in sorted(set(levels) - {RGB_LEVEL}):
         steps = steps_per_level[level] if isinstance(steps_per_level, Mapping) else steps_per_level
         decoder = new_decoder(level, seed, encoder.family, kind).to(cfg.device)
-        decoders[level] = _train_level(encoder, decoder, decoders.get(level - 1), stream, steps, cfg)
+        start = (init or {}).get(level)
+        if saved.saved is not None and level in saved.saved["decoders"]:
+            decoder.load_state_dict(saved.saved["decoders"][level])
+            start = None
+        elif start is not None:
+            decoder.load_state_dict(start.state_dict())
+        decoders[level] = decoder
+        _train_level(encoder, decoder, decoders.get(level - 1), level in (init or {}), stream, steps, cfg, saved,
+                     decoders)  # fmt: skip
     return decoders
 
 
@@ -419,32 +570,46 @@ def _train_level(
     encoder: Encoder,
     decoder: Decoder,
     below: Decoder | None,
+    fine_tune: bool,
     stream: Iterator[torch.Tensor],
     steps: int,
     cfg: _Settings,
+    progress: _Progress,
+    decoders: Mapping[int, Decoder],
 ) -> Decoder:
-    """One level's schedule (module docstring): warm start, stage phase, joint phase, output-conv fit."""
+    """One level's schedule (module docstring): warm start (or fine-tuning a trained decoder), stage phase,
+    joint phase, output-conv fit, each skipped or resumed as far as a saved run got."""
     level = decoder.level
     decoder.train()
+    resumed = progress.steps_done(level, OP_LSQ_INIT) > 0 or progress.steps_done(level, OP_STAGE) > 0
     if level > 1:
         stage_steps, joint_lr = 0, cfg.lr
-        if below is not None:
-            decoder.load_state_dict(below.state_dict(), strict=False)
+        if fine_tune:
+            joint_lr = cfg.lr * JOINT_LR_FACTOR
+        elif below is not None:
+            if not resumed:
+                decoder.load_state_dict(below.state_dict(), strict=False)
             stage_steps, joint_lr = int(round(steps * STAGE_FRACTION)), cfg.lr * JOINT_LR_FACTOR
-            stage = list(decoder.stages[str(level)].parameters())
-            _run_phase("stage", level, stage, lambda im: (_stage_loss(encoder, decoder, im), {}), stream,
-                       stage_steps, cfg.lr, cfg)  # fmt: skip
-        else:
+            stage = _Phase("stage", OP_STAGE, list(decoder.stages[str(level)].parameters()),
+                           lambda im: (_stage_loss(encoder, decoder, im), {}), stage_steps, cfg.lr)  # fmt: skip
+            _run_phase(decoder, stage, stream, cfg, progress, decoders)
+        elif progress.steps_done(level, OP_LSQ_INIT) == 0:
             _fit_and_log_output_conv(encoder, decoder, stream, cfg, "lsq-init")
+            progress.save(level, OP_LSQ_INIT, 1, decoders)
             decoder.train()
 
         def joint(im: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
             total, pixel, feature = reconstruction_loss(encoder, decoder, im, cfg.feature_weight)
             return total, {"pixel": pixel.item(), "feature": feature.item()}
 
-        _run_phase("joint", level, list(decoder.parameters()), joint, stream, steps - stage_steps, joint_lr, cfg)
-    _fit_and_log_output_conv(encoder, decoder, stream, cfg, "lsq")
-    return decoder.requires_grad_(False)
+        phase = _Phase("joint", OP_JOINT, list(decoder.parameters()), joint, steps - stage_steps, joint_lr)
+        _run_phase(decoder, phase, stream, cfg, progress, decoders)
+    if progress.steps_done(level, OP_LSQ) == 0:
+        _fit_and_log_output_conv(encoder, decoder, stream, cfg, "lsq")
+        progress.save(level, OP_LSQ, 1, decoders)
+        if cfg.evaluate is not None:
+            _evaluate(decoder, cfg, "lsq", steps)
+    return decoder.eval().requires_grad_(False)
 
 
 def _fit_and_log_output_conv(

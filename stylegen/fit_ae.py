@@ -15,7 +15,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 from tqdm import tqdm
@@ -28,7 +28,7 @@ from common.options import bounded, check_bounds, require_positive, select_devic
 from common.outputs import lock_output_file
 from common.seeding import derive_seed, seeded_rng
 from stylegen.autoencoder import load_autoencoder, save_autoencoder
-from stylegen.decoder import ENCODER_POOLING, DecoderKind, check_decoder_kind, crop_sampler, reconstruction_psnr
+from stylegen.decoder import ENCODER_POOLING, CropSampler, DecoderKind, check_decoder_kind, reconstruction_psnr
 from stylegen.decoder import train_decoders as run_decoder_training
 from stylegen.options import (
     PURPOSE_CROPS,
@@ -43,9 +43,12 @@ from stylegen.options import (
     scene_views,
     settings_from_profile,
 )
+from stylegen.universal import SHIPPED_DIR, UniversalStart, universal_start
 from stylegen.vgg import EncoderChoice, choose_encoder
 
 AE_EVAL_BATCHES = 4  # batches of held-out crops for the AE's PSNR
+DecoderInit = Literal["auto", "universal", "scratch"]
+DECODER_INITS: tuple[DecoderInit, ...] = get_args(DecoderInit)
 
 
 @dataclass(frozen=True)
@@ -57,7 +60,10 @@ class AESettings:
     pool (0: all); held_out: images kept out of training for the PSNR; decoder: the decoders' kind,
     "upsample" (nearest), "unpool" (the encoder's max-pooling indices, PhotoWCT) or "wavelet" (Haar
     pooling, the content's high-frequency bands as skips, WCT2) (:mod:`stylegen.decoder`), recorded in
-    AE.pt and used by every consumer. The defaults are the paper-scale ones
+    AE.pt and used by every consumer; init: where the decoders start, "universal" (the shipped universal
+    decoders, :mod:`stylegen.universal`, fine-tuned on the dataset's images: every step joint), "scratch"
+    (trained from He-normal weights, level by level) or "auto" (universal when they are shipped for this
+    encoder, kind and levels, else scratch). The defaults are the paper-scale ones
     (for a GPU); the profiles' [fit-ae] tables (:mod:`common.profiles`) size them per dataset."""
 
     list_name: str = "train"
@@ -70,6 +76,7 @@ class AESettings:
     max_images: int = bounded(1024, min=0)
     held_out: int = bounded(8, min=1)
     decoder: DecoderKind = "upsample"
+    init: DecoderInit = "auto"
 
     @classmethod
     def from_profile(cls, profile: str | None, **given: Any) -> AESettings:
@@ -80,10 +87,16 @@ class AESettings:
         check_bounds(self)
         require_positive(lr=self.lr)
         check_decoder_kind(self.decoder)
+        if self.init not in DECODER_INITS:
+            raise ValueError(f"init must be one of {DECODER_INITS}, not {self.init!r}")
 
 
-def _identity_ae(settings: AESettings, fingerprint: str, encoder: Mapping[str, Any]) -> dict[str, Any]:
-    return {"settings": asdict(settings), "dataset_fingerprint": fingerprint, "encoder": dict(encoder)}
+def _identity_ae(
+    settings: AESettings, fingerprint: str, encoder: Mapping[str, Any], start: UniversalStart | None
+) -> dict[str, Any]:
+    start_record = {"init": "scratch"} if start is None else {"init": "universal", "file_sha256": start.sha256}
+    return {"settings": asdict(settings), "dataset_fingerprint": fingerprint, "encoder": dict(encoder),
+            "start": start_record}  # fmt: skip
 
 
 def _reusable_ae(out: Path, identity: Mapping[str, Any], vgg_weights: Path | None) -> dict[str, Any] | None:
@@ -138,6 +151,7 @@ def fit_autoencoder(
     log: Path | None = None,
     force: bool = False,
     progress: bool = True,
+    universal_folder: Path = SHIPPED_DIR,
 ) -> FitOutcome:
     """Train the decoders of ``settings.levels`` on the images of every root of ``data`` (one or several; their
     scene names may repeat, e.g. a source and a target domain generated alike) and write AE.pt (module
@@ -145,7 +159,8 @@ def fit_autoencoder(
 
     The encoder: :func:`stylegen.vgg.choose_encoder` of ``encoder_choice`` and ``vgg_weights`` (auto: the file,
     else the torch hub cache's VGG19, else the converted VGG16-HED, else a DataError naming ``make weights``;
-    random only when asked for). Skipped when ``out`` is complete for the same settings,
+    random only when asked for). The decoders start as ``settings.init`` says, from the universal decoders
+    shipped in ``universal_folder`` (:func:`stylegen.universal.universal_start`). Skipped when ``out`` is complete for the same settings,
     dataset and encoder, unless ``force``. DataError / ValueError for bad input before training starts;
     OutputError when another process is writing ``out`` (:func:`common.outputs.lock_output_file`).
     """
@@ -154,7 +169,8 @@ def fit_autoencoder(
     vgg_path = None if vgg_weights is None else Path(vgg_weights).resolve()
     encoder, info = choose_encoder(encoder_choice, vgg_path, settings.seed)
     encoder.pooling = ENCODER_POOLING[settings.decoder]
-    identity = _identity_ae(settings, roots_fingerprint(datasets), info.to_dict())
+    universal = universal_start(encoder, settings.decoder, settings.levels, settings.init, universal_folder)
+    identity = _identity_ae(settings, roots_fingerprint(datasets), info.to_dict(), universal)
     if not force and (metrics := _reusable_ae(out, identity, vgg_path)) is not None:
         return FitOutcome(out, True, metrics)
     train, held = _ae_images(datasets, settings, progress)
@@ -166,7 +182,7 @@ def fit_autoencoder(
         write({"event": "config", **config})
         decoders = run_decoder_training(
             encoder,
-            crop_sampler(
+            CropSampler(
                 train, (settings.crop, settings.crop), settings.batch, derive_seed(settings.seed, PURPOSE_CROPS)
             ),
             settings.levels,
@@ -177,8 +193,9 @@ def fit_autoencoder(
             log=lambda record: write({"event": "step", **record}),
             progress=progress,
             kind=settings.decoder,
+            init=None if universal is None else universal.decoders,
         )
-        sampler = crop_sampler(
+        sampler = CropSampler(
             held, (settings.crop, settings.crop), settings.batch, derive_seed(settings.seed, PURPOSE_EVAL)
         )
         psnr = reconstruction_psnr(encoder, decoders, [sampler() for _ in range(AE_EVAL_BATCHES)], torch_device)
@@ -188,6 +205,7 @@ def fit_autoencoder(
             "held_out_images": len(held),
             "encoder_source": info.source,
             "decoder_kind": settings.decoder,
+            "init": identity["start"]["init"],
             "seconds": round(time.perf_counter() - start, 1),
         }
         write({"event": "metrics", **metrics})

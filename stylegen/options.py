@@ -183,12 +183,12 @@ LogWriter = Callable[[Mapping[str, Any]], None]
 
 
 @contextlib.contextmanager
-def jsonl_log(path: Path) -> Iterator[LogWriter]:
-    """A fresh JSON-lines log at ``path``; yields ``write(record)`` (one line, flushed). A failed write (a
-    full disk) is an OutputError naming the log."""
+def jsonl_log(path: Path, append: bool = False) -> Iterator[LogWriter]:
+    """A fresh JSON-lines log at ``path`` (``append``: continued, for a resumed run); yields ``write(record)``
+    (one line, flushed). A failed write (a full disk) is an OutputError naming the log."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        f = open(path, "w")  # noqa: SIM115 (closed below, whatever the block raises)
+        f = open(path, "a" if append else "w")  # noqa: SIM115 (closed below, whatever the block raises)
     except OSError as e:
         raise OutputError.from_os_error(path, e) from None
 

@@ -17,7 +17,7 @@ from common.shards import Manifest, ShardWriter, StyleSample, sha256_file, shard
 from common.splits import Split, make_split, split_fingerprint, write_split
 from common.threads import intra_op_threads
 from stylegen.autoencoder import save_autoencoder
-from stylegen.decoder import crop_sampler, train_decoders
+from stylegen.decoder import CropSampler, train_decoders
 from stylegen.spn import SPN, save_spn
 from stylegen.vgg import choose_encoder
 
@@ -52,7 +52,7 @@ def write_render_models(dataset: MVSDataset, folder: Path) -> tuple[Path, Path]:
     encoder, info = choose_encoder("random", None, seed=0)
     images = [read_image(dataset.image_path(s, r, light)) for s, r, _, light in dataset.keys[:6]]
     with intra_op_threads(1):
-        decoders = train_decoders(encoder, crop_sampler(images, (32, 32), 4, seed=0), [1, 2], 2)
+        decoders = train_decoders(encoder, CropSampler(images, (32, 32), 4, seed=0), [1, 2], 2)
     ae_id = save_autoencoder(folder / "AE.pt", info, decoders, {}, {})
     spn = SPN()
     with torch.no_grad():

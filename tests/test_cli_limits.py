@@ -45,6 +45,10 @@ BOUNDS = (
     Bound("stylegen", "fit-ae", "--max-images", ("0",), ("-1",)),  # 0: all images
     Bound("stylegen", "fit-ae", "--held-out", ("1",), ("0",)),  # the per-level PSNR needs a held-out image
     Bound("stylegen", "fit-ae", "--seed", ("0",), ("-1",)),
+    Bound("stylegen", "fit-universal", "--steps-per-level", ("1",), ("0",)),
+    Bound("stylegen", "fit-universal", "--crop", ("16",), ("15",)),  # as fit-ae's
+    Bound("stylegen", "fit-universal", "--batch", ("1",), ("0",)),
+    Bound("stylegen", "fit-universal", "--seed", ("0",), ("-1",)),
     Bound("stylegen", "sparse", "--light", ("0",), ("-1",)),
     Bound("stylegen", "sparse", "--max-image-size", ("-1", "32"), ("-2",)),  # -1: full size
     Bound("stylegen", "fit-spn", "--steps", ("1",), ("0",)),

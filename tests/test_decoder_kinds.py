@@ -13,10 +13,10 @@ from common.errors import DataError
 from common.io import read_image
 from stylegen.autoencoder import load_autoencoder, save_autoencoder
 from stylegen.decoder import (
+    CropSampler,
     Decoder,
     check_pairing,
     content_skips,
-    crop_sampler,
     max_unpool,
     new_decoder,
     reconstruction_psnr,
@@ -128,7 +128,7 @@ def test_unpool_training_is_deterministic_and_the_stm_uses_the_contents_indices(
     images = [np.clip(np.kron(rng.random((4, 5, 3)), np.ones((8, 8, 1))), 0, 1).astype(np.float32) for _ in range(4)]
 
     def run() -> dict[int, Decoder]:
-        return train_decoders(encoder, crop_sampler(images, (32, 32), 4, seed=2), [1, 2, 3], 4, seed=3, kind="unpool")
+        return train_decoders(encoder, CropSampler(images, (32, 32), 4, seed=2), [1, 2, 3], 4, seed=3, kind="unpool")
 
     decoders, again = run(), run()
     assert {d.kind for d in decoders.values()} == {"unpool"}
@@ -229,12 +229,12 @@ def test_haar_pooling_matches_a_per_window_loop_and_inverts_exactly(encoder: Enc
 def test_wavelet_decoders_pair_with_haar_encoders_only(tmp_path: Path, encoder: Encoder) -> None:
     images = [np.random.default_rng(3).random((32, 32, 3), dtype=np.float32)]
     with pytest.raises(ValueError, match="wavelet decoders need an encoder with haar pooling"):
-        train_decoders(encoder, crop_sampler(images, (32, 32), 1, seed=0), [1, 2], 2, kind="wavelet")
+        train_decoders(encoder, CropSampler(images, (32, 32), 1, seed=0), [1, 2], 2, kind="wavelet")
     haar = Encoder("vgg16", pooling="haar")
     haar.load_state_dict(encoder.state_dict())
     with pytest.raises(ValueError, match="unpool decoders need an encoder with max pooling"):
         check_pairing(haar, "unpool")
-    decoders = train_decoders(haar, crop_sampler(images, (32, 32), 1, seed=0), [1, 2], 2, kind="wavelet")
+    decoders = train_decoders(haar, CropSampler(images, (32, 32), 1, seed=0), [1, 2], 2, kind="wavelet")
     path = tmp_path / "AE.pt"
     save_autoencoder(path, EncoderInfo.of(haar, "random", None, 0), decoders, {}, {})
     ae = load_autoencoder(path)
@@ -254,12 +254,12 @@ def test_a_level_trained_without_the_one_below_starts_from_the_closed_form_outpu
     hed, _ = choose_encoder("vgg16", None, 0)
     images = [read_image(p) for p in sorted(synth_root.glob("scene000/images/*.png"))]
     records: list[dict] = []
-    train_decoders(hed, crop_sampler(images, (32, 32), 2, seed=0), [2], 2, log=records.append)
+    train_decoders(hed, CropSampler(images, (32, 32), 2, seed=0), [2], 2, log=records.append)
     phases = [r["phase"] for r in records]
     assert phases == ["lsq-init", "joint", "joint", "lsq"]
     assert records[1]["pixel"] < min(0.1, 2 * records[0]["mse"] + 0.01)
     fresh = new_decoder(2, 0, hed.family)
-    batch = crop_sampler(images, (32, 32), 2, seed=0)()
+    batch = CropSampler(images, (32, 32), 2, seed=0)()
     with torch.no_grad():
         taps = hed.taps(batch, {2: fresh})
         assert (fresh(taps[2], (32, 32)) - batch).square().mean() > 100  # what the fit saves it from

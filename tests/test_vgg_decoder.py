@@ -15,9 +15,9 @@ import torch.nn.functional as F
 from common.errors import DataError
 from stylegen.autoencoder import load_autoencoder, save_autoencoder
 from stylegen.decoder import (
+    CropSampler,
     Decoder,
     batch_stream,
-    crop_sampler,
     fit_output_conv,
     new_decoder,
     reconstruction_loss,
@@ -187,7 +187,7 @@ def test_output_conv_least_squares_matches_numpy_lstsq(encoder: Encoder, images:
 
 
 def test_crop_sampler_and_batch_stream(images: list[np.ndarray]) -> None:
-    first, second = crop_sampler(images, (16, 24), 3, seed=1), crop_sampler(images, (16, 24), 3, seed=1)
+    first, second = CropSampler(images, (16, 24), 3, seed=1), CropSampler(images, (16, 24), 3, seed=1)
     a, b = first(), second()
     assert a.shape == (3, 3, 16, 24) and a.dtype == torch.float32
     torch.testing.assert_close(a, b)
@@ -197,7 +197,7 @@ def test_crop_sampler_and_batch_stream(images: list[np.ndarray]) -> None:
     for crop in a:
         assert bool((windows == crop[None, :, None, None]).flatten(4).all(-1).all(1).any())
     with pytest.raises(ValueError, match="smaller than the crop"):
-        crop_sampler(images, (64, 64), 1, 0)
+        CropSampler(images, (64, 64), 1, 0)
     stream = batch_stream([torch.zeros(1), torch.ones(1)])
     assert [float(next(stream)) for _ in range(5)] == [0, 1, 0, 1, 0]
     with pytest.raises(ValueError, match="yielded no batch"):
@@ -208,7 +208,7 @@ def test_short_training_lowers_the_loss_and_is_deterministic(encoder: Encoder, i
     logs: list[dict] = []
 
     def run(log: list[dict] | None) -> dict[int, Decoder]:
-        return train_decoders(encoder, crop_sampler(images, (32, 32), 4, seed=3), [0, 1, 2], 6, lr=1e-3,
+        return train_decoders(encoder, CropSampler(images, (32, 32), 4, seed=3), [0, 1, 2], 6, lr=1e-3,
                               seed=4, log=None if log is None else log.append)  # fmt: skip
 
     decoders = run(logs)
@@ -365,3 +365,60 @@ def test_explicit_encoder_choices(tmp_path: Path, hub_dir: Path, monkeypatch: py
         choose_encoder("random", tmp_path / "weights" / "vgg16-hed.pth", 0)
     with pytest.raises(ValueError, match="encoder must be"):
         choose_encoder("resnet", None, 0)  # type: ignore[arg-type]
+
+
+def test_crop_sampler_groups_weigh_alike_and_its_state_resumes_the_draws(images: list[np.ndarray]) -> None:
+    # one image against many: with groups, half the crops come from the single image
+    many = [np.full((20, 20, 3), 0.5, np.float32) for _ in range(9)] + [np.ones((20, 20, 3), np.float32)]
+    grouped = CropSampler(many, (8, 8), 200, seed=0, groups=[[9], list(range(9))])
+    plain = CropSampler(many, (8, 8), 200, seed=0)
+    share = lambda batch: float((batch[:, 0, 0, 0] == 1).float().mean())  # noqa: E731
+    assert 0.4 < share(grouped()) < 0.6 and share(plain()) < 0.2
+    sampler = CropSampler(images, (16, 16), 2, seed=5)
+    sampler()
+    saved = sampler.state()
+    expected = [sampler() for _ in range(3)]
+    again = CropSampler(images, (16, 16), 2, seed=99)
+    again.restore(saved)
+    for batch in expected:
+        torch.testing.assert_close(again(), batch, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="groups must be non-empty"):
+        CropSampler(images, (16, 16), 2, seed=0, groups=[[0], []])
+
+
+def test_an_interrupted_checkpointed_training_resumes_to_the_same_bits(
+    encoder: Encoder, images: list[np.ndarray], tmp_path: Path
+) -> None:
+    """Stopped inside a stage phase, inside a joint phase and between levels, then resumed: the decoders equal
+    an uninterrupted run's bit for bit, and the resumed runs log no step the saved position covered."""
+    from stylegen.decoder import TrainingCheckpoint
+
+    def run(checkpoint: TrainingCheckpoint | None, stop_after: int | None, log: list[dict]) -> dict[int, Decoder]:
+        def write(record: dict) -> None:
+            log.append(record)
+            if stop_after is not None and sum("loss" in r for r in log) == stop_after:
+                raise KeyboardInterrupt
+
+        sampler = CropSampler(images, (32, 32), 2, seed=5, groups=[[0], list(range(1, len(images)))])
+        return train_decoders(encoder, sampler, [1, 2, 3], 8, seed=1, log=write, checkpoint=checkpoint,
+                              evaluate=lambda level, d: {"level_seen": float(level)}, evaluate_every=2)  # fmt: skip
+
+    reference = run(None, None, [])
+    checkpoint = TrainingCheckpoint(tmp_path / "progress.pt", {"test": 1}, every=3)
+    positions, logs = [], []
+    for _ in range(3):  # 4 steps a run: inside level 2's stage (6 steps), its joint phase (2), level 3's stage
+        logs.append([])
+        with pytest.raises(KeyboardInterrupt):
+            run(checkpoint, 4, logs[-1])
+        positions.append(torch.load(checkpoint.path, weights_only=True)["position"])
+    assert positions == [[2, 1, 3], [2, 1, 6], [2, 3, 1]]  # (level, operation, steps done): every 3 steps
+    logs.append([])
+    resumed = run(checkpoint, None, logs[-1])
+    for level, decoder in reference.items():
+        for (name, a), b in zip(decoder.state_dict().items(), resumed[level].state_dict().values(), strict=True):
+            assert torch.equal(a, b), (level, name)
+    first_resumed = next(r for r in logs[1] if "loss" in r)
+    assert (first_resumed["level"], first_resumed["phase"], first_resumed["step"]) == (2, "stage", 3)
+    assert any(r.get("event") == "eval" for r in logs[0])
+    with pytest.raises(ValueError, match="another decoder training"):
+        run(TrainingCheckpoint(checkpoint.path, {"test": 2}), None, [])

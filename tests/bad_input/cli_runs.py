@@ -17,7 +17,7 @@ from common.datasets import MVSDataset
 from common.splits import make_split, write_split
 from stylegen.autoencoder import save_autoencoder
 from stylegen.cli import app as stylegen_app
-from stylegen.decoder import crop_sampler, train_decoders
+from stylegen.decoder import CropSampler, train_decoders
 from stylegen.spn import SPN, save_spn
 from stylegen.vgg import choose_encoder
 from trainer.cli import app as trainer_app
@@ -56,7 +56,7 @@ def make_probe(synth_root: Path, folder: Path) -> Iterator[Probe]:
     encoder, info = choose_encoder("random", None, seed=0)
     images = [np.random.default_rng(0).random((64, 64, 3), dtype=np.float32) for _ in range(2)]
     ae_id = save_autoencoder(
-        folder / "AE.pt", info, train_decoders(encoder, crop_sampler(images, (32, 32), 2, 0), [1], 1), {}, {}
+        folder / "AE.pt", info, train_decoders(encoder, CropSampler(images, (32, 32), 2, 0), [1], 1), {}, {}
     )
     save_spn(folder / "SPN.pt", SPN(), ae_id, {}, {})
     shards = write_style_shards(synth_root, split, folder / "shards", (32, 32))
