@@ -64,16 +64,21 @@ TRAINER  := $(BIN)/trainer
 
 ABLATION := $(WORK)/ablation
 
-.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights check-data test test-all mutation-check lint format clean bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders
+.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights check-data test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders
 
 ifeq ($(LABELED),synthetic)
 all: $(ZERO_LABEL_DONE)
 	@if [ -f $(WORK)/metrics.md ]; then cat $(WORK)/metrics.md; else echo "(no GT depth in $(DATA): not evaluated)"; fi
 	@echo "== done: $(WORK) (clouds $(PRED)/*.ply, drawn as $(PRED)/*.png)"
 else
-all: $(METRICS)
+# On the demo data (DATA and PROFILE unset) `all` also writes the demo page, docs/results/demo.md, from the metrics.
+DEMO_DOC := $(if $(and $(filter $(DEMO),$(DATA)),$(filter demo,$(PROFILE))),docs/results/demo.md)
+all: $(METRICS) $(DEMO_DOC)
 	@cat $(WORK)/metrics.md
 	@echo "== done: $(WORK) (metrics $(METRICS); clouds $(PRED)/*.ply)"
+
+docs/results/demo.md: $(METRICS)
+	$(PY) -m evidence.demo_page --metrics $< --table $(WORK)/metrics.md --doc $@ --command 'make all$(if $(MAKEOVERRIDES), $(MAKEOVERRIDES))'
 endif
 
 venv: $(STAMP)
@@ -259,7 +264,9 @@ $(ABLATION)/%/metrics.json: | $(SPLIT)
 # The paper's tables over seeds (python -m evidence; README, "Does it work?"). Demo scale: a synthetic
 # benchmark (studio -> dusk for UDA, a mixed-domain dataset for SSL) at 96x64, 150 steps per run. At paper
 # scale give the datasets: make evidence PROFILE=dtu DATA=<source+SSL> TARGET_DATA=<target> [SSL_DATA=...].
-# Every step is skipped when complete, so an interrupted run resumes. Results: $(EVIDENCE)/results.{json,md}, *.png.
+# Every step is skipped when complete, so an interrupted run resumes. Results: $(EVIDENCE)/results.{json,md}, *.png,
+# and the results page $(EVIDENCE_DOC) (docs/results/evidence.md at the demo profile; the plots beside it) from
+# every finished run there; `evidence-quick` writes no page.
 comma       := ,
 EVIDENCE    ?= work/evidence$(if $(filter demo,$(PROFILE)),,-$(PROFILE))
 SEEDS       ?= 0,1,2
@@ -274,20 +281,21 @@ TEST_LIST   ?= test
 STYLE_SEED  ?=
 # DTU_GT=<the official 'MVS Data' folder>: evaluate real DTU test scenes against the official clouds.
 DTU_GT      ?=
+EVIDENCE_DOC ?= docs/results/evidence$(if $(filter demo,$(PROFILE)),,-$(PROFILE)).md
 EVIDENCE_ARGS := --profile $(PROFILE) --out $(EVIDENCE) --seeds $(SEEDS) --split-seeds $(SPLIT_SEEDS) \
 	$(if $(STEPS),--steps $(STEPS)) --jobs $(JOBS) $(if $(THREADS),--threads $(THREADS)) $(if $(STYLE_SEED),--style-seed $(STYLE_SEED)) --test-list $(TEST_LIST) $(if $(DTU_GT),--dtu-gt $(DTU_GT)) $(if $(filter $(DEMO),$(DATA)),,--data $(DATA)) \
 	$(if $(TARGET_DATA),--target-data $(TARGET_DATA)) $(if $(SSL_DATA),--ssl-data $(SSL_DATA))
 
 evidence: | $(STAMP) weights
-	$(PY) -m evidence run --tables uda,ssl $(EVIDENCE_ARGS)
+	$(PY) -m evidence run --tables uda,ssl $(EVIDENCE_ARGS) --results-doc $(EVIDENCE_DOC)
 	@cat $(EVIDENCE)/results.md
 
 evidence-quick: | $(STAMP) weights
-	$(PY) -m evidence run --tables uda $(EVIDENCE_ARGS) --seeds $(firstword $(subst $(comma), ,$(SEEDS)))
+	$(PY) -m evidence run --tables uda $(EVIDENCE_ARGS) --seeds $(firstword $(subst $(comma), ,$(SEEDS))) --no-results-doc
 	@cat $(EVIDENCE)/results.md
 
 evidence-sweep: | $(STAMP) weights
-	$(PY) -m evidence run --tables sweep $(EVIDENCE_ARGS)
+	$(PY) -m evidence run --tables sweep $(EVIDENCE_ARGS) --results-doc $(EVIDENCE_DOC)
 	@cat $(EVIDENCE)/results.md
 
 # -------------------------------------------------------------------------------------------- paper scale
@@ -322,6 +330,15 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 
 # ------------------------------------------------------------------------------------------ benchmarks
+
+# `make bench`: the benchmarks of docs/results/speed.md (bench/speed_report.py), each one's output kept in
+# $(BENCH_OUT)/NAME.json and the page written from every one kept there. BENCH picks some of train, predict (the
+# main table), bf16, stylegen, eval, synth (default: all, the longest wait; each prints as it goes).
+BENCH     ?= train,predict,bf16,stylegen,eval,synth
+BENCH_OUT ?= work/bench
+SPEED_DOC ?= docs/results/speed.md
+bench: $(STAMP)
+	$(PY) -m bench.speed_report --bench $(subst $(comma), ,$(BENCH)) --out $(BENCH_OUT) --doc $(SPEED_DOC)
 
 bench-synth: $(STAMP)
 	$(PY) -m bench.synth

@@ -42,7 +42,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import torch
 import typer
 
 from common.errors import DataError, refuse_bad_input
@@ -50,6 +49,7 @@ from common.io import write_text_atomic
 from common.profiles import read_profile
 from common.synth.config import config_for
 from common.synth.generate import generate
+from evidence.provenance import collect, commit_text
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -209,20 +209,9 @@ def gpu_figures(path: Path | None, extrapolation: dict[str, Any], global_batch: 
 
 
 def machine() -> dict[str, Any]:
-    """Where the figures come from: the CPU model and count, torch's version and threads, the commit."""
-    cpuinfo = Path("/proc/cpuinfo")
-    models = (
-        [line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines() if line.startswith("model name")]
-        if cpuinfo.is_file()
-        else []
-    )
-    commit = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=REPO, capture_output=True, text=True)
-    return {
-        "cpu": models[0] if models else "unknown",
-        "cores": os.cpu_count(),
-        "torch": torch.__version__,
-        "commit": commit.stdout.strip() or "unknown",
-    }
+    """Where the figures come from (evidence.provenance): the CPU model and count, torch's version, the commit."""
+    record = collect("python -m bench.paper_check")
+    return {"cpu": record["cpu"], "cores": record["cores"], "torch": record["torch"], "commit": commit_text(record)}
 
 
 def report_markdown(profile: str, report: dict[str, Any]) -> str:

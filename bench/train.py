@@ -18,6 +18,13 @@ import subprocess
 import sys
 
 STEP_LINE = re.compile(r"median (?P<median>[\d.]+) s, best (?P<best>[\d.]+) s.*peak RSS (?P<rss>[\d.]+) GB")
+# The summary line of one size (summary_line), as bench.speed_report reads it back.
+SUMMARY_LINE = re.compile(
+    r"^(?P<size>\d+x\d+): supervised (?P<supervised>[\d.]+) s \(best (?P<supervised_best>[\d.]+), "
+    r"(?P<supervised_rss>[\d.]+) GB\), semi-supervised (?P<semi>[\d.]+) s \(best (?P<semi_best>[\d.]+), "
+    r"(?P<semi_rss>[\d.]+) GB\), ratio (?P<ratio>[\d.]+) \(best (?P<ratio_best>[\d.]+)\)$",
+    re.MULTILINE,
+)
 
 
 def run_bench(module: str, size: str, extra: list[str]) -> dict[str, float]:
@@ -31,6 +38,15 @@ def run_bench(module: str, size: str, extra: list[str]) -> dict[str, float]:
     if match is None:
         raise RuntimeError(f"{module} printed no step line:\n{done.stdout}{done.stderr}")
     return {key: float(value) for key, value in match.groupdict().items()}
+
+
+def summary_line(size: str, supervised: dict[str, float], semi: dict[str, float]) -> str:
+    """One size's figures (each step's ``median``, ``best`` seconds and ``rss`` GB) and their ratio."""
+    return (
+        f"{size}: supervised {supervised['median']:.3f} s (best {supervised['best']:.3f}, {supervised['rss']:.2f} GB),"
+        f" semi-supervised {semi['median']:.3f} s (best {semi['best']:.3f}, {semi['rss']:.2f} GB),"
+        f" ratio {semi['median'] / supervised['median']:.2f} (best {semi['best'] / supervised['best']:.2f})"
+    )
 
 
 def main() -> None:
@@ -48,11 +64,7 @@ def main() -> None:
         semi = run_bench("bench.train_semi", size, extra)
         rows.append((size, supervised, semi))
     for size, supervised, semi in rows:
-        print(
-            f"{size}: supervised {supervised['median']:.3f} s (best {supervised['best']:.3f}, {supervised['rss']:.2f} GB),"
-            f" semi-supervised {semi['median']:.3f} s (best {semi['best']:.3f}, {semi['rss']:.2f} GB),"
-            f" ratio {semi['median'] / supervised['median']:.2f} (best {semi['best'] / supervised['best']:.2f})"
-        )
+        print(summary_line(size, supervised, semi))
 
 
 if __name__ == "__main__":

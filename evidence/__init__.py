@@ -5,4 +5,7 @@ their outputs with :mod:`common`; it never imports stylegen or trainer. Modules:
 (datasets, rows, scale), :mod:`evidence.ledger` (skip-when-complete steps), :mod:`evidence.runs` (the
 prepared artefacts and one run's fit/predict/fuse/evaluate chain), :mod:`evidence.tables` (mean +- std,
 paired differences, results.md), :mod:`evidence.plots` (PNG figures), :mod:`evidence.__main__` (the CLI).
+The generated result pages: :mod:`evidence.results_page` (docs/results/evidence.md), :mod:`evidence.demo_page`
+(docs/results/demo.md, written by `make all`) and :mod:`evidence.provenance` (the machine, commit, date and
+command of a page's figures; bench's speed and paper-check pages use it too).
 """

@@ -1,5 +1,7 @@
 """`python -m evidence run|report`: run the tables' rows for each seed (each step skipped when complete), then
-write OUT/results.json, OUT/results.md and the PNG plots; `report` only rewrites those from finished runs.
+write OUT/results.json, OUT/results.md, the PNG plots and, once every run has finished, the results page
+(``--results-doc``, default docs/results/evidence.md: the tables, the plots, the per-seed differences and the
+machine and commit, see evidence.results_page); `report` only rewrites those from finished runs.
 
     python -m evidence run --tables uda,ssl --seeds 0,1,2            # make evidence
     python -m evidence run --tables uda --seeds 0                    # make evidence-quick
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import threading
 import time
@@ -27,6 +30,8 @@ from common.profiles import profile_names
 from evidence.ledger import Ledger, StepFailed
 from evidence.plots import draw_all
 from evidence.protocol import TABLES, Row, scale_for
+from evidence.provenance import collect
+from evidence.results_page import default_doc, write_evidence_page
 from evidence.runs import Evidence, Settings, size_text
 from evidence.tables import results_markdown
 
@@ -84,8 +89,17 @@ def parser() -> argparse.ArgumentParser:
         help="OMP_NUM_THREADS of every step (default: torch's choice, and the cores / jobs for the runs)",
     )
     run.add_argument("--out", type=Path, default=Path("work/evidence"))
-    report = sub.add_parser("report", help="rewrite results.json/md and the plots from the finished runs")
+    report = sub.add_parser("report", help="rewrite results.json/md, the plots and the page from the finished runs")
     report.add_argument("--out", type=Path, default=Path("work/evidence"))
+    for command in (run, report):
+        page = command.add_mutually_exclusive_group()
+        page.add_argument(
+            "--results-doc",
+            type=Path,
+            help="the results page to write, its plots beside it (default: docs/results/evidence.md, "
+            "evidence-PROFILE.md for another profile)",
+        )
+        page.add_argument("--no-results-doc", action="store_true", help="write no results page")
     return p
 
 
@@ -106,19 +120,34 @@ def datasets(args: argparse.Namespace) -> dict[str, Path]:
     return given
 
 
-def write_results(out: Path, settings: dict) -> None:
-    """results.json (settings, every finished run, the shared steps' wall times), results.md and the plots."""
+def write_results(
+    out: Path, settings: dict, provenance: dict | None, writer: dict | None = None, doc: Path | None = None
+) -> None:
+    """results.json (settings, the provenance of the run invocation, every finished run, the shared steps' wall
+    times), results.md and the plots; with ``doc``, the results page (written by ``writer``: its provenance
+    record, default the run's)."""
     runs = [json.loads(p.read_text()) for p in sorted(out.glob("runs/*/*/result.json"))]
     prepared = Ledger(out / "prepared.json", "prepare").steps
     document = {
         "settings": settings,
+        **({} if provenance is None else {"provenance": provenance}),
         "runs": runs,
         "prepared": {k: {"wall_s": v["wall_s"]} for k, v in prepared.items()},
     }
     write_text_atomic(out / "results.json", json.dumps(document, indent=1) + "\n")
     write_text_atomic(out / "results.md", results_markdown(document))
     figures = draw_all(runs, out)
-    print(f"wrote {out / 'results.json'}, {out / 'results.md'}" + "".join(f", {p}" for p in figures))
+    written = [out / "results.json", out / "results.md", *figures]
+    if doc is not None:
+        written.append(write_evidence_page(document, figures, doc, writer or provenance or {}, out))
+    print("wrote " + ", ".join(map(str, written)))
+
+
+def results_doc(args: argparse.Namespace, profile: str) -> Path | None:
+    """The page to write: --results-doc, none with --no-results-doc, else the profile's default."""
+    if args.no_results_doc:
+        return None
+    return args.results_doc or default_doc(profile)
 
 
 Job = tuple[Row, int, int]  # (row, training seed, split seed)
@@ -160,7 +189,7 @@ def default_threads(jobs: int, threads: int | None) -> int | None:
     return max(1, (os.cpu_count() or 1) // jobs)
 
 
-def run(args: argparse.Namespace) -> None:
+def run(args: argparse.Namespace, command: str) -> None:
     if args.profile not in profile_names():
         raise ValueError(f"--profile must be one of {', '.join(profile_names())}, not {args.profile!r}")
     if args.steps is not None and args.steps < 1:
@@ -205,24 +234,33 @@ def run(args: argparse.Namespace) -> None:
         "prepare_threads": args.threads,
         "style_seed": args.style_seed,
     }
+    provenance, complete = collect(command), False
     start = time.perf_counter()
     try:
         run_jobs(evidence, jobs, args.jobs)
-    finally:
-        write_results(args.out, {**settings, "wall_min": round((time.perf_counter() - start) / 60, 1)})
+        complete = True
+    finally:  # the results of the finished runs in any case; the page only when every run finished
+        wall = {"wall_min": round((time.perf_counter() - start) / 60, 1)}
+        doc = results_doc(args, args.profile) if complete else None
+        write_results(args.out, {**settings, **wall}, provenance, doc=doc)
     print(f"{len(jobs)} runs complete in {(time.perf_counter() - start) / 60:.1f} min (this invocation)")
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     args = parser().parse_args(argv)
+    command = shlex.join(["python", "-m", "evidence", *argv])
     try:
         if args.command == "run":
-            run(args)
+            run(args, command)
         else:
             previous = args.out / "results.json"
             if not previous.is_file():
                 raise DataError(previous, "missing: `python -m evidence run` writes it (with the settings)")
-            write_results(args.out, json.loads(previous.read_text())["settings"])
+            recorded = json.loads(previous.read_text())
+            settings = recorded["settings"]
+            doc = results_doc(args, settings["profile"])
+            write_results(args.out, settings, recorded.get("provenance"), collect(command), doc)
     except (DataError, ValueError, StepFailed) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

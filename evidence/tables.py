@@ -3,9 +3,10 @@ per SDA-MVS row, the paired difference to its row without L_style (and, in the U
 
 Conventions: std is the sample standard deviation (ddof=1; none for a single value); a run whose metric is
 None (an empty fused cloud) is left out of that metric, and each cell's n says how many runs it holds.
-Pairs match runs of the same seed and split seed. Lower is better for ``mae`` and the cloud metrics, higher
-for the ``within_K`` shares; "better" counts the pairs whose difference has the better sign (a tie is not
-better).
+Pairs match runs of the same seed and split seed (a row without a split matches every split seed of its
+seed). Lower is better for ``mae`` and the cloud metrics, higher for the ``within_K`` shares; "better" counts
+the pairs whose difference has the better sign (a tie is not better). :mod:`evidence.results_page` draws the
+same tables into docs/results/evidence.md.
 """
 
 from __future__ import annotations
@@ -66,20 +67,37 @@ class Paired:
     better: int
 
 
-def paired(runs: Sequence[dict], with_style: str, without: str, metric: str) -> Paired:
-    """``metric`` of ``with_style`` minus ``without`` for every (seed, split seed) both have a value for."""
+def matched_runs(runs: Sequence[dict], row: str, other: str) -> list[tuple[dict, dict]]:
+    """The (``row``, ``other``) run pairs of the same seed and split seed, in ``row``'s run order; a run without a
+    split (split seed None: no labels drawn) matches every split seed of its seed."""
 
-    def key(run: dict) -> tuple:
-        return run["seed"], run["split_seed"]
+    def matches(a: dict, b: dict) -> bool:
+        if a["seed"] != b["seed"]:
+            return False
+        return None in (a["split_seed"], b["split_seed"]) or a["split_seed"] == b["split_seed"]
 
-    base = {key(r): r["metrics"].get(metric) for r in runs_of(runs, without)}
-    differences = [
-        r["metrics"][metric] - base[key(r)]
-        for r in runs_of(runs, with_style)
-        if r["metrics"].get(metric) is not None and base.get(key(r)) is not None
+    return [(a, b) for a in runs_of(runs, row) for b in runs_of(runs, other) if matches(a, b)]
+
+
+def differences(runs: Sequence[dict], row: str, other: str, metric: str) -> list[tuple[dict, float]]:
+    """Per matched pair (:func:`matched_runs`) where both have ``metric``: (``row``'s run, its value minus
+    ``other``'s)."""
+    return [
+        (a, a["metrics"][metric] - b["metrics"][metric])
+        for a, b in matched_runs(runs, row, other)
+        if a["metrics"].get(metric) is not None and b["metrics"].get(metric) is not None
     ]
-    sign = 1 if higher_is_better(metric) else -1
-    return Paired(spread(differences), sum(1 for d in differences if sign * d > 0))
+
+
+def is_better(metric: str, difference: float) -> bool:
+    """Whether a difference (row minus other) has the better sign for ``metric`` (a tie is not better)."""
+    return (difference > 0) if higher_is_better(metric) else (difference < 0)
+
+
+def paired(runs: Sequence[dict], with_style: str, without: str, metric: str) -> Paired:
+    """``metric`` of ``with_style`` minus ``without`` for every matched pair both have a value for."""
+    values = [d for _, d in differences(runs, with_style, without, metric)]
+    return Paired(spread(values), sum(1 for d in values if is_better(metric, d)))
 
 
 def format_value(metric: str, value: float, signed: bool = False) -> str:
@@ -136,16 +154,40 @@ def table_lines(table: str, runs: Sequence[dict]) -> list[str]:
     pairs = [(a, b) for a, b in PAIRS[table] if runs_of(runs, a) and runs_of(runs, b)]
     if pairs:
         lines += ["", f"Paired, {PAIRS_TEXT[table]} (same seed and split); better: seeds it wins.", ""]
-        body = []
-        for sda, other in pairs:
-            cells = []
-            for m in metrics:
-                p = paired(runs, sda, other, m)
-                n = 0 if p.difference is None else p.difference.n
-                cells.append(f"{format_spread(m, p.difference, signed=True)} ({p.better}/{n})")
-            body.append([f"{sda} - {other}", *cells])
-        lines += _table(["pair", *map(column_title, metrics)], body)
+        lines += paired_table(runs, pairs)
     return [*lines, ""]
+
+
+def paired_table(runs: Sequence[dict], pairs: Sequence[tuple[str, str]]) -> list[str]:
+    """Per pair (row, other): mean +- std over the matched seeds of row minus other, per metric, and in how many
+    of them row is better."""
+    metrics = metric_names(runs)
+    body = []
+    for row, other in pairs:
+        cells = []
+        for m in metrics:
+            p = paired(runs, row, other, m)
+            n = 0 if p.difference is None else p.difference.n
+            cells.append(f"{format_spread(m, p.difference, signed=True)} ({p.better}/{n})")
+        body.append([f"{row} - {other}", *cells])
+    return _table(["pair", *map(column_title, metrics)], body)
+
+
+def per_seed_table(runs: Sequence[dict], pairs: Sequence[tuple[str, str]]) -> list[str]:
+    """Per pair (row, other) and matched seed: row minus other, per metric (``-`` where either lacks it)."""
+    metrics = metric_names(runs)
+    body = []
+    for row, other in pairs:
+        for a, b in matched_runs(runs, row, other):
+            seed = f"seed {a['seed']}" + ("" if a["split_seed"] is None else f", split {a['split_seed']}")
+            cells = [
+                "-"
+                if a["metrics"].get(m) is None or b["metrics"].get(m) is None
+                else format_value(m, a["metrics"][m] - b["metrics"][m], signed=True)
+                for m in metrics
+            ]
+            body.append([f"{row} - {other}", seed, *cells])
+    return _table(["pair", "seed", *map(column_title, metrics)], body) if body else []
 
 
 def invocation_line(settings: dict) -> list[str]:
@@ -170,24 +212,27 @@ def invocation_line(settings: dict) -> list[str]:
     return [line + "."]
 
 
-def results_markdown(document: dict) -> str:
-    """results.md from results.json's content (``settings``, ``runs``, ``prepared``)."""
+def summary_lines(document: dict) -> list[str]:
+    """The scale, the number of runs and the wall times of results.json's content, one line each."""
     settings, runs = document["settings"], document["runs"]
     fit_total = sum(r["wall_s"]["total"] for r in runs)
     prepared_total = sum(step["wall_s"] for step in document["prepared"].values())
     size = settings["size"] or "the profile's"
     steps = f"{settings['steps']} steps" if settings["steps"] else "the profile's epochs"
-    lines = [
-        "# Evidence: the paper's tables over seeds",
-        "",
+    return [
         f"Profile {settings['profile']}, size {size}, {steps} per run, global batch x{settings['accumulate']}; "
         f"{len(runs)} runs. Depth MAE in scene units, shares in % within K depth intervals, "
         "DTU cloud metrics in scene units (lower is better except the shares). Mean +- sample std over the runs.",
         f"Wall time: runs {fit_total / 60:.1f} min, shared artefacts {prepared_total / 60:.1f} min "
         "(summed over the steps, as recorded by the attempt that finished each).",
         *invocation_line(settings),
-        "",
     ]
+
+
+def results_markdown(document: dict) -> str:
+    """results.md from results.json's content (``settings``, ``runs``, ``prepared``)."""
+    runs = document["runs"]
+    lines = ["# Evidence: the paper's tables over seeds", "", *summary_lines(document), ""]
     for table in TABLES:
         lines += table_lines(table, runs)
     return "\n".join(lines)

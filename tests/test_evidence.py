@@ -1,5 +1,6 @@
 """`python -m evidence`: the aggregation (mean/std, paired differences, results.md) against hand computations,
-the skip-when-complete ledger with real subprocesses and files, the empty-cloud handling and the CLI's
+the results page (docs/results/evidence.md: tables, plots, per-seed differences, provenance) written to real
+files, the skip-when-complete ledger with real subprocesses and files, the empty-cloud handling and the CLI's
 refusals."""
 
 from __future__ import annotations
@@ -7,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -20,6 +22,7 @@ from common.io import write_ply
 from evidence.__main__ import default_threads, main, run_jobs
 from evidence.ledger import Ledger, StepFailed
 from evidence.protocol import ROWS_BY_NAME, Scale
+from evidence.provenance import collect, commit_text, provenance_lines
 from evidence.runs import Evidence, Settings, read_metrics, read_report, set_aside_empty_clouds
 from evidence.tables import paired, results_markdown, spread, table_lines
 
@@ -225,12 +228,108 @@ def test_report_rewrites_results_from_the_finished_runs(tmp_path: Path):
         (folder / "result.json").write_text(json.dumps({**run, "label": run["row"]}))
     settings = {"profile": "demo", "size": "96x64", "steps": 200, "accumulate": 1}
     (tmp_path / "results.json").write_text(json.dumps({"settings": settings, "runs": [], "prepared": {}}))
-    assert main(["report", "--out", str(tmp_path)]) == 0
+    assert main(["report", "--out", str(tmp_path), "--no-results-doc"]) == 0
     document = json.loads((tmp_path / "results.json").read_text())
     assert len(document["runs"]) == 6
     assert "| sda_uda - pi_like | -0.27 +- 0.40 (2/3)" in (tmp_path / "results.md").read_text()
     assert (tmp_path / "uda.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not (tmp_path / "ssl.png").exists()
+
+
+def finished_runs(out: Path, runs: list[dict], settings: dict, provenance: dict | None = None) -> None:
+    """An evidence folder as `python -m evidence run` leaves it: runs/ROW/seedS[_splitK]/result.json and
+    results.json (settings, and the run invocation's provenance when given)."""
+    for run in runs:
+        split = "" if run["split_seed"] is None else f"_split{run['split_seed']}"
+        folder = out / "runs" / run["row"] / f"seed{run['seed']}{split}"
+        folder.mkdir(parents=True)
+        (folder / "result.json").write_text(json.dumps({**run, "label": run["row"]}))
+    document = {"settings": settings, "runs": [], "prepared": {}}
+    if provenance is not None:
+        document["provenance"] = provenance
+    (out / "results.json").write_text(json.dumps(document))
+
+
+# SSL runs for the page's comparisons: photo0 has no split (split seed None) and pairs with sda_10v's split 0 of
+# the same seed. By hand, sda_10v - photo0: MAE -0.5 (seed 0), +0.5 (seed 1): mean 0, std sqrt(0.5) = 0.707,
+# lower in 1 of 2; within_1.6 +0.05, -0.05.
+SSL_RUNS = [
+    result("photo0", 0, 2.0, 0.50, 3.0),
+    result("photo0", 1, 3.0, 0.60, 3.0),
+    result("sda_10v", 0, 1.5, 0.55, 2.5, split_seed=0),
+    result("sda_10v", 1, 3.5, 0.55, 2.5, split_seed=0),
+]
+SETTINGS = {"profile": "demo", "size": "96x64", "steps": 200, "accumulate": 1, "seeds": [0, 1, 2]}
+SETTINGS |= {"split_seeds": [0], "tables": ["uda", "ssl"]}
+
+
+def test_the_results_page_holds_the_tables_plots_per_seed_differences_and_provenance(tmp_path: Path):
+    out, doc = tmp_path / "evidence", tmp_path / "docs" / "results" / "evidence.md"
+    finished_runs(out, RUNS + SSL_RUNS, SETTINGS)
+    assert main(["report", "--out", str(out), "--results-doc", str(doc)]) == 0
+    text = doc.read_text()
+    # the tables of results.md, the same cells
+    assert "| Pi-like | 3 | 2.43 +- 1.37 | 50.0 +- 10.0 | 3.500 +- 0.707 |" in text
+    assert "| sda_uda - pi_like | -0.27 +- 0.40 (2/3) | +3.3 +- 2.9 (2/3) | +0.000 +- 0.707 (1/2) |" in text
+    # the plots, copied beside the page and linked relative to it (sda_10v is the sweep's 10% point)
+    for table in ("uda", "ssl", "sweep"):
+        assert f"]({doc.stem}-{table}.png)" in text
+        assert (doc.parent / f"evidence-{table}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the per-seed differences (by hand above), '-' where a run has no cloud metric
+    assert "| sda_uda - pi_like | seed 0 | -0.50 | +5.0 | -0.500 |" in text
+    assert "| sda_uda - pi_like | seed 1 | +0.20 | +0.0 | +0.500 |" in text
+    assert "| sda_uda - pi_like | seed 2 | -0.50 | +5.0 | - |" in text
+    # a comparison across a split and a split-less row pairs by seed
+    assert "| sda_10v - photo0 | +0.00 +- 0.71 (1/2) | +0.0 +- 7.1 (1/2) | -0.500 +- 0.000 (2/2) |" in text
+    assert "| sda_10v - photo0 | seed 0, split 0 | -0.50 | +5.0 | -0.500 |" in text
+    assert "sda_10v - sup100" not in text  # no 100% supervised run yet
+    # where the figures come from: not recorded by this results.json, so the page's own writer
+    assert "The runs' machine and commit were not recorded" in text
+    assert f"- command: `python -m evidence report --out {out} --results-doc {doc}`" in text
+    assert "- seeds: 0, 1, 2" in text and "- split seeds: 0" in text
+    assert re.search(r"- code: commit ([0-9a-f]{40}|unknown) \(", text)
+    assert re.search(r"- machine: .+, \d+ cores, .+, Python 3\.\d+\.\d+, torch ", text)
+    assert "Profile demo, size 96x64, 200 steps per run" in text
+
+
+def test_the_results_page_keeps_the_runs_provenance_when_report_rewrites_it(tmp_path: Path):
+    out, doc = tmp_path / "evidence", tmp_path / "page.md"
+    recorded = collect("python -m evidence run --tables uda --seeds 0,1,2")
+    finished_runs(out, RUNS, SETTINGS, recorded)
+    stale = tmp_path / "page-ssl.png"  # the plot of an earlier page whose table has no run now
+    stale.write_bytes(b"old")
+    assert main(["report", "--out", str(out), "--results-doc", str(doc)]) == 0
+    text = doc.read_text()
+    assert "The last `python -m evidence run` over these runs:" in text
+    assert "- command: `python -m evidence run --tables uda --seeds 0,1,2`" in text
+    assert f"- date: {recorded['date']}" in text
+    assert "- page rewritten from the finished runs by `python -m evidence report" in text
+    assert json.loads((out / "results.json").read_text())["provenance"] == recorded
+    assert "### SSL" not in text and "](page-uda.png)" in text and "page-ssl.png" not in text
+    assert (tmp_path / "page-uda.png").is_file() and not stale.exists()
+
+
+def test_a_failed_run_writes_its_results_but_leaves_the_results_page(tmp_path: Path):
+    """The first shared step (a real `stylegen fit-ae`) refuses the empty datasets: results.json is written,
+    with the invocation's provenance, and the page is not (a half-finished run does not replace it)."""
+    empty, out, doc = tmp_path / "empty", tmp_path / "out", tmp_path / "page.md"
+    empty.mkdir()
+    args = ["--tables", "uda", "--seeds", "0", "--steps", "1", "--size", "32x32", "--out", str(out)]
+    args += ["--data", str(empty), "--target-data", str(empty), "--results-doc", str(doc)]
+    assert main(["run", *args]) == 1
+    recorded = json.loads((out / "results.json").read_text())
+    assert recorded["provenance"]["command"] == "python -m evidence run " + " ".join(args)
+    assert recorded["settings"]["seeds"] == [0] and not doc.exists()
+
+
+def test_provenance_names_the_commit_and_whether_the_tree_differs(tmp_path: Path):
+    record = collect("cmd", repo=tmp_path)  # not a git checkout
+    assert (record["commit"], record["dirty"], commit_text(record)) == ("unknown", None, "unknown")
+    assert commit_text({"commit": "0123456789abcdef", "dirty": True}) == "0123456-dirty"
+    assert commit_text({"commit": "0123456789abcdef", "dirty": False}) == "0123456"
+    lines = provenance_lines({**record, "dirty": False}, {"seeds": "0, 1"})
+    assert lines[1].endswith("(clean)") and lines[3] == "- command: `cmd`" and lines[-1] == "- seeds: 0, 1"
+    assert record["cores"] == os.cpu_count() and record["torch"]
 
 
 def test_runs_are_tested_on_a_held_out_test_set_or_on_the_users_test_list(tmp_path: Path):
