@@ -147,7 +147,7 @@ decoders: $(VGG16_HED) $(PHOTOS_WHEEL)
 	$(PY) -m bench.decoder_curve $(foreach k,$(DECODER_KINDS),$(DECODERS_WORK)/$(k))
 
 $(DEMO)/synth.json: | $(STAMP)
-	$(PY) -m common.synth --profile demo --out $(DEMO)
+	$(PY) -m common.sources.synth --profile demo --out $(DEMO)
 
 # The demo dataset is generated on demand; a user's DATA must exist.
 check-data:
@@ -160,7 +160,7 @@ DATA_READY := $(if $(filter $(DEMO),$(DATA)),$(DEMO)/synth.json,check-data)
 ifeq ($(LABELED),synthetic)
 # Zero labels: DATA holds photos without depth (`trainer prepare`; GT depth, where it exists, is only
 # evaluated). The labeled source is synthetic, generated at the photos' size rounded to multiples of 32
-# (common.fitting_size: $(SIZE_FILE)), the size every stage then runs at. fit-ae and fit-spn train on both
+# (common.sources.fitting_size: $(SIZE_FILE)), the size every stage then runs at. fit-ae and fit-spn train on both
 # roots, with the sparse points of both; render styles the synthetic samples after the photos; fit trains
 # L_sup on the synthetic scenes and L_photo + L_consis (+ L_style) on the photos; predict, fuse and
 # render-cloud (PNG of each fused cloud) run on the photos, evaluate only where they have GT depth.
@@ -170,11 +170,11 @@ PHOTO_SCENES = $(notdir $(patsubst %/pair.txt,%,$(wildcard $(DATA)/*/pair.txt)))
 
 $(SIZE_FILE): | $(STAMP) check-data
 	mkdir -p $(WORK)
-	$(PY) -m common.fitting_size $(DATA) > $@.tmp
+	$(PY) -m common.sources.fitting_size $(DATA) > $@.tmp
 	mv $@.tmp $@
 
 $(SYN)/synth.json: $(SIZE_FILE)
-	$(PY) -m common.synth $(SYNTH_ARGS) $(SIZE_OF) --seed $(SEED) --out $(SYN) --quiet
+	$(PY) -m common.sources.synth $(SYNTH_ARGS) $(SIZE_OF) --seed $(SEED) --out $(SYN) --quiet
 
 $(AE): | $(SYN)/synth.json $(VGG16_HED)
 	$(STYLEGEN) fit-ae --data $(SYN) --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED) $(AE_ARGS)

@@ -1,5 +1,5 @@
 """Speed benchmarks: scripts run as `python -m bench.<name>` (Makefile targets), never timed tests."""
 
-from common.huge_pages import prefer_huge_pages
+from common.runtime.huge_pages import prefer_huge_pages
 
-prefer_huge_pages()  # before torch is imported: see common.huge_pages
+prefer_huge_pages()  # before torch is imported: see common.runtime.huge_pages

@@ -20,7 +20,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 (the backend is chosen first)
 
-from common.io import atomic_path, write_text_atomic  # noqa: E402
+from common.data.io import atomic_path, write_text_atomic  # noqa: E402
 
 FLAT_DB = 0.2
 GROUPS = ("photos", "synthetic")

@@ -26,7 +26,7 @@ import scipy.ndimage
 import torch
 
 from bench.timing import timed
-from common.io import Camera, PairEntry, write_cam, write_pfm
+from common.data.io import Camera, PairEntry, write_cam, write_pfm
 from trainer.fusion import PRESETS, fuse_scene, prediction_paths
 from trainer.metrics import GroundTruth, ObservationMask, evaluate_dtu, evaluate_tnt
 

@@ -21,7 +21,7 @@ printed beside it (going over is recorded, not a failure). A failing part is rep
 traceback in the JSON) and the script carries on; the exit status is 1 when any part failed.
 
 Parts and their pass criteria:
-- ``setup``: a tiny synthetic dataset (common.synth, the `test` profile: 4 scenes x 5 views x 2 lights, 64x64)
+- ``setup``: a tiny synthetic dataset (common.sources.synth, the `test` profile: 4 scenes x 5 views x 2 lights, 64x64)
   and a 50% scene split in a temporary folder.
 - ``fit-ae``, ``sparse`` (pycolmap, CPU), ``fit-spn``, ``render``, ``fit fp32`` / ``fit bf16`` / ``fit fp16``
   (trainer fit, all four terms, ``--amp none|bf16|fp16``), ``predict``, ``fuse``: each stage's real CLI
@@ -41,7 +41,7 @@ Parts and their pass criteria:
   tests/test_objective.py), on the device in float64. Pass: tests/test_objective.py's tolerances
   (``PASS_TOLS``). The float32 differences are recorded beside them, without a criterion.
 - ``ddp``: (a) ``torchrun --nproc_per_node 1 -m trainer.cli fit`` against the ``fit fp32`` run (same
-  settings): note that trainer fit joins no process group at WORLD_SIZE 1 (common.distributed.start_process),
+  settings): note that trainer fit joins no process group at WORLD_SIZE 1 (common.runtime.distributed.start_process),
   so this checks the torchrun environment only; (b) a 1-process group (nccl on CUDA, gloo on the CPU) under
   torchrun with the objective in DistributedDataParallel (``find_unused_parameters=True``, as trainer.loop
   sets it when a pass group leaves parameters out; every group's backward all-reduces) for ``DDP_STEPS``
@@ -263,13 +263,13 @@ def device_args(check: Check) -> list[str]:
 
 
 def part_setup(check: Check, part: Part) -> None:
-    from common.synth.config import config_for
-    from common.synth.generate import generate
+    from common.sources.synth.config import config_for
+    from common.sources.synth.generate import generate
     from trainer.cli import app
 
     generate(check.data, config_for("test"), progress=False)
     cli(app, "split", "--data", check.data, "--out", check.path("split.json"), "--ratio", "0.5", "--mode", "scenes")
-    part.figures["dataset"] = "common.synth test profile: 4 scenes x 5 views x 2 lights, 64x64"
+    part.figures["dataset"] = "common.sources.synth test profile: 4 scenes x 5 views x 2 lights, 64x64"
 
 
 def part_fit_ae(check: Check, part: Part) -> None:

@@ -1,7 +1,7 @@
 """`make paper-check`: a paper-sized synthetic dataset through the real `make all PROFILE=<profile>` chain with
 step caps, measured stage by stage, and the cost extrapolated to the full training set.
 
-Data (generated once into ``--work``, :mod:`common.synth`):
+Data (generated once into ``--work``, :mod:`common.sources.synth`):
 
 - ``dtu``: a training root in the ``dtu_train`` layout (the release's file names: ``Rectified/scanN_train/
   rect_{v:03d}_{l}_r5000.png``, ``Cameras/train``, ``Depths``, ``Depths_raw``): 49 views per scan at
@@ -44,11 +44,11 @@ from typing import Any
 
 import typer
 
+from common.data.io import write_text_atomic
 from common.errors import DataError, refuse_bad_input
-from common.io import write_text_atomic
 from common.profiles import read_profile
-from common.synth.config import config_for
-from common.synth.generate import generate
+from common.sources.synth.config import config_for
+from common.sources.synth.generate import generate
 from evidence.provenance import collect, commit_text
 
 REPO = Path(__file__).resolve().parents[1]

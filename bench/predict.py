@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python -m bench.predict [--size 1152x864] [--views 5] [--threads N] [--device cpu]
 [--amp bf16]``.
-A child process writes a small synthetic dataset (common.synth: 3 scenes x ``--views`` views, one light,
+A child process writes a small synthetic dataset (common.sources.synth: 3 scenes x ``--views`` views, one light,
 rendered at a third or quarter of ``--size``, same aspect; the dataset resizes images and K to ``--size``);
 this process then predicts its test scene through the real predict code (random seeded weights saved as a
 checkpoint, ``--views`` views per sample, every reference view) and prints the wall seconds per view (the
@@ -33,7 +33,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from bench.timing import precision_label
 from bench.train_step import synthetic_batch
 from common.options import parse_size
-from common.precision import AMP_DTYPES
+from common.runtime.precision import AMP_DTYPES
 from trainer import cpu_kernels
 from trainer.model import CascadeMVSNet
 from trainer.predict import PredictSettings, predict_dataset
@@ -49,7 +49,7 @@ def render_size(width: int, height: int) -> tuple[int, int]:
 def write_scene(out: Path, width: int, height: int, views: int) -> None:
     """The synthetic dataset, written by a child process so that its memory does not count here."""
     w, h = render_size(width, height)
-    command = [sys.executable, "-m", "common.synth", "--out", str(out), "--profile", "test", "--scenes", "3",
+    command = [sys.executable, "-m", "common.sources.synth", "--out", str(out), "--profile", "test", "--scenes", "3",
                "--views", str(views), "--lights", "1", "--size", f"{w}x{h}", "--quiet"]  # fmt: skip
     subprocess.run(command, check=True)
 

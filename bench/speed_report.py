@@ -26,8 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from bench.train import STEP_LINE, SUMMARY_LINE
+from common.data.io import write_text_atomic
 from common.errors import DataError
-from common.io import write_text_atomic
 from evidence.provenance import REPO, collect, commit_text, provenance_lines
 
 DEFAULT_OUT = Path("work/bench")
@@ -65,7 +65,7 @@ BENCHES: dict[str, Bench] = {
         ),
     ),
     "eval": Bench("Fusion and point-cloud evaluation", (("bench.eval",),)),
-    "synth": Bench("Synthetic data (common.synth)", (("bench.synth",),)),
+    "synth": Bench("Synthetic data (common.sources.synth)", (("bench.synth",),)),
 }
 
 # Goals of issue 11 on the project's 2-core CPU: seconds (and GB) per supervised step by size, the semi-supervised

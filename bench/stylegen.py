@@ -32,11 +32,11 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from bench.stylegen_stm import _report, _timed
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.splits import make_split, write_split
 from common.options import parse_size
-from common.splits import make_split, write_split
-from common.synth.config import config_for
-from common.synth.generate import generate
+from common.sources.synth.config import config_for
+from common.sources.synth.generate import generate
 from stylegen.autoencoder import save_autoencoder
 from stylegen.decoder import new_decoder
 from stylegen.options import parse_levels

@@ -1,4 +1,4 @@
-"""Speed of the synthetic dataset generator (common.synth).
+"""Speed of the synthetic dataset generator (common.sources.synth).
 
 Run: ``.venv/bin/python -m bench.synth [--views 4] [--skip-demo]``.
 
@@ -33,14 +33,14 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common.synth.config import PROFILES  # noqa: E402
-from common.synth.generate import generate  # noqa: E402
-from common.synth.gt import ObservationCounter, VoxelThinner  # noqa: E402
-from common.synth.raycast import backproject_depth, raw_depth_map  # noqa: E402
-from common.synth.render import render_view  # noqa: E402
-from common.synth.rig import make_rig  # noqa: E402
-from common.synth.scene import make_scene  # noqa: E402
-from common.synth.writers import GenericWriter  # noqa: E402
+from common.sources.synth.config import PROFILES  # noqa: E402
+from common.sources.synth.generate import generate  # noqa: E402
+from common.sources.synth.gt import ObservationCounter, VoxelThinner  # noqa: E402
+from common.sources.synth.raycast import backproject_depth, raw_depth_map  # noqa: E402
+from common.sources.synth.render import render_view  # noqa: E402
+from common.sources.synth.rig import make_rig  # noqa: E402
+from common.sources.synth.scene import make_scene  # noqa: E402
+from common.sources.synth.writers import GenericWriter  # noqa: E402
 
 
 def _seconds(fn: Callable[[], object]) -> tuple[float, object]:

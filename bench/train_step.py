@@ -18,7 +18,7 @@ import torch
 
 from bench.timing import precision_label, report_steps, timed
 from common.options import parse_size
-from common.precision import AMP_DTYPES, amp_dtype
+from common.runtime.precision import AMP_DTYPES, amp_dtype
 from trainer.losses import supervised_loss
 from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet
 

@@ -12,7 +12,8 @@ from typing import TYPE_CHECKING, Any, Literal
 if TYPE_CHECKING:
     import torch
 
-# Layouts of a dataset root: auto (detected, :func:`common.layouts.detect_layout`) or one of common.layouts.LAYOUTS.
+# Layouts of a dataset root: auto (detected, :func:`common.data.layouts.detect_layout`) or one of
+# common.data.layouts.LAYOUTS.
 Layout = Literal["auto", "dtu_train", "generic", "blendedmvs"]
 DEVICE_NAMES = "auto, cpu, cuda or cuda:N"
 

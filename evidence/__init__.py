@@ -1,6 +1,6 @@
 """`make evidence`: the paper's UDA and SSL tables (and the label-percentage sweep) over several seeds.
 
-The package only runs the `stylegen`, `trainer` and `common.synth` command lines as subprocesses and reads
+The package only runs the `stylegen`, `trainer` and `common.sources.synth` command lines as subprocesses and reads
 their outputs with :mod:`common`; it never imports stylegen or trainer. Modules: :mod:`evidence.protocol`
 (datasets, rows, scale), :mod:`evidence.ledger` (skip-when-complete steps), :mod:`evidence.runs` (the
 prepared artefacts and one run's fit/predict/fuse/evaluate chain), :mod:`evidence.tables` (mean +- std,

@@ -23,8 +23,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from common.data.io import write_text_atomic
 from common.errors import DataError
-from common.io import write_text_atomic
 from common.options import parse_size
 from common.profiles import profile_names
 from evidence.ledger import Ledger, StepFailed

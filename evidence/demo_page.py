@@ -16,8 +16,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from common.data.io import write_text_atomic
 from common.errors import DataError
-from common.io import write_text_atomic
 from evidence.provenance import REPO, collect, provenance_lines
 from evidence.runs import count_scenes, read_report
 

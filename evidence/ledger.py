@@ -15,8 +15,8 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from common.data.io import write_text_atomic
 from common.errors import DataError
-from common.io import write_text_atomic
 
 
 class StepFailed(RuntimeError):

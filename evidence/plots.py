@@ -12,7 +12,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 (the backend is chosen first)
 
-from common.io import atomic_path  # noqa: E402
+from common.data.io import atomic_path  # noqa: E402
 from evidence.protocol import TABLE_TITLES, TABLES, sweep_percent  # noqa: E402
 from evidence.tables import Spread, column_title, higher_is_better, metric_names, row_spreads, runs_of  # noqa: E402
 

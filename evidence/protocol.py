@@ -3,7 +3,7 @@ and the scale (image size, steps, global batch) a profile runs them at.
 
 Datasets are named by role: ``source`` and ``target`` (the UDA table: train on the source, test on the target
 domain) and ``ssl`` (the SSL table and the sweep: one mixed-domain dataset). At the demo scale they are built
-by ``common.synth`` with fixed seeds (:data:`SYNTH_DATASETS`), and every run is tested on all 8 scenes of a
+by ``common.sources.synth`` with fixed seeds (:data:`SYNTH_DATASETS`), and every run is tested on all 8 scenes of a
 held-out dataset of its test role's domain (:data:`SYNTH_TEST_DATASETS`); at paper scale the user names the
 datasets and the runs are tested on their test list.
 """
@@ -20,7 +20,7 @@ SplitMode = Literal["scenes", "views"]
 
 @dataclass(frozen=True)
 class SynthDataset:
-    """One generated dataset: ``python -m common.synth --profile demo --domain DOMAIN --seed SEED`` (8 scenes x
+    """One generated dataset: ``python -m common.sources.synth --profile demo --domain DOMAIN --seed SEED`` (8 scenes x
     16 views x 3 lights at 160x128; lists: 6 train, 1 val, 1 test scene)."""
 
     domain: str

@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from common.io import atomic_path, write_text_atomic
+from common.data.io import atomic_path, write_text_atomic
 from evidence.protocol import PAIRS, PAIRS_TEXT, TABLE_TITLES, TABLES
 from evidence.provenance import REPO, commit_text, provenance_lines
 from evidence.tables import paired_table, per_seed_table, runs_of, summary_lines, table_lines

@@ -1,5 +1,5 @@
 """The offline augmentation stage: WCT style translation (STM) + spatial propagation (GPM) -> HDF5 shards."""
 
-from common.huge_pages import prefer_huge_pages
+from common.runtime.huge_pages import prefer_huge_pages
 
-prefer_huge_pages()  # before torch is imported: see common.huge_pages
+prefer_huge_pages()  # before torch is imported: see common.runtime.huge_pages

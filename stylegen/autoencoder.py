@@ -12,8 +12,8 @@ from typing import Any
 
 import torch
 
-from common.checkpoints import load_torch_safely, save_torch_atomic
 from common.errors import DataError
+from common.runtime.checkpoints import load_torch_safely, save_torch_atomic
 from stylegen.decoder import ENCODER_POOLING, LEGACY_DECODER_KIND, Decoder, DecoderKind, check_decoder_kind
 from stylegen.vgg import (
     VGG_LEVELS,

@@ -19,8 +19,8 @@ from common.cli_options import (
 )
 from common.errors import refuse_bad_input
 from common.options import Layout, bounds_of
-from common.outputs import check_output_dir, check_output_file
 from common.profiles import Command, profile_values, shown_value
+from common.runtime.outputs import check_output_dir, check_output_file
 from stylegen.decoder import DecoderKind
 from stylegen.fit_ae import AESettings, DecoderInit
 from stylegen.fit_spn import SPNSettings

@@ -61,8 +61,8 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from common.checkpoints import save_torch_atomic
-from common.seeding import seeded_generator
+from common.runtime.checkpoints import save_torch_atomic
+from common.runtime.seeding import seeded_generator
 from stylegen.vgg import (
     CHANNELS,
     RGB_LEVEL,
@@ -246,7 +246,7 @@ def batch_stream(images: ImageBatches) -> Iterator[torch.Tensor]:
 
 class CropSampler:
     """Random (batch, 3, h, w) crops, ``crop`` = (h, w), of float RGB images (H, W, 3) in [0, 1] (as
-    ``common.io.read_image`` returns), image and offset drawn from a numpy Generator seeded by ``seed``.
+    ``common.data.io.read_image`` returns), image and offset drawn from a numpy Generator seeded by ``seed``.
 
     ``groups``: index lists partitioning ``images`` (e.g. photos and synthetic renders); each crop then draws
     its group uniformly first, so that a small group weighs as much as a large one. Without groups every

@@ -4,7 +4,7 @@ alike (the auto-encoder never sees GT). A seeded set of ``held_out`` images is k
 reconstruction PSNR per level is measured on crops of them.
 
 AE.pt records every option and its identity: the training settings (not the device, log path or dataset
-path), the dataset fingerprint (:meth:`common.datasets.MVSDataset.fingerprint`: scenes, pairs and lights; not
+path), the dataset fingerprint (:meth:`common.data.datasets.MVSDataset.fingerprint`: scenes, pairs and lights; not
 the pixel contents) and the encoder (source, path, sha256); a request matching an existing AE.pt is skipped
 (reuse and seeds: :mod:`stylegen.options`).
 """
@@ -20,13 +20,13 @@ from typing import Any, Literal, get_args
 import numpy as np
 from tqdm import tqdm
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.io import read_image
 from common.errors import DataError
-from common.io import read_image
-from common.json_values import canonical_json, same_json
 from common.options import bounded, check_bounds, require_positive, select_device
-from common.outputs import lock_output_file
-from common.seeding import derive_seed, seeded_rng
+from common.runtime.json_values import canonical_json, same_json
+from common.runtime.outputs import lock_output_file
+from common.runtime.seeding import derive_seed, seeded_rng
 from stylegen.autoencoder import load_autoencoder, save_autoencoder
 from stylegen.decoder import ENCODER_POOLING, CropSampler, DecoderKind, check_decoder_kind, reconstruction_psnr
 from stylegen.decoder import train_decoders as run_decoder_training
@@ -162,7 +162,7 @@ def fit_autoencoder(
     random only when asked for). The decoders start as ``settings.init`` says, from the universal decoders
     shipped in ``universal_folder`` (:func:`stylegen.universal.universal_start`). Skipped when ``out`` is complete for the same settings,
     dataset and encoder, unless ``force``. DataError / ValueError for bad input before training starts;
-    OutputError when another process is writing ``out`` (:func:`common.outputs.lock_output_file`).
+    OutputError when another process is writing ``out`` (:func:`common.runtime.outputs.lock_output_file`).
     """
     torch_device = select_device(device)
     datasets = [open_dataset(root, settings.list_name, layout) for root in data]

@@ -16,7 +16,7 @@ out of training together with every training sample that shares an image with th
 against I is measured on them.
 
 SPN.pt records every option and its identity: the training settings (not the device, log path or dataset
-path), the STM levels, the dataset fingerprint (:meth:`common.datasets.MVSDataset.fingerprint`), the AE's
+path), the STM levels, the dataset fingerprint (:meth:`common.data.datasets.MVSDataset.fingerprint`), the AE's
 ``ae_id`` and the sha256 of the sparse caches; a request matching an existing SPN.pt is skipped (reuse and
 seeds: :mod:`stylegen.options`).
 """
@@ -35,12 +35,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from common.data.io import read_image
+from common.data.units import unit_id
 from common.errors import DataError
-from common.io import read_image
-from common.json_values import same_json
 from common.options import bounded, check_bounds, require_positive, select_device
-from common.seeding import derive_seed, seeded_rng
-from common.units import unit_id
+from common.runtime.hashing import file_sha256
+from common.runtime.json_values import same_json
+from common.runtime.seeding import derive_seed, seeded_rng
 from stylegen.autoencoder import load_autoencoder
 from stylegen.decoder import Decoder, content_skips
 from stylegen.options import (
@@ -186,7 +187,7 @@ def load_sparse_dir(sparse_dir: Path, scenes: Sequence[str]) -> tuple[dict[str, 
     loaded = {}
     for scene in scenes:
         path = sparse_dir / f"{scene}.npz"
-        digest.update(f"{scene}:{hashlib.sha256(path.read_bytes()).hexdigest()}|".encode())
+        digest.update(f"{scene}:{file_sha256(path)}|".encode())
         loaded[scene] = SparseScene.load(path)
     return loaded, digest.hexdigest()
 

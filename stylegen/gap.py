@@ -37,8 +37,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.datasets import MVSDataset
-from common.io import read_image, write_image, write_text_atomic
+from common.data.datasets import MVSDataset
+from common.data.io import read_image, write_image, write_text_atomic
 from stylegen.vgg import Encoder, EncoderInfo
 
 EMBED_LEVELS = (3, 4)

@@ -34,8 +34,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.data.io import atomic_path
 from common.errors import DataError
-from common.io import atomic_path
+from common.runtime.hashing import file_sha256
 from stylegen.vgg import (
     CHANNELS,
     FAMILY_BLOCK_CONVS,
@@ -49,15 +50,6 @@ from stylegen.vgg import (
 HED_H5_SHA256 = "4502df9d0a88873911ea191cb2be5147d190f6a7f4c21731a418960f6bdb8e8f"
 HED_BLOCK_CONVS = FAMILY_BLOCK_CONVS["vgg16"]
 _KERAS_LAYER_NAMES = ("conv2d", "conv2d_1", "conv2d_2")  # Keras' names of a block's 1st, 2nd, 3rd conv
-
-
-def file_sha256(path: Path) -> str:
-    """sha256 hex of a file's bytes, read in 1 MiB chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _dataset(h5: h5py.File, key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:

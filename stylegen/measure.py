@@ -31,8 +31,8 @@ import cv2
 import numpy as np
 import torch
 
+from common.data.io import Camera, PairEntry, write_image
 from common.errors import DataError
-from common.io import Camera, PairEntry, write_image
 from stylegen.gap import median_bandwidth, mmd, view_embedding
 from stylegen.render import MODES, Comparison, Renderer, evenly_spaced, uint8_views
 from stylegen.sparse import SparseOptions, triangulate_scene

@@ -2,9 +2,10 @@
 levels, the scene list, settings over a profile's table), the dataset as they open it (one root or several as one, and the views a
 scene's pairs name), seeds per purpose, and the JSON-lines log beside an output file.
 
-Reproducibility and reuse: every random choice is seeded by the run's seed and its purpose (a ``PURPOSE_*``
-name) through :mod:`common.seeding`, so a CPU run is repeated exactly. AE.pt and SPN.pt record every option (``config``) and what the result depends on; when the
-file exists and that matches the request (:func:`common.json_values.same_json`) the stage is skipped (``force`` retrains).
+Reproducibility and reuse: every random choice is seeded by the run's seed and its purpose (a ``PURPOSE_*`` name)
+through :mod:`common.runtime.seeding`, so a CPU run is repeated exactly. AE.pt and SPN.pt record every option
+(``config``) and what the result depends on; when the file exists and that matches the request
+(:func:`common.runtime.json_values.same_json`) the stage is skipped (``force`` retrains).
 """
 
 from __future__ import annotations
@@ -22,14 +23,14 @@ from typing import Any, TypeVar
 import numpy as np
 from torch.utils.data import Dataset
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
 from common.errors import DataError, OutputError
 from common.options import bound_problem, check_positive
 from common.profiles import Command, convert_value, profile_table
 from stylegen.vgg import CHANNELS, RGB_LEVEL
 
 S = TypeVar("S")
-# The keys (after the run's seed) of stylegen's random draws (common.seeding.derive_seed).
+# The keys (after the run's seed) of stylegen's random draws (common.runtime.seeding.derive_seed).
 PURPOSE_HELD_OUT, PURPOSE_POOL, PURPOSE_CROPS, PURPOSE_EVAL = "held-out", "pool", "crops", "eval"
 PURPOSE_SAMPLES, PURPOSE_INIT = "samples", "init"
 
@@ -62,7 +63,7 @@ def stm_levels(
     return levels
 
 
-def list_option(name: str) -> str | None:
+def dataset_list_name(name: str) -> str | None:
     """The ``--list`` value for MVSDataset: "all" means every scene (None)."""
     return None if name == "all" else name
 
@@ -102,7 +103,7 @@ def settings_from_profile(cls: type[S], command: Command, profile: str | None, g
 
 def open_dataset(data: Path, list_name: str, layout: str = "auto", **options: Any) -> MVSDataset:
     """The dataset without GT (no stage here reads it); DataError for bad data, before any work."""
-    return MVSDataset(data, list_name=list_option(list_name), layout=layout, load_depth=False, **options)
+    return MVSDataset(data, list_name=dataset_list_name(list_name), layout=layout, load_depth=False, **options)
 
 
 class DatasetUnion(Dataset):

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.io import to_uint8, write_image
+from common.data.io import to_uint8, write_image
 from stylegen.render import Comparison, Echo, RenderInputs, RenderOptions, evenly_spaced, open_renderer, uint8_views
 
 PREVIEW_COLUMNS = ("content", "style", "STM only", "STM+GPM")

@@ -1,6 +1,6 @@
 """The render's jobs and its renderer: what `stylegen render` computes for one sample (SDA-MVS Eq. 9, 11).
 
-For each labeled sample (scene, reference view, light), exactly as :class:`common.datasets.MVSDataset` gives it
+For each labeled sample (scene, reference view, light), exactly as :class:`common.data.datasets.MVSDataset` gives it
 at ``size`` with ``views`` views, and each variant k = 0..K-1: the style is the REFERENCE image of one style
 sample, drawn by :func:`style_choice` (a pure function of the seed, the sample key and k); every view v becomes
 
@@ -14,7 +14,7 @@ sample of the dataset (no split). Where the styles come from: the split's unlabe
 or (``style_data``) every sample of another dataset root, the target domain (SDA-MVS Table 5), its reference
 images resized to the render size as the content is. ``labels="all"`` needs ``style_data``. The run's identity
 records the label mode, the split's fingerprint (None for ``all``) and the style dataset's
-:meth:`~common.datasets.MVSDataset.imaging_fingerprint` (None: the split's unlabeled units; it tells apart two
+:meth:`~common.data.datasets.MVSDataset.imaging_fingerprint` (None: the split's unlabeled units; it tells apart two
 domains of one geometry), so that the trainer and a resume can tell shard sets apart.
 
 Jobs are in sorted (scene, ref, light) order, variants inner, cut into fixed chunks of ``samples_per_shard``
@@ -36,18 +36,18 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 import torch
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.io import Camera, to_uint8
+from common.data.scene_checks import check_size
+from common.data.shards import StyleSample, sample_name
+from common.data.splits import check_split, read_split, split_fingerprint
+from common.data.units import unit_id
 from common.errors import DataError
-from common.io import Camera, to_uint8
-from common.json_values import canonical_json
 from common.options import Layout, bounded, check_bounds, check_choice, check_device_name, parse_size, select_device
-from common.scene_checks import check_size
-from common.seeding import seeded_rng
-from common.shards import StyleSample, sample_name
-from common.splits import check_split, read_split, split_fingerprint
-from common.units import unit_id
+from common.runtime.json_values import canonical_json
+from common.runtime.seeding import seeded_rng
 from stylegen.autoencoder import AutoEncoder, load_autoencoder
-from stylegen.options import list_option, parse_levels, settings_from_profile, stm_levels
+from stylegen.options import dataset_list_name, parse_levels, settings_from_profile, stm_levels
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
 from stylegen.wct import DEFAULT_CONTENT_REG, DEFAULT_EPS, style_taps, stylize
@@ -150,7 +150,7 @@ class StyleJob:
 def style_choice(seed: int, key: StyleKey, variant: int, count: int) -> int:
     """Index (0..count-1) of the style of ``variant`` of sample ``key``: a pure function of its arguments.
 
-    A numpy Generator seeded by (seed, "render-style", scene, reference view, light) (:mod:`common.seeding`)
+    A numpy Generator seeded by (seed, "render-style", scene, reference view, light) (:mod:`common.runtime.seeding`)
     permutes the ``count`` styles; variant k takes the k-th (cycling when K > count), so a sample's variants
     use distinct styles where there are enough.
     """
@@ -336,7 +336,7 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
             "--labels all leaves no unlabeled units to take styles from: pass --style-data ROOT (the target "
             "domain; --style-data set to --data takes the styles from the dataset itself)"
         )
-    samples = MVSDataset(inputs.data, list_name=list_option(options.list_name), layout=options.layout,
+    samples = MVSDataset(inputs.data, list_name=dataset_list_name(options.list_name), layout=options.layout,
                          num_views=options.views, size=options.size, load_depth=False)  # fmt: skip
     keys = sorted({StyleKey(s, r, light) for s, r, _, light in samples.keys})
     split = None if inputs.split is None else read_split(inputs.split)
@@ -358,7 +358,7 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
             )  # fmt: skip
     style_samples = samples
     if inputs.style_data is not None:  # every sample of the style dataset; only reference images are read
-        style_samples = MVSDataset(inputs.style_data, list_name=list_option(options.style_list),
+        style_samples = MVSDataset(inputs.style_data, list_name=dataset_list_name(options.style_list),
                                    layout=options.style_layout, num_views=2, size=options.size, load_depth=False)  # fmt: skip
         styles = sorted({StyleKey(s, r, light) for s, r, _, light in style_samples.keys})
     device = select_device(options.device)

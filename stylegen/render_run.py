@@ -1,7 +1,7 @@
 """`stylegen render`: style-augmented copies of every labeled sample, written as HDF5 shards (SDA-MVS Eq. 9, 11).
 
 The run around :class:`stylegen.render.Renderer`: the output folder, resume, the workers, and the figures and
-previews at the end. Shards (format: :mod:`common.shards`): shard i holds the i-th chunk of the render's jobs
+previews at the end. Shards (format: :mod:`common.data.shards`): shard i holds the i-th chunk of the render's jobs
 and is written by worker i % N (``--workers N`` processes, or torchrun ranks from RANK / WORLD_SIZE), each to
 a temporary name renamed when complete. ``render-config.json`` (the run's identity: everything the shard
 contents depend on) is written before any shard and ``manifest.json`` last, once every shard exists. A re-run
@@ -31,23 +31,23 @@ import h5py
 import torch
 from tqdm import tqdm
 
-from common.distributed import rank_zero_sync
-from common.errors import DataError
-from common.io import write_text_atomic
-from common.json_values import canonical_json
-from common.outputs import LOCK_NAME, lock_output_dir
-from common.shards import (
+from common.data.io import write_text_atomic
+from common.data.shards import (
     MANIFEST_NAME,
     VERIFIED_NAME,
     Manifest,
     ShardWriter,
     read_manifest,
-    sha256_file,
     shard_name,
     shard_problems,
     write_manifest,
 )
-from common.threads import intra_op_threads
+from common.errors import DataError
+from common.runtime.distributed import rank_zero_sync
+from common.runtime.hashing import file_sha256
+from common.runtime.json_values import canonical_json
+from common.runtime.outputs import LOCK_NAME, lock_output_dir
+from common.runtime.threads import intra_op_threads
 from stylegen.measure import MEASURE_SAMPLES, measure_all
 from stylegen.preview import write_previews
 from stylegen.render import (
@@ -90,7 +90,7 @@ def _recorded_config(out: Path) -> dict[str, Any] | None:
 
 def is_complete(out: Path, config: dict[str, Any]) -> bool:
     """Whether ``out`` holds a finished render of ``config``: its manifest records it and every shard matches
-    the manifest's sha256 (:func:`common.shards.shard_problems`). A shard that does not (missing, truncated,
+    the manifest's sha256 (:func:`common.data.shards.shard_problems`). A shard that does not (missing, truncated,
     modified) is removed with a warning naming it, so that the render goes on and renders it again."""
     if not (out / MANIFEST_NAME).exists():
         return False
@@ -350,7 +350,7 @@ def _write_manifest(renderer: Renderer, out: Path, figures: dict[str, Any]) -> M
         path = out / shard_name(index)
         if not shard_done(path, jobs):
             raise RuntimeError(f"{path} is missing or incomplete after rendering")
-        shards.append({"name": path.name, "sha256": sha256_file(path), "samples": [job.name for job in jobs]})
+        shards.append({"name": path.name, "sha256": file_sha256(path), "samples": [job.name for job in jobs]})
     inputs = {name: None if value is None else str(value) for name, value in asdict(renderer.inputs).items()}
     config = {"identity": renderer.config, "inputs": inputs}
     manifest = Manifest(

@@ -17,7 +17,6 @@ images at their own size and the cameras at that size (:func:`load_or_build`), c
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import re
@@ -36,8 +35,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from common.data.io import Camera, PairEntry, atomic_path
 from common.errors import DataError
-from common.io import Camera, PairEntry, atomic_path
+from common.runtime.hashing import file_sha256
 from stylegen.options import open_dataset, scene_views
 
 _WORKER = Path(__file__).with_name("_colmap_worker.py")
@@ -255,7 +255,7 @@ def _match_pairs(
 
 def _file_digest(path: Path) -> str:
     try:
-        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        return file_sha256(path)
     except OSError as e:
         raise DataError(path, f"cannot read image: {e}") from None
 

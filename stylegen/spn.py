@@ -42,10 +42,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common.checkpoints import load_torch_safely, save_torch_atomic
 from common.errors import DataError
 from common.geometry import normalize_pixels
-from common.json_values import canonical_json
+from common.runtime.checkpoints import load_torch_safely, save_torch_atomic
+from common.runtime.json_values import canonical_json
 
 DIRECTIONS = ("LR", "RL", "TB", "BT")
 CHECKPOINT_FORMAT = "sda-mvs/spn"

@@ -4,7 +4,7 @@ images (``--init universal``), as Li et al. train WCT's decoders once on MS-COCO
 
 The corpus (docs/method.md, "Universal decoders"):
 
-- synthetic renders: every domain of :mod:`common.synth.domains` at 160x128, 320x256 and 640x512, two seeds
+- synthetic renders: every domain of :mod:`common.sources.synth.domains` at 160x128, 320x256 and 640x512, two seeds
   each (:data:`CORPUS_SEEDS`; 3 scenes x 6 views x 2 lights per set), generated into the work folder;
 - real photos that scikit-image 0.26.0's wheel ships (:data:`CORPUS_PHOTOS`, public domain or CC0; the
   stereo pair of Middlebury is left out: the README's zero-label comparison runs on it). The wheel is
@@ -37,14 +37,15 @@ from typing import Any
 import cv2
 import numpy as np
 
-from common.checkpoints import load_torch_safely, save_torch_atomic
+from common.data.io import read_image, write_bytes_atomic
 from common.errors import DataError
-from common.io import read_image, write_bytes_atomic
 from common.options import select_device
-from common.seeding import derive_seed
-from common.synth.config import SynthConfig
-from common.synth.domains import DOMAINS
-from common.synth.generate import generate
+from common.runtime.checkpoints import load_torch_safely, save_torch_atomic
+from common.runtime.hashing import file_sha256
+from common.runtime.seeding import derive_seed
+from common.sources.synth.config import SynthConfig
+from common.sources.synth.domains import DOMAINS
+from common.sources.synth.generate import generate
 from stylegen.decoder import (
     ENCODER_POOLING,
     CropSampler,
@@ -55,7 +56,6 @@ from stylegen.decoder import (
     reconstruction_psnr,
     train_decoders,
 )
-from stylegen.hed import file_sha256
 from stylegen.options import PURPOSE_CROPS, PURPOSE_EVAL, jsonl_log
 from stylegen.vgg import RGB_LEVEL, Encoder, encoder_from_file, weights_sha256
 

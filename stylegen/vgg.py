@@ -40,8 +40,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common import environment
 from common.errors import DataError
+from common.runtime import environment
 from stylegen.wavelet import haar_pool
 
 RGB_LEVEL = 0

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import torch
 
-from common.threads import intra_op_threads
+from common.runtime.threads import intra_op_threads
 from stylegen.decoder import Decoder, content_skips
 from stylegen.vgg import RGB_LEVEL, Encoder
 

@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from common.synth.config import config_for
-from common.synth.generate import generate
-from common.threads import intra_op_threads
+from common.runtime.threads import intra_op_threads
+from common.sources.synth.config import config_for
+from common.sources.synth.generate import generate
 
 
 @pytest.fixture(scope="session")

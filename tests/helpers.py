@@ -11,11 +11,12 @@ import cv2
 import numpy as np
 import torch
 
-from common.datasets import MVSDataset
-from common.io import read_image, to_uint8
-from common.shards import Manifest, ShardWriter, StyleSample, sha256_file, shard_name, write_manifest
-from common.splits import Split, make_split, split_fingerprint, write_split
-from common.threads import intra_op_threads
+from common.data.datasets import MVSDataset
+from common.data.io import read_image, to_uint8
+from common.data.shards import Manifest, ShardWriter, StyleSample, shard_name, write_manifest
+from common.data.splits import Split, make_split, split_fingerprint, write_split
+from common.runtime.hashing import file_sha256
+from common.runtime.threads import intra_op_threads
 from stylegen.autoencoder import save_autoencoder
 from stylegen.decoder import CropSampler, train_decoders
 from stylegen.spn import SPN, save_spn
@@ -40,7 +41,7 @@ def write_style_shards(root: Path, split: Split, out: Path, size: tuple[int, int
                 writer.add(
                     StyleSample(styled, sample["scene"], sample["ref_view"], views, sample["light"], "s", 0, 0, variant)
                 )
-    entry = {"name": shard_name(0), "sha256": sha256_file(out / shard_name(0)), "samples": writer.names}
+    entry = {"name": shard_name(0), "sha256": file_sha256(out / shard_name(0)), "samples": writer.names}
     manifest = Manifest(split_fingerprint(split), split.fingerprint, size, 3, len(TINTS), {"test": True}, [entry])
     write_manifest(out, manifest)
     return out
@@ -84,7 +85,7 @@ def read_log(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
 
 
-# ------------------------------------------------------------------ independent readers (no common.io)
+# ------------------------------------------------------------------ independent readers (no common.data.io)
 
 
 def pfm_by_hand(path: Path) -> tuple[np.ndarray, float]:

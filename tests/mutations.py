@@ -212,7 +212,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     # --------------------------------------------------------------------------------------------- shards
     Mutation(
         "shards-variant-ignored",
-        "common/shards.py",
+        "common/data/shards.py",
         "shard, name = options[variant % len(options)]",
         "shard, name = options[0]",
         "ShardReader.get hands back the first style variant whatever variant is asked for",
@@ -220,7 +220,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     ),
     Mutation(
         "shards-cache-ignores-stat",
-        "common/shards.py",
+        "common/data/shards.py",
         "cached.get(name) == [*key, want]",
         "cached.get(name, [None])[-1] == want",
         "the verified-shards cache trusts a shard whose size or mtime changed since it was hashed",
@@ -228,7 +228,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     ),
     Mutation(
         "shards-view-ids-reversed",
-        "common/shards.py",
+        "common/data/shards.py",
         'view_ids=tuple(int(v) for v in a["view_ids"])',
         'view_ids=tuple(int(v) for v in a["view_ids"][::-1])',
         "the reader returns a style sample's view ids in reverse order",

@@ -1,4 +1,4 @@
-"""MVSDataset on tiny scenes written with common.io in each layout (dtu_train, generic, blendedmvs)."""
+"""MVSDataset on tiny scenes written with common.data.io in each layout (dtu_train, generic, blendedmvs)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import pytest
 import torch
 from torch.utils.data import default_collate
 
-from common.datasets import MVSDataset, UnusableLabelWarning, detect_layout, halve_and_crop
+from common.data.datasets import MVSDataset, UnusableLabelWarning, detect_layout, halve_and_crop
+from common.data.io import Camera, PairEntry, PrincipalPointWarning, write_cam, write_image, write_pair, write_pfm
 from common.errors import DataError
-from common.io import Camera, PairEntry, PrincipalPointWarning, write_cam, write_image, write_pair, write_pfm
 
 RNG = np.random.default_rng(0)
 
@@ -510,8 +510,8 @@ def test_input_size_must_be_a_multiple_of_32(tmp_path: Path) -> None:
 
 def test_synth_layouts_read_back_identically(synth_root: Path, tmp_path: Path) -> None:
     """The generator's generic and DTU-training layouts of one seed give the readers identical samples."""
-    from common.synth.config import config_for
-    from common.synth.generate import generate
+    from common.sources.synth.config import config_for
+    from common.sources.synth.generate import generate
 
     generate(tmp_path / "dtu", config_for("test", layout="dtu"), progress=False)
     generic, dtu = MVSDataset(synth_root, "train"), MVSDataset(tmp_path / "dtu", "train")

@@ -1,6 +1,6 @@
 """`trainer fit` under DistributedDataParallel: real gloo processes on the CPU (torch.multiprocessing spawn,
 the torchrun environment variables) train all four terms, several pass groups per backward; the paper's
-global batch 8 as 1 process x accumulate 8, 2 x 4 and 8 x 1; and common.distributed.rank_zero_sync between
+global batch 8 as 1 process x accumulate 8, 2 x 4 and 8 x 1; and common.runtime.distributed.rank_zero_sync between
 two such processes.
 
 What is compared: the parameters. Every rank must hold the same bits, and two ranks those of one process
@@ -24,9 +24,9 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from helpers import read_log, settings, split_and_shards
 
-from common.distributed import rank_zero_sync
 from common.errors import DataError
-from common.outputs import LOCK_NAME
+from common.runtime.distributed import rank_zero_sync
+from common.runtime.outputs import LOCK_NAME
 from trainer.config import FitConfig, build_config
 from trainer.loop import build_model, fit
 

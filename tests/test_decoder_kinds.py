@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from common.data.io import read_image
 from common.errors import DataError
-from common.io import read_image
 from stylegen.autoencoder import load_autoencoder, save_autoencoder
 from stylegen.decoder import (
     CropSampler,

@@ -1,4 +1,4 @@
-"""common.environment: every switch read there and nowhere else, each read as documented, and no import of
+"""common.runtime.environment: every switch read there and nowhere else, each read as documented, and no import of
 common or trainer changing the environment (a command sets what it needs at its start: test_huge_pages)."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from common import environment
+from common.runtime import environment
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -94,7 +94,7 @@ def test_no_other_module_reads_the_switches():
         for path in sorted((REPO / folder).rglob("*.py")):
             text = path.read_text()
             if (
-                path != REPO / "common" / "environment.py"
+                path != REPO / "common" / "runtime" / "environment.py"
                 and re.search(r"os\.environ|getenv", text)
                 and OUR_SWITCHES.search(text)
             ):

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from common.datasets import MVSDataset
-from common.io import read_mask, read_pfm, write_pfm, write_ply
+from common.data.datasets import MVSDataset
+from common.data.io import read_mask, read_pfm, write_pfm, write_ply
 from trainer.cli import app
 from trainer.fusion import prediction_paths
 from trainer.predict import write_view_outputs

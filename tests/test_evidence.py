@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.data.io import write_ply
 from common.errors import DataError
-from common.io import write_ply
 from evidence.__main__ import default_threads, main, run_jobs
 from evidence.ledger import Ledger, StepFailed
 from evidence.protocol import ROWS_BY_NAME, Scale

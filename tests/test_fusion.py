@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
+from common.data.io import Camera, PairEntry, read_cam, read_pfm, read_ply, write_cam, write_pfm
 from common.errors import DataError
-from common.io import Camera, PairEntry, read_cam, read_pfm, read_ply, write_cam, write_pfm
 from trainer.fusion import FusionConfig, ViewFusion, fuse_scene, fuse_scene_to_ply, prediction_paths
 
 SCENE = "scan1"

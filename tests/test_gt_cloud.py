@@ -17,10 +17,10 @@ from helpers import cam_by_hand, pfm_by_hand
 from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
-from common.datasets import MVSDataset
-from common.io import read_mask, read_pair, read_ply
-from common.synth.config import config_for
-from common.synth.generate import generate
+from common.data.datasets import MVSDataset
+from common.data.io import read_mask, read_pair, read_ply
+from common.sources.synth.config import config_for
+from common.sources.synth.generate import generate
 from trainer.cli import app
 from trainer.fusion import FusionConfig, ViewFusion, fuse_scene
 from trainer.gt_cloud import GtCloudSettings, build_gt_clouds, fuse_gt_scene, gt_cloud_path

@@ -11,20 +11,20 @@ import h5py
 import numpy as np
 import pytest
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.io import read_pair
 from common.errors import DataError
-from common.gta_sfm import convert, read_sequence
-from common.io import read_pair
-from common.synth.config import config_for
-from common.synth.render import render_view
-from common.synth.rig import make_rig
-from common.synth.scene import make_scene
+from common.sources.gta_sfm import convert_gta_sfm, read_sequence
+from common.sources.synth.config import config_for
+from common.sources.synth.render import render_view
+from common.sources.synth.rig import make_rig
+from common.sources.synth.scene import make_scene
 
 VIEWS = 5
 
 
 def write_release_sequence(path: Path, scene_index: int, drop: str | None = None) -> tuple:
-    """A common.synth scene as a GTA-SfM sequence file; returns (rig, images (V, H, W, 3) RGB, depths)."""
+    """A common.sources.synth scene as a GTA-SfM sequence file; returns (rig, images (V, H, W, 3) RGB, depths)."""
     config = config_for("test", views=VIEWS, lights=1)
     rig, scene = make_rig(config), make_scene(config, scene_index)
     images, depths = [], []
@@ -57,7 +57,7 @@ def release(tmp_path_factory: pytest.TempPathFactory):
 
 def test_converted_release_opens_with_the_generator_cameras_and_depths(release, tmp_path: Path) -> None:
     src, truth = release
-    names = convert(src, tmp_path, progress=False)
+    names = convert_gta_sfm(src, tmp_path, progress=False)
     assert names == {"train": ["20190124_203632"], "test": ["20190127_154841"]}
     for list_name, scene in (("train", "20190124_203632"), ("test", "20190127_154841")):
         rig, images, depths = truth[scene]
@@ -81,10 +81,10 @@ def test_converted_release_opens_with_the_generator_cameras_and_depths(release, 
 
 def test_rerun_skips_converted_sequences(release, tmp_path: Path) -> None:
     src, _ = release
-    convert(src, tmp_path, progress=False)
+    convert_gta_sfm(src, tmp_path, progress=False)
     cam = tmp_path / "20190124_203632" / "cams" / "00000000_cam.txt"
     before = cam.stat().st_mtime_ns
-    convert(src, tmp_path, progress=False)
+    convert_gta_sfm(src, tmp_path, progress=False)
     assert cam.stat().st_mtime_ns == before
 
 
@@ -94,4 +94,4 @@ def test_bad_sequence_names_file_and_key(tmp_path: Path) -> None:
     with pytest.raises(DataError, match=r"broken\.hdf5.*missing pose_3"):
         read_sequence(path)
     with pytest.raises(DataError, match="not the GTA-SfM release"):
-        convert(tmp_path / "train", tmp_path / "out", progress=False)
+        convert_gta_sfm(tmp_path / "train", tmp_path / "out", progress=False)

@@ -1,4 +1,4 @@
-"""common.huge_pages: a trainer command (from its start, before it imports torch) and importing stylegen or
+"""common.runtime.huge_pages: a trainer command (from its start, before it imports torch) and importing stylegen or
 bench put torch's large CPU tensors on transparent huge pages unless the environment says otherwise; importing
 trainer alone changes nothing. Real subprocesses; the kernel's own accounting (/proc/self/smaps,
 AnonHugePages of the mapping that holds the tensor) is the judge."""
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from common.environment import HUGE_PAGES_ENV as VARIABLE
+from common.runtime.environment import HUGE_PAGES_ENV as VARIABLE
 
 THP_MODE = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 

@@ -1,4 +1,4 @@
-"""common.io: round trips and corruptions of every format, on real files in tmp_path."""
+"""common.data.io: round trips and corruptions of every format, on real files in tmp_path."""
 
 from __future__ import annotations
 
@@ -10,8 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from common.errors import DataError, OutputError
-from common.io import (
+from common.data.io import (
     Camera,
     PairEntry,
     atomic_path,
@@ -35,6 +34,7 @@ from common.io import (
     write_ply,
     write_text_atomic,
 )
+from common.errors import DataError, OutputError
 
 # ------------------------------------------------------------------------------------------------ cam
 

@@ -15,11 +15,11 @@ import torch
 from helpers import SIZE, read_log, settings, split_and_shards
 from typer.testing import CliRunner
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.shards import MANIFEST_NAME, shard_name
+from common.data.splits import Split, read_split, write_split
 from common.errors import DataError
-from common.seeding import seeded_generator
-from common.shards import MANIFEST_NAME, shard_name
-from common.splits import Split, read_split, write_split
+from common.runtime.seeding import seeded_generator
 from trainer.augment import AugmentConfig, augment_views
 from trainer.checkpoint import CHECKPOINT_FORMAT, LAST_CHECKPOINT, epoch_checkpoint_name, newest_checkpoint
 from trainer.cli import app

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import scipy.io
 
+from common.data.io import write_pfm, write_ply
 from common.errors import DataError
-from common.io import write_pfm, write_ply
 from trainer.fusion import prediction_paths
 from trainer.metrics import (
     GroundTruth,

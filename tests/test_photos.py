@@ -1,5 +1,5 @@
-"""Zero-label training on photos: the Middlebury pair converter (common.middlebury), the fitting size
-(common.fitting_size), fit-ae and fit-spn on several roots (stylegen.options.DatasetUnion) and the
+"""Zero-label training on photos: the Middlebury pair converter (common.sources.middlebury), the fitting size
+(common.sources.fitting_size), fit-ae and fit-spn on several roots (stylegen.options.DatasetUnion) and the
 `make all LABELED=synthetic` chain (`make -n`)."""
 
 from __future__ import annotations
@@ -15,11 +15,11 @@ import torch
 from skimage.data import stereo_motorcycle
 from typer.testing import CliRunner
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.io import read_cam, read_image, read_pair, read_pfm, read_ply
 from common.errors import DataError
-from common.fitting_size import fitting_size, nearest_multiple
-from common.io import read_cam, read_image, read_pair, read_pfm, read_ply
-from common.middlebury import SCENE, convert
+from common.sources.fitting_size import fitting_size, nearest_multiple
+from common.sources.middlebury import SCENE, convert_middlebury
 from stylegen.autoencoder import load_autoencoder
 from stylegen.cli import app
 from stylegen.options import open_datasets
@@ -32,14 +32,14 @@ F, CX, CY, DOFFS, B = 994.978, 311.193, 254.877, 31.086, 193.001
 @pytest.fixture(scope="module")
 def native_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("middlebury") / "native"
-    convert(root)
+    convert_middlebury(root)
     return root
 
 
 @pytest.fixture(scope="module")
 def small_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("middlebury") / "small"
-    convert(root, (96, 64))
+    convert_middlebury(root, (96, 64))
     return root
 
 
@@ -158,8 +158,8 @@ def test_make_zero_label_chain_runs_every_stage_in_order(small_root: Path, tmp_p
     assert result.returncode == 0, result.stderr
     lines = result.stdout
     order = [
-        r"common\.fitting_size " + re.escape(str(small_root)),
-        rf"common\.synth .*--size \$\(cat {re.escape(str(work))}/size\.txt\)",
+        r"common\.sources\.fitting_size " + re.escape(str(small_root)),
+        rf"common\.sources\.synth .*--size \$\(cat {re.escape(str(work))}/size\.txt\)",
         rf"stylegen fit-ae --data {work}/synthetic --data {small_root} ",
         rf"stylegen sparse --data {small_root} ",
         rf"stylegen sparse --data {work}/synthetic ",

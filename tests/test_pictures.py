@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from common.data.io import Camera, read_image, read_ply, write_ply
 from common.errors import DataError
-from common.io import Camera, read_image, read_ply, write_ply
 from trainer.cli import app
 from trainer.pictures import (
     BACKGROUNDS,

@@ -15,8 +15,7 @@ import torch
 from helpers import cam_by_hand, image_by_hand, pfm_by_hand
 from typer.testing import CliRunner
 
-from common.errors import DataError
-from common.io import (
+from common.data.io import (
     PairEntry,
     read_cam,
     read_image,
@@ -27,8 +26,9 @@ from common.io import (
     write_pair,
     write_pfm,
 )
-from common.outputs import LOCK_NAME
+from common.errors import DataError
 from common.profiles import profile_names, read_profile
+from common.runtime.outputs import LOCK_NAME
 from trainer.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from trainer.cli import app
 from trainer.model import CascadeMVSNet

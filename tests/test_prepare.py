@@ -1,4 +1,4 @@
-"""`trainer prepare` against known geometry: synthetic views (common.synth) given as bare images, the
+"""`trainer prepare` against known geometry: synthetic views (common.sources.synth) given as bare images, the
 recovered cameras compared with the generator's after a similarity (Umeyama) alignment of camera centres."""
 
 from __future__ import annotations
@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.io import read_cam, read_pair, write_image
 from common.errors import DataError
-from common.io import read_cam, read_pair, write_image
-from common.synth.config import config_for
-from common.synth.render import render_view
-from common.synth.rig import Rig, make_rig
-from common.synth.scene import make_scene
+from common.sources.synth.config import config_for
+from common.sources.synth.render import render_view
+from common.sources.synth.rig import Rig, make_rig
+from common.sources.synth.scene import make_scene
 from trainer.prepare import prepare_scene
 
 VIEWS, WIDTH, HEIGHT = 10, 320, 256  # 10 views at 320x256: about 11 s of SfM on the 2-core machine

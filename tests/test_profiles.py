@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from common.data.layouts import LAYOUTS
 from common.errors import DataError
-from common.layouts import LAYOUTS
 from common.options import Layout, check_choice
 from common.profiles import COMMANDS, profile_names, profile_table, profile_values, read_profile
 from stylegen.fit_ae import AESettings

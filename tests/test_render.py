@@ -21,13 +21,14 @@ import torch
 from helpers import write_render_models
 from typer.testing import CliRunner
 
-from common.datasets import MVSDataset
-from common.io import to_uint8
-from common.outputs import LOCK_NAME
-from common.shards import MANIFEST_NAME, VERIFIED_NAME, ShardReader, read_manifest, sha256_file, shard_name
-from common.splits import Split, make_split, read_split, split_fingerprint, write_split
-from common.threads import intra_op_threads
-from common.units import unit_id
+from common.data.datasets import MVSDataset
+from common.data.io import to_uint8
+from common.data.shards import MANIFEST_NAME, VERIFIED_NAME, ShardReader, read_manifest, shard_name
+from common.data.splits import Split, make_split, read_split, split_fingerprint, write_split
+from common.data.units import unit_id
+from common.runtime.hashing import file_sha256
+from common.runtime.outputs import LOCK_NAME
+from common.runtime.threads import intra_op_threads
 from stylegen.autoencoder import load_autoencoder
 from stylegen.cli import app
 from stylegen.measure import (
@@ -406,7 +407,7 @@ def test_resume_renders_only_the_missing_shards_and_keeps_the_finished_ones_as_t
     with h5py.File(interrupted / entries[0]["name"], "r+") as shard:
         images = shard[entries[0]["samples"][0]]["images"]
         images[...] = 255 - images[()]
-    changed = sha256_file(interrupted / entries[0]["name"])
+    changed = file_sha256(interrupted / entries[0]["name"])
     assert changed != entries[0]["sha256"]
 
     with intra_op_threads(1):

@@ -1,4 +1,4 @@
-"""common.seeding: the one seed derivation (sha256 over JSON), the same in every process and run."""
+"""common.runtime.seeding: the one seed derivation (sha256 over JSON), the same in every process and run."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.seeding import derive_seed, seeded_generator, seeded_rng
+from common.runtime.seeding import derive_seed, seeded_generator, seeded_rng
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -21,7 +21,7 @@ def test_derived_seed_is_the_pinned_sha256_value():
 
 def test_derived_seed_is_the_same_in_another_process():
     """Not Python's salted hash: a fresh interpreter (another PYTHONHASHSEED) derives the same seed."""
-    code = "from common.seeding import derive_seed; print(derive_seed(5, 'held-out', 'scan1', 2))"
+    code = "from common.runtime.seeding import derive_seed; print(derive_seed(5, 'held-out', 'scan1', 2))"
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True,
         env={"PYTHONHASHSEED": "123", "PYTHONPATH": str(REPO)},

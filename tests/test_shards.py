@@ -8,18 +8,18 @@ import os
 import numpy as np
 import pytest
 
-from common.errors import DataError
-from common.shards import (
+from common.data.shards import (
     VERIFIED_NAME,
     Manifest,
     ShardReader,
     ShardWriter,
     StyleSample,
     read_manifest,
-    sha256_file,
     shard_name,
     write_manifest,
 )
+from common.errors import DataError
+from common.runtime.hashing import file_sha256
 
 
 def _sample(rng: np.random.Generator, scene: str, ref: int, variant: int, views: int = 3) -> StyleSample:
@@ -40,7 +40,7 @@ def _write_dir(tmp_path, samples):
     with ShardWriter(tmp_path / shard_name(0), 0) as writer:
         for s in samples:
             writer.add(s)
-    entry = {"name": shard_name(0), "sha256": sha256_file(tmp_path / shard_name(0)), "samples": writer.names}
+    entry = {"name": shard_name(0), "sha256": file_sha256(tmp_path / shard_name(0)), "samples": writer.names}
     manifest = Manifest("splitfp", "datafp", (12, 8), 3, 2, {"seed": 0}, [entry])
     write_manifest(tmp_path, manifest)
     return manifest
@@ -68,7 +68,7 @@ def test_identical_content_gives_identical_bytes(tmp_path):
     a.mkdir(), b.mkdir()
     _write_dir(a, [_sample(np.random.default_rng(1), "s", 0, 0)])
     _write_dir(b, [_sample(np.random.default_rng(1), "s", 0, 0)])
-    assert sha256_file(a / shard_name(0)) == sha256_file(b / shard_name(0))
+    assert file_sha256(a / shard_name(0)) == file_sha256(b / shard_name(0))
     assert read_manifest(a).digest == read_manifest(b).digest
 
 

@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 import pytest
 
+from common.data.io import Camera, PairEntry, write_cam, write_image
 from common.errors import DataError
-from common.io import Camera, PairEntry, write_cam, write_image
 from stylegen.sparse import (
     SparseOptions,
     SparseScene,
@@ -310,7 +310,7 @@ def test_colmap_never_loads_into_the_calling_process(plane, tmp_path):
 import stylegen.sparse
 import cv2, gzip, sys, numpy
 from pathlib import Path
-from common.io import read_cam
+from common.data.io import read_cam
 assert cv2.imwrite({str(tmp_path / "before.png")!r}, numpy.zeros((8, 8, 3), numpy.uint8))
 images = {{0: Path({str(plane["images"][0])!r}), 1: Path({str(plane["images"][1])!r})}}
 cams = {{v: read_cam(Path({str(tmp_path)!r}) / f"{{v}}_cam.txt") for v in (0, 1)}}

@@ -1,4 +1,4 @@
-"""common.splits: deterministic label splits by scenes (10%-S) or units (10%-V), the split file, refusals."""
+"""common.data.splits: deterministic label splits by scenes (10%-S) or units (10%-V), the split file, refusals."""
 
 from __future__ import annotations
 
@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.errors import DataError
-from common.splits import (
+from common.data.splits import (
     SPLIT_VERSION,
     Split,
     check_split,
@@ -20,7 +19,8 @@ from common.splits import (
     read_split,
     write_split,
 )
-from common.units import parse_unit, unit_id
+from common.data.units import parse_unit, unit_id
+from common.errors import DataError
 
 FINGERPRINT = "3f2a" * 16
 SCENES = [f"scan{n}" for n in (1, 2, 4, 9, 10, 11, 12, 13, 15, 23)]

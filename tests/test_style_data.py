@@ -28,11 +28,11 @@ from helpers import (
 )
 from typer.testing import CliRunner
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.shards import MANIFEST_NAME, ShardReader, read_manifest, shard_name
 from common.errors import DataError
-from common.shards import MANIFEST_NAME, ShardReader, read_manifest, shard_name
-from common.synth.config import config_for
-from common.synth.generate import generate
+from common.sources.synth.config import config_for
+from common.sources.synth.generate import generate
 from stylegen.cli import app
 from stylegen.render import RenderInputs, RenderOptions, StyleKey, open_renderer
 from stylegen.render_run import prepare_out_dir

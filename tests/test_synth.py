@@ -1,6 +1,6 @@
-"""Tests of the synthetic dataset generator (common.synth) and its textures (common.synth.textures).
+"""Tests of the synthetic dataset generator (common.sources.synth) and its textures (common.sources.synth.textures).
 
-Outputs are generated into tmp folders and read back with common.io; geometry is checked against
+Outputs are generated into tmp folders and read back with common.data.io; geometry is checked against
 independent computations (implicit surface equations of the objects recorded in synth.json, ray marching,
 common.geometry's torch back-projection), not against the generator's own ray caster.
 """
@@ -20,17 +20,25 @@ import numpy as np
 import pytest
 import torch
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.io import Camera, read_cam, read_image, read_mask, read_pair, read_pfm, read_ply
 from common.errors import DataError
 from common.geometry import backproject, project
-from common.io import Camera, read_cam, read_image, read_mask, read_pair, read_pfm, read_ply
-from common.synth.config import BACKDROP_TOP, BACKDROP_Y, GROUND_HALF, LOOK_AT, PROFILES, SynthConfig, config_for
-from common.synth.generate import VERSION, generate
-from common.synth.gt import GROUND_MARGIN, VoxelThinner
-from common.synth.render import render_view
-from common.synth.rig import make_rig
-from common.synth.scene import make_scene
-from common.synth.textures import FAMILIES, fractal_noise, make_texture, worley
+from common.sources.synth.config import (
+    BACKDROP_TOP,
+    BACKDROP_Y,
+    GROUND_HALF,
+    LOOK_AT,
+    PROFILES,
+    SynthConfig,
+    config_for,
+)
+from common.sources.synth.generate import VERSION, generate
+from common.sources.synth.gt import GROUND_MARGIN, VoxelThinner
+from common.sources.synth.render import render_view
+from common.sources.synth.rig import make_rig
+from common.sources.synth.scene import make_scene
+from common.sources.synth.textures import FAMILIES, fractal_noise, make_texture, worley
 
 TEST = PROFILES["test"]
 FINE = SynthConfig(scenes=3, views=3, lights=1, width=320, height=256, seed=1)
@@ -389,14 +397,14 @@ def test_config_validation() -> None:
 
 def test_cli(tmp_path: Path) -> None:
     out = tmp_path / "cli"
-    args = [sys.executable, "-m", "common.synth", "--out", str(out), "--profile", "test", "--scenes", "3"]
+    args = [sys.executable, "-m", "common.sources.synth", "--out", str(out), "--profile", "test", "--scenes", "3"]
     args += ["--views", "2", "--lights", "1", "--size", "64x32", "--seed", "5", "--layout", "dtu", "--quiet"]
     run = subprocess.run(args, capture_output=True, text=True, cwd=Path(__file__).parents[1])
     assert run.returncode == 0, run.stderr
     config = json.loads((out / "synth.json").read_text())["config"]
     assert config == {"scenes": 3, "views": 2, "lights": 1, "width": 64, "height": 32, "seed": 5, "layout": "dtu"}
     assert read_image(out / "Rectified" / "scan3_train" / "rect_002_0_r5000.png").shape == (32, 64, 3)
-    bad_args = [sys.executable, "-m", "common.synth", "--out", str(tmp_path / "bad"), "--size", "60x32"]
+    bad_args = [sys.executable, "-m", "common.sources.synth", "--out", str(tmp_path / "bad"), "--size", "60x32"]
     bad = subprocess.run(bad_args, capture_output=True, text=True, cwd=Path(__file__).parents[1])
     assert bad.returncode == 2 and "multiples of 32" in bad.stderr
 

@@ -1,4 +1,4 @@
-"""Tests of the generator's visual domains (common.synth.domains): the same geometry, different imaging.
+"""Tests of the generator's visual domains (common.sources.synth.domains): the same geometry, different imaging.
 
 Geometry is compared file by file across domains; image statistics (CIE Lab mean, lightness contrast, a
 noise estimate) are computed here from the written PNGs, independently of the renderer.
@@ -18,12 +18,12 @@ import cv2
 import numpy as np
 import pytest
 
+from common.data.io import read_image, read_ply
 from common.errors import DataError
-from common.io import read_image, read_ply
-from common.synth.config import PROFILES, SynthConfig
-from common.synth.domains import DOMAINS
-from common.synth.generate import generate
-from common.synth.scene import make_scene
+from common.sources.synth.config import PROFILES, SynthConfig
+from common.sources.synth.domains import DOMAINS
+from common.sources.synth.generate import generate
+from common.sources.synth.scene import make_scene
 
 TEST = PROFILES["test"]
 NAMED = [name for name in DOMAINS if name != "mixed"]
@@ -179,7 +179,7 @@ def test_rerun_with_another_domain_is_refused(tmp_path: Path) -> None:
 def test_unknown_domain_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown domain 'foggy'; expected one of mixed, studio, dusk, overcast"):
         SynthConfig(domain="foggy")
-    args = [sys.executable, "-m", "common.synth", "--out", str(tmp_path / "x"), "--domain", "foggy", "--quiet"]
+    args = [sys.executable, "-m", "common.sources.synth", "--out", str(tmp_path / "x"), "--domain", "foggy", "--quiet"]
     run = subprocess.run(args, capture_output=True, text=True, cwd=REPO)
     assert run.returncode == 2 and "unknown domain 'foggy'" in run.stderr
     assert not (tmp_path / "x").exists()
@@ -187,7 +187,7 @@ def test_unknown_domain_is_refused(tmp_path: Path) -> None:
 
 def test_help_lists_every_domain() -> None:
     env = {**os.environ, "COLUMNS": "200"}
-    run = subprocess.run([sys.executable, "-m", "common.synth", "--help"], capture_output=True, text=True,
+    run = subprocess.run([sys.executable, "-m", "common.sources.synth", "--help"], capture_output=True, text=True,
                          cwd=REPO, env=env)  # fmt: skip
     assert run.returncode == 0, run.stderr
     lines = run.stdout.splitlines()

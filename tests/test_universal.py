@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
+from common.data.io import read_image
 from common.errors import DataError
-from common.io import read_image
 from stylegen.autoencoder import load_autoencoder
 from stylegen.decoder import CropSampler, reconstruction_psnr, train_decoders
 from stylegen.fit_ae import AESettings, fit_autoencoder

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.checkpoints import load_torch_safely, save_torch_atomic
 from common.errors import DataError
+from common.runtime.checkpoints import load_torch_safely, save_torch_atomic
 from trainer.config import FitConfig, changed_settings
 from trainer.schedule import LrSchedule
 

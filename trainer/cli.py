@@ -22,11 +22,11 @@ from common.cli_options import (
     profile_option,
     size_option,
 )
+from common.data.splits import SplitMode
 from common.errors import refuse_bad_input
 from common.options import Layout, check_device_name, check_positive
-from common.outputs import check_output_dir, check_output_file
 from common.profiles import profile_values
-from common.splits import SplitMode
+from common.runtime.outputs import check_output_dir, check_output_file
 from trainer.choices import AmpMode, Background, CostVolume, EvalProtocol, FusePreset, FusionMethod
 
 if typing.TYPE_CHECKING:
@@ -42,8 +42,9 @@ app = typer.Typer(
 @app.callback()
 def start() -> None:
     """What every command does first, before it imports torch (this module does not): PyTorch's
-    ``THP_MEM_ALLOC_ENABLE=1`` unless the environment has a value (:func:`common.environment.prefer_huge_pages`)."""
-    from common.environment import prefer_huge_pages
+    ``THP_MEM_ALLOC_ENABLE=1`` unless the environment has a value
+    (:func:`common.runtime.environment.prefer_huge_pages`)."""
+    from common.runtime.environment import prefer_huge_pages
 
     prefer_huge_pages()
 
@@ -63,8 +64,8 @@ def split(
     A sample unit is (scene, reference view); all its lights share the label. The file records every
     parameter and the dataset's fingerprint, and both stages refuse it for another dataset.
     """
-    from common.datasets import MVSDataset
-    from common.splits import make_split, write_split
+    from common.data.datasets import MVSDataset
+    from common.data.splits import make_split, write_split
 
     with refuse_bad_input():
         check_output_file(out)
@@ -374,7 +375,7 @@ def evaluate(
     """Depth-map metrics (MAE, % within 0.8/1.6/3.2 intervals) and point-cloud metrics; table and JSON."""
     import json
 
-    from common.io import write_text_atomic
+    from common.data.io import write_text_atomic
     from trainer.evaluate import EvalSettings, evaluate_predictions, table_rows
     from trainer.metrics import format_table
 
@@ -396,7 +397,7 @@ def evaluate(
 @app.command("gt-cloud")
 def gt_cloud(
     data: Path = data_option(
-        "Dataset root with GT depth maps: generic (GTA-SfM as common.gta_sfm converts it), dtu_train, blendedmvs."
+        "Dataset root with GT depth maps: generic (GTA-SfM as common.sources.gta_sfm converts it), dtu_train, blendedmvs."
     ),
     out: Path = typer.Option(
         ..., help="Folder for the GT clouds, OUT/SCENE.ply (binary PLY); give it to trainer evaluate --gt-clouds."

@@ -295,7 +295,7 @@ def check_value(name: str, value: Any, called: str | None = None) -> Any:
         if name == "device":
             check_device_name(value)
         elif name == "size":
-            from common.scene_checks import check_size
+            from common.data.scene_checks import check_size
 
             check_size(value)
         elif name == "terms":
@@ -355,7 +355,9 @@ def build_config(
         called.pop(name, None)
     config = replace(FitConfig(), **settings)
     validate(config)
-    from common.distributed import launched_world_size  # imported late: torch is slow to import and --help is not
+    from common.runtime.distributed import (
+        launched_world_size,  # imported late: torch is slow to import and --help is not
+    )
     from trainer.schedule import BatchPlan
 
     BatchPlan.for_run(config, launched_world_size(), lambda name: called.get(name) or flag_of(name))
@@ -370,7 +372,7 @@ def validate(config: FitConfig) -> None:
     for name in ("data", "out"):
         if not getattr(config, name):
             raise ValueError(f"--{name} is required (on the command line or in the config file)")
-    from common.precision import check_amp_device  # imported late: torch is slow to import and --help is not
+    from common.runtime.precision import check_amp_device  # imported late: torch is slow to import and --help is not
 
     check_amp_device(config.amp, select_device(config.device))  # also --device auto without CUDA
 

@@ -23,7 +23,7 @@ Which code computes a cost volume is one explicit setting, the model's ``cost_vo
 (:data:`trainer.choices.CostVolume`; ``trainer fit --cost-volume``, ``trainer predict --cost-volume``):
 
 - ``auto`` (the default): the kernel where it applies (a CPU volume, float32 or float64, 8 / 16 / 32
-  channels), the kernel builds and ``SDA_MVS_CPU_KERNELS`` is not 0 (:mod:`common.environment`); else the
+  channels), the kernel builds and ``SDA_MVS_CPU_KERNELS`` is not 0 (:mod:`common.runtime.environment`); else the
   eager code, after one warning naming the cause when the build failed;
 - ``eager``: never the kernel (the code CUDA runs);
 - ``cpu-kernel``: always the kernel; a volume it cannot compute (another device, ``SDA_MVS_CPU_KERNELS=0``, a
@@ -43,9 +43,9 @@ from pathlib import Path
 
 import torch
 
-from common import environment
 from common.geometry import full_precision
 from common.options import check_choice
+from common.runtime import environment
 from trainer.choices import CostVolume
 
 SOURCE = Path(__file__).with_name("kernels") / "variance_volume.cpp"

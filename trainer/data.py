@@ -7,7 +7,7 @@ unlabeled); ``unlabeled_data`` adds the unlabeled stream to ``all`` (domain adap
 ``split``, whose unlabeled units are the stream, and with ``none``). Bad input (a split of another dataset
 or naming units it lacks, labeled samples without GT or with no usable GT pixel at all, shards that do not
 fit the run) is refused here, before any training, with a DataError naming the file; labeled units whose GT
-cannot teach are warned about (:meth:`common.datasets.MVSDataset.check_labels`); a setting the streams cannot
+cannot teach are warned about (:meth:`common.data.datasets.MVSDataset.check_labels`); a setting the streams cannot
 serve, or terms all weighted zero, with a ValueError.
 
 Shards fit a run when they were rendered for its labeled set (the same split; or, for ``all``, every sample
@@ -25,10 +25,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.shards import MANIFEST_NAME, ShardReader
+from common.data.splits import Split, check_split, read_split, split_fingerprint
 from common.errors import DataError
-from common.shards import MANIFEST_NAME, ShardReader
-from common.splits import Split, check_split, read_split, split_fingerprint
 from trainer.config import FitConfig
 from trainer.losses import SDA_TERMS, Terms, parse_terms
 

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.io import read_pfm_header, read_ply
 from common.errors import DataError
-from common.io import read_pfm_header, read_ply
 from trainer.choices import EvalProtocol
 from trainer.fusion import prediction_paths
 from trainer.gt_cloud import gt_cloud_path

@@ -48,10 +48,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from common.data.headers import check_pfm_file
+from common.data.io import Camera, PairEntry, PointCloud, read_cam, read_pfm, to_uint8, write_ply
 from common.errors import DataError
-from common.headers import check_pfm_file
-from common.io import Camera, PairEntry, PointCloud, read_cam, read_pfm, to_uint8, write_ply
-from common.threads import intra_op_threads
+from common.runtime.threads import intra_op_threads
 from trainer.choices import FusionMethod
 
 ImageSource = Callable[[int], np.ndarray]
@@ -405,7 +405,7 @@ def fuse_scene(
     """Fuse a scene's predicted depth maps into one coloured point cloud (world units of the cams).
 
     depth_dir/scene: the inference output (see ``prediction_paths``); pair: the scene's pair.txt entries
-    (``common.io.read_pair``), references in file order; images(view) -> (H, W, 3) float RGB in [0, 1] or
+    (``common.data.io.read_pair``), references in file order; images(view) -> (H, W, 3) float RGB in [0, 1] or
     uint8, at any size (resized to the depth map's). ``on_view`` is called with each reference view's result
     (for masks, progress or statistics). ``dtype`` float64 is for checks; float32 is the normal choice.
     ``threads``: torch intra-op threads while fusing (restored afterwards; None keeps the caller's). The work

@@ -11,7 +11,7 @@ The rule is ``trainer fuse``'s, run by :func:`trainer.fusion.fuse_views` with th
 :class:`~trainer.fusion.FusionConfig`:
 
 - Views: every reference view of the scene's pair.txt that the dataset samples (each has a GT depth map;
-  :class:`common.datasets.MVSDataset` checks them all when it opens, before any work). A reference's sources
+  :class:`common.data.datasets.MVSDataset` checks them all when it opens, before any work). A reference's sources
   are its pair.txt sources that are such views too, best first, the first ``num_src`` of them: a view
   without GT cannot vouch for a point.
 - Depth and cams: the dataset's GT (``sample["depth"]["stage3"]``: scene units, 0 where invalid, nearest
@@ -20,7 +20,7 @@ The rule is ``trainer fuse``'s, run by :func:`trainer.fusion.fuse_views` with th
   that GT would be a 4x nearest upsampling, and each copy of a GT pixel would become its own point.
 - Photometric confidence does not exist for GT: the GT validity mask takes its place. Every pixel gets
   confidence 1, so fusion's step 1 keeps the pixels with a depth > 0, which are exactly the valid GT pixels
-  (finite, > 0 and inside the dataset's mask file, :mod:`common.datasets`). The geometric-consistency filter
+  (finite, > 0 and inside the dataset's mask file, :mod:`common.data.datasets`). The geometric-consistency filter
   then keeps a pixel when enough sources' GT agrees with it (``min_consistent_views`` within
   ``pixel_threshold`` px and ``relative_depth_threshold``): it drops surface seen by fewer views, and GT that
   other views contradict (occlusion edges, render errors of a mesh). The point is the mean of the reference
@@ -39,9 +39,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.io import PointCloud, read_image, write_ply
 from common.errors import DataError
-from common.io import PointCloud, read_image, write_ply
 from trainer.fusion import DepthView, FusionConfig, ViewFusion, fuse_views
 from trainer.predict import chosen_scenes
 

@@ -13,7 +13,7 @@ The run is assembled here from its parts: the streams (:mod:`trainer.data`), the
   log.jsonl after it; on the CPU the resumed run is bit-identical to an uninterrupted one (CUDA kernels need
   not be deterministic). Without ``resume`` a run directory holding checkpoints is refused.
 - Distributed: under torchrun (WORLD_SIZE > 1 in the environment) the objective runs in
-  DistributedDataParallel (gloo on CPU, nccl on CUDA; :func:`common.distributed.start_process`).
+  DistributedDataParallel (gloo on CPU, nccl on CUDA; :func:`common.runtime.distributed.start_process`).
   BatchNorm running buffers follow DDP's ``broadcast_buffers``: rank 0's are broadcast before each forward,
   so rank 0's (saved) buffers hold its own micro-batches' statistics only, while parameters are identical
   on all ranks. Rank 0 alone writes config.json, the log and checkpoints.
@@ -41,13 +41,13 @@ from torch import nn
 from torch.utils.data import DataLoader, default_collate
 from tqdm import tqdm
 
-from common.distributed import Process, start_process
+from common.data.io import write_text_atomic
 from common.errors import DataError
-from common.io import write_text_atomic
-from common.outputs import lock_output_dir
-from common.precision import amp_dtype
-from common.seeding import seeded_generator
-from common.threads import intra_op_threads
+from common.runtime.distributed import Process, start_process
+from common.runtime.outputs import lock_output_dir
+from common.runtime.precision import amp_dtype
+from common.runtime.seeding import seeded_generator
+from common.runtime.threads import intra_op_threads
 from trainer.augment import augment_views
 from trainer.checkpoint import (
     LAST_CHECKPOINT,

@@ -53,8 +53,8 @@ import numpy as np
 import scipy.io
 from scipy.spatial import cKDTree
 
+from common.data.io import read_pfm, read_ply
 from common.errors import DataError
-from common.io import read_pfm, read_ply
 from trainer.fusion import prediction_paths
 
 DEFAULT_THRESHOLD_INTERVALS = (0.8, 1.6, 3.2)

@@ -63,9 +63,9 @@ import torch.nn.functional as F
 from torch import nn
 from torch.profiler import record_function
 
-from common.checkpoints import load_torch_safely
 from common.errors import DataError
 from common.geometry import homography_warp, intrinsic_projection, sampling_layout
+from common.runtime.checkpoints import load_torch_safely
 from trainer import cpu_kernels
 from trainer.choices import CostVolume
 from trainer.volume_conv import conv3d_volume, conv_transpose3d_volume, volumes_depth_last
@@ -498,7 +498,7 @@ def local_hypotheses(
 # ------------------------------------------------------------------------------------------------ model
 
 
-def stage_projections(proj: torch.Tensor) -> list[torch.Tensor]:
+def view_projections(proj: torch.Tensor) -> list[torch.Tensor]:
     """(B, V, 2, 4, 4) extrinsic + K of one stage -> per view the (B, 4, 4) projection ``[K 0; 0 1] @ E``."""
     return [intrinsic_projection(proj[:, v, 1, :3, :3], proj[:, v, 0]) for v in range(proj.shape[1])]
 
@@ -591,7 +591,7 @@ class CascadeMVSNet(nn.Module):
                     stage_interval = self.interval_ratios[index] * interval
                     hypotheses = local_hypotheses(depth, stage_interval, num_depth, (height, width), size)
             features = [view[index] for view in per_view]
-            projections = stage_projections(proj_matrices[stage])
+            projections = view_projections(proj_matrices[stage])
             with record_function(f"{stage}.variance"):
                 volume = variance_volume(
                     features[0], features[1:], projections[0], projections[1:], hypotheses, self.cost_volume

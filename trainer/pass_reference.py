@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
 from trainer.augment import AugmentConfig, augment_views
 from trainer.config import FitConfig
 from trainer.losses import (

@@ -1,7 +1,7 @@
 """Pictures for people: colour-mapped maps, point clouds rendered from a camera, per-point error clouds.
 
 Conventions
-- Images are (H, W, 3) uint8 RGB; sizes are (W, H). Cameras are :class:`common.io.Camera` (world -> camera
+- Images are (H, W, 3) uint8 RGB; sizes are (W, H). Cameras are :class:`common.data.io.Camera` (world -> camera
   extrinsic, K in pixels with pixel centres at integer coordinates: a point projecting to (u, v) lands in
   the pixel of column ``round(u)``, row ``round(v)``), K at the size rendered.
 - Colour maps are OpenCV's (``cv2.applyColorMap``); values map linearly from ``low`` to the map's first
@@ -24,8 +24,8 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from common.data.io import Camera, read_ply, write_image, write_ply
 from common.errors import DataError
-from common.io import Camera, read_ply, write_image, write_ply
 from trainer.choices import Background
 
 BACKGROUNDS: dict[str, tuple[int, int, int]] = {"white": (255, 255, 255), "black": (0, 0, 0)}

@@ -33,7 +33,6 @@ Evaluation (``trainer evaluate``): :mod:`trainer.evaluate`.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import shutil
 import warnings
@@ -45,9 +44,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.datasets import MVSDataset, depth_hypotheses
-from common.errors import DataError
-from common.io import (
+from common.data.datasets import MVSDataset, depth_hypotheses
+from common.data.io import (
     Camera,
     atomic_path,
     read_image,
@@ -57,12 +55,14 @@ from common.io import (
     write_pfm,
     write_text_atomic,
 )
-from common.layouts import LAYOUTS, detect_layout
+from common.data.layouts import LAYOUTS, detect_layout
+from common.data.scene_checks import SIZE_MULTIPLE, skip_bad_from_env
+from common.errors import DataError
 from common.options import select_device
-from common.outputs import lock_output_dir
-from common.precision import Amp, amp_dtype, check_amp_device
 from common.profiles import profile_table
-from common.scene_checks import SIZE_MULTIPLE, skip_bad_from_env
+from common.runtime.hashing import file_sha256
+from common.runtime.outputs import lock_output_dir
+from common.runtime.precision import Amp, amp_dtype, check_amp_device
 from trainer.choices import CostVolume
 from trainer.cpu_kernels import backend_used
 from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
@@ -92,14 +92,6 @@ def resolve_views_and_size(
 def _autocast(device: torch.device, amp: Amp) -> contextlib.AbstractContextManager:
     dtype = amp_dtype(amp)
     return contextlib.nullcontext() if dtype is None else torch.autocast(device.type, dtype=dtype)
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def open_with_size_hint(data: str | Path, hint: str, **kwargs) -> MVSDataset:
@@ -306,7 +298,7 @@ def predict_dataset(
     check_amp_device(settings.amp, device)
     cost_volume = backend_used(settings.cost_volume, device)  # ValueError for cpu-kernel where it cannot run
     model = load_model(checkpoint, device, settings.cost_volume)
-    checkpoint_sha = _sha256(Path(checkpoint))
+    checkpoint_sha = file_sha256(checkpoint)
     layout = detect_layout(data)
     interval_scale = LAYOUTS[layout].interval_scale
     dataset = open_with_size_hint(

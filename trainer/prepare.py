@@ -23,7 +23,7 @@ Written (generic layout, docs/formats.md#generic-layout)::
     ROOT/SCENE/sparse/                    the COLMAP model (binary) of exactly these images and cameras
     ROOT/SCENE/prepare.json               source images, registered and left out, the stamp
 
-Depth ranges and pairs: colmap2mvsnet's rules (:mod:`common.view_selection`) on the sparse points each view
+Depth ranges and pairs: colmap2mvsnet's rules (:mod:`common.data.view_selection`) on the sparse points each view
 sees. Units are COLMAP's (arbitrary scale).
 """
 
@@ -45,8 +45,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from common.errors import DataError
-from common.io import (
+from common.data.io import (
     Camera,
     PairEntry,
     camera_problem,
@@ -56,13 +55,14 @@ from common.io import (
     write_pair,
     write_text_atomic,
 )
-from common.view_selection import angle_score, best_sources, range_camera
+from common.data.scene_checks import SIZE_MULTIPLE
+from common.data.view_selection import angle_score, best_sources, range_camera
+from common.errors import DataError
 
 _WORKER = Path(__file__).with_name("_sfm_worker.py")
 _VERSION = 1  # of the stamps: bump when a step's output changes for the same inputs
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MIN_REGISTERED = 3  # a scene needs views with two sources each (CasMVSNet trains on 3 views)
-SIZE_MULTIPLE = 32
 LISTS = ("train", "val", "test")
 MODEL_FILES = ("cameras", "images", "points3D")
 
@@ -369,7 +369,7 @@ def _check_registered(work: _Work, images: Path, names: list[str], registered: l
 
 def _check_cameras(work: _Work, images: Path, model: _Model) -> None:
     """DataError naming the photo (and the kept work) unless every view's camera passes the checks every cam
-    file gets (:func:`common.io.camera_problem`) for the written images' size."""
+    file gets (:func:`common.data.io.camera_problem`) for the written images' size."""
     for source, k, e in zip(model.sources, model.intrinsics, model.extrinsics, strict=True):
         problem = camera_problem(e, k, model.size)
         if problem is not None:

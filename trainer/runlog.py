@@ -14,8 +14,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from common.data.io import write_text_atomic
 from common.errors import OutputError
-from common.io import write_text_atomic
 
 LOG_NAME = "log.jsonl"
 

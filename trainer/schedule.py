@@ -21,7 +21,7 @@ included), milestones given in epochs and turned into steps.
 
 Randomness: every shuffle, style-variant choice and augmentation (L_consis's copy; L_pi's two, sides 0 and 1:
 :meth:`trainer.loop.TrainingLoop.augmentations`) is a pure function of (seed, stream or purpose, epoch/cycle,
-global step, micro-batch slot, side) through explicit generators (:func:`common.seeding.seeded_generator`), so a
+global step, micro-batch slot, side) through explicit generators (:func:`common.runtime.seeding.seeded_generator`), so a
 resumed run is exact by construction; the global RNG states are saved and restored as well (rank 0's,
 :mod:`trainer.checkpoint`).
 """
@@ -36,7 +36,7 @@ from typing import Any
 
 import torch
 
-from common.seeding import derive_seed, seeded_generator
+from common.runtime.seeding import derive_seed, seeded_generator
 from trainer.config import FitConfig, flag_of
 
 # ------------------------------------------------------------------------------------- streams, epochs

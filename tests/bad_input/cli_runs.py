@@ -13,8 +13,8 @@ import numpy as np
 import torch
 from typer.testing import CliRunner
 
-from common.datasets import MVSDataset
-from common.splits import make_split, write_split
+from common.data.datasets import MVSDataset
+from common.data.splits import make_split, write_split
 from stylegen.autoencoder import save_autoencoder
 from stylegen.cli import app as stylegen_app
 from stylegen.decoder import CropSampler, train_decoders

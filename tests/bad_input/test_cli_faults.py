@@ -21,11 +21,11 @@ import pytest
 import torch
 from cli_runs import SCENE, Probe, ae_args, fit_args, predict_args, render_args, run, split_args
 
-from common.checkpoints import load_torch_safely
-from common.headers import check_image_header, check_pfm_file
-from common.io import read_image
-from common.outputs import LOCK_NAME
-from common.shards import read_manifest, shard_name
+from common.data.headers import check_image_header, check_pfm_file
+from common.data.io import read_image
+from common.data.shards import read_manifest, shard_name
+from common.runtime.checkpoints import load_torch_safely
+from common.runtime.outputs import LOCK_NAME
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
@@ -182,7 +182,7 @@ def test_render_resume_renders_a_corrupt_shard_again(probe: Probe, rendered: Pat
 
 LOCK_HOLDER = """
 import sys
-from common.outputs import lock_output_dir, lock_output_file
+from common.runtime.outputs import lock_output_dir, lock_output_file
 with lock_output_dir(sys.argv[1]), lock_output_dir(sys.argv[2]), lock_output_file(sys.argv[3]):
     print("locked", flush=True)
     sys.stdin.read()

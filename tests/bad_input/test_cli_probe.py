@@ -26,8 +26,8 @@ from cli_runs import (
     spn_args,
 )
 
-from common.io import read_cam, write_cam, write_pfm
-from common.shards import shard_name
+from common.data.io import read_cam, write_cam, write_pfm
+from common.data.shards import shard_name
 
 
 def cam_path(data: Path, view: int) -> Path:

@@ -14,10 +14,10 @@ import pytest
 import torch
 from conftest import fill
 
-from common.checkpoints import load_torch_safely, save_torch_atomic
+from common.data.io import read_image, read_pfm, read_ply, write_image, write_pfm, write_ply, write_text_atomic
+from common.data.shards import ShardWriter, StyleSample
 from common.errors import OutputError
-from common.io import read_image, read_pfm, read_ply, write_image, write_pfm, write_ply, write_text_atomic
-from common.shards import ShardWriter, StyleSample
+from common.runtime.checkpoints import load_torch_safely, save_torch_atomic
 
 RNG = np.random.default_rng(0)
 NOISE = RNG.integers(0, 256, size=(48, 64, 3), dtype=np.uint8)  # incompressible: ~9 KiB as PNG or JPEG

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from common.checkpoints import load_torch_safely, save_torch_atomic
+from common.data.headers import check_image_header, check_pfm_file, read_image_header
+from common.data.io import read_pfm, write_image, write_pfm
 from common.errors import DataError
-from common.headers import check_image_header, check_pfm_file, read_image_header
-from common.io import read_pfm, write_image, write_pfm
-from common.resources import available_memory_bytes, check_memory, image_buffer_bytes
+from common.runtime.checkpoints import load_torch_safely, save_torch_atomic
+from common.runtime.resources import available_memory_bytes, check_memory, image_buffer_bytes
 
 IMAGE = np.random.default_rng(0).integers(0, 256, size=(30, 40, 3), dtype=np.uint8)
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from cli_runs import SCENE, Probe, copy_data, fit_args, run, split_args
 
-from common.io import read_pfm, write_image, write_pfm
+from common.data.io import read_pfm, write_image, write_pfm
 
 # The synthetic cams' layout: extrinsic rows on lines 2-5, intrinsic rows on 8-10, the depth line on 12.
 E_ROW_1, E_ROW_2, K_ROW_1, K_ROW_3, DEPTH_LINE = 2, 3, 8, 10, 12

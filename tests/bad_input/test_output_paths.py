@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from common.errors import OutputError
-from common.outputs import LOCK_NAME, check_output_dir, check_output_file, lock_output_dir, lock_output_file
+from common.runtime.outputs import LOCK_NAME, check_output_dir, check_output_file, lock_output_dir, lock_output_file
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -51,7 +51,7 @@ def test_read_only_location_is_refused(mount_tmpfs) -> None:
 
 LOCK_HOLDER = """
 import sys, time
-from common.outputs import lock_output_dir
+from common.runtime.outputs import lock_output_dir
 with lock_output_dir(sys.argv[1]):
     print("locked", flush=True)
     time.sleep(float(sys.argv[2]))

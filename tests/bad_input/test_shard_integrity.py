@@ -12,19 +12,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.errors import DataError
-from common.shards import (
+from common.data.shards import (
     VERIFIED_NAME,
     Manifest,
     ShardReader,
     ShardWriter,
     StyleSample,
-    sha256_file,
     shard_name,
     shard_problems,
     verify_shards,
     write_manifest,
 )
+from common.errors import DataError
+from common.runtime.hashing import file_sha256
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -37,7 +37,7 @@ def _shard_dir(directory: Path, shards: int = 3) -> Manifest:
         with ShardWriter(path, index) as writer:
             images = rng.integers(0, 256, size=(2, 8, 12, 3), dtype=np.uint8)
             writer.add(StyleSample(images, "scan1", index, (index, index + 1), 0, "scan2", 0, 0, 0))
-        entries.append({"name": path.name, "sha256": sha256_file(path), "samples": writer.names})
+        entries.append({"name": path.name, "sha256": file_sha256(path), "samples": writer.names})
     manifest = Manifest("split", "data", (12, 8), 2, 1, {"seed": 0}, entries)
     write_manifest(directory, manifest)
     return manifest
@@ -52,7 +52,7 @@ def _flip_a_byte_keeping_size_and_mtime(path: Path) -> None:
 
 
 def _verify_in_a_new_process(directory: Path) -> subprocess.CompletedProcess:
-    code = f"from common.shards import verify_shards; verify_shards({str(directory)!r})"
+    code = f"from common.data.shards import verify_shards; verify_shards({str(directory)!r})"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
 

@@ -186,7 +186,7 @@ def read_cam(path: str | Path, depth_format: DepthFormat = "interval", check_dep
     The camera must be one: a proper rotation (:func:`rotation_problem`: orthonormal, determinant +1), K of
     the form ``[fx s cx; 0 fy cy; 0 0 1]`` with positive focal lengths (:func:`intrinsic_problem`), and
     nothing but whitespace after the depth line; each refusal names the file and the line. The principal
-    point needs the image size, so :mod:`common.scene_checks` checks it (:func:`principal_point_problem`).
+    point needs the image size, so :mod:`common.data.scene_checks` checks it (:func:`principal_point_problem`).
     """
     path = Path(path)
     try:

@@ -8,7 +8,7 @@ such volumes, and the kernel faults each one in 4 KB pages. With ``THP_MEM_ALLOC
 (the pages are whole).
 
 PyTorch reads the variable once, at its first allocation (while ``import torch`` runs), so it must be set
-before torch is imported: :func:`common.environment.prefer_huge_pages` (where every environment switch is
+before torch is imported: :func:`common.runtime.environment.prefer_huge_pages` (where every environment switch is
 read) sets it at the start of a ``trainer`` command, and the ``stylegen`` and ``bench`` packages call it in
 their ``__init__``. A value already in the environment is kept (``THP_MEM_ALLOC_ENABLE=0`` turns it off);
 subprocesses (torchrun workers, ``make evidence``'s runs) inherit it. It has no effect where the kernel's
@@ -17,7 +17,7 @@ THP mode (``/sys/kernel/mm/transparent_hugepage/enabled``) is ``never``, or off 
 
 from __future__ import annotations
 
-from common.environment import HUGE_PAGES_ENV as VARIABLE
-from common.environment import prefer_huge_pages
+from common.runtime.environment import HUGE_PAGES_ENV as VARIABLE
+from common.runtime.environment import prefer_huge_pages
 
 __all__ = ["VARIABLE", "prefer_huge_pages"]

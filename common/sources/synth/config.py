@@ -1,6 +1,6 @@
 """What a synthetic dataset is made of: the world every scene shares, and what varies (:class:`SynthConfig`).
 
-World units are mm, z up (see :mod:`common.synth` for the full specification). The profiles are named
+World units are mm, z up (see :mod:`common.sources.synth` for the full specification). The profiles are named
 configs; :func:`config_for` applies explicit overrides to one.
 """
 
@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from common.synth.domains import DOMAINS
+from common.sources.synth.domains import DOMAINS
 
 CAP_RADIUS = 650.0  # mm, camera distance to LOOK_AT
 LOOK_AT = (0.0, 0.0, 60.0)  # mm
@@ -20,7 +20,8 @@ BACKDROP_Y = 230.0
 BACKDROP_TOP = 400.0
 TEXTURE_PERIOD = 576.0  # mm; textures repeat at least this far apart
 
-SynthLayout = Literal["generic", "dtu", "blendedmvs"]  # the on-disk layouts the generator writes (common.synth.writers)
+# The on-disk layouts the generator writes (common.sources.synth.writers).
+SynthLayout = Literal["generic", "dtu", "blendedmvs"]
 
 
 @dataclass(frozen=True)
@@ -34,7 +35,7 @@ class SynthConfig:
     height: int = 128
     seed: int = 0
     layout: SynthLayout = "generic"
-    domain: str = "mixed"  # how scenes are imaged (common.synth.domains); never changes the geometry
+    domain: str = "mixed"  # how scenes are imaged (common.sources.synth.domains); never changes the geometry
 
     def __post_init__(self) -> None:
         if self.scenes < 3:

@@ -16,17 +16,17 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from common.data.io import write_ply, write_text_atomic
 from common.errors import DataError
-from common.io import write_ply, write_text_atomic
-from common.synth.config import CAP_RADIUS, LOOK_AT, SynthConfig
-from common.synth.domains import DOMAINS
-from common.synth.gt import GROUND_MARGIN, ObservationCounter, VoxelThinner
-from common.synth.pairs import select_pairs, visible_fractions
-from common.synth.raycast import backproject_depth, raw_depth_map
-from common.synth.render import render_view
-from common.synth.rig import DepthRange, Rig, make_rig
-from common.synth.scene import make_scene
-from common.synth.writers import LayoutWriter, write_npz, writer_for
+from common.sources.synth.config import CAP_RADIUS, LOOK_AT, SynthConfig
+from common.sources.synth.domains import DOMAINS
+from common.sources.synth.gt import GROUND_MARGIN, ObservationCounter, VoxelThinner
+from common.sources.synth.pairs import select_pairs, visible_fractions
+from common.sources.synth.raycast import backproject_depth, raw_depth_map
+from common.sources.synth.render import render_view
+from common.sources.synth.rig import DepthRange, Rig, make_rig
+from common.sources.synth.scene import make_scene
+from common.sources.synth.writers import LayoutWriter, write_npz, writer_for
 
 VERSION = 1
 
@@ -45,7 +45,8 @@ def split_scenes(config: SynthConfig) -> dict[str, list[int]]:
 def _stamp(config: SynthConfig) -> dict:
     """What synth.json records of the generator and config. The default domain ``mixed`` is recorded by its
     absence (so the files of datasets made before domains existed still match); a named domain adds its
-    parameters under ``domain``."""
+    parameters under ``domain``. The generator is named ``common.synth``, its module path before common/ had
+    sub-packages: a record value, kept so that datasets made before still match."""
     stamp = {"generator": "common.synth", "version": VERSION, "config": dataclasses.asdict(config)}
     if config.domain == "mixed":
         del stamp["config"]["domain"]

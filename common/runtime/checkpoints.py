@@ -1,7 +1,7 @@
 """torch.save / torch.load for our checkpoint files: atomic writes that survive a full disk, and safe reads
 that say "not a checkpoint of ours" instead of torch's advice to load untrusted pickles.
 
-Writes serialise into memory first and write the bytes with one plain write (see :mod:`common.io`): on a
+Writes serialise into memory first and write the bytes with one plain write (see :mod:`common.data.io`): on a
 full disk torch.save itself fails with ``enforce fail at inline_container.cc``, which names neither the
 file nor the cause. Reads are always ``torch.load(weights_only=True)``: tensors and plain types only.
 """
@@ -16,8 +16,8 @@ from typing import Any
 
 import torch
 
+from common.data.io import write_bytes_atomic
 from common.errors import DataError
-from common.io import write_bytes_atomic
 
 _ZIP_MAGIC = b"PK\x03\x04"  # torch.save has written zip archives since torch 1.6
 

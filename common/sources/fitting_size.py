@@ -1,9 +1,9 @@
 """The input size (W, H) that fits a dataset's photos: each side rounded to the nearest multiple of 32 (the
-network's and ``common.synth --size``'s constraint; halves round up, at least 32). The zero-label chain
+network's and ``common.sources.synth --size``'s constraint; halves round up, at least 32). The zero-label chain
 (``make all LABELED=synthetic``) generates its synthetic source at this size and runs every stage at it, so
 both domains share one resolution; the photos are resized to it by the loaders (K scaled per axis).
 
-``python -m common.fitting_size ROOT`` prints ``WxH``; on stderr, the photos' own size it was rounded from.
+``python -m common.sources.fitting_size ROOT`` prints ``WxH``; on stderr, the photos' own size it was rounded from.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from common.datasets import MVSDataset
+from common.data.datasets import MVSDataset
+from common.data.scene_checks import SIZE_MULTIPLE
 from common.errors import DataError
-from common.scene_checks import SIZE_MULTIPLE
 
 
 def nearest_multiple(n: int) -> int:
@@ -43,7 +43,7 @@ def fitting_size(root: str | Path) -> tuple[int, int]:
 
 if __name__ == "__main__":
     if len(sys.argv) != 2:
-        sys.exit("usage: python -m common.fitting_size ROOT  (prints WxH, multiples of 32 nearest the photos')")
+        sys.exit("usage: python -m common.sources.fitting_size ROOT  (prints WxH, multiples of 32 nearest the photos')")
     try:
         (w0, h0) = photo_size(sys.argv[1])
         w, h = rounded((w0, h0))

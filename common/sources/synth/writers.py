@@ -1,7 +1,7 @@
-"""The on-disk layouts of a synthetic dataset (``generic``, ``dtu`` and ``blendedmvs``, see :mod:`common.synth`)
+"""The on-disk layouts of a synthetic dataset (``generic``, ``dtu`` and ``blendedmvs``, see :mod:`common.sources.synth`)
 and the byte-stable ``.npz`` writer.
 
-Every file is written atomically (temp + rename) by :mod:`common.io`; file names use 8-digit view ids
+Every file is written atomically (temp + rename) by :mod:`common.data.io`; file names use 8-digit view ids
 (``generic``), DTU's own patterns (``dtu``: ``rect_{vid+1:03d}``, ``depth_map_{vid:04d}``) or the BlendedMVS
 low-res release's (``blendedmvs``: ``{PID}/blended_images/{vid:08d}.jpg``, ``cams/``, ``rendered_depth_maps/``,
 ``training_list.txt`` / ``validation_list.txt``; one image per view, so one light).
@@ -19,10 +19,19 @@ from typing import ClassVar, Protocol
 import cv2
 import numpy as np
 
-from common.io import Camera, PairEntry, atomic_path, write_cam, write_image, write_pair, write_pfm, write_text_atomic
-from common.synth.config import SynthLayout
-from common.synth.render import ViewRender
-from common.synth.rig import NUM_DEPTHS, DepthRange, Rig
+from common.data.io import (
+    Camera,
+    PairEntry,
+    atomic_path,
+    write_cam,
+    write_image,
+    write_pair,
+    write_pfm,
+    write_text_atomic,
+)
+from common.sources.synth.config import SynthLayout
+from common.sources.synth.render import ViewRender
+from common.sources.synth.rig import NUM_DEPTHS, DepthRange, Rig
 
 
 class LayoutWriter(Protocol):

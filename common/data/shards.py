@@ -53,8 +53,9 @@ from typing import Any
 import h5py
 import numpy as np
 
+from common.data.io import write_bytes_atomic, write_text_atomic
 from common.errors import DataError, OutputError
-from common.io import write_bytes_atomic, write_text_atomic
+from common.runtime.hashing import file_sha256
 
 FORMAT_VERSION = 1
 SHARD_FORMAT = "sda-mvs-shard"
@@ -71,15 +72,6 @@ def shard_name(index: int) -> str:
 def sample_name(scene: str, ref_view: int, light: int, variant: int) -> str:
     """Group name of one style-augmented sample inside a shard."""
     return f"{scene}|{ref_view:08d}|{light}|{variant}"
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -255,7 +247,7 @@ def shard_problems(directory: str | Path, manifest: Manifest | None = None) -> d
         if _VERIFIED.get(memory_key) == want or cached.get(name) == [*key, want]:
             _VERIFIED[memory_key] = want
             continue
-        if sha256_file(path) != want:
+        if file_sha256(path) != want:
             problems[name] = "shard content does not match the manifest's sha256 (truncated, modified or corrupt)"
             continue
         _VERIFIED[memory_key] = want

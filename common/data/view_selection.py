@@ -1,23 +1,22 @@
 """colmap2mvsnet's per-view depth range and view-selection score, for scenes made from sparse points
-(``trainer prepare``) or from GT depth (:mod:`common.gta_sfm`).
+(``trainer prepare``) or from GT depth (:mod:`common.sources.gta_sfm`).
 
 - Depth range of a view from the camera-frame depths z of the points it sees, sorted:
   DEPTH_MIN = 0.75 z[floor(0.01 n)], DEPTH_MAX = 1.25 z[floor(0.99 n)]; the cam file spreads 192 hypotheses
   over it at the generic layout's interval scale 1.06 (DEPTH_INTERVAL = span / (191 * 1.06)).
 - Score of source j for reference i: over the points both see, the sum of G(theta), theta the angle
-  (degrees) at the point between the rays to the two camera centres (:func:`common.synth.pairs.angle_weight`:
-  peak at 5 degrees, sigma 1 below and 10 above). pair.txt lists the 10 best sources with a positive score.
+  (degrees) at the point between the rays to the two camera centres (:func:`angle_weight`: peak at 5 degrees,
+  sigma 1 below and 10 above). pair.txt lists the 10 best sources with a positive score.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from common.io import Camera, PairEntry
-from common.synth.pairs import angle_weight
+from common.data.io import Camera, PairEntry
 
 NUM_DEPTHS = 192
-INTERVAL_SCALE = 1.06  # the generic layout's default (common.layouts)
+INTERVAL_SCALE = 1.06  # the generic layout's default (common.data.layouts)
 MAX_SOURCES = 10
 
 
@@ -33,6 +32,12 @@ def range_camera(extrinsic: np.ndarray, intrinsic: np.ndarray, depths: np.ndarra
     """The view's camera with the depth range of ``depths``: ``DEPTH_MIN DEPTH_INTERVAL 192 DEPTH_MAX``."""
     lo, hi = depth_range(depths)
     return Camera(extrinsic, intrinsic, lo, (hi - lo) / ((NUM_DEPTHS - 1) * INTERVAL_SCALE), NUM_DEPTHS, hi)
+
+
+def angle_weight(theta_deg: np.ndarray) -> np.ndarray:
+    """colmap2mvsnet's view-selection Gaussian: peak at 5 degrees, sigma 1 below and 10 above."""
+    sigma = np.where(theta_deg <= 5.0, 1.0, 10.0)
+    return np.exp(-((theta_deg - 5.0) ** 2) / (2 * sigma**2))
 
 
 def angle_score(points: np.ndarray, centre_i: np.ndarray, centre_j: np.ndarray) -> float:

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.synth.rig import Rig
-from common.synth.scene import Scene
+from common.sources.synth.rig import Rig
+from common.sources.synth.scene import Scene
 
 RAW_PAD = (80, 44)  # DTU's raw depth crop offsets (columns, rows) after halving
 

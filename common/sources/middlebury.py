@@ -6,18 +6,19 @@ Facts (the skimage docstring; Scharstein et al., GCPR 2014): the pair is rectifi
 right one ``DOFFS`` = 31.086 px further right, the baseline 193.001 mm. Disparity d (left image, NaN/inf:
 no GT) pairs left pixel x with right pixel x - d on the same row, so depth Z = f * B / (d + doffs) (mm).
 
-Conversion (:func:`convert`) into ``OUT/motorcycle/`` (pixel centres at integers, :mod:`common.datasets`):
-both photos resized by one factor s (cv2.INTER_AREA) so that they cover ``size`` and centre-cropped to it
-(K: rows 0, 1 times s, principal point minus the crop, :meth:`common.io.Camera.scaled`); view 0 the left
-camera at the world origin, view 1 the right one at (B, 0, 0) mm with the same orientation (world->camera
-extrinsic ``[I | (-B, 0, 0)]``). GT depth: ``depths/00000000.pfm`` from the disparity at full size, resized by
-nearest neighbour; ``depths/00000001.pfm`` the left GT points splatted into the right view (z-buffered,
-nearest pixel; holes 0 = no GT); ``gt/points.ply`` the left view's GT points with their colours (the GT
-cloud `trainer evaluate` compares fused clouds with, e.g. at ``--tau``). Depth ranges from each view's GT (:func:`common.view_selection.range_camera`),
-pair.txt each view the other's source (score over the left GT points), ``lists/{train,val,test}.txt`` the
-scene (as ``trainer prepare`` writes photos: one pool). The scene is built beside its final name and renamed.
+Conversion (:func:`convert_middlebury`) into ``OUT/motorcycle/`` (pixel centres at integers,
+:mod:`common.data.datasets`): both photos resized by one factor s (cv2.INTER_AREA) so that they cover ``size`` and
+centre-cropped to it (K: rows 0, 1 times s, principal point minus the crop, :meth:`common.data.io.Camera.scaled`);
+view 0 the left camera at the world origin, view 1 the right one at (B, 0, 0) mm with the same orientation
+(world->camera extrinsic ``[I | (-B, 0, 0)]``). GT depth: ``depths/00000000.pfm`` from the disparity at full size,
+resized by nearest neighbour; ``depths/00000001.pfm`` the left GT points splatted into the right view (z-buffered,
+nearest pixel; holes 0 = no GT); ``gt/points.ply`` the left view's GT points with their colours (the GT cloud
+`trainer evaluate` compares fused clouds with, e.g. at ``--tau``). Depth ranges from each view's GT
+(:func:`common.data.view_selection.range_camera`), pair.txt each view the other's source (score over the left GT
+points), ``lists/{train,val,test}.txt`` the scene (as ``trainer prepare`` writes photos: one pool). The scene is
+built beside its final name and renamed.
 
-``python -m common.middlebury --out ROOT [--size WxH]`` runs it.
+``python -m common.sources.middlebury --out ROOT [--size WxH]`` runs it.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import cv2
 import numpy as np
 import typer
 
-from common.io import (
+from common.data.io import (
     Camera,
     PairEntry,
     write_cam,
@@ -39,7 +40,7 @@ from common.io import (
     write_ply,
     write_text_atomic,
 )
-from common.view_selection import angle_score, range_camera
+from common.data.view_selection import angle_score, range_camera
 
 SCENE = "motorcycle"
 FOCAL_PX = 994.978
@@ -112,7 +113,7 @@ def left_points(depth: np.ndarray, k_left: np.ndarray) -> np.ndarray:
     return (np.linalg.inv(k_left) @ np.stack([u * z, v * z, z])).T
 
 
-def convert(out: str | Path, size: tuple[int, int] = NATIVE_SIZE) -> Path:
+def convert_middlebury(out: str | Path, size: tuple[int, int] = NATIVE_SIZE) -> Path:
     """Write the pair into ``out/motorcycle`` at ``size`` (W, H) (module docstring); returns the scene folder.
     A finished scene is rewritten (it is small); the lists name the scene."""
     from skimage.data import stereo_motorcycle
@@ -158,7 +159,7 @@ def main(
     """Write scikit-image's Middlebury Motorcycle pair as a two-view scene with GT depth (mm)."""
     from common.options import parse_size
 
-    folder = convert(out, parse_size(size))
+    folder = convert_middlebury(out, parse_size(size))
     typer.echo(f"{folder}: 2 views at {size}, GT depth in mm")
 
 

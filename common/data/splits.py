@@ -1,6 +1,6 @@
 """Label splits: which sample units keep their GT depth ("labeled") and which do not ("unlabeled").
 
-A sample unit is a (scene, reference view) pair named ``"scene/%08d"`` (:mod:`common.units`); every light of
+A sample unit is a (scene, reference view) pair named ``"scene/%08d"`` (:mod:`common.data.units`); every light of
 a unit shares its label. Two modes, as in the paper: ``"scenes"`` (10%-S) labels whole scenes, so labeled
 and unlabeled units never share a scene; ``"views"`` (10%-V) labels units drawn across all scenes. The number
 labeled is ``round(ratio * count)`` rounded half up (count = scenes or units), drawn with
@@ -24,9 +24,9 @@ from typing import Literal
 
 import numpy as np
 
+from common.data.io import write_text_atomic
+from common.data.units import parse_unit
 from common.errors import DataError
-from common.io import write_text_atomic
-from common.units import parse_unit
 
 SplitMode = Literal["scenes", "views"]
 SPLIT_MODES: tuple[str, ...] = ("scenes", "views")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.synth.config import CAP_RADIUS, LOOK_AT, SynthConfig
+from common.sources.synth.config import CAP_RADIUS, LOOK_AT, SynthConfig
 
 NUM_DEPTHS = 192
 INTERVAL_SCALE = 1.06

@@ -1,6 +1,6 @@
 """Every environment variable the project reads or sets, each through one function of this module (the only
 place that touches ``os.environ`` for them). Nothing is read or set at import: a switch acts where its
-function is called. torchrun's ``WORLD_SIZE`` / ``RANK`` / ``LOCAL_RANK`` (:mod:`common.distributed`,
+function is called. torchrun's ``WORLD_SIZE`` / ``RANK`` / ``LOCAL_RANK`` (:mod:`common.runtime.distributed`,
 :mod:`stylegen.render_run`) and the thread counts the benchmarks pass to their subprocesses are read where
 they are used.
 
@@ -16,7 +16,7 @@ variable                 values                       effect
 ``SDA_MVS_WEIGHTS``      a folder (``work/weights``)  where ``make weights`` puts the converted VGG16-HED trunk
                                                       that stylegen reads: :func:`weights_dir`
 ``THP_MEM_ALLOC_ENABLE`` unset; 0; 1                  PyTorch's: 1 puts CPU tensors of 2 MB and more on
-                                                      transparent huge pages (:mod:`common.huge_pages`); a
+                                                      transparent huge pages (:mod:`common.runtime.huge_pages`); a
                                                       command sets 1 at its start unless a value is there:
                                                       :func:`prefer_huge_pages`
 ``TORCH_EXTENSIONS_DIR`` a folder                     torch's: where the compiled CPU kernel is built and kept
@@ -77,5 +77,5 @@ def prefer_huge_pages() -> None:
     takes effect in this process only when torch is not imported yet, and in every subprocess started
     after it (torchrun workers, DataLoader workers). ``trainer`` calls it at the start of every command
     (its CLI callback, which runs before a command imports torch); the ``stylegen`` and ``bench`` packages
-    still call it in their ``__init__``. See :mod:`common.huge_pages`."""
+    still call it in their ``__init__``. See :mod:`common.runtime.huge_pages`."""
     os.environ.setdefault(HUGE_PAGES_ENV, "1")

@@ -1,12 +1,12 @@
 """The MVS dataset: one torch ``Dataset`` (:class:`MVSDataset`) over three on-disk layouts, and its samples.
 
-Layouts: :mod:`common.layouts` (``dtu_train``, ``generic``, ``blendedmvs``; ``layout="auto"`` detects
-one). Open-time checks and ``skip_bad``: :mod:`common.scene_checks`. Unit ids: :mod:`common.units`.
+Layouts: :mod:`common.data.layouts` (``dtu_train``, ``generic``, ``blendedmvs``; ``layout="auto"`` detects
+one). Open-time checks and ``skip_bad``: :mod:`common.data.scene_checks`. Unit ids: :mod:`common.data.units`.
 
 A sample is (scene, reference view, light): the reference plus the first ``num_views - 1`` sources of its
 pair.txt entry. An entry with fewer sources is padded by repeating its best (first) source, as CasMVSNet's
 loaders do, and one warning per process names the scenes padded for a ``num_views`` (a pair.txt entry with
-no source is refused, :mod:`common.scene_checks`). Samples come scene by scene (the list's order), then in
+no source is refused, :mod:`common.data.scene_checks`). Samples come scene by scene (the list's order), then in
 pair.txt order, then by light.
 ``MVSDataset.keys`` lists them as :class:`SampleKey` (scene, ref, sources, light); :meth:`MVSDataset.pairs`
 lists each sampled reference's usable sources in full (not cut to ``num_views - 1``, not padded).
@@ -20,11 +20,11 @@ Sample dict (arrays are torch tensors; torch's default collate adds the batch di
 - ``depth``, ``mask`` {"stage1", ...}: float32 (H_s, W_s), GT depth in scene units and its 0/1 validity, by
   nearest resize to (W/4, H/4), (W/2, H/2), (W, H); present when :attr:`MVSDataset.has_depth`.
 - ``scene`` str, ``ref_view`` int, ``src_views`` int64 (V-1,), ``light`` int, ``unit_id`` ``"scene/%08d"``
-  (:func:`common.units.unit_id`).
+  (:func:`common.data.units.unit_id`).
 
 Conventions and choices
 - Pixel centres sit at integer coordinates; resizing an image by (sx, sy) scales K's rows 0 and 1 by sx and sy
-  (the MVSNet convention, :meth:`common.io.Camera.scaled`). Images are resized with cv2.INTER_AREA when
+  (the MVSNet convention, :meth:`common.data.io.Camera.scaled`). Images are resized with cv2.INTER_AREA when
   shrinking and INTER_LINEAR when enlarging (``resize_filter="area"``, the default); ``"linear"`` always uses
   INTER_LINEAR as CasMVSNet's test loader does. Depth and mask maps are resized by nearest neighbour.
 - The input size (W, H) must be a multiple of 32 in both dimensions (CasMVSNet's three stages and U-Nets);
@@ -45,9 +45,9 @@ Conventions and choices
   depths are multiplied by the same factor, so geometry stays consistent. Off by default so predictions and
   fused clouds stay in the dataset's own units.
 
-Bad data is reported when the dataset is opened (:func:`common.scene_checks.check_scenes`): bad cams (their
+Bad data is reported when the dataset is opened (:func:`common.data.scene_checks.check_scenes`): bad cams (their
 depth range included), pair.txt content, file headers and sizes. ``size`` is refused when one sample's
-image buffers alone cannot fit in the available memory (:func:`common.resources.check_memory`). A GT map
+image buffers alone cannot fit in the available memory (:func:`common.runtime.resources.check_memory`). A GT map
 without one valid pixel (BlendedMVS has empty renders) can only be seen when read: that sample is returned
 with an all-zero mask and a warning. :meth:`MVSDataset.check_labels` reads every reference's GT once, for
 a trainer to refuse labels with no usable pixel at all, and warn about the units without one, before training.
@@ -69,11 +69,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from common.errors import DataError
-from common.io import Camera, DepthFormat, read_image, read_mask, read_pfm
-from common.layouts import LAYOUTS, DepthSource, detect_layout
-from common.resources import check_memory, image_buffer_bytes
-from common.scene_checks import (
+from common.data.io import Camera, DepthFormat, read_image, read_mask, read_pfm
+from common.data.layouts import LAYOUTS, DepthSource, detect_layout
+from common.data.scene_checks import (
     CheckedScene,
     CheckSettings,
     check_scenes,
@@ -81,7 +79,9 @@ from common.scene_checks import (
     depth_size_problem,
     skip_bad_from_env,
 )
-from common.units import parse_unit, unit_id
+from common.data.units import parse_unit, unit_id
+from common.errors import DataError
+from common.runtime.resources import check_memory, image_buffer_bytes
 
 ResizeFilter = Literal["area", "linear"]
 
@@ -113,7 +113,7 @@ def depth_hypotheses(cam: Camera, num_depths: int, interval_scale: float) -> np.
     return (cam.depth_min + cam.depth_interval * interval_scale * np.arange(num_depths)).astype(np.float32)
 
 
-def stage_projections(cams: Sequence[Camera]) -> dict[str, torch.Tensor]:
+def cascade_proj_matrices(cams: Sequence[Camera]) -> dict[str, torch.Tensor]:
     """CasMVSNet ``proj_matrices``: per stage (V, 2, 4, 4) float32, [:, 0] extrinsic, [:, 1] = K in an identity,
     K scaled by the stage's factor (1/4, 1/2, 1) of the input size the cams are at."""
     out = {}
@@ -183,13 +183,13 @@ class MVSDataset(Dataset):
     """Multi-view samples (reference + sources) from a DTU-train, generic or BlendedMVS folder.
 
     root: the dataset folder. list_name: "train" | "val" | "test" | None (every scene). layout: "auto" or a
-    name in :data:`common.layouts.LAYOUTS`. num_views: reference + sources per sample (>= 2). size: input
+    name in :data:`common.data.layouts.LAYOUTS`. num_views: reference + sources per sample (>= 2). size: input
     (W, H), multiples of 32, or None for each scene's own image size. num_depths: hypotheses in
     ``depth_values``. interval_scale: None = the layout's default (1.06 DTU train, 1.0 elsewhere). lights:
     "all", one light or a list. load_depth: read GT when the layout has it. skip_bad: drop bad scenes/views
-    with a warning instead of raising (None: :func:`common.scene_checks.skip_bad_from_env`). depth_format:
-    "interval" | "min_max" (second cam depth field, see :func:`common.io.read_cam`).
-    units: restrict to these unit ids (:func:`common.units.unit_id`). depth_source: DTU train GT, "auto" |
+    with a warning instead of raising (None: :func:`common.data.scene_checks.skip_bad_from_env`). depth_format:
+    "interval" | "min_max" (second cam depth field, see :func:`common.data.io.read_cam`).
+    units: restrict to these unit ids (:func:`common.data.units.unit_id`). depth_source: DTU train GT, "auto" |
     "raw" | "quarter". resize_filter: "area" | "linear". rescale_depth_min: None, or per-scene rescaling
     (module doc).
     Per-scene metadata (cams, pair) is read when the dataset is opened; images and GT in ``__getitem__``.
@@ -390,7 +390,7 @@ class MVSDataset(Dataset):
         cams = [self.camera(scene, v) for v in views]
         sample = {
             "imgs": torch.from_numpy(np.ascontiguousarray(imgs)),
-            "proj_matrices": stage_projections(cams),
+            "proj_matrices": cascade_proj_matrices(cams),
             "depth_values": torch.from_numpy(
                 depth_hypotheses(cams[0], self._opts.num_depths, self._opts.interval_scale)
             ),

@@ -11,15 +11,15 @@ time stamp such as ``20190124_203632``) holding, for image i = 0..N-1:
     pose_{i}    float (4, 4)  camera -> world (the inverse of MVSNet's extrinsic; the SDA-MVS paper says so
                               and public loaders of the release invert it)
 
-Conversion (:func:`convert`), per sequence into ``OUT/SEQ/`` (generic layout, docs/formats.md):
+Conversion (:func:`convert_gta_sfm`), per sequence into ``OUT/SEQ/`` (generic layout, docs/formats.md):
 ``images/{i:08d}.jpg|png`` (the stored bytes, unchanged), ``depths/{i:08d}.pfm`` (0 where the depth is not
 finite and positive), ``cams/{i:08d}_cam.txt`` (extrinsic = pose^-1; K with the principal point moved by
 -0.5 px: the release puts it at (W/2, H/2), the centre of the image when pixel centres sit at +0.5, ours
 sit at integers), the depth range from the view's GT depths and pair.txt scored on GT-visible points
-(:mod:`common.view_selection`), ``lists/train.txt`` and ``lists/test.txt`` (the official split). Each
+(:mod:`common.data.view_selection`), ``lists/train.txt`` and ``lists/test.txt`` (the official split). Each
 sequence is written beside its final name and renamed into place; a finished one is skipped on a rerun.
 
-``python -m common.gta_sfm SRC OUT`` runs it. The paper tests with 5 views at the native 640x480.
+``python -m common.sources.gta_sfm SRC OUT`` runs it. The paper tests with 5 views at the native 640x480.
 """
 
 from __future__ import annotations
@@ -34,8 +34,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from common.errors import DataError
-from common.io import (
+from common.data.io import (
     Camera,
     camera_problem,
     write_bytes_atomic,
@@ -44,7 +43,8 @@ from common.io import (
     write_pfm,
     write_text_atomic,
 )
-from common.view_selection import angle_score, best_sources, range_camera
+from common.data.view_selection import angle_score, best_sources, range_camera
+from common.errors import DataError
 
 SPLITS = ("train", "test")
 PIXEL_CENTRE_SHIFT = -0.5  # release K (pixel centres at +0.5) -> ours (pixel centres at integers)
@@ -116,7 +116,7 @@ def read_sequence(path: str | Path) -> list[GtaView]:
 
 def _check_camera(path: Path, i: int, pose: np.ndarray, k: np.ndarray, size: tuple[int, int]) -> None:
     """DataError naming the file and the keys unless ``pose_{i}`` is a rigid camera -> world transform and
-    ``K_{i}`` (ours) a camera's K for the ``size`` (W, H) images (:func:`common.io.camera_problem`)."""
+    ``K_{i}`` (ours) a camera's K for the ``size`` (W, H) images (:func:`common.data.io.camera_problem`)."""
     if not np.allclose(pose[3], [0, 0, 0, 1]):
         raise DataError(path, f"pose_{i} is not a rigid camera -> world transform: {pose.tolist()}")
     problem = camera_problem(pose, k, size, tolerance=1e-4)  # R and its inverse R^T pass or fail alike
@@ -181,7 +181,7 @@ def write_scene(folder: Path, views: list[GtaView]) -> None:
     staging.rename(folder)
 
 
-def convert(src: str | Path, out: str | Path, progress: bool = True) -> dict[str, list[str]]:
+def convert_gta_sfm(src: str | Path, out: str | Path, progress: bool = True) -> dict[str, list[str]]:
     """Convert the release at ``src`` (``train/*.hdf5``, ``test/*.hdf5``) into ``out``; returns the split's
     scene names. A sequence already converted is skipped; the lists are rewritten."""
     src, out = Path(src), Path(out)
@@ -202,6 +202,6 @@ def convert(src: str | Path, out: str | Path, progress: bool = True) -> dict[str
 
 if __name__ == "__main__":
     if len(sys.argv) != 3:
-        sys.exit("usage: python -m common.gta_sfm SRC OUT  (SRC: the release with train/ and test/ of .hdf5)")
-    converted = convert(sys.argv[1], sys.argv[2])
+        sys.exit("usage: python -m common.sources.gta_sfm SRC OUT  (SRC: the release with train/ and test/ of .hdf5)")
+    converted = convert_gta_sfm(sys.argv[1], sys.argv[2])
     print(f"{sys.argv[2]}: " + ", ".join(f"{len(v)} {k} sequences" for k, v in converted.items()))

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import cv2
 
+from common.data.io import read_pfm_header
 from common.errors import DataError
-from common.io import read_pfm_header
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"

@@ -1,4 +1,4 @@
-"""The generator's command line, ``python -m common.synth``: a profile plus explicit overrides.
+"""The generator's command line, ``python -m common.sources.synth``: a profile plus explicit overrides.
 
 Bad options exit with status 2 and one ``error:`` line (:func:`common.errors.refuse_bad_input`).
 """
@@ -11,9 +11,9 @@ import typer
 
 from common.errors import refuse_bad_input
 from common.options import parse_size
-from common.synth.config import PROFILES, config_for
-from common.synth.domains import DOMAINS
-from common.synth.generate import generate
+from common.sources.synth.config import PROFILES, config_for
+from common.sources.synth.domains import DOMAINS
+from common.sources.synth.generate import generate
 
 app = typer.Typer(add_completion=False, help="Generate synthetic DTU-like multi-view scenes with exact GT.")
 

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from common.synth.config import BACKDROP_TOP, BACKDROP_Y, GROUND_HALF, SynthConfig
-from common.synth.domains import DOMAINS, Domain
-from common.synth.primitives import Box, Cylinder, Primitive, Rect, Sphere
-from common.synth.textures import FAMILIES, make_texture
+from common.sources.synth.config import BACKDROP_TOP, BACKDROP_Y, GROUND_HALF, SynthConfig
+from common.sources.synth.domains import DOMAINS, Domain
+from common.sources.synth.primitives import Box, Cylinder, Primitive, Rect, Sphere
+from common.sources.synth.textures import FAMILIES, make_texture
 
 
 @dataclass(frozen=True)
@@ -88,7 +88,7 @@ def _fill_lights(domain: Domain) -> tuple[Light, ...]:
 def _draw_style(
     domain: Domain, rng: np.random.Generator, family: str, lights: int, colours: int | None = None
 ) -> Style:
-    """A scene's look drawn from ``domain``'s ranges (see :mod:`common.synth.domains`); ``colours``: the
+    """A scene's look drawn from ``domain``'s ranges (see :mod:`common.sources.synth.domains`); ``colours``: the
     palette size (default: drawn, 3-5)."""
     photo = family == "photo"
     count = int(rng.integers(3, 6)) if colours is None else colours

@@ -2,19 +2,20 @@
 
 :func:`check_scenes` runs the cheap checks on every scene before any sample is read: folders; pair.txt
 layout and content (a second entry for a view, a view among its own sources, an entry without sources:
-:func:`common.io.read_pair` with ``require_sources``); every cam file, its depth range included
-(DEPTH_MIN <= 0, DEPTH_INTERVAL <= 0, DEPTH_MAX <= DEPTH_MIN: :func:`common.io.depth_range_problem`); the
-existence, header and size of every image, GT depth map and mask (:mod:`common.headers`, no decoding).
+:func:`common.data.io.read_pair` with ``require_sources``); every cam file, its depth range included
+(DEPTH_MIN <= 0, DEPTH_INTERVAL <= 0, DEPTH_MAX <= DEPTH_MIN: :func:`common.data.io.depth_range_problem`); the
+existence, header and size of every image, GT depth map and mask (:mod:`common.data.headers`, no decoding).
 Every problem is collected and raised as one :class:`DataError` naming each file (and line); with
 ``skip_bad`` the pair.txt entries, views and scenes concerned are dropped with a warning instead, one per
-scene, counting the views it drops. A cam must also be a camera (:func:`common.io.read_cam`: a proper
+scene, counting the views it drops. A cam must also be a camera (:func:`common.data.io.read_cam`: a proper
 rotation, K ``[fx s cx; 0 fy cy; 0 0 1]`` with fx, fy > 0, nothing after the depth line) whose principal
-point lies in the scene's images: just outside, it is read with a :class:`common.io.PrincipalPointWarning`
+point lies in the scene's images: just outside, it is read with a :class:`common.data.io.PrincipalPointWarning`
 (off-axis crops); farther than the image's size, the view is refused (K for another image size).
-``SDA_MVS_SKIP_BAD`` (:data:`SKIP_BAD_ENV`, "1" = skip) sets ``skip_bad`` for every command of both stages
-(the Makefile's ``SKIP_BAD=1``), so they all see the same scenes. A view whose cam is bad is dropped as a
-reference and as a source. (Earlier versions let a view with an unusable range serve as a source, calling it
-a BlendedMVS quirk; we found no published account of BlendedMVS shipping such cams, so it is refused too.)
+``SDA_MVS_SKIP_BAD`` (:data:`common.runtime.environment.SKIP_BAD_ENV`, "1" = skip) sets ``skip_bad`` for every
+command of both stages (the Makefile's ``SKIP_BAD=1``), so they all see the same scenes. A view whose cam is bad is
+dropped as a reference and as a source. (Earlier versions let a view with an unusable range serve as a source,
+calling it a BlendedMVS quirk; we found no published account of BlendedMVS shipping such cams, so it is refused
+too.)
 
 The input size rule lives here too: (W, H) multiples of :data:`SIZE_MULTIPLE` (CasMVSNet's three stages).
 """
@@ -25,10 +26,8 @@ import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from common import environment
-from common.errors import DataError
-from common.headers import check_image_header, check_pfm_file, read_image_header
-from common.io import (
+from common.data.headers import check_image_header, check_pfm_file, read_image_header
+from common.data.io import (
     Camera,
     DepthFormat,
     PairEntry,
@@ -38,10 +37,11 @@ from common.io import (
     read_cam,
     read_pair,
 )
-from common.layouts import DatasetLayout, DepthGrid, SceneFiles
+from common.data.layouts import DatasetLayout, DepthGrid, SceneFiles
+from common.errors import DataError
+from common.runtime import environment
 
 SIZE_MULTIPLE = 32
-SKIP_BAD_ENV = environment.SKIP_BAD_ENV
 
 
 def nearest_valid_sizes(n: int) -> tuple[int, int]:
@@ -148,7 +148,7 @@ def _check_scene(
     skip_bad: bool,
 ) -> tuple[CheckedScene | None, list[_Problem]]:
     """Cheap checks of one scene; returns the scene with its bad views dropped (None if unusable) and problems.
-    With ``skip_bad`` bad pair.txt entries are dropped (warned about by :func:`common.io.read_pair`)."""
+    With ``skip_bad`` bad pair.txt entries are dropped (warned about by :func:`common.data.io.read_pair`)."""
     absent = [_Problem(scene, DataError(p, "missing")) for p in files.required if not p.exists()]
     if settings.expects_depth and not files.depth_dir.is_dir():
         absent.append(_Problem(scene, DataError(files.depth_dir, "missing GT depth folder")))
@@ -232,8 +232,8 @@ def _principal_point_problems(
     scene: str, files: SceneFiles, cams: dict[int, Camera], native: tuple[int, int]
 ) -> list[_Problem]:
     """The views whose principal point lies far outside the scene's images (refused), and one
-    :class:`common.io.PrincipalPointWarning` naming the cams whose point lies just outside (read).
-    ``cams`` are at the native image size (:func:`common.io.principal_point_problem`)."""
+    :class:`common.data.io.PrincipalPointWarning` naming the cams whose point lies just outside (read).
+    ``cams`` are at the native image size (:func:`common.data.io.principal_point_problem`)."""
     problems, outside = [], []
     for view, cam in sorted(cams.items()):
         found = principal_point_problem(cam.intrinsic, native)
@@ -364,5 +364,5 @@ def check_scenes(
 
 def skip_bad_from_env() -> bool:
     """``SDA_MVS_SKIP_BAD``: unset, "" or "0" = refuse bad data, "1" = drop it with a warning; ValueError else
-    (read by :func:`common.environment.skip_bad_data`)."""
+    (read by :func:`common.runtime.environment.skip_bad_data`)."""
     return environment.skip_bad_data()

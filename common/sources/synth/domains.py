@@ -1,6 +1,6 @@
 """Visual domains: how a scene is imaged (lights, colour cast, exposure, tone, noise, blur, texture palette).
 
-A :class:`Domain` holds the ranges a scene's :class:`common.synth.scene.Style` is drawn from; the geometry
+A :class:`Domain` holds the ranges a scene's :class:`common.sources.synth.scene.Style` is drawn from; the geometry
 (objects, cameras, depth, pairs, GT points) does not depend on it. ``mixed`` is the generator's original
 per-scene variety; the named domains are narrow looks a user would recognise. ``a-b`` is a uniform draw.
 

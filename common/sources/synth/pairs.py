@@ -10,13 +10,12 @@ import math
 
 import numpy as np
 
-from common.io import PairEntry
-from common.synth.config import LOOK_AT
-from common.synth.primitives import matvec
-from common.synth.raycast import backproject_depth
-from common.synth.rig import Rig
-
-MAX_SOURCES = 10
+from common.data.io import PairEntry
+from common.data.view_selection import MAX_SOURCES, angle_weight
+from common.sources.synth.config import LOOK_AT
+from common.sources.synth.primitives import matvec
+from common.sources.synth.raycast import backproject_depth
+from common.sources.synth.rig import Rig
 
 
 def visible_fractions(rig: Rig, depths: list[np.ndarray]) -> np.ndarray:
@@ -43,12 +42,6 @@ def visible_fractions(rig: Rig, depths: list[np.ndarray]) -> np.ndarray:
             dj = depths[j][row[inside].astype(int), col[inside].astype(int)]
             out[i, j] = np.count_nonzero(np.abs(dj - z[inside]) <= 0.01 * z[inside]) / len(pts)
     return out
-
-
-def angle_weight(theta_deg: np.ndarray) -> np.ndarray:
-    """colmap2mvsnet's view-selection Gaussian: peak at 5 degrees, sigma 1 below and 10 above."""
-    sigma = np.where(theta_deg <= 5.0, 1.0, 10.0)
-    return np.exp(-((theta_deg - 5.0) ** 2) / (2 * sigma**2))
 
 
 def select_pairs(rig: Rig, fractions: np.ndarray) -> list[PairEntry]:

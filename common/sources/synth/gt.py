@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from common.synth.config import BACKDROP_TOP, BACKDROP_Y, GROUND_HALF
+from common.sources.synth.config import BACKDROP_TOP, BACKDROP_Y, GROUND_HALF
 
 GROUND_MARGIN = 1.0  # mm; GT points with z > this count for completeness
 

@@ -1,4 +1,4 @@
-"""Synthetic DTU-like multi-view scenes with exact ground truth: ``python -m common.synth --out DIR``.
+"""Synthetic DTU-like multi-view scenes with exact ground truth: ``python -m common.sources.synth --out DIR``.
 
 This docstring is the dataset's specification; the modules hold one step each, in pipeline order:
 :mod:`.config` (the fixed world and what a dataset varies: SynthConfig, profiles), :mod:`.domains` (how
@@ -28,10 +28,10 @@ Geometry and conventions
   lights (none in ``mixed``), white balance and exposure, then gamma, contrast, Gaussian blur and Gaussian
   sensor noise (no shadows).
 - Scenes differ in visual style on purpose (the distribution gap SDA-MVS is about): texture family
-  (:mod:`common.synth.textures`), palette, white balance, lights, contrast, noise, blur. All drawn from the seed
+  (:mod:`common.sources.synth.textures`), palette, white balance, lights, contrast, noise, blur. All drawn from the seed
   and recorded in ``synth.json``. Every random choice comes from ``numpy.random.default_rng([seed, ...])``;
   the same config gives byte-identical files.
-- Domains (``--domain``, :mod:`common.synth.domains`, its docstring has the table): the ranges those looks are
+- Domains (``--domain``, :mod:`common.sources.synth.domains`, its docstring has the table): the ranges those looks are
   drawn from. ``mixed`` (the default) gives every scene its own; ``studio``, ``dusk`` and ``overcast`` image
   every scene alike. The domain changes images and GT point colours only: depth maps, masks, cams,
   pair.txt, lists, GT point positions and obs_mask.npz are byte-identical across domains for one seed.

@@ -1,4 +1,4 @@
-"""Procedural colour textures for the synthetic scenes of :mod:`common.synth`.
+"""Procedural colour textures for the synthetic scenes of :mod:`common.sources.synth`.
 
 A texture is a square float32 RGB image (N, N, 3) of linear albedo in [0, 1]; texel (row i, column j) is the
 sample at surface coordinates ``(u, v) = (j, i) * texel_mm`` (mm), lookups interpolate bilinearly between

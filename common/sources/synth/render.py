@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from common.io import to_uint8
-from common.synth.primitives import dot
-from common.synth.raycast import Hits, cast, depth_map
-from common.synth.rig import Rig
-from common.synth.scene import Scene, Style
+from common.data.io import to_uint8
+from common.sources.synth.primitives import dot
+from common.sources.synth.raycast import Hits, cast, depth_map
+from common.sources.synth.rig import Rig
+from common.sources.synth.scene import Scene, Style
 
 SUPERSAMPLE = 2  # colour samples per pixel along each axis
 BACKGROUND = 0.015  # linear colour where no surface is hit
