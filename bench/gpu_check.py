@@ -38,7 +38,7 @@ Parts and their pass criteria:
   inference (folded BatchNorm, the predict path) both.
 - ``batched vs sequential``: trainer.objective.train_step with the labeled pair batched under per-sample
   BatchNorm against four batch-1 passes each backpropagated (trainer.pass_reference, the reference of
-  tests/test_objective.py), on the device in float64. Pass: tests/test_objective.py's tolerances
+  tests/trainer/test_objective.py), on the device in float64. Pass: tests/trainer/test_objective.py's tolerances
   (``PASS_TOLS``). The float32 differences are recorded beside them, without a criterion.
 - ``ddp``: (a) ``torchrun --nproc_per_node 1 -m trainer.cli fit`` against the ``fit fp32`` run (same
   settings): note that trainer fit joins no process group at WORLD_SIZE 1 (common.runtime.distributed.start_process),
@@ -66,7 +66,7 @@ Goals of issue 27 it measures (reported as met / missed in ``goals``; not measur
 
 ``--device cpu --small`` runs the same parts at tiny sizes (32x32 stage runs, 64x64 timed steps and views, one
 timed repeat, STM levels 2,1; DDP on gloo; fp16 skipped)
-so that the script is tested without CUDA (tests/test_gpu_check.py); its figures say nothing about a GPU.
+so that the script is tested without CUDA (tests/bench/test_gpu_check.py); its figures say nothing about a GPU.
 """
 
 from __future__ import annotations
@@ -118,7 +118,8 @@ DEPTH_TOL = 0.01  # depth intervals (DTU: 2.65 mm): float32 round-off of a ~650 
 CONF_TOL = 1e-3  # confidence (a probability sum): float32 round-off of the softmax is ~1e-6
 OUTLIER_SHARE = 1e-3  # pixels allowed past DEPTH_TOL / CONF_TOL (a flipped rounding of the expected index)
 LOSS_RTOL = 1e-4  # a term is a mean over pixels of float32 values; round-off ~1e-6 relative, summation order
-PASS_TOLS = {"terms": 1e-6, "grad": (1e-6, 1e-9), "buffer": (1e-9, 1e-12)}  # tests/test_objective.py's (float64)
+# tests/trainer/test_objective.py's (float64)
+PASS_TOLS = {"terms": 1e-6, "grad": (1e-6, 1e-9), "buffer": (1e-9, 1e-12)}
 DDP_STEPS = 2
 DDP_LR = 1e-3
 DDP_TERM_RTOL = 1e-4  # the terms of each step (step 1: same weights and inputs, round-off apart)

@@ -11,6 +11,7 @@ import torch
 from common.runtime.threads import intra_op_threads
 from common.sources.synth.config import config_for
 from common.sources.synth.generate import generate
+from tests.base import TEST_DATA
 
 
 @pytest.fixture(scope="session")
@@ -24,7 +25,7 @@ def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def reference_dir() -> Path:
     """tests/data: copies of the official CasMVSNet reference (state-dict names, outputs fixture)."""
-    return Path(__file__).parent / "data"
+    return TEST_DATA
 
 
 @pytest.fixture(scope="session")

@@ -28,13 +28,13 @@ class Mutation:
     tests: tuple[str, ...]
 
 
-GEOMETRY = "tests/test_geometry.py"
-LOSSES = "tests/test_losses.py"
-WCT = "tests/test_wct.py"
-SPN = "tests/test_spn.py"
-SHARDS = "tests/test_shards.py"
-FUSION = "tests/test_fusion.py"
-METRICS = "tests/test_metrics.py"
+GEOMETRY = "tests/common/test_geometry.py"
+LOSSES = "tests/trainer/test_losses.py"
+WCT = "tests/stylegen/test_wct.py"
+SPN = "tests/stylegen/test_spn.py"
+SHARDS = "tests/common/data/test_shards.py"
+FUSION = "tests/trainer/test_fusion.py"
+METRICS = "tests/trainer/test_metrics.py"
 
 MUTATIONS: tuple[Mutation, ...] = (
     # ------------------------------------------------------------------------------------------- geometry
@@ -320,7 +320,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         "    return RunState(saved.global_step, saved.skipped_total, saved.nonfinite_in_a_row)",
         "    return RunState()",
         "restore() checks the checkpoint but loads nothing: a resume silently restarts from step 0",
-        ("tests/test_resume.py",),
+        ("tests/trainer/test_resume.py",),
     ),
     Mutation(
         "data-style-images-are-the-sample",
@@ -328,7 +328,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         'sample["style_imgs"] = style_images(self.shards, sample, variant)',
         'sample["style_imgs"] = sample["imgs"].clone()',
         "LabeledSamples hands back the sample's own images as style_imgs (L_style trains on unstyled images)",
-        ("tests/test_style_data.py::test_the_objective_receives_the_dataset_files_and_the_shards_bytes",),
+        ("tests/stylegen/test_style_data.py::test_the_objective_receives_the_dataset_files_and_the_shards_bytes",),
     ),
     Mutation(
         "predict-depth-mirrored",
@@ -336,7 +336,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         "write_pfm(paths.depth, depth)",
         "write_pfm(paths.depth, depth[:, ::-1])",
         "predict writes each depth map mirrored left-right",
-        ("tests/test_predict.py::test_written_depth_and_confidence_equal_the_model_on_the_files",),
+        ("tests/trainer/test_predict.py::test_written_depth_and_confidence_equal_the_model_on_the_files",),
     ),
     Mutation(
         "render-resume-redoes-finished-shards",
@@ -344,7 +344,9 @@ MUTATIONS: tuple[Mutation, ...] = (
         "            return list(f.keys()) == [job.name for job in jobs]",
         "            return list(f.keys()) == [job.name for job in jobs] and False",
         "a resumed render renders its finished shards again (work done twice, finished files replaced)",
-        ("tests/test_render.py::test_resume_renders_only_the_missing_shards_and_keeps_the_finished_ones_as_they_are",),
+        (
+            "tests/stylegen/test_render.py::test_resume_renders_only_the_missing_shards_and_keeps_the_finished_ones_as_they_are",
+        ),
     ),
     # ---------------------------------------------------------------- paper scale (issue 27)
     Mutation(
@@ -353,7 +355,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         "    return (first - second).square().mean()",
         "    return (first - second.detach()).square().mean()",
         "L_pi stops the gradient of its second pass (Eq. 1 has none)",
-        ("tests/test_losses.py::test_pi_model_gradient_flows_through_both_passes",),
+        ("tests/trainer/test_losses.py::test_pi_model_gradient_flows_through_both_passes",),
     ),
     Mutation(
         "pi-loss-first-stage",
@@ -361,7 +363,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         'first, second = (outputs[STAGES[-1]]["depth"] for outputs in (first_outputs, second_outputs))',
         'first, second = (outputs[STAGES[0]]["depth"] for outputs in (first_outputs, second_outputs))',
         "L_pi compares the coarsest stage's depths instead of the final ones",
-        ("tests/test_losses.py::test_pi_model_loss_is_eq1_per_pixel_on_the_final_depths",),
+        ("tests/trainer/test_losses.py::test_pi_model_loss_is_eq1_per_pixel_on_the_final_depths",),
     ),
     Mutation(
         "global-batch-ignores-processes",
@@ -369,7 +371,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         "        per_micro = world_size * config.batch_size",
         "        per_micro = config.batch_size",
         "each process accumulates the whole global batch (N processes train N x 8)",
-        ("tests/test_global_batch.py",),
+        ("tests/trainer/test_global_batch.py",),
     ),
     Mutation(
         "gt-cloud-keeps-invalid-pixels",
@@ -378,6 +380,6 @@ MUTATIONS: tuple[Mutation, ...] = (
         '        depth = sample["depth"]["stage3"].numpy()\n'
         "        return DepthView(np.where(depth > 0, depth, 1.0).astype(np.float32), dataset.camera(scene, view))",
         "the GT cloud fuses invalid GT pixels as depth 1 instead of leaving them out",
-        ("tests/test_gt_cloud.py",),
+        ("tests/trainer/test_gt_cloud.py",),
     ),
 )

@@ -1,4 +1,4 @@
-"""The semi-supervised step's independent reference, shared by tests/test_objective.py (CPU, float64) and
+"""The semi-supervised step's independent reference, shared by tests/trainer/test_objective.py (CPU, float64) and
 bench.gpu_check (on the device): the four passes of Eq. 13 in turn (clean, augmented, style variant, labeled
 sample), each with its own backward, computed from the model and the loss functions alone, and the
 micro-batches both feed it (labeled samples of a dataset with a tinted style variant, unlabeled ones with

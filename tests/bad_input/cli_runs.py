@@ -20,6 +20,7 @@ from stylegen.cli import app as stylegen_app
 from stylegen.decoder import CropSampler, train_decoders
 from stylegen.spn import SPN, save_spn
 from stylegen.vgg import choose_encoder
+from tests.base import write_style_shards
 from trainer.cli import app as trainer_app
 from trainer.model import CascadeMVSNet
 
@@ -43,8 +44,6 @@ class Probe:
 
 def make_probe(synth_root: Path, folder: Path) -> Iterator[Probe]:
     """Build the shared inputs in ``folder``; yields them, then restores the torch hub dir and threads."""
-    from helpers import write_style_shards
-
     hub = torch.hub.get_dir()
     torch.hub.set_dir(str(folder / "empty-hub"))  # no VGG19 anywhere; fit-ae asks for the random encoder
     threads = torch.get_num_threads()

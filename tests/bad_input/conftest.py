@@ -6,14 +6,13 @@ say why. A case is one test of this folder (one malformed input or fault, by par
 
 from __future__ import annotations
 
-import contextlib
-import os
 import subprocess
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from cli_runs import Probe, make_probe
+
+from tests.bad_input.cli_runs import Probe, make_probe
 
 
 @pytest.fixture
@@ -42,20 +41,6 @@ def mount_tmpfs(tmp_path: Path) -> Iterator[Callable[..., Path]]:
 def probe(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Probe]:
     """The CLI probe's shared inputs (cli_runs.Probe), built once; cases break copies, never these."""
     yield from make_probe(synth_root, tmp_path_factory.mktemp("probe"))
-
-
-def fill(folder: Path) -> Path:
-    """Fill the file system holding ``folder`` to its last byte with a file ``ballast``; returns its path."""
-    ballast = folder / "ballast"
-    fd = os.open(ballast, os.O_WRONLY | os.O_CREAT)
-    try:
-        for block in (4096, 1):
-            with contextlib.suppress(OSError):
-                while True:
-                    os.write(fd, b"\0" * block)
-    finally:
-        os.close(fd)
-    return ballast
 
 
 _OUTCOMES: dict[str, str] = {}

@@ -4,7 +4,7 @@ make, skipped where mounting is refused), a second writer (real processes), SIGK
 A full disk must end with "no space left on device while writing X" (exit 1), leave no temporary file and
 no file under a final name that is not complete; the same command after freeing space finishes with the
 result of an uninterrupted run. SIGKILL and resume of `trainer fit` and `stylegen render` are
-tests/test_resume.py and tests/test_render.py; predict's and fit-ae's are here.
+tests/trainer/test_resume.py and tests/stylegen/test_render.py; predict's and fit-ae's are here.
 """
 
 from __future__ import annotations
@@ -19,16 +19,16 @@ from pathlib import Path
 
 import pytest
 import torch
-from cli_runs import SCENE, Probe, ae_args, fit_args, predict_args, render_args, run, split_args
 
 from common.data.headers import check_image_header, check_pfm_file
 from common.data.io import read_image
 from common.data.shards import read_manifest, shard_name
 from common.runtime.checkpoints import load_torch_safely
 from common.runtime.outputs import LOCK_NAME
+from tests.bad_input.cli_runs import SCENE, Probe, ae_args, fit_args, predict_args, render_args, run, split_args
+from tests.base import REPO
 
-ROOT = Path(__file__).resolve().parents[2]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+ENV = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
 
 
 def _remount(disk: Path, size: str) -> None:
@@ -214,7 +214,7 @@ def test_two_fit_processes_on_one_run_dir(probe: Probe, tmp_path: Path) -> None:
     """A real `trainer fit` holds its run dir; a second `trainer fit` on it is refused and changes nothing."""
     run_dir = tmp_path / "run"
     args = [str(a) for a in fit_args(probe.data, run_dir, "--max-steps", "200")]
-    first = subprocess.Popen([sys.executable, "-m", "trainer.cli", *args], cwd=ROOT, env=ENV,
+    first = subprocess.Popen([sys.executable, "-m", "trainer.cli", *args], cwd=REPO, env=ENV,
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
         deadline = time.monotonic() + 240
@@ -235,7 +235,7 @@ def test_two_fit_processes_on_one_run_dir(probe: Probe, tmp_path: Path) -> None:
 
 def _start_and_kill(module: str, args: list[object], ready: Path, timeout: float = 240) -> None:
     """Run ``python -m module args`` and SIGKILL it once ``ready`` exists."""
-    process = subprocess.Popen([sys.executable, "-m", module, *map(str, args)], cwd=ROOT, env=ENV,
+    process = subprocess.Popen([sys.executable, "-m", module, *map(str, args)], cwd=REPO, env=ENV,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
     deadline = time.monotonic() + timeout
     while not ready.exists():

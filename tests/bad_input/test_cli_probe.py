@@ -13,7 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runs import (
+
+from common.data.io import read_cam, write_cam, write_pfm
+from common.data.shards import shard_name
+from tests.bad_input.cli_runs import (
     SCENE,
     Probe,
     ae_args,
@@ -25,9 +28,6 @@ from cli_runs import (
     split_args,
     spn_args,
 )
-
-from common.data.io import read_cam, write_cam, write_pfm
-from common.data.shards import shard_name
 
 
 def cam_path(data: Path, view: int) -> Path:

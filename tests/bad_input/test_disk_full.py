@@ -12,12 +12,12 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import fill
 
 from common.data.io import read_image, read_pfm, read_ply, write_image, write_pfm, write_ply, write_text_atomic
 from common.data.shards import ShardWriter, StyleSample
 from common.errors import OutputError
 from common.runtime.checkpoints import load_torch_safely, save_torch_atomic
+from tests.base import fill
 
 RNG = np.random.default_rng(0)
 NOISE = RNG.integers(0, 256, size=(48, 64, 3), dtype=np.uint8)  # incompressible: ~9 KiB as PNG or JPEG

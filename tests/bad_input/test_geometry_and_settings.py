@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runs import SCENE, Probe, copy_data, fit_args, run, split_args
 
 from common.data.io import read_pfm, write_image, write_pfm
+from tests.bad_input.cli_runs import SCENE, Probe, copy_data, fit_args, run, split_args
 
 # The synthetic cams' layout: extrinsic rows on lines 2-5, intrinsic rows on 8-10, the depth line on 12.
 E_ROW_1, E_ROW_2, K_ROW_1, K_ROW_3, DEPTH_LINE = 2, 3, 8, 10, 12

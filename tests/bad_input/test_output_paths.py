@@ -13,8 +13,7 @@ import pytest
 
 from common.errors import OutputError
 from common.runtime.outputs import LOCK_NAME, check_output_dir, check_output_file, lock_output_dir, lock_output_file
-
-ROOT = Path(__file__).resolve().parents[2]
+from tests.base import REPO
 
 
 def test_output_dir_checks(tmp_path: Path) -> None:
@@ -61,7 +60,7 @@ with lock_output_dir(sys.argv[1]):
 def _hold_in_a_child(folder: Path, seconds: float) -> subprocess.Popen:
     child = subprocess.Popen(
         [sys.executable, "-c", LOCK_HOLDER, str(folder), str(seconds)],
-        stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
     )  # fmt: skip
     assert child.stdout is not None and child.stdout.readline().strip() == "locked"
     return child

@@ -25,8 +25,7 @@ from common.data.shards import (
 )
 from common.errors import DataError
 from common.runtime.hashing import file_sha256
-
-ROOT = Path(__file__).resolve().parents[2]
+from tests.base import REPO
 
 
 def _shard_dir(directory: Path, shards: int = 3) -> Manifest:
@@ -53,7 +52,7 @@ def _flip_a_byte_keeping_size_and_mtime(path: Path) -> None:
 
 def _verify_in_a_new_process(directory: Path) -> subprocess.CompletedProcess:
     code = f"from common.data.shards import verify_shards; verify_shards({str(directory)!r})"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
 
 
