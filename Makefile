@@ -64,7 +64,7 @@ TRAINER  := $(BIN)/trainer
 
 ABLATION := $(WORK)/ablation
 
-.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights check-data test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders
+.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights check-data test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders alpha-sweep
 
 ifeq ($(LABELED),synthetic)
 all: $(ZERO_LABEL_DONE)
@@ -236,6 +236,16 @@ $(PRED)/.done: $(RUN)/.done
 
 endif
 
+# `make alpha-sweep`: the chain's render again at each style strength in ALPHAS (same AE, SPN and seed), then the
+# geometry kept against the MMD ratio per mode (docs/alpha-sweep.png, docs/results/alpha-sweep.md).
+ALPHAS ?= 0.2 0.4 0.6 0.8
+alpha-sweep: $(SHARDS)/manifest.json
+	for a in $(ALPHAS); do \
+		$(STYLEGEN) render --data $(DATA) --split $(SPLIT) --ae $(AE) --spn $(SPN) --out $(WORK)/alpha-$$a \
+			--profile $(PROFILE) --variants $(VARIANTS) --seed $(SEED) --alpha $$a || exit 1; \
+	done
+	$(PY) -m bench.alpha_sweep $(SHARDS) $(foreach a,$(ALPHAS),$(WORK)/alpha-$(a))
+
 # Both chains (with LABELED=synthetic, TEST_DATA is the photos, DATA).
 $(METRICS): $(PRED)/.done
 	$(TRAINER) evaluate --pred $(PRED) --data $(TEST_DATA) --out $@ $(EVAL_ARGS) | tee $(WORK)/.metrics.md
@@ -269,7 +279,7 @@ $(ABLATION)/%/metrics.json: | $(SPLIT)
 # every finished run there; `evidence-quick` writes no page.
 comma       := ,
 EVIDENCE    ?= work/evidence$(if $(filter demo,$(PROFILE)),,-$(PROFILE))
-SEEDS       ?= 0,1,2
+SEEDS       ?= 0,1,2,3,4
 SPLIT_SEEDS ?= 0
 STEPS       ?=
 # JOBS: runs trained at once (demo: 2, one per core of a 2-core machine; other profiles 1: one GPU).

@@ -1,0 +1,67 @@
+"""bench.alpha_sweep and bench.decoder_curve on hand-made run folders (real files, run as `make` runs them: a
+child process from the repository root, since bench is not an installed package): the tables carry the
+folders' figures, the equal-gap interpolation and the last-fifth gain computed here by hand, and a PNG."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.base import REPO
+
+
+def _run(*args: str | Path) -> None:
+    subprocess.run([sys.executable, *map(str, args)], cwd=REPO, check=True, capture_output=True)
+
+
+def _render(
+    folder: Path, alpha: float, gap: dict[str, float], sift: dict[str, float], colmap: dict[str, float]
+) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "render-config.json").write_text(json.dumps({"alpha": alpha, "levels": [2, 1]}))
+    figures = {"gap": {"ratio": gap}, "geometry": {"sift_inliers": {"kept": sift}, "colmap_points": {"kept": colmap}}}
+    (folder / "manifest.json").write_text(json.dumps({"figures": figures}))
+    return folder
+
+
+def test_alpha_sweep_table_interpolates_stm_gpm_at_rgb_wcts_gap(tmp_path: Path) -> None:
+    weak = _render(tmp_path / "a", 0.5, {"rgb": 0.9, "stm": 0.7, "stm+gpm": 0.8},
+                   {"rgb": 0.95, "stm": 0.6, "stm+gpm": 0.9}, {"rgb": 0.9, "stm": 0.8, "stm+gpm": 0.85})  # fmt: skip
+    full = _render(tmp_path / "b", 1.0, {"rgb": 0.7, "stm": 0.3, "stm+gpm": 0.4},
+                   {"rgb": 0.7, "stm": 0.4, "stm+gpm": 0.6}, {"rgb": 0.8, "stm": 0.5, "stm+gpm": 0.7})  # fmt: skip
+    png, table = tmp_path / "sweep.png", tmp_path / "sweep.md"
+    _run("-m", "bench.alpha_sweep", full, weak, "--png", png, "--table", table)
+    text = table.read_text()
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| 0.5 | STM+GPM | 0.80 | 0.90 | 0.85 |" in text and "| 1 | RGB-WCT | 0.70 | 0.70 | 0.80 |" in text
+    # RGB-WCT at alpha 1 reaches 0.7: STM+GPM's points are (0.4, 0.6) and (0.8, 0.9) for SIFT -> 0.825 there;
+    # for COLMAP (0.4, 0.7) and (0.8, 0.85) -> 0.8125. At RGB-WCT's 0.9 STM+GPM has no point: outside.
+    assert "| 1 | 0.70 | 0.70 / 0.82 | 0.80 / 0.81 |" in text
+    assert "| 0.5 | 0.90 | 0.95 / outside | 0.90 / outside |" in text
+
+
+def test_decoder_curve_table_has_the_last_eval_and_the_last_fifth_gain(tmp_path: Path) -> None:
+    folder = tmp_path / "upsample"
+    folder.mkdir()
+    records = [{"event": "config", "settings": {"kind": "upsample"}, "corpus": {"photos": 2}},
+               {"level": 2, "phase": "stage", "step": 0, "steps": 8, "loss": 1.0}]  # fmt: skip
+    for step, photos in ((2, 10.0), (4, 12.0), (6, 13.0), (8, 14.0)):
+        records.append({"level": 2, "phase": "stage", "step": step, "event": "eval", "psnr_photos": photos,
+                        "psnr_synthetic": photos - 1})  # fmt: skip
+    records.append({"level": 2, "phase": "stage", "step": 6, "event": "eval", "psnr_photos": 13.5,
+                    "psnr_synthetic": 12.5})  # a resumed run logged step 6 again: the last record wins  # fmt: skip
+    for step, photos in ((1, 14.5), (2, 15.0)):
+        records.append({"level": 2, "phase": "joint", "step": step, "event": "eval", "psnr_photos": photos,
+                        "psnr_synthetic": photos - 1})  # fmt: skip
+    records.append(
+        {"level": 2, "phase": "lsq", "step": 10, "event": "eval", "psnr_photos": 15.2, "psnr_synthetic": 14.2}
+    )
+    (folder / "log.jsonl").write_text("\n".join(json.dumps(r) for r in records) + "\n")
+    png, table = tmp_path / "curve.png", tmp_path / "curve.md"
+    _run("-m", "bench.decoder_curve", folder, "--png", png, "--table", table)
+    # x: stage steps 2..8, joint steps 8 + 1, 8 + 2, then the closed-form fit at 10. 80% of 10 = 8: PSNR 14.0
+    # there, 15.2 at the end: gain +1.20 (photos) and +1.20 (synthetic).
+    assert "| upsample | 2 | 15.20 | 14.20 | +1.20 / +1.20 |" in table.read_text()
+    assert png.stat().st_size > 0
