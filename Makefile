@@ -133,7 +133,7 @@ PHOTOS_WHEEL        := $(WEIGHTS_DIR)/scikit_image-0.26.0-cp311-cp311-manylinux_
 PHOTOS_WHEEL_SHA256 := 74aa5518ccea28121f57a95374581d3b979839adc25bb03f289b1bc9b99c58af
 DECODERS_WORK       ?= work/decoders
 DECODER_KINDS       ?= upsample
-DECODER_ARGS        ?= --levels 5,4,3,2,1 --steps-per-level 1200
+DECODER_ARGS        ?= --levels 4,3,2,1 --steps-per-level 1200
 
 $(PHOTOS_WHEEL): | $(STAMP)
 	$(PY) -m pip download -q --no-deps --only-binary=:all: --platform manylinux_2_28_x86_64 --python-version 3.11 \

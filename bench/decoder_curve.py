@@ -27,15 +27,17 @@ GROUPS = ("photos", "synthetic")
 
 
 def curves(log: Path) -> tuple[dict[int, dict[str, list[tuple[int, float]]]], dict]:
-    """({level: {group: [(step within the level, PSNR dB)]}}, the config record) from a fit-universal log."""
+    """({level: {group: [(step within the level, PSNR dB)]}}, the config record) from a fit-universal log: the
+    last run's config and its levels only (a run resumed with fewer levels ships those)."""
     records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-    config = next((r for r in records if r.get("event") == "config"), {})
+    config = next((r for r in reversed(records) if r.get("event") == "config"), {})  # the last run's
+    levels = set(config.get("settings", {}).get("levels", ())) or None
     stage_steps: dict[int, int] = {}
     points: dict[tuple[int, str, int], dict] = {}
     for r in records:
         if r.get("phase") == "stage" and "steps" in r:
             stage_steps[r["level"]] = r["steps"]
-        if r.get("event") == "eval":
+        if r.get("event") == "eval" and (levels is None or r["level"] in levels):
             points[(r["level"], r["phase"], r["step"])] = r
     out: dict[int, dict[str, list[tuple[int, float]]]] = {}
     for (level, phase, step), r in sorted(points.items(), key=lambda kv: (kv[0][0], _order(kv[0][1]), kv[0][2])):

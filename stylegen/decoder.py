@@ -62,6 +62,7 @@ from torch import nn
 from tqdm import tqdm
 
 from common.runtime.checkpoints import save_torch_atomic
+from common.runtime.json_values import same_json
 from common.runtime.seeding import seeded_generator
 from stylegen.vgg import (
     CHANNELS,
@@ -374,7 +375,7 @@ class _Progress:
             raise ValueError("a checkpointed decoder training needs its images as a CropSampler")
         if checkpoint.path.exists():
             saved = torch.load(checkpoint.path, map_location="cpu", weights_only=True)
-            if saved.get("identity") != dict(checkpoint.identity):
+            if not same_json(saved.get("identity", {}), dict(checkpoint.identity)):
                 raise ValueError(
                     f"{checkpoint.path}: a checkpoint of another decoder training; delete it to start over"
                 )

@@ -134,3 +134,26 @@ def test_fit_ae_fine_tunes_the_shipped_decoders(encoder, trained, synth_root: Pa
         CropSampler([read_image(p) for p in sorted(synth_root.glob("scene001/images/*.png"))[:2]], (32, 32), 2, 0)()
     ]
     assert reconstruction_psnr(encoder, {2: runs["universal"].decoders[2]}, batch, "cpu")[2] > 0
+
+
+def test_the_shipped_decoders_load_for_make_weights_encoder_and_reconstruct_a_scene_they_never_saw(
+    synth_root: Path,
+) -> None:
+    """The committed stylegen/decoders/ file: the manifest's sha256, the VGG16-HED of `make weights`, every level
+    it records; levels 1 and 2 reconstruct a view of the test scenes (seed 0: not in the corpus) far better than
+    its mean colour does, and the file's report holds the held-out photo PSNR (docs/results/decoders.md)."""
+    from stylegen.universal import SHIPPED_DIR, UNIVERSAL_ENCODER, shipped_name
+    from stylegen.vgg import converted_vgg16_path, encoder_from_file
+
+    encoder = encoder_from_file(converted_vgg16_path())
+    record = torch.load(SHIPPED_DIR / shipped_name("upsample", UNIVERSAL_ENCODER), weights_only=True)
+    levels = sorted(record["decoders"])
+    decoders = load_universal(encoder, "upsample", levels)
+    assert levels == [1, 2, 3, 4] and sorted(decoders) == levels
+    image = read_image(sorted(synth_root.glob("scene000/images/*.png"))[0])
+    batch = torch.from_numpy(image).permute(2, 0, 1)[None]
+    psnr = reconstruction_psnr(encoder, {1: decoders[1], 2: decoders[2]}, [batch], "cpu")
+    mean_colour = -10 * np.log10(float(np.mean((image - image.mean(axis=(0, 1))) ** 2)))
+    assert psnr[1] > mean_colour + 10 and psnr[2] > mean_colour + 3, (psnr, mean_colour)
+    recorded = record["report"]["held_out_psnr_db"]["photos"]
+    assert float(recorded["2"]) > 20.0 and float(recorded["1"]) > 30.0
