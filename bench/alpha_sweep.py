@@ -20,6 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402 (the backend is chosen first)
 
 from bench.figure_files import folders_report_main, save_png  # noqa: E402
 from common.data.io import write_text_atomic  # noqa: E402
+from common.runtime.environment import prefer_huge_pages  # noqa: E402
 
 MODES = {"stm+gpm": "STM+GPM", "stm": "STM", "rgb": "RGB-WCT"}
 GEOMETRY = {"sift_inliers": "SIFT inliers kept", "colmap_points": "COLMAP points kept"}
@@ -95,6 +96,7 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     folders_report_main(
         __doc__,
         report,

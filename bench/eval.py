@@ -27,6 +27,7 @@ import torch
 
 from bench.timing import timed
 from common.data.io import Camera, PairEntry, write_cam, write_pfm
+from common.runtime.environment import prefer_huge_pages
 from trainer.fusion import PRESETS, fuse_scene, prediction_paths
 from trainer.metrics import GroundTruth, ObservationMask, evaluate_dtu, evaluate_tnt
 
@@ -135,6 +136,7 @@ def _clouds(count: int, seed: int = 0) -> tuple[np.ndarray, GroundTruth]:
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--views", type=int, default=49)

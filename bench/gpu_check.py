@@ -94,6 +94,7 @@ from typing import Any
 import torch
 
 from common.profiles import read_profile
+from common.runtime.environment import prefer_huge_pages
 
 BUDGETS = {  # seconds on one H100 (the whole: <= 8 minutes)
     "setup": 15,
@@ -437,10 +438,10 @@ def output_differences(a: dict, b: dict, interval: float) -> dict[str, float]:
 
 
 def part_cpu_vs_device(check: Check, part: Part) -> None:
-    from trainer.pass_reference import cast, micro_batches
+    from trainer.pass_reference import cast, dataset_micro_batches
 
     check.needs("setup")
-    (batch,) = micro_batches(check.data, 1, torch.float32, size=check.sizes.stage)
+    (batch,) = dataset_micro_batches(check.data, 1, torch.float32, size=check.sizes.stage)
     moved = dataclasses.replace(
         batch,
         labeled=cast(batch.labeled, torch.float32, check.device),
@@ -479,10 +480,10 @@ def pass_differences(check: Check, dtype: torch.dtype) -> Any:
     from trainer.config import FitConfig
     from trainer.losses import parse_terms
     from trainer.objective import SemiSupervisedObjective, train_step
-    from trainer.pass_reference import micro_batches, sequential_reference, step_differences
+    from trainer.pass_reference import dataset_micro_batches, sequential_reference, step_differences
 
     terms, config = parse_terms(TERMS), FitConfig(pass_batching="batched")
-    batches = micro_batches(check.data, 1, dtype, size=check.sizes.stage, device=check.device)
+    batches = dataset_micro_batches(check.data, 1, dtype, size=check.sizes.stage, device=check.device)
     reference = seeded_model(3).to(check.device, dtype).train()
     batched = copy.deepcopy(reference)
     expected = sequential_reference(reference, terms, config, batches)
@@ -539,9 +540,9 @@ def ddp_steps(device: torch.device, data: Path, size: tuple[int, int], ddp: bool
     from trainer.config import FitConfig
     from trainer.losses import parse_terms
     from trainer.objective import SemiSupervisedObjective, train_step
-    from trainer.pass_reference import micro_batches
+    from trainer.pass_reference import dataset_micro_batches
 
-    batches = micro_batches(data, 1, torch.float32, size=size, device=device)
+    batches = dataset_micro_batches(data, 1, torch.float32, size=size, device=device)
     model = seeded_model().to(device).train()
     objective = SemiSupervisedObjective(model, parse_terms(TERMS), FitConfig(size=size), None)
     module: nn.Module = objective
@@ -885,6 +886,7 @@ def environment(check: Check) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(
         prog="python -m bench.gpu_check", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

@@ -47,6 +47,7 @@ import typer
 from common.data.io import write_text_atomic
 from common.errors import DataError, refuse_bad_input
 from common.profiles import read_profile
+from common.runtime.environment import prefer_huge_pages
 from common.sources.synth.config import config_for
 from common.sources.synth.generate import generate
 from evidence.provenance import collect, commit_text
@@ -275,6 +276,7 @@ def main(
     ),
 ) -> None:
     """Run the real chain of ``--profile`` on paper-sized synthetic data with step caps and report the cost."""
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     if profile not in FULL_SCALE:
         raise typer.BadParameter(f"must be one of {', '.join(FULL_SCALE)}", param_hint="--profile")
     with refuse_bad_input():  # bad data or a run folder that is not one: one line naming it, exit 1

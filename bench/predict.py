@@ -33,6 +33,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from bench.timing import precision_label
 from bench.train_step import synthetic_batch
 from common.options import parse_size
+from common.runtime.environment import prefer_huge_pages
 from common.runtime.precision import AMP_DTYPES
 from trainer import cpu_kernels
 from trainer.model import CascadeMVSNet
@@ -69,6 +70,7 @@ def gflop_per_view(width: int, height: int, views: int) -> float:
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", default="1152x864", help="WIDTHxHEIGHT, multiples of 32")
     parser.add_argument("--views", type=int, default=5, help="views per sample and reference views predicted")

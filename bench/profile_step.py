@@ -22,6 +22,7 @@ from torch.profiler import ProfilerActivity, profile
 
 from bench.train_step import supervised_step, synthetic_batch
 from common.options import parse_size
+from common.runtime.environment import prefer_huge_pages
 from trainer.model import STAGES, CascadeMVSNet, per_sample_batch_norm
 
 STAGE_LABELS = ("feature", *(f"{s}.{part}" for s in STAGES for part in ("variance", "regularization", "regression")))
@@ -43,6 +44,7 @@ def batch_seconds(model: CascadeMVSNet, sample: dict, count: int) -> float:
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", default="160x128", help="WIDTHxHEIGHT, multiples of 32")
     parser.add_argument("--steps", type=int, default=3)

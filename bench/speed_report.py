@@ -28,6 +28,7 @@ from typing import Any
 from bench.train import STEP_LINE, SUMMARY_LINE
 from common.data.io import write_text_atomic
 from common.errors import DataError
+from common.runtime.environment import prefer_huge_pages
 from evidence.provenance import REPO, collect, commit_text, provenance_lines
 
 DEFAULT_OUT = Path("work/bench")
@@ -301,6 +302,7 @@ def write_speed_page(out: Path, doc: Path, command: str) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     argv = sys.argv[1:] if argv is None else argv
     options = argparse.ArgumentParser(
         prog="python -m bench.speed_report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+from common.runtime.environment import prefer_huge_pages
+
 
 def run_and_measure(log: Path, command: list[str]) -> int:
     """Run ``command``, append its record to ``log`` (module doc), return its exit code."""
@@ -41,6 +43,7 @@ def run_and_measure(log: Path, command: list[str]) -> int:
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     if len(sys.argv) < 3:
         sys.exit("usage: python -m bench.stage_meter LOG.jsonl PROGRAM [ARGS...]")
     sys.exit(run_and_measure(Path(sys.argv[1]), sys.argv[2:]))

@@ -35,6 +35,7 @@ from bench.stylegen_stm import _report, _timed
 from common.data.datasets import MVSDataset
 from common.data.splits import make_split, write_split
 from common.options import parse_size
+from common.runtime.environment import prefer_huge_pages
 from common.sources.synth.config import config_for
 from common.sources.synth.generate import generate
 from stylegen.autoencoder import save_autoencoder
@@ -77,6 +78,7 @@ def _gflop(fn) -> float:
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", default="640x512", help="WxH")
     parser.add_argument("--views", type=int, default=3)

@@ -16,6 +16,7 @@ from collections.abc import Callable
 import torch
 
 from bench.timing import timed
+from common.runtime.environment import prefer_huge_pages
 from stylegen.spn import SPN, SparseCorrespondences, propagate, spn_loss
 
 
@@ -38,6 +39,7 @@ def _trained_like(spn: SPN, gen: torch.Generator) -> SPN:
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cpu")

@@ -20,6 +20,7 @@ from collections.abc import Callable
 import torch
 
 from bench.timing import timed
+from common.runtime.environment import prefer_huge_pages
 from stylegen.autoencoder import load_autoencoder
 from stylegen.decoder import Decoder, new_decoder
 from stylegen.vgg import RGB_LEVEL, Encoder, random_encoder
@@ -48,6 +49,7 @@ def _networks(ae: str | None, levels: list[int], device: torch.device) -> tuple[
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", type=int, nargs=2, default=(512, 640), metavar=("H", "W"))
     parser.add_argument("--views", type=int, default=3, help="views per sample (for the batched case)")

@@ -33,6 +33,7 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from common.runtime.environment import prefer_huge_pages  # noqa: E402
 from common.sources.synth.config import PROFILES  # noqa: E402
 from common.sources.synth.generate import generate  # noqa: E402
 from common.sources.synth.gt import ObservationCounter, VoxelThinner  # noqa: E402
@@ -56,6 +57,7 @@ def _cpu_seconds(fn: Callable[[], object]) -> float:
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--views", type=int, default=4, help="640x512 views to time (the median is reported)")
     parser.add_argument("--skip-demo", action="store_true", help="do not time the demo profile")

@@ -17,6 +17,8 @@ import re
 import subprocess
 import sys
 
+from common.runtime.environment import prefer_huge_pages
+
 STEP_LINE = re.compile(r"median (?P<median>[\d.]+) s, best (?P<best>[\d.]+) s.*peak RSS (?P<rss>[\d.]+) GB")
 # The summary line of one size (summary_line), as bench.speed_report reads it back.
 SUMMARY_LINE = re.compile(
@@ -50,6 +52,7 @@ def summary_line(size: str, supervised: dict[str, float], semi: dict[str, float]
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="160x128,640x512", help="comma-separated WIDTHxHEIGHT")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default torch's)")

@@ -23,6 +23,7 @@ import torch
 from bench.timing import report_steps, timed
 from bench.train_step import synthetic_batch, to_device
 from common.options import parse_size
+from common.runtime.environment import prefer_huge_pages
 from trainer.augment import AugmentConfig, augment_views
 from trainer.choices import PassBatching
 from trainer.config import FitConfig
@@ -44,6 +45,7 @@ def semi_supervised_batch(height: int, width: int, seed: int, device: torch.devi
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", default="160x128", help="WIDTHxHEIGHT, multiples of 32")
     parser.add_argument("--steps", type=int, default=3)

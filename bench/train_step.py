@@ -18,6 +18,7 @@ import torch
 
 from bench.timing import precision_label, report_steps, timed
 from common.options import parse_size
+from common.runtime.environment import prefer_huge_pages
 from common.runtime.precision import AMP_DTYPES, amp_dtype
 from trainer.losses import supervised_loss
 from trainer.model import STAGE_SCALES, STAGES, CascadeMVSNet
@@ -79,6 +80,7 @@ def supervised_step(
 
 
 def main() -> None:
+    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", default="160x128", help="WIDTHxHEIGHT, multiples of 32")
     parser.add_argument("--steps", type=int, default=5)

@@ -1,5 +1,5 @@
-"""Command-line values every stage reads the same way: image sizes, torch devices, dataset layouts, and the one
-check of enum-like settings (:func:`check_choice`, for any ``Literal`` of strings)."""
+"""Command-line values every stage reads the same way: image sizes, torch devices, dataset layouts, scene lists,
+and the one check of enum-like settings (:func:`check_choice`, for any ``Literal`` of strings)."""
 
 from __future__ import annotations
 
@@ -32,6 +32,11 @@ def parse_size(text: str) -> tuple[int, int]:
     if not m:
         raise ValueError(f"expected a size WIDTHxHEIGHT such as 640x512, got {text!r}")
     return int(m[1]), int(m[2])
+
+
+def dataset_list_name(name: str) -> str | None:
+    """The ``--list`` value for MVSDataset: "all" means every scene (None)."""
+    return None if name == "all" else name
 
 
 def check_device_name(name: str) -> str:

@@ -18,8 +18,9 @@ from common.cli_options import (
     size_option,
 )
 from common.errors import refuse_bad_input
-from common.options import Layout, bounds_of
+from common.options import Layout, bounds_of, dataset_list_name
 from common.profiles import Command, profile_values, shown_value
+from common.runtime.environment import prefer_huge_pages
 from common.runtime.outputs import check_output_dir, check_output_file
 from stylegen.decoder import DecoderKind
 from stylegen.fit_ae import AESettings, DecoderInit
@@ -32,6 +33,14 @@ app = typer.Typer(
     no_args_is_help=True,
     help="Offline style augmentation: fit the WCT auto-encoder and the SPN, render style shards.",
 )
+
+
+@app.callback()
+def start() -> None:
+    """What every command does first, before it makes a tensor (importing this module makes none): PyTorch's
+    ``THP_MEM_ALLOC_ENABLE=1`` unless the environment has a value
+    (:func:`common.runtime.environment.prefer_huge_pages`)."""
+    prefer_huge_pages()
 
 
 def _defaults(command: Command, key: str, default: object) -> str:
@@ -467,17 +476,15 @@ def gap(
     import numpy as np
 
     from common.options import parse_size, select_device
-    from stylegen.gap import run_gap, scene_views
+    from stylegen.gap import reference_images, run_gap
     from stylegen.vgg import choose_encoder
 
     with refuse_bad_input():
         torch_device = select_device(device)
         wh = None if size is None else parse_size(size)
-        rows = scene_views(data, None if list_name == "all" else list_name, light, layout)
+        rows = reference_images(data, dataset_list_name(list_name), light, layout)
         cols = (
-            None
-            if style_data is None
-            else scene_views(style_data, None if style_list == "all" else style_list, light, layout)
+            None if style_data is None else reference_images(style_data, dataset_list_name(style_list), light, layout)
         )
         net, info = choose_encoder(encoder, vgg_weights, 0)
         result = run_gap(net, info, rows, cols, out, wh, torch_device, progress, typer.echo)

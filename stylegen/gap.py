@@ -111,7 +111,7 @@ class SceneViews:
     images: dict[str, list[Path]]
 
 
-def scene_views(root: Path, list_name: str | None, light: int, layout: str = "auto") -> SceneViews:
+def reference_images(root: Path, list_name: str | None, light: int, layout: str = "auto") -> SceneViews:
     """Every view of every scene of ``root``'s list (None: all scenes) that is some sample's reference,
     at ``light``. DataError for bad data (naming the file), before any encoding."""
     dataset = MVSDataset(root, list_name=list_name, layout=layout, num_views=2, lights=light, load_depth=False)

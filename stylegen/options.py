@@ -25,7 +25,7 @@ from torch.utils.data import Dataset
 
 from common.data.datasets import MVSDataset
 from common.errors import DataError, OutputError
-from common.options import bound_problem, check_positive
+from common.options import bound_problem, check_positive, dataset_list_name
 from common.profiles import Command, convert_value, profile_table
 from stylegen.vgg import CHANNELS, RGB_LEVEL
 
@@ -61,11 +61,6 @@ def stm_levels(
     if missing or not levels:
         raise DataError(ae_path, f"has decoders for levels {sorted(ae_levels)}, {user} asks for {list(levels)}")
     return levels
-
-
-def dataset_list_name(name: str) -> str | None:
-    """The ``--list`` value for MVSDataset: "all" means every scene (None)."""
-    return None if name == "all" else name
 
 
 def settings_converter(cls: type) -> Callable[[str, Any], Any]:

@@ -43,11 +43,20 @@ from common.data.shards import StyleSample, sample_name
 from common.data.splits import check_split, read_split, split_fingerprint
 from common.data.units import unit_id
 from common.errors import DataError
-from common.options import Layout, bounded, check_bounds, check_choice, check_device_name, parse_size, select_device
+from common.options import (
+    Layout,
+    bounded,
+    check_bounds,
+    check_choice,
+    check_device_name,
+    dataset_list_name,
+    parse_size,
+    select_device,
+)
 from common.runtime.json_values import canonical_json
 from common.runtime.seeding import seeded_rng
 from stylegen.autoencoder import AutoEncoder, load_autoencoder
-from stylegen.options import dataset_list_name, parse_levels, settings_from_profile, stm_levels
+from stylegen.options import parse_levels, settings_from_profile, stm_levels
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
 from stylegen.wct import DEFAULT_CONTENT_REG, DEFAULT_EPS, style_taps, stylize

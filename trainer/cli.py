@@ -24,7 +24,7 @@ from common.cli_options import (
 )
 from common.data.splits import SplitMode
 from common.errors import refuse_bad_input
-from common.options import Layout, check_device_name, check_positive
+from common.options import Layout, check_device_name, check_positive, dataset_list_name
 from common.profiles import profile_values
 from common.runtime.outputs import check_output_dir, check_output_file
 from trainer.choices import AmpMode, Background, CostVolume, EvalProtocol, FusePreset, FusionMethod
@@ -225,7 +225,7 @@ def predict(
         settings = PredictSettings(
             num_views=num_views,
             size=input_size,
-            list_name=None if list_name == "all" else list_name,
+            list_name=dataset_list_name(list_name),
             light=light,
             amp=amp,
             device=device,
@@ -431,7 +431,7 @@ def gt_cloud(
         config = _fusion_config(profile, preset, method, None, min_views, pixel_threshold, depth_threshold)
         settings = GtCloudSettings(
             layout=layout,
-            list_name=None if list_name == "all" else list_name,
+            list_name=dataset_list_name(list_name),
             size=None if size is None else parse_size(size),
             scenes=_scene_list(scenes),
         )

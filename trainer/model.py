@@ -71,7 +71,7 @@ from trainer.choices import CostVolume
 from trainer.volume_conv import conv3d_volume, conv_transpose3d_volume, volumes_depth_last
 
 STAGES = ("stage1", "stage2", "stage3")
-NUM_DEPTHS = (48, 32, 8)  # the official ndepths
+STAGE_DEPTHS = (48, 32, 8)  # the official ndepths: depth hypotheses per stage
 INTERVAL_RATIOS = (4.0, 2.0, 1.0)  # the official depth_interals_ratio
 BASE_CHANNELS = (8, 8, 8)  # the official cr_base_chs
 STAGE_SCALES = (4, 2, 1)  # image size / stage size
@@ -523,7 +523,7 @@ class CascadeMVSNet(nn.Module):
 
     def __init__(
         self,
-        num_depths: tuple[int, ...] = NUM_DEPTHS,
+        num_depths: tuple[int, ...] = STAGE_DEPTHS,
         interval_ratios: tuple[float, ...] = INTERVAL_RATIOS,
         base_channels: tuple[int, ...] = BASE_CHANNELS,
         cost_volume: CostVolume = "auto",

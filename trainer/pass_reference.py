@@ -41,7 +41,7 @@ def cast(value: object, dtype: torch.dtype, device: torch.device | str = "cpu") 
     return value.to(device, dtype) if value.is_floating_point() else value.to(device)
 
 
-def micro_batches(
+def dataset_micro_batches(
     root: Path,
     count: int,
     dtype: torch.dtype,

@@ -69,7 +69,7 @@ from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to
 from trainer.model import CascadeMVSNet, load_checkpoint
 from trainer.pictures import CONFIDENCE_COLORMAP, DEPTH_COLORMAP, colorize
 
-NUM_DEPTHS = 192
+NUM_HYPOTHESES = 192  # depth hypotheses over a view's range: min + interval * interval_scale * k, k < 192
 DEFAULT_VIEWS = 5
 SETTINGS_FILE = "predict.json"
 
@@ -276,7 +276,7 @@ def _scene_is_complete(out: Path, scene: str, record: dict) -> bool:
 
 def _scene_depth_range(dataset: MVSDataset, scene: str, views: Sequence[int], interval_scale: float) -> tuple:
     """(first, last) depth hypothesis over the scene's reference views: the colour range of depth PNGs."""
-    ends = [depth_hypotheses(dataset.camera(scene, v), NUM_DEPTHS, interval_scale)[[0, -1]] for v in views]
+    ends = [depth_hypotheses(dataset.camera(scene, v), NUM_HYPOTHESES, interval_scale)[[0, -1]] for v in views]
     return float(min(e[0] for e in ends)), float(max(e[1] for e in ends))
 
 
@@ -309,7 +309,7 @@ def predict_dataset(
         layout=layout,
         num_views=settings.num_views,
         size=settings.size,
-        num_depths=NUM_DEPTHS,
+        num_depths=NUM_HYPOTHESES,
         interval_scale=interval_scale,
         lights="all" if settings.light is None else settings.light,
         load_depth=False,

@@ -16,7 +16,7 @@ variable                 values                       effect
 ``SDA_MVS_WEIGHTS``      a folder (``work/weights``)  where ``make weights`` puts the converted VGG16-HED trunk
                                                       that stylegen reads: :func:`weights_dir`
 ``THP_MEM_ALLOC_ENABLE`` unset; 0; 1                  PyTorch's: 1 puts CPU tensors of 2 MB and more on
-                                                      transparent huge pages (:mod:`common.runtime.huge_pages`); a
+                                                      transparent huge pages (why: :func:`prefer_huge_pages`); a
                                                       command sets 1 at its start unless a value is there:
                                                       :func:`prefer_huge_pages`
 ``TORCH_EXTENSIONS_DIR`` a folder                     torch's: where the compiled CPU kernel is built and kept
@@ -71,11 +71,22 @@ def torch_extensions_dir() -> Path | None:
 
 
 def prefer_huge_pages() -> None:
-    """Set ``THP_MEM_ALLOC_ENABLE=1`` unless the environment has a value (a user's 0 turns huge pages off).
+    """Set ``THP_MEM_ALLOC_ENABLE=1`` unless the environment has a value (a user's 0 turns huge pages off):
+    large CPU tensors on transparent huge pages (Linux).
 
-    PyTorch reads the variable once, at its first CPU allocation (while ``import torch`` runs), so this
-    takes effect in this process only when torch is not imported yet, and in every subprocess started
-    after it (torchrun workers, DataLoader workers). ``trainer`` calls it at the start of every command
-    (its CLI callback, which runs before a command imports torch); the ``stylegen`` and ``bench`` packages
-    still call it in their ``__init__``. See :mod:`common.runtime.huge_pages`."""
+    PyTorch's CPU allocator takes every tensor from glibc's ``posix_memalign``, which maps a buffer above
+    32 MB afresh from the kernel and unmaps it when it is freed; a training step at 640x512 allocates
+    gigabytes of such volumes, and the kernel faults each one in 4 KB pages. With ``THP_MEM_ALLOC_ENABLE=1``
+    (PyTorch >= 2.2, ``c10/core/impl/alloc_cpu.cpp``) buffers of 2 MB and more are aligned to 2 MB and
+    advised ``MADV_HUGEPAGE``: 2 MB pages, a 512th of the faults. Same arithmetic, same bits; more resident
+    memory (the pages are whole). It has no effect where the kernel's THP mode
+    (``/sys/kernel/mm/transparent_hugepage/enabled``) is ``never``, or off Linux.
+
+    PyTorch reads the variable once, at the process's first CPU allocation, so this takes effect in this
+    process only before its first tensor (importing torch makes none; a module that made a tensor at import
+    would), and in every subprocess started after it (torchrun workers, spawned and DataLoader workers,
+    ``make evidence``'s runs). Nothing calls it at import: ``trainer`` and ``stylegen`` call it at the start
+    of every command (their CLI callbacks, ``trainer.cli.start`` before torch is even imported), each
+    ``bench`` script first thing in its ``main()``; tests/common/runtime/test_huge_pages.py checks each
+    start with the kernel's accounting."""
     os.environ.setdefault(HUGE_PAGES_ENV, "1")

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import functools
 
 import pytest
 import torch
@@ -20,10 +19,7 @@ from trainer.config import FitConfig
 from trainer.losses import parse_terms, pi_model_loss, supervised_loss
 from trainer.model import CascadeMVSNet
 from trainer.objective import SemiSupervisedObjective, batches_labeled_passes, train_step
-from trainer.pass_reference import micro_batches as sized_micro_batches
-from trainer.pass_reference import sequential_reference
-
-micro_batches = functools.partial(sized_micro_batches, size=SIZE)
+from trainer.pass_reference import dataset_micro_batches, sequential_reference
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -43,7 +39,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 def test_batched_step_equals_four_sequential_passes(synth_root, text, detach, count, batch, batching):
     terms = parse_terms(text)
     config = dataclasses.replace(FitConfig(), consis_detach=detach, pass_batching=batching, batch_size=batch)
-    batches = micro_batches(synth_root, count, torch.float64, batch)
+    batches = dataset_micro_batches(synth_root, count, torch.float64, batch, size=SIZE)
     torch.manual_seed(3)
     reference = CascadeMVSNet().double().train()
     batched = copy.deepcopy(reference)
@@ -70,7 +66,7 @@ def test_the_pi_group_is_eq1_over_two_augmented_passes_backpropagated_together(s
     passes written out here: the unlabeled sample under its two augmentations, every stage, L_pi of their
     final depths backpropagated through both, then the labeled sample's L_sup (float64)."""
     terms, config = parse_terms("sup,pi"), dataclasses.replace(FitConfig(), pi_weight=0.5)
-    (micro,) = micro_batches(synth_root, 1, torch.float64)
+    (micro,) = dataset_micro_batches(synth_root, 1, torch.float64, size=SIZE)
     unlabeled, labeled = micro.unlabeled, micro.labeled
     draws = [torch.Generator().manual_seed(side) for side in (10, 11)]
     views = torch.stack([augment_views(unlabeled["imgs"], AugmentConfig(), draw) for draw in draws])
@@ -109,7 +105,7 @@ def test_the_pi_group_is_eq1_over_two_augmented_passes_backpropagated_together(s
 
 def test_training_is_bit_deterministic_on_the_cpu(synth_root):
     terms, config = parse_terms("sup,photo,consis,style"), FitConfig()
-    batches = micro_batches(synth_root, 1, torch.float32)
+    batches = dataset_micro_batches(synth_root, 1, torch.float32, size=SIZE)
     states = []
     for _ in range(2):
         torch.manual_seed(5)
@@ -140,7 +136,7 @@ def test_bf16_autocast_trains_on_the_cpu_near_float32(synth_root):
     so it is in effect) and stays near them (measured: 0.2-0.6% apart on this sample; bf16 keeps 8 mantissa
     bits), with finite float32 gradients on every parameter float32 reaches."""
     terms, config = parse_terms("sup,photo,consis,style"), FitConfig()
-    batches = micro_batches(synth_root, 1, torch.float32)
+    batches = dataset_micro_batches(synth_root, 1, torch.float32, size=SIZE)
     torch.manual_seed(5)
     start = CascadeMVSNet().train()
     results, grads = {}, {}

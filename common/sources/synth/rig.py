@@ -13,10 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.data.view_selection import INTERVAL_SCALE, NUM_DEPTHS
 from common.sources.synth.config import CAP_RADIUS, LOOK_AT, SynthConfig
-
-NUM_DEPTHS = 192
-INTERVAL_SCALE = 1.06
 
 
 def _as_written(m: np.ndarray) -> np.ndarray:

@@ -29,9 +29,10 @@ from common.data.io import (
     write_pfm,
     write_text_atomic,
 )
+from common.data.view_selection import NUM_DEPTHS
 from common.sources.synth.config import SynthLayout
 from common.sources.synth.render import ViewRender
-from common.sources.synth.rig import NUM_DEPTHS, DepthRange, Rig
+from common.sources.synth.rig import DepthRange, Rig
 
 
 class LayoutWriter(Protocol):

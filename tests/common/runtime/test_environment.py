@@ -1,5 +1,6 @@
 """common.runtime.environment: every switch read there and nowhere else, each read as documented, and no import of
-common or trainer changing the environment (a command sets what it needs at its start: test_huge_pages)."""
+common, trainer, stylegen or bench changing the environment (a command or a bench script's main() sets what it
+needs at its start: test_huge_pages)."""
 
 from __future__ import annotations
 
@@ -15,32 +16,50 @@ import pytest
 from common.runtime import environment
 from tests.base import REPO
 
+# bench.synth, the single-thread generator benchmark, sets the BLAS / OpenMP pools at its import, before numpy and
+# cv2 load them (they read the variables once, then); it is imported last and on its own
+THREADS_AT_IMPORT = ("bench.synth", ["MKL_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"])
+
 IMPORT_ALL = """
 import importlib, json, os, pkgutil, sys
 import cv2, torch  # third-party imports first: cv2 sets LD_LIBRARY_PATH when imported
+last = sys.argv[1]
+def changed(before):
+    after = dict(os.environ)
+    return sorted(key for key in before.keys() | after.keys() if before.get(key) != after.get(key))
 before = dict(os.environ)
-import common, trainer
+import bench, common, stylegen, trainer
 names = [
     info.name
-    for package in (common, trainer)
+    for package in (common, trainer, stylegen, bench)
     for info in pkgutil.walk_packages(package.__path__, package.__name__ + ".")
-    if not info.name.endswith("__main__")  # python -m entry points run their command
+    if not info.name.endswith("__main__") and info.name != last  # python -m entry points run their command
 ]
 for name in names:
     importlib.import_module(name)
-after = dict(os.environ)
-changed = sorted(key for key in before.keys() | after.keys() if before.get(key) != after.get(key))
-print(json.dumps({"modules": len(names), "changed": changed}))
+result = {"modules": len(names), "packages": sorted({name.split(".")[0] for name in names}), "changed": changed(before)}
+before = dict(os.environ)
+importlib.import_module(last)
+print(json.dumps({**result, "last changed": changed(before)}))
 """
 
 
-def test_importing_any_module_of_common_or_trainer_leaves_the_environment_alone():
+def test_importing_any_module_of_common_trainer_stylegen_or_bench_leaves_the_environment_alone():
     env = {key: value for key, value in os.environ.items() if key != environment.HUGE_PAGES_ENV}
+    for name in THREADS_AT_IMPORT[1]:
+        env.pop(name, None)
     done = subprocess.run(
-        [sys.executable, "-c", IMPORT_ALL], cwd=REPO, env=env, capture_output=True, text=True, check=True
+        [sys.executable, "-c", IMPORT_ALL, THREADS_AT_IMPORT[0]],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
     )
     result = json.loads(done.stdout.splitlines()[-1])
-    assert result["modules"] > 40 and result["changed"] == []
+    assert result["packages"] == ["bench", "common", "stylegen", "trainer"]
+    assert result["modules"] > 90 and result["changed"] == []
+    assert result["last changed"] == THREADS_AT_IMPORT[1]
 
 
 def test_the_trainer_cli_imports_no_torch_before_its_command_starts():

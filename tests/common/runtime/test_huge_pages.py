@@ -1,7 +1,7 @@
-"""common.runtime.huge_pages: a trainer command (from its start, before it imports torch) and importing stylegen or
-bench put torch's large CPU tensors on transparent huge pages unless the environment says otherwise; importing
-trainer alone changes nothing. Real subprocesses; the kernel's own accounting (/proc/self/smaps,
-AnonHugePages of the mapping that holds the tensor) is the judge."""
+"""common.runtime.environment.prefer_huge_pages: a trainer or stylegen command and a bench script, each from
+its start, put torch's large CPU tensors on transparent huge pages unless the environment says otherwise;
+importing trainer, stylegen or bench alone changes nothing. Real subprocesses; the kernel's own accounting
+(/proc/self/smaps, AnonHugePages of the mapping that holds the tensor) is the judge."""
 
 from __future__ import annotations
 
@@ -16,19 +16,23 @@ from common.runtime.environment import HUGE_PAGES_ENV as VARIABLE
 
 THP_MODE = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 
-# what runs before torch is imported: a trainer command starting (its --help still runs the CLI's callback)
+# what runs before the probe's first tensor: a command starting (its --help still runs the CLI's callback, and a
+# bench script's main() sets the variable before it parses its arguments), or an import alone
+HELP = "try:\n    {call}\nexcept SystemExit:\n    pass"
 STARTS = {
-    "trainer command": "from trainer.cli import app\ntry:\n    app(['split', '--help'])\nexcept SystemExit:\n    pass",
+    "trainer command": "from trainer.cli import app\n" + HELP.format(call="app(['split', '--help'])"),
     "trainer import": "import trainer.cli",
-    "stylegen": "import stylegen",
-    "bench": "import bench",
+    "stylegen command": "from stylegen.cli import app\n" + HELP.format(call="app(['gap', '--help'])"),
+    "stylegen import": "import stylegen.cli",
+    "bench script": "import sys\nfrom bench.train_step import main\nsys.argv[1:] = ['--help']\n"
+    + HELP.format(call="main()"),
+    "bench import": "import bench.train_step",
     "torch alone": "import json",
 }
 
 PROBE = """
 import os, sys
-exec(sys.argv[1])
-assert "torch" not in sys.modules, "torch was imported before the probe's allocation"
+exec(sys.argv[1])  # trainer's start imports no torch (test_environment); stylegen's and bench's make no tensor
 import torch
 tensor = torch.ones(16 << 20)  # 64 MB, every page touched
 address, huge_kb, inside = tensor.data_ptr(), None, False
@@ -68,7 +72,7 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-@pytest.mark.parametrize("start", ["trainer command", "stylegen", "bench"])
+@pytest.mark.parametrize("start", ["trainer command", "stylegen command", "bench script"])
 def test_our_commands_put_large_tensors_on_huge_pages(start: str) -> None:
     variable, huge_kb = probe(start, None)
     assert variable == "1"
@@ -76,7 +80,9 @@ def test_our_commands_put_large_tensors_on_huge_pages(start: str) -> None:
 
 
 @pytest.mark.skipif(THP_MODE.exists() and thp_mode() != "madvise", reason="'always' gives huge pages to all")
-def test_torch_alone_importing_trainer_and_the_users_opt_out_keep_small_pages() -> None:
+def test_torch_alone_importing_our_packages_and_the_users_opt_out_keep_small_pages() -> None:
     assert probe("torch alone", None) == ("None", 0)  # the kernel's madvise mode says no
-    assert probe("trainer import", None) == ("None", 0)  # no side effect at import
-    assert probe("trainer command", "0") == ("0", 0)  # the user's value is kept
+    for start in ("trainer import", "stylegen import", "bench import"):
+        assert probe(start, None) == ("None", 0), start  # no side effect at import
+    for start in ("trainer command", "stylegen command", "bench script"):
+        assert probe(start, "0") == ("0", 0), start  # the user's value is kept
