@@ -84,9 +84,8 @@ def sampling_layout(feature: torch.Tensor) -> torch.Tensor:
     """``feature`` (B, C, H, W) in the memory layout grid_sample reads fastest on its device: channels_last
     on the CPU (a no-op when it already is), where PyTorch's kernel then reads the C values of each bilinear
     tap side by side instead of H*W apart. The same values and gradients bit for bit (the output is
-    contiguous either way). Measured on the project's CPU: grid_sample in a 1152x864 inference 4.05 -> 2.82 s,
-    a 640x512 image warp (forward + backward) 0.092 -> 0.048 s; a training step's warps of coherent feature
-    maps did not get measurably faster. Unchanged on other devices, where the channel-planar layout keeps
+    contiguous either way); the speed-up is measured by `make bench-predict` (docs/performance.md). Unchanged
+    on other devices, where the channel-planar layout keeps
     neighbouring threads' reads together."""
     return feature.contiguous(memory_format=torch.channels_last) if feature.device.type == "cpu" else feature
 

@@ -25,9 +25,8 @@ follows the encoder's family (VGG16 blocks 3-4 have 3 convolutions, VGG19's 4), 
 Training (Eq. 8, encoder frozen): loss = ||Dec(F(I)) - I||^2 + lambda ||F(Dec(F(I))) - F(I)||^2, both as
 means, the feature term divided by the mean square of F(I) so that lambda means the same for any encoder
 (pretrained and random VGGs have features of different scales). lambda = ``FEATURE_WEIGHT`` = 0.1 by
-default: pixel fidelity first (the MVS geometry lives in the pixels); on the demo data 0.1 gave slightly
-higher PSNR than 1 or 0 after short training. Plain Adam on the whole deep decoder is badly conditioned
-(docs/method.md#random-encoder-experiment: 15.6 dB for the one-conv relu1_1 decoder), so each level is trained as:
+default: pixel fidelity first (the MVS geometry lives in the pixels). Plain Adam on the whole deep decoder
+is badly conditioned (docs/method.md#random-encoder-experiment), so each level is trained as:
 
 1. level 1: the output conv in closed form (least squares on relu1_1 features, ``fit_output_conv``);
 2. level k >= 2, warm start: stages k-1 .. 1 copied from the trained decoder k-1; then
@@ -35,8 +34,7 @@ higher PSNR than 1 or 0 after short training. Plain Adam on the whole deep decod
       relu{k-1}_1 from relu{k}_1 (relative feature MSE): shallow, cheap (low resolution, no full-size
       decoder or feature pass), well conditioned;
    b. ``"joint"`` phase: the whole decoder on the Eq. 8 loss, at ``JOINT_LR_FACTOR`` (0.1) times the lr:
-      it fine-tunes a warm-started decoder (at the full lr it disturbed the copied stages and lost
-      0.5-1.2 dB at levels 2-4 on the demo data);
+      it fine-tunes a warm-started decoder (at the full lr it disturbs the copied stages);
    without a decoder k-1 to start from, the output conv is first fit in closed form (as in 3.) and all steps
    are joint, at the full lr. The fit sets the output's scale: a fresh decoder fed a pretrained VGG's
    features (caffe-scaled inputs: HED's relu2_1 has an RMS near 66, a random VGG's near 1) starts with

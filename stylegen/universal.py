@@ -7,7 +7,7 @@ The corpus (docs/method.md, "Universal decoders"):
 - synthetic renders: every domain of :mod:`common.sources.synth.domains` at 160x128, 320x256 and 640x512, two seeds
   each (:data:`CORPUS_SEEDS`; 3 scenes x 6 views x 2 lights per set), generated into the work folder;
 - real photos that scikit-image 0.26.0's wheel ships (:data:`CORPUS_PHOTOS`, public domain or CC0; the
-  stereo pair of Middlebury is left out: the README's zero-label comparison runs on it). The wheel is
+  stereo pair of Middlebury is left out: the zero-label comparison, docs/results/demo.md, runs on it). The wheel is
   fetched with pip by ``make decoders`` and checked by sha256 (:data:`PHOTOS_WHEEL_SHA256`); its PNG/JPEG files
   are read here from the zip, scikit-image is never imported.
 

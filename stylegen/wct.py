@@ -9,9 +9,8 @@ For content features fc (C x Nc) and style features fs (C x Ns), per batch eleme
    instead of 1, so the output covariance is Cs^1/2 Ec diag(d / (d + r)) Ec^T Cs^1/2 rather than Cs exactly
    (Cs itself when content_reg = 0). Its size is absolute: the reference's features were on a 0-255 input
    scale, ours are on the ImageNet-normalised one (about 58x smaller, covariances ~3400x smaller), so the same
-   identity regularises much more here (measured with the random encoder on the demo images: the output
-   covariance ends 23-35% (relative Frobenius) from the style's at relu1_1..relu4_1 with r = 1, 1-4% with
-   r = 0.01; r ~ 3e-4 would match the reference's relative strength). The default stays the reference's 1;
+   identity regularises much more here (r ~ 3e-4 would match the reference's relative strength; the output
+   covariance then ends far from the style's with r = 1: docs/method.md, "WCT"). The default stays the reference's 1;
 3. symmetric eigendecompositions of the C x C matrices in float64 (``torch.linalg.eigh``); eigenvalues below
    ``eps`` are cut off: those directions are dropped (their whitening and colouring factors are 0), which
    handles rank-deficient covariances (a flat image, fewer pixels than channels);
@@ -81,7 +80,7 @@ def _mean_covariance(f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 @contextlib.contextmanager
 def _one_cpu_thread(device: torch.device) -> Iterator[None]:
     """Run the block with one intra-op thread on CPU. LAPACK's threaded eigh on these small matrices is
-    pathological (measured on 2 cores: 128 x 128 float64 in 1.4 s with 2 threads, 2 ms with 1)."""
+    pathological: threads spin on matrices this small (orders of magnitude slower than one thread)."""
     with intra_op_threads(1 if device.type == "cpu" else None):
         yield
 
