@@ -18,9 +18,9 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 (the backend is chosen first)
 
-from bench.figure_files import folders_report_main, save_png  # noqa: E402
+from bench.figure_files import folders_report_main  # noqa: E402
 from common.data.io import write_text_atomic  # noqa: E402
-from common.runtime.environment import prefer_huge_pages  # noqa: E402
+from evidence.plots import save_png  # noqa: E402
 
 MODES = {"stm+gpm": "STM+GPM", "stm": "STM", "rgb": "RGB-WCT"}
 GEOMETRY = {"sift_inliers": "SIFT inliers kept", "colmap_points": "COLMAP points kept"}
@@ -76,7 +76,7 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
     axes[0][0].legend(fontsize=8)
     figure.suptitle("Style strength alpha (labels) against geometry kept", fontsize=10)
     figure.tight_layout()
-    save_png(figure, png)
+    save_png(figure, png, dpi=100)
     lines = [f"# Style strength against geometry (generated: `python -m bench.alpha_sweep`; plot [{png.name}](../{png.name}))",
              "", "| alpha | mode | MMD ratio | SIFT kept | COLMAP kept |", "|---|---|---|---|---|"]  # fmt: skip
     for p in points:
@@ -96,7 +96,6 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
 
 
 def main() -> None:
-    prefer_huge_pages()  # before this process makes a tensor: see common.runtime.environment
     folders_report_main(
         __doc__,
         report,

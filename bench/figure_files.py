@@ -1,25 +1,12 @@
-"""What the figure-drawing report commands of bench/ share: saving a matplotlib figure atomically, and the
-command line "FOLDER... --png PNG --table MD" that draws one figure and one markdown table from run folders."""
+"""What the figure-drawing report commands of bench/ share: the command line "FOLDER... --png PNG --table MD"
+that draws one figure and one markdown table from run folders (the PNG written by
+:func:`evidence.plots.save_png`)."""
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
 from pathlib import Path
-
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402 (the backend is chosen first)
-
-from common.data.io import atomic_path  # noqa: E402
-
-
-def save_png(figure: plt.Figure, path: Path, dpi: int = 100) -> None:
-    """Write ``figure`` to ``path`` (PNG) through a temporary file, then close it."""
-    with atomic_path(path) as tmp:
-        figure.savefig(tmp, dpi=dpi, format="png")
-    plt.close(figure)
 
 
 def folders_report_main(

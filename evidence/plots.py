@@ -28,9 +28,10 @@ def _no_values(ax: plt.Axes) -> None:
     ax.text(0.5, 0.5, "no run has this metric\n(empty fused clouds)", ha="center", va="center", transform=ax.transAxes)
 
 
-def _save(figure: plt.Figure, path: Path) -> Path:
+def save_png(figure: plt.Figure, path: Path, dpi: int = 110) -> Path:
+    """Write ``figure`` to ``path`` (PNG) through a temporary file, then close it; returns ``path``."""
     with atomic_path(path) as tmp:
-        figure.savefig(tmp, dpi=110)
+        figure.savefig(tmp, dpi=dpi, format="png")
     plt.close(figure)
     return path
 
@@ -61,7 +62,7 @@ def table_bars(table: str, runs: Sequence[dict], path: Path) -> Path | None:
         ax.axis("off")
     figure.suptitle(TABLE_TITLES[table], fontsize=10)
     figure.tight_layout()
-    return _save(figure, path)
+    return save_png(figure, path)
 
 
 def sweep_curve(runs: Sequence[dict], path: Path) -> Path | None:
@@ -91,7 +92,7 @@ def sweep_curve(runs: Sequence[dict], path: Path) -> Path | None:
         ax.set_title(column_title(metric), fontsize=9)
     figure.suptitle(TABLE_TITLES["sweep"], fontsize=10)
     figure.tight_layout()
-    return _save(figure, path)
+    return save_png(figure, path)
 
 
 def draw_all(runs: Sequence[dict], out: Path) -> list[Path]:

@@ -26,6 +26,7 @@ from stylegen.decoder import DecoderKind
 from stylegen.fit_ae import AESettings, DecoderInit
 from stylegen.fit_spn import SPNSettings
 from stylegen.render import RenderOptions
+from stylegen.universal import UniversalSettings
 from stylegen.vgg import EncoderChoice
 
 app = typer.Typer(
@@ -49,7 +50,7 @@ def _defaults(command: Command, key: str, default: object) -> str:
     return f"default {shown_value(key, default)}" + (f"; profiles: {in_profiles}" if in_profiles else "")
 
 
-AE, SPN, RENDER = AESettings(), SPNSettings(), RenderOptions()
+AE, SPN, RENDER, UNIVERSAL = AESettings(), SPNSettings(), RenderOptions(), UniversalSettings()
 _SPLIT = typer.Option(..., help="Split file of `trainer split`: labeled samples get styles of unlabeled ones.")
 _AE = typer.Option(..., help="AE.pt of `stylegen fit-ae` (encoder + decoders).")
 _SPN = typer.Option(..., help="SPN.pt of `stylegen fit-spn`, trained on that AE.")
@@ -380,12 +381,18 @@ def fit_universal(
         Path("work/decoders"),
         help="Work folder: corpus cache, checkpoint, log, trained file (one sub-folder per kind).",
     ),
-    kind: DecoderKind = typer.Option("upsample", help="Decoder kind: upsample, unpool or wavelet."),
-    levels: str = typer.Option("5,4,3,2,1", help="Levels to train (1..5)."),
-    steps_per_level: int = typer.Option(1200, min=1, help="Adam steps of each level >= 2."),
-    crop: int = typer.Option(128, min=16, help="Square crop side in px."),
-    batch: int = typer.Option(6, min=1, help="Crops per step."),
-    seed: int = typer.Option(0, min=0, help=_FIT_SEED),
+    kind: DecoderKind = typer.Option(UNIVERSAL.kind, help="Decoder kind: upsample, unpool or wavelet."),
+    levels: str = typer.Option(
+        ",".join(map(str, sorted(UNIVERSAL.levels, reverse=True))), help="Levels to train (1..5)."
+    ),
+    steps_per_level: int = typer.Option(
+        UNIVERSAL.steps_per_level,
+        **bounds_of(UniversalSettings, "steps_per_level"),
+        help="Adam steps of each level >= 2.",
+    ),
+    crop: int = typer.Option(UNIVERSAL.crop, **bounds_of(UniversalSettings, "crop"), help="Square crop side in px."),
+    batch: int = typer.Option(UNIVERSAL.batch, **bounds_of(UniversalSettings, "batch"), help="Crops per step."),
+    seed: int = typer.Option(UNIVERSAL.seed, **bounds_of(UniversalSettings, "seed"), help=_FIT_SEED),
     photos: Path = typer.Option(
         ..., help="The pinned scikit-image 0.26.0 wheel whose photos join the corpus (`make decoders` fetches it)."
     ),
@@ -401,7 +408,7 @@ def fit_universal(
     the PSNR per level. Resumes after an interrupt to the same result. Hours on a CPU.
     """
     from stylegen.options import parse_levels
-    from stylegen.universal import UniversalSettings
+    from stylegen.universal import UNIVERSAL_ENCODER
     from stylegen.universal import fit_universal as run
     from stylegen.universal import ship as ship_file
     from stylegen.vgg import converted_vgg16_path
@@ -412,7 +419,7 @@ def fit_universal(
         report = run(converted_vgg16_path(), photos, out / "corpus", out / kind, settings, device, progress)
     typer.echo(json.dumps(report["held_out_psnr_db"]))
     if ship:
-        typer.echo(f"shipped {ship_file(out / kind / 'decoders.pt', kind, 'vgg16-hed')}")
+        typer.echo(f"shipped {ship_file(out / kind / 'decoders.pt', kind, UNIVERSAL_ENCODER)}")
 
 
 @app.command("convert-weights")

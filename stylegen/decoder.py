@@ -59,7 +59,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from common.runtime.checkpoints import save_torch_atomic
+from common.runtime.checkpoints import load_torch_safely, save_torch_atomic
 from common.runtime.json_values import same_json
 from common.runtime.seeding import seeded_generator
 from stylegen.vgg import (
@@ -362,6 +362,9 @@ class TrainingCheckpoint:
     every: int = 100
 
 
+_SAVED_KEYS = ("identity", "position", "decoders", "optimiser", "scheduler", "sampler")
+
+
 class _Progress:
     """The saved position of a checkpointed training (none: a fresh start) and the saving of new ones."""
 
@@ -372,8 +375,8 @@ class _Progress:
         if sampler is None:
             raise ValueError("a checkpointed decoder training needs its images as a CropSampler")
         if checkpoint.path.exists():
-            saved = torch.load(checkpoint.path, map_location="cpu", weights_only=True)
-            if not same_json(saved.get("identity", {}), dict(checkpoint.identity)):
+            saved = load_torch_safely(checkpoint.path, required_keys=_SAVED_KEYS, what="decoder training checkpoint")
+            if not same_json(saved["identity"], dict(checkpoint.identity)):
                 raise ValueError(
                     f"{checkpoint.path}: a checkpoint of another decoder training; delete it to start over"
                 )
@@ -397,10 +400,10 @@ class _Progress:
 
     def save(self, level: int, op: int, steps: int, decoders: Mapping[int, Decoder],
              optimiser: torch.optim.Optimizer | None = None, scheduler: Any = None) -> None:  # fmt: skip
-        if self.checkpoint is None or self.sampler is None:
+        if self.checkpoint is None:
             return
         self.saved = {
-            "identity": dict(self.checkpoint.identity),
+            "identity": dict(self.checkpoint.identity),  # keys: _SAVED_KEYS
             "position": [level, op, steps],
             "decoders": {k: {n: t.detach().cpu().clone() for n, t in d.state_dict().items()} for k, d in decoders.items()},
             "optimiser": None if optimiser is None else optimiser.state_dict(),
@@ -580,7 +583,7 @@ def _train_level(
     joint phase, output-conv fit, each skipped or resumed as far as a saved run got."""
     level = decoder.level
     decoder.train()
-    resumed = progress.steps_done(level, OP_LSQ_INIT) > 0 or progress.steps_done(level, OP_STAGE) > 0
+    resumed = progress.steps_done(level, OP_LSQ_INIT) > 0  # any saved position inside this level is past its start
     if level > 1:
         stage_steps, joint_lr = 0, cfg.lr
         if fine_tune:

@@ -39,7 +39,7 @@ import numpy as np
 
 from common.data.io import read_image, write_bytes_atomic
 from common.errors import DataError
-from common.options import select_device
+from common.options import bounded, check_bounds, require_positive, select_device
 from common.runtime.checkpoints import load_torch_safely, save_torch_atomic
 from common.runtime.hashing import file_sha256
 from common.runtime.seeding import derive_seed
@@ -57,7 +57,7 @@ from stylegen.decoder import (
     train_decoders,
 )
 from stylegen.options import PURPOSE_CROPS, PURPOSE_EVAL, jsonl_log
-from stylegen.vgg import RGB_LEVEL, Encoder, encoder_from_file, weights_sha256
+from stylegen.vgg import RGB_LEVEL, VGG_LEVELS, Encoder, encoder_from_file, weights_sha256
 
 UNIVERSAL_FORMAT = "sda-mvs/universal-decoders"
 SHIPPED_DIR = Path(__file__).parent / "decoders"
@@ -103,22 +103,19 @@ class UniversalSettings:
 
     kind: DecoderKind = "upsample"
     levels: tuple[int, ...] = (1, 2, 3, 4, 5)
-    steps_per_level: int = 1200
-    crop: int = 128
-    batch: int = 6
+    steps_per_level: int = bounded(1200, min=1)
+    crop: int = bounded(128, min=16)  # relu5_1 features are crop / 16
+    batch: int = bounded(6, min=1)
     lr: float = 1e-3
-    seed: int = 0
-    evaluate_every: int = 100
+    seed: int = bounded(0, min=0)
+    evaluate_every: int = bounded(100, min=1)
 
     def __post_init__(self) -> None:
         check_decoder_kind(self.kind)
-        if not self.levels or any(k not in (1, 2, 3, 4, 5) for k in self.levels):
+        if not self.levels or any(k not in VGG_LEVELS for k in self.levels):
             raise ValueError(f"universal decoders exist for levels 1..5, got {self.levels}")
-        for name in ("steps_per_level", "crop", "batch", "evaluate_every"):
-            if getattr(self, name) < (16 if name == "crop" else 1):
-                raise ValueError(f"{name} must be positive (crop >= 16), got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+        check_bounds(self)
+        require_positive(lr=self.lr)
 
 
 # ---------------------------------------------------------------------------------------------- corpus
@@ -171,10 +168,11 @@ class Corpus:
 
 def build_corpus(wheel: Path, cache: Path, progress: bool = True) -> Corpus:
     """The corpus of the module docstring (renders generated into ``cache`` on first use)."""
-    photos = list(wheel_photos(wheel, list(CORPUS_PHOTOS)).values())
+    every_photo = wheel_photos(wheel, [*CORPUS_PHOTOS, *HELD_OUT_PHOTOS])  # one sha256 of the wheel, one read
+    photos = [every_photo[name] for name in CORPUS_PHOTOS]
+    held_photos = [every_photo[name] for name in HELD_OUT_PHOTOS]
     renders = [im for domain in DOMAINS for size in CORPUS_SIZES for seed in CORPUS_SEEDS
                for im in synthetic_set(cache, domain, size, seed, progress)]  # fmt: skip
-    held_photos = list(wheel_photos(wheel, list(HELD_OUT_PHOTOS)).values())
     held_renders = [
         im for domain in DOMAINS for im in synthetic_set(cache, domain, HELD_OUT_SIZE, HELD_OUT_SEED, progress)
     ]
@@ -275,9 +273,18 @@ def ship(trained: Path, kind: DecoderKind, encoder_name: str, target: Path = SHI
     return dest
 
 
+@dataclass(frozen=True)
+class UniversalStart:
+    """Shipped decoders by level and the sha256 of their file (fit-ae records it in AE.pt)."""
+
+    decoders: dict[int, Decoder]
+    sha256: str
+
+
 def load_universal(encoder: Encoder, kind: DecoderKind, levels: Sequence[int], folder: Path = SHIPPED_DIR,
-                   encoder_name: str = UNIVERSAL_ENCODER) -> dict[int, Decoder]:  # fmt: skip
-    """The shipped decoders of ``kind`` at ``levels`` (level 0, RGB, needs none) for ``encoder``, in float32.
+                   encoder_name: str = UNIVERSAL_ENCODER) -> UniversalStart:  # fmt: skip
+    """The shipped decoders of ``kind`` at ``levels`` (level 0, RGB, needs none) for ``encoder``, in float32,
+    with the file's sha256 (checked against the manifest).
     DataError naming the file when it is missing, its sha256 differs from the manifest's, it was trained for
     another encoder (sha256) or lacks a level."""
     path = folder / shipped_name(kind, encoder_name)
@@ -302,15 +309,7 @@ def load_universal(encoder: Encoder, kind: DecoderKind, levels: Sequence[int], f
         decoder = Decoder(level, record["family"], kind)
         decoder.load_state_dict({n: t.float() for n, t in record["decoders"][level].items()})
         decoders[level] = decoder.eval().requires_grad_(False)
-    return decoders
-
-
-@dataclass(frozen=True)
-class UniversalStart:
-    """The shipped decoders a fit-ae run starts from and the sha256 of their file (recorded in AE.pt)."""
-
-    decoders: dict[int, Decoder]
-    sha256: str
+    return UniversalStart(decoders, digest)
 
 
 def universal_start(encoder: Encoder, kind: DecoderKind, levels: Sequence[int], init: str,
@@ -321,10 +320,9 @@ def universal_start(encoder: Encoder, kind: DecoderKind, levels: Sequence[int], 
     if init == "scratch":
         return None
     try:
-        decoders = load_universal(encoder, kind, levels, folder)
+        return load_universal(encoder, kind, levels, folder)
     except DataError as e:
         if init == "universal":
             raise
         print(f"fit-ae: decoders from scratch ({e})")
         return None
-    return UniversalStart(decoders, file_sha256(folder / shipped_name(kind, UNIVERSAL_ENCODER)))

@@ -73,7 +73,7 @@ def test_a_shipped_file_loads_as_stored_and_its_manifest_is_checked(encoder, tra
     manifest = json.loads((folder / MANIFEST_NAME).read_text())
     assert manifest == {dest.name: hashlib.sha256(dest.read_bytes()).hexdigest()}
     stored = torch.load(trained, weights_only=True)["decoders"]
-    loaded = load_universal(encoder, "upsample", [0, 1, 2], folder)
+    loaded = load_universal(encoder, "upsample", [0, 1, 2], folder).decoders
     assert sorted(loaded) == [1, 2]
     for level, decoder in loaded.items():
         for name, tensor in decoder.state_dict().items():
@@ -125,7 +125,7 @@ def test_fit_ae_fine_tunes_the_shipped_decoders(encoder, trained, synth_root: Pa
         runs["universal"].config["identity"]["start"]["file_sha256"]
         == json.loads((folder / MANIFEST_NAME).read_text())["upsample-vgg16-hed.pt"]
     )
-    start = load_universal(encoder, "upsample", [2], folder)[2].stages["2"].first.weight
+    start = load_universal(encoder, "upsample", [2], folder).decoders[2].stages["2"].first.weight
     tuned = runs["universal"].decoders[2].stages["2"].first.weight
     scratch = runs["scratch"].decoders[2].stages["2"].first.weight
     assert float((tuned - start).norm() / start.norm()) < 0.05
@@ -148,7 +148,7 @@ def test_the_shipped_decoders_load_for_make_weights_encoder_and_reconstruct_a_sc
     encoder = encoder_from_file(converted_vgg16_path())
     record = torch.load(SHIPPED_DIR / shipped_name("upsample", UNIVERSAL_ENCODER), weights_only=True)
     levels = sorted(record["decoders"])
-    decoders = load_universal(encoder, "upsample", levels)
+    decoders = load_universal(encoder, "upsample", levels).decoders
     assert levels == [1, 2, 3, 4] and sorted(decoders) == levels
     image = read_image(sorted(synth_root.glob("scene000/images/*.png"))[0])
     batch = torch.from_numpy(image).permute(2, 0, 1)[None]
