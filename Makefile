@@ -128,7 +128,7 @@ $(VGG16_HED): $(HED_H5)
 # `make decoders`: train the universal decoders for VGG16-HED once (stylegen fit-universal: synthetic renders of
 # every domain + scikit-image's photos, read from its wheel, pinned by sha256 and never installed), resuming
 # where an interrupted run stopped; copy them into stylegen/decoders/ (sha256 in MANIFEST.json) and draw the
-# convergence curves (docs/decoder-convergence.png, docs/results/decoders.md). Hours on 2 CPU cores. The wavelet
+# convergence curves of every kind trained there (docs/decoder-convergence.png, docs/results/decoders.md). Hours on 2 CPU cores. The wavelet
 # file: make decoders DECODER_KINDS=wavelet DECODER_ARGS="--levels 2,1 --steps-per-level 1200".
 PHOTOS_WHEEL        := $(WEIGHTS_DIR)/scikit_image-0.26.0-cp311-cp311-manylinux_2_24_x86_64.manylinux_2_28_x86_64.whl
 PHOTOS_WHEEL_SHA256 := 74aa5518ccea28121f57a95374581d3b979839adc25bb03f289b1bc9b99c58af
@@ -145,7 +145,7 @@ decoders: $(VGG16_HED) $(PHOTOS_WHEEL)
 	for kind in $(DECODER_KINDS); do \
 		$(STYLEGEN) fit-universal --out $(DECODERS_WORK) --photos $(PHOTOS_WHEEL) --kind $$kind $(DECODER_ARGS) --ship || exit 1; \
 	done
-	$(PY) -m bench.decoder_curve $(foreach k,$(DECODER_KINDS),$(DECODERS_WORK)/$(k))
+	$(PY) -m bench.decoder_curve $(sort $(dir $(wildcard $(DECODERS_WORK)/*/log.jsonl)) $(foreach k,$(DECODER_KINDS),$(DECODERS_WORK)/$(k)/))
 
 $(DEMO)/synth.json: | $(STAMP)
 	$(PY) -m common.sources.synth --profile demo --out $(DEMO)

@@ -196,7 +196,7 @@ def fit_universal(
     ``out`` (``progress.pt`` checkpoint, ``log.jsonl``; the renders generated into ``corpus_cache`` once),
     resuming where an earlier run stopped,
     and write ``out/decoders.pt`` (float16, :func:`save_universal`). Returns its report (settings, corpus
-    counts, held-out PSNR per level and group, seconds)."""
+    counts, held-out PSNR per level and group; the wall time goes to the log only)."""
     device = str(select_device(device))
     encoder = encoder_from_file(encoder_path)
     encoder.pooling = ENCODER_POOLING[settings.kind]
@@ -225,8 +225,8 @@ def fit_universal(
         shipped = {k: _as_shipped(d) for k, d in decoders.items()}
         psnr = {group: {str(k): round(v, 3) for k, v in reconstruction_psnr(encoder, shipped, batches, device).items()}
                 for group, batches in held.items()}  # fmt: skip
-        report = {**identity, "held_out_psnr_db": psnr, "seconds_this_run": round(time.perf_counter() - start, 1)}
-        write({"event": "metrics", **report})
+        report = {**identity, "held_out_psnr_db": psnr}  # a pure function of the training: the file's bytes too
+        write({"event": "metrics", **report, "seconds_this_run": round(time.perf_counter() - start, 1)})
     save_universal(out / "decoders.pt", settings.kind, encoder, decoders, report)
     return report
 
