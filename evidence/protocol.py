@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 DatasetRole = Literal["source", "target", "ssl"]
-ShardKind = Literal["uda", "uda_rgb", "split", "all"]
+ShardKind = Literal["uda", "uda_rgb", "split", "split_rgb", "all"]
 SplitMode = Literal["scenes", "views"]
 
 
@@ -63,8 +63,9 @@ class Row:
     ``shards``: uda = the source rendered with the target's styles (render --labels all --style-data TARGET);
     uda_rgb = the same with ``--levels rgb`` (WCT on the pixels' colours, no auto-encoder: the floor every
     STM configuration must beat); split = the split's labeled units with
-    its unlabeled units' styles; all = every ssl sample with styles of the ssl dataset itself (the 100% point
-    with L_style)."""
+    its unlabeled units' styles; split_rgb = the same with ``--levels rgb``; all = every ssl sample with styles
+    of the ssl dataset itself (the 100% point with L_style). ``style_images``: trainer fit's --style-images,
+    a control that gives L_style other images than shards (unstyled copies, photometric jitter)."""
 
     name: str
     label: str
@@ -75,6 +76,7 @@ class Row:
     unlabeled: DatasetRole | None = None
     split: SplitSpec | None = None
     shards: ShardKind | None = None
+    style_images: Literal["unstyled", "jitter"] | None = None
 
     @property
     def has_style(self) -> bool:
@@ -122,8 +124,18 @@ _TABLE_ROWS = {
         Row("consis_10v", "10%-V consis", "ssl", "ssl", "split", SEMI, split=V10),
         Row("sda_10v", "10%-V SDA-MVS", "ssl", "ssl", "split", SEMI + ",style", split=V10, shards="split"),
         Row("sup100", "100% supervised", "ssl", "ssl", "all", "sup"),
+        # Controls of what the style adds (10%-V, the same seeds, split and steps as sda_10v): L_style on
+        # the labeled images themselves (a second L_sup), on RGB-WCT styles, on photometric jitter; and
+        # the semi-supervised row without L_consis.
+        Row("ctl_unstyled_10v", "10%-V L_style on unstyled copies", "ssl", "ssl", "split", SEMI + ",style",
+            split=V10, style_images="unstyled"),
+        Row("ctl_rgb_10v", "10%-V L_style on RGB-WCT styles", "ssl", "ssl", "split", SEMI + ",style", split=V10,
+            shards="split_rgb"),
+        Row("ctl_jitter_10v", "10%-V L_style on photometric jitter", "ssl", "ssl", "split", SEMI + ",style",
+            split=V10, style_images="jitter"),
+        Row("sup_photo_10v", "10%-V sup + photo, no consis", "ssl", "ssl", "split", "sup,photo", split=V10),
     ),
-}
+}  # fmt: skip
 ROWS_BY_NAME = {row.name: row for rows in _TABLE_ROWS.values() for row in rows}
 TABLES: dict[str, tuple[Row, ...]] = {**_TABLE_ROWS, "sweep": tuple(_sweep_row(p) for p in SWEEP_PERCENTS)}
 TABLE_TITLES = {
@@ -136,11 +148,22 @@ TABLE_TITLES = {
 # the UDA table, the paper's Pi-model baseline (L_sup + L_pi, Eq. 1, on the same data).
 PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
     "uda": (("sda_uda", "pi_like"), ("sda_uda_rgb", "pi_like"), ("sda_uda", "pi_model")),
-    "ssl": (("sda_10s", "consis_10s"), ("sda_10v", "consis_10v")),
+    "ssl": (
+        ("sda_10s", "consis_10s"),
+        ("sda_10v", "consis_10v"),
+        ("sda_10v", "ctl_unstyled_10v"),
+        ("sda_10v", "ctl_rgb_10v"),
+        ("sda_10v", "ctl_jitter_10v"),
+        ("consis_10v", "sup_photo_10v"),
+    ),
     "sweep": (),
 }
 WITHOUT_STYLE = "SDA-MVS minus its row without L_style"
-PAIRS_TEXT = {"uda": WITHOUT_STYLE + " (Pi-like) and minus the Pi-model", "ssl": WITHOUT_STYLE, "sweep": WITHOUT_STYLE}
+PAIRS_TEXT = {
+    "uda": WITHOUT_STYLE + " (Pi-like) and minus the Pi-model",
+    "ssl": WITHOUT_STYLE + ", minus its controls (L_style on other images), and consis minus its row without L_consis",
+    "sweep": WITHOUT_STYLE,
+}
 
 
 def sweep_percent(row: Row) -> int:

@@ -10,7 +10,7 @@ Layout under OUT (``work/evidence``)::
                                   (UDA: the AE also trained on the target's images); stm/{source,ssl}/sparse/
                                   (COLMAP, once per dataset)
     splits/NAME_seedK.json        trainer split of the ssl dataset (NAME: views10, scenes10, ...)
-    shards/{uda,uda_rgb,all,NAME_seedK}/styleS/   stylegen render outputs
+    shards/{uda,uda_rgb,all,NAME_seedK[_rgb]}/styleS/   stylegen render outputs
     runs/ROW/seedS[_splitK]/      run/ (trainer fit), pred/ (predict + fuse), metrics.json, stages.json,
                                   result.json (written last: metrics, flags, wall times)
 
@@ -184,8 +184,9 @@ class Evidence:
             name, which = "all", ["--labels", "all", "--style-data", str(data)]
         else:
             assert row.split is not None, row
-            name = f"{row.split.name}_seed{split_seed}"
+            name = f"{row.split.name}_seed{split_seed}" + ("_rgb" if row.shards == "split_rgb" else "")
             which = ["--split", str(self.split(row.split, split_seed))]
+            which += ["--levels", "rgb"] if row.shards == "split_rgb" else []
         out = self.out / "shards" / name / f"style{style_seed}"
         argv = self._cli(STYLEGEN, "render", "--data", str(data), *which, "--ae", str(ae), "--spn", str(spn))
         argv += ["--out", str(out), "--profile", self.settings.profile, *self._size_args()]
@@ -214,6 +215,8 @@ class Evidence:
             flags += ["--split", str(self.split(row.split, split_seed))]
         if row.shards is not None:
             flags += ["--shards", str(self.shards(row, seed, split_seed))]
+        if row.style_images is not None:
+            flags += ["--style-images", row.style_images]
         return flags
 
     def prepare(self, row: Row, seed: int, split_seed: int) -> None:

@@ -11,6 +11,7 @@ AmpMode = Literal["none", "bf16", "fp16"]  # mixed precision (bf16 on CUDA or th
 PassBatching = Literal["auto", "batched", "sequential"]  # trainer fit --pass-batching (trainer.objective)
 CostVolume = Literal["auto", "eager", "cpu-kernel"]  # the variance cost volume's backend (trainer.cpu_kernels)
 SupKind = Literal["smooth_l1", "l2"]  # the supervised depth loss (trainer.losses)
+StyleImages = Literal["shards", "unstyled", "jitter"]  # what L_style's images are (trainer fit --style-images)
 FusionMethod = Literal["normal", "dynamic"]  # trainer.fusion
 FusePreset = Literal["casmvsnet", "mvsnet", "dynamic"]  # the keys of trainer.fusion.PRESETS
 EvalProtocol = Literal["auto", "dtu", "tnt"]  # trainer evaluate --protocol

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from common.errors import DataError
 from common.options import Layout, bound_problem, check_choice, check_device_name, parse_size, select_device
 from common.profiles import profile_path, profile_table, read_toml
-from trainer.choices import AmpMode, CostVolume, LabelMode, PassBatching, SupKind
+from trainer.choices import AmpMode, CostVolume, LabelMode, PassBatching, StyleImages, SupKind
 
 if TYPE_CHECKING:
     from trainer.augment import AugmentConfig
@@ -116,6 +116,13 @@ class FitConfig:
     photo_weight: float = option(1.0, OBJECTIVE, "Weight of L_photo in Eq. 13.", min=0.0)
     consis_weight: float = option(0.1, OBJECTIVE, "lambda1, weight of L_consis in Eq. 13.", min=0.0)
     style_weight: float = option(1.0, OBJECTIVE, "lambda2, weight of L_style in Eq. 13.", min=0.0)
+    style_images: StyleImages = option(
+        "shards",
+        OBJECTIVE,
+        "The images of L_style: shards (the style variants of --shards, the method), or a control that reads no "
+        "shards: unstyled (the labeled images themselves: a second L_sup) or jitter (the labeled images under "
+        "L_consis's photometric augmentation, drawn under (seed, 'style-jitter', step, slot)).",
+    )
     pi_weight: float = option(
         1.0,
         OBJECTIVE,

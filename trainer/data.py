@@ -119,9 +119,13 @@ def open_training_data(config: FitConfig) -> TrainingData:
     terms = resolve_terms(config, labeled is not None, unlabeled is not None)
     unlabeled_fingerprint = None if config.unlabeled_data is None else unlabeled.fingerprint()
     styles_wanted = None if config.unlabeled_data is None or not terms.style else unlabeled.imaging_fingerprint()
-    shards = open_shards(config, split, labeled, dataset_fingerprint, styles_wanted) if terms.style else None
-    if config.shards is not None and not terms.style:
-        raise ValueError("--shards is only read by the style term; add style to --terms or drop --shards")
+    reads_shards = terms.style and config.style_images == "shards"
+    shards = open_shards(config, split, labeled, dataset_fingerprint, styles_wanted) if reads_shards else None
+    if config.shards is not None and not reads_shards:
+        raise ValueError(
+            "--shards is only read by the style term with --style-images shards; "
+            + ("drop --shards" if terms.style else "add style to --terms or drop --shards")
+        )
     if terms.sup or terms.style:  # the terms that read GT; last, as it reads every labeled GT map
         labeled.check_labels()
     fingerprints = {
@@ -146,7 +150,7 @@ def check_label_mode(config: FitConfig) -> None:
 
 def resolve_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> Terms:
     """The terms to train with: ``config.terms``, or every term of Eq. 13 the label mode allows (style: with
-    --labels split, or with --shards; never the Pi-model's pi); ValueError for a term the streams cannot feed, and for terms all weighted zero
+    --labels split, with --shards, or with a control's --style-images; never the Pi-model's pi); ValueError for a term the streams cannot feed, and for terms all weighted zero
     (:func:`check_weighted`)."""
     terms = _chosen_terms(config, has_labeled, has_unlabeled)
     check_weighted(config, terms)
@@ -179,10 +183,11 @@ def _chosen_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> 
         "consis": no_unlabeled,
         "pi": no_unlabeled,
     }
+    needs_shards = config.style_images == "shards"
     if config.terms is None:
-        default_style = config.labels == "split" or config.shards is not None
+        default_style = config.labels == "split" or config.shards is not None or not needs_shards
         terms = Terms(**{name: why_not[name] is None and (name != "style" or default_style) for name in SDA_TERMS})
-        if terms.style and config.shards is None:
+        if terms.style and needs_shards and config.shards is None:
             raise ValueError(
                 "the default terms include style, which needs --shards DIR (`stylegen render`); "
                 "pass --terms sup,photo,consis to train without it"
@@ -192,7 +197,7 @@ def _chosen_terms(config: FitConfig, has_labeled: bool, has_unlabeled: bool) -> 
     for name in terms.names():
         if why_not[name] is not None:
             raise ValueError(f"term {name!r} cannot be trained: {why_not[name]}")
-    if terms.style and config.shards is None:
+    if terms.style and needs_shards and config.shards is None:
         raise ValueError("the style term needs --shards DIR (the output of `stylegen render`)")
     return terms
 

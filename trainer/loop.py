@@ -292,8 +292,22 @@ class TrainingLoop:
                 labeled = to_device(next(loaders["labeled"]), self.process.device)
                 unlabeled = to_device(next(loaders["unlabeled"]), self.process.device)
                 key = (epoch * self.epoch_steps + step, self.plan.slot(micro, self.process.rank))
+                self.add_control_style_images(labeled, *key)
                 batches.append(MicroBatch(labeled, unlabeled, *self.augmentations(unlabeled, *key)))
             yield batches
+
+    def add_control_style_images(self, labeled: dict | None, global_step: int, slot: int) -> None:
+        """Set the labeled micro-batch's "style_imgs" (B, V, 3, H, W) for a control of ``--style-images``
+        (the shards' variants are loaded with the sample instead): unstyled, its own images; jitter, its
+        images under L_consis's augmentation, drawn under (seed, "style-jitter", global step, slot)."""
+        choice = self.config.style_images
+        if labeled is None or not self.data.terms.style or choice == "shards":
+            return
+        if choice == "unstyled":
+            labeled["style_imgs"] = labeled["imgs"]
+        else:
+            generator = seeded_generator(self.config.seed, "style-jitter", global_step, slot)
+            labeled["style_imgs"] = augment_views(labeled["imgs"], self.config.augment_config(), generator)
 
     def augmentations(
         self, unlabeled: dict | None, global_step: int, slot: int

@@ -146,6 +146,30 @@ def test_the_augmentations_are_drawn_under_their_recorded_keys(synth_root):
 KEYS = (("augment", 7, 3), ("pi", 7, 3, 0), ("pi", 7, 3, 1))  # global step 7, slot 3
 
 
+@pytest.mark.parametrize("batching", ["batched", "sequential"])
+def test_the_unstyled_control_is_a_second_sup_pass_and_jitter_a_recorded_draw(
+    synth_root, split_path, tmp_path, batching
+):
+    """--style-images unstyled: L_style reads the labeled images, so at the first step (the same weights)
+    it equals L_sup; jitter: L_consis's augmentation of them under (seed, "style-jitter", step, slot), so it
+    differs; neither reads shards, and --shards beside a control is refused."""
+    base = dict(split=str(split_path), terms="sup,style", max_steps=1, pass_batching=batching)
+    fit(build_config(cli=settings(synth_root, tmp_path / "unstyled", style_images="unstyled", **base)))
+    first = read_log(tmp_path / "unstyled")[0]
+    assert first["style"] == pytest.approx(first["sup"], rel=1e-5)
+    fit(build_config(cli=settings(synth_root, tmp_path / "jitter", style_images="jitter", **base)))
+    jittered = read_log(tmp_path / "jitter")[0]
+    assert jittered["sup"] == pytest.approx(first["sup"], rel=1e-6) and jittered["style"] != pytest.approx(first["sup"])
+    labeled = {"imgs": MVSDataset(synth_root, size=SIZE)[0]["imgs"][None]}
+    config = build_config(cli=settings(synth_root, Path("unused"), seed=4, style_images="jitter"))
+    loop = SimpleNamespace(data=SimpleNamespace(terms=parse_terms("sup,style")), config=config)
+    TrainingLoop.add_control_style_images(loop, labeled, 7, 3)
+    drawn = augment_views(labeled["imgs"], AugmentConfig(), seeded_generator(4, "style-jitter", 7, 3))
+    assert torch.equal(labeled["style_imgs"], drawn)
+    with pytest.raises(ValueError, match="drop --shards"):
+        fit(build_config(cli=settings(synth_root, tmp_path / "x", style_images="unstyled", shards="s", **base)))
+
+
 def test_checkpoints_official_layout_epochs_and_lr_schedule(synth_root, tmp_path):
     # labels all: 20 samples, batch 4 -> 5 steps per epoch; 6 steps cross into epoch 1
     config = build_config(
