@@ -1,5 +1,5 @@
-"""The options every command of both tools spells the same way: ``--data``, ``--layout``, ``--list``, ``--device``,
-``--size``, ``--profile`` and ``--force``. Each factory fixes the flag, its kind and its default, and checks the
+"""The options every command of both tools spells the same way that are not settings (:mod:`common.settings`):
+``--data``, ``--layout``, ``--device``, ``--size``, ``--profile`` and ``--force``. Each factory fixes the flag, its kind and its default, and checks the
 value while the command line is parsed (exit 2 with the option named, before any work); a command only words
 its help. Enum-like options are annotated with their ``Literal`` (typer lists and checks the values)."""
 
@@ -36,10 +36,6 @@ def data_option(text: str = "Dataset root (any supported layout).") -> Any:
 def layout_option(of: str = "--data") -> Any:
     """Annotate with :data:`common.options.Layout`."""
     return typer.Option("auto", "--layout", help=f"Layout of {of} (auto: detected).")
-
-
-def list_option(text: str, default: str = "train") -> Any:
-    return typer.Option(default, "--list", help=f"{text} ('all': every scene).")
 
 
 def device_option(text: str = "") -> Any:

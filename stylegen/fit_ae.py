@@ -15,7 +15,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -23,12 +23,13 @@ from tqdm import tqdm
 from common.data.datasets import MVSDataset
 from common.data.io import read_image
 from common.errors import DataError
-from common.options import bounded, check_bounds, require_positive, select_device
+from common.options import select_device
 from common.runtime.json_values import canonical_json, same_json
 from common.runtime.outputs import lock_output_file
 from common.runtime.seeding import derive_seed, seeded_rng
+from common.settings import check_settings, setting
 from stylegen.autoencoder import load_autoencoder, save_autoencoder
-from stylegen.decoder import ENCODER_POOLING, CropSampler, DecoderKind, check_decoder_kind, reconstruction_psnr
+from stylegen.decoder import ENCODER_POOLING, CropSampler, DecoderKind, reconstruction_psnr
 from stylegen.decoder import train_decoders as run_decoder_training
 from stylegen.options import (
     PURPOSE_CROPS,
@@ -39,16 +40,15 @@ from stylegen.options import (
     default_log,
     jsonl_log,
     open_dataset,
+    parse_levels,
     roots_fingerprint,
     scene_views,
-    settings_from_profile,
 )
 from stylegen.universal import SHIPPED_DIR, UniversalStart, universal_start
 from stylegen.vgg import EncoderChoice, choose_encoder
 
 AE_EVAL_BATCHES = 4  # batches of held-out crops for the AE's PSNR
 DecoderInit = Literal["auto", "universal", "scratch"]
-DECODER_INITS: tuple[DecoderInit, ...] = get_args(DecoderInit)
 
 
 @dataclass(frozen=True)
@@ -66,29 +66,35 @@ class AESettings:
     encoder, kind and levels, else scratch). The defaults are the paper-scale ones
     (for a GPU); the profiles' [fit-ae] tables (:mod:`common.profiles`) size them per dataset."""
 
-    list_name: str = "train"
-    levels: tuple[int, ...] = (5, 4, 3, 2, 1)
-    steps_per_level: int = bounded(2000, min=2)
-    crop: int = bounded(256, min=16)
-    batch: int = bounded(8, min=1)
-    lr: float = 1e-3
-    seed: int = bounded(0, min=0)
-    max_images: int = bounded(1024, min=0)
-    held_out: int = bounded(8, min=1)
-    decoder: DecoderKind = "upsample"
-    init: DecoderInit = "auto"
-
-    @classmethod
-    def from_profile(cls, profile: str | None, **given: Any) -> AESettings:
-        """Options given (not None) over the profile's [fit-ae] table over the defaults."""
-        return settings_from_profile(cls, "fit-ae", profile, given)
+    list_name: str = setting("train", "Scene list of --data to train on ('all': every scene).", flag="--list")
+    levels: tuple[int, ...] = setting(
+        (5, 4, 3, 2, 1),
+        "STM levels to train and use: 1..5 (relu{k}_1) and rgb (or 0, RGB WCT: no decoder).",
+        parse=parse_levels,
+    )
+    steps_per_level: int = setting(
+        2000, "Adam steps per level (level 1 is closed form; fine-tuning steps with --init universal).", min=2
+    )
+    crop: int = setting(256, "Square crop side in px.", min=16)
+    batch: int = setting(8, "Crops per step.", min=1)
+    lr: float = setting(1e-3, "Adam's peak learning rate (warm-up, cosine decay), > 0.", min=0.0, min_open=True)
+    seed: int = setting(0, "Seed of every random choice (same seed, same result on the CPU).", min=0)
+    max_images: int = setting(1024, "Training images drawn from the list's, 0 = all.", min=0)
+    held_out: int = setting(8, "Images kept out of training; PSNR per level is measured on their crops.", min=1)
+    decoder: DecoderKind = setting(
+        "upsample",
+        "Decoder kind: upsample (nearest x2), unpool (max-unpooling with the content's pooling indices, PhotoWCT) "
+        "or wavelet (Haar pooling, the content's high-frequency bands as skips, WCT2).",
+    )
+    init: DecoderInit = setting(
+        "auto",
+        "Where the decoders start: universal (the shipped universal decoders of `make decoders`, fine-tuned on "
+        "this dataset's images), scratch (trained from random weights) or auto (universal when shipped for this "
+        "encoder, kind and levels, else scratch).",
+    )
 
     def __post_init__(self) -> None:
-        check_bounds(self)
-        require_positive(lr=self.lr)
-        check_decoder_kind(self.decoder)
-        if self.init not in DECODER_INITS:
-            raise ValueError(f"init must be one of {DECODER_INITS}, not {self.init!r}")
+        check_settings(self)
 
 
 def _identity_ae(

@@ -38,10 +38,11 @@ from tqdm import tqdm
 from common.data.io import read_image
 from common.data.units import unit_id
 from common.errors import DataError
-from common.options import bounded, check_bounds, require_positive, select_device
+from common.options import select_device
 from common.runtime.hashing import file_sha256
 from common.runtime.json_values import same_json
 from common.runtime.seeding import derive_seed, seeded_rng
+from common.settings import check_settings, setting
 from stylegen.autoencoder import load_autoencoder
 from stylegen.decoder import Decoder, content_skips
 from stylegen.options import (
@@ -54,7 +55,7 @@ from stylegen.options import (
     default_log,
     jsonl_log,
     open_datasets,
-    settings_from_profile,
+    parse_levels,
     stm_levels,
 )
 from stylegen.sparse import SparseScene
@@ -79,25 +80,23 @@ class SPNSettings:
     kept out of training (with every sample sharing an image with them) for the PSNR. The defaults are the
     paper-scale ones (for a GPU); the profiles' [fit-spn] tables (:mod:`common.profiles`) size them per dataset."""
 
-    list_name: str = "train"
-    steps: int = bounded(4000, min=1)
-    crop: int = bounded(256, min=0)
-    levels: tuple[int, ...] | None = None
-    views: int = bounded(3, min=2)
-    size: tuple[int, int] | None = None
-    lr: float = SPN_LR
-    sparse_weight: float = bounded(1.0, min=0.0)
-    seed: int = bounded(0, min=0)
-    held_out: int = bounded(4, min=1)
-
-    @classmethod
-    def from_profile(cls, profile: str | None, **given: Any) -> SPNSettings:
-        """Options given (not None) over the profile's [fit-spn] table over the defaults."""
-        return settings_from_profile(cls, "fit-spn", profile, given)
+    list_name: str = setting("train", "Scene list of --data to train on ('all': every scene).", flag="--list")
+    steps: int = setting(4000, "Adam steps, one sample each.", min=1)
+    crop: int = setting(256, "Square crop side in px, 0 = whole images.", min=0)
+    levels: tuple[int, ...] | None = setting(
+        None,
+        "STM levels whose distortion the SPN learns to undo, e.g. 2,1 (default: the AE's; render uses these).",
+        parse=parse_levels,
+    )
+    views: int = setting(3, "Views per sample: reference + sources of its pair.txt entry.", min=2)
+    size: tuple[int, int] | None = setting(None, "Image size WxH (default: the images' own).")
+    lr: float = setting(SPN_LR, "Adam's initial learning rate (cosine decay to lr / 100), > 0.", min=0.0, min_open=True)
+    sparse_weight: float = setting(1.0, "Weight of Eq. 10's sparse cross-view term.", min=0.0)
+    seed: int = setting(0, "Seed of every random choice (same seed, same result on the CPU).", min=0)
+    held_out: int = setting(4, "Samples kept out of training (with all sharing an image): PSNR on them.", min=1)
 
     def __post_init__(self) -> None:
-        check_bounds(self)
-        require_positive(lr=self.lr)
+        check_settings(self)
         if self.levels is not None and (not self.levels or len(set(self.levels)) != len(self.levels)):
             raise ValueError(f"levels must be distinct, at least one, got {self.levels}")
 

@@ -39,6 +39,8 @@ from tqdm import tqdm
 
 from common.data.datasets import MVSDataset
 from common.data.io import read_image, write_image, write_text_atomic
+from common.options import Layout
+from common.settings import setting
 from stylegen.vgg import Encoder, EncoderInfo
 
 EMBED_LEVELS = (3, 4)
@@ -101,6 +103,18 @@ def view_embedding(encoder: Encoder, image: torch.Tensor) -> torch.Tensor:
         flat = taps[level].flatten(2).float()
         parts += [flat.mean(-1), flat.std(-1, correction=0)]
     return torch.cat(parts, dim=1)
+
+
+@dataclass(frozen=True)
+class GapSettings:
+    """`stylegen gap`'s settings: which views are embedded (scene lists of the two roots, the light), the size
+    they are resized to first (None: their own) and the layout both roots are read with."""
+
+    list_name: str = setting("all", "Scene list of --data ('all': every scene).", flag="--list")
+    style_list: str = setting("all", "Scene list of --style-data ('all': every scene).")
+    light: int = setting(0, "The light of each view's image.", min=0)
+    size: tuple[int, int] | None = setting(None, "Resize views to WxH first (default: their own size).")
+    layout: Layout = setting("auto", "Layout of both roots (auto: detected).")
 
 
 @dataclass(frozen=True)

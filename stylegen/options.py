@@ -11,10 +11,8 @@ through :mod:`common.runtime.seeding`, so a CPU run is repeated exactly. AE.pt a
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
 import json
-import typing
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,8 +23,7 @@ from torch.utils.data import Dataset
 
 from common.data.datasets import MVSDataset
 from common.errors import DataError, OutputError
-from common.options import bound_problem, check_positive, dataset_list_name
-from common.profiles import Command, convert_value, profile_table
+from common.options import dataset_list_name
 from stylegen.vgg import CHANNELS, RGB_LEVEL
 
 S = TypeVar("S")
@@ -61,36 +58,6 @@ def stm_levels(
     if missing or not levels:
         raise DataError(ae_path, f"has decoders for levels {sorted(ae_levels)}, {user} asks for {list(levels)}")
     return levels
-
-
-def settings_converter(cls: type) -> Callable[[str, Any], Any]:
-    """The profile-table converter of settings dataclass ``cls`` (:func:`common.profiles.profile_table`): values
-    typed by its fields' hints, ``levels`` read as :func:`parse_levels` reads them, each checked against its
-    field's declared range (and ``lr`` > 0), so that the refusal names the profile file and key; KeyError for
-    another key."""
-    hints = typing.get_type_hints(cls)
-    ranges = {spec.name: spec.metadata for spec in dataclasses.fields(cls)}
-
-    def convert(key: str, value: Any) -> Any:
-        if key == "levels" and key in hints:
-            return parse_levels(",".join(map(str, value)) if isinstance(value, list) else str(value))
-        converted = convert_value(hints[key], value)
-        problem = bound_problem(converted, ranges[key])
-        if problem is not None:
-            raise ValueError(problem)
-        if key == "lr":
-            check_positive(converted)
-        return converted
-
-    return convert
-
-
-def settings_from_profile(cls: type[S], command: Command, profile: str | None, given: Mapping[str, Any]) -> S:
-    """Settings dataclass ``cls`` from the options ``given`` (those not None) over profile ``profile``'s
-    ``[command]`` table (:mod:`common.profiles`; None: no profile) over ``cls``'s defaults. A table's
-    ``levels`` are read as :func:`parse_levels` reads them; DataError naming the profile file for a bad key."""
-    table = {} if profile is None else profile_table(profile, command, settings_converter(cls))
-    return cls(**{**table, **{k: v for k, v in given.items() if v is not None}})
 
 
 # ---------------------------------------------------------------------------------------------- dataset

@@ -43,20 +43,12 @@ from common.data.shards import StyleSample, sample_name
 from common.data.splits import check_split, read_split, split_fingerprint
 from common.data.units import unit_id
 from common.errors import DataError
-from common.options import (
-    Layout,
-    bounded,
-    check_bounds,
-    check_choice,
-    check_device_name,
-    dataset_list_name,
-    parse_size,
-    select_device,
-)
+from common.options import Layout, check_device_name, dataset_list_name, select_device
 from common.runtime.json_values import canonical_json
 from common.runtime.seeding import seeded_rng
+from common.settings import check_settings, setting
 from stylegen.autoencoder import AutoEncoder, load_autoencoder
-from stylegen.options import parse_levels, settings_from_profile, stm_levels
+from stylegen.options import parse_levels, stm_levels
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
 from stylegen.wct import DEFAULT_CONTENT_REG, DEFAULT_EPS, style_taps, stylize
@@ -103,41 +95,33 @@ class RenderOptions:
     (``RenderInputs.style_data``); device: "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
     """
 
-    variants: int = bounded(1, min=1)
-    levels: tuple[int, ...] | None = None
-    alpha: float = bounded(1.0, min=0.0, max=1.0)
-    size: tuple[int, int] = (640, 512)
-    views: int = bounded(3, min=2)
-    seed: int = bounded(0, min=0)
-    samples_per_shard: int = bounded(32, min=1)
-    gpm: bool = True
-    layout: Layout = "auto"
-    list_name: str = "train"
-    labels: RenderLabels = "split"
-    style_layout: Layout = "auto"
-    style_list: str = "train"
-    device: str = "auto"
+    variants: int = setting(1, "Style-augmented copies K of every labeled sample.", min=1)
+    levels: tuple[int, ...] | None = setting(
+        None, "STM levels, coarse to fine, e.g. 5,4,3,2,1 or rgb (RGB WCT) (default: the SPN's).", parse=parse_levels
+    )
+    alpha: float = setting(1.0, "WCT blend alpha (1: full style).", min=0.0, max=1.0)
+    size: tuple[int, int] = setting((640, 512), "Image size WxH, multiples of 32: the training size.", check=check_size)
+    views: int = setting(3, "Views per sample (reference + sources), at least the training's.", min=2)
+    seed: int = setting(0, "Seed of the style draws.", min=0)
+    samples_per_shard: int = setting(32, "Samples per shard file, the unit of resuming.", min=1)
+    gpm: bool = setting(True, "Filter the STM output with the SPN (--no-gpm: STM only, the ablation).")
+    layout: Layout = setting("auto", "Layout of --data (auto: detected).")
+    list_name: str = setting(
+        "train", "Scene list of --data (as `trainer split` used; 'all': every scene).", flag="--list"
+    )
+    labels: RenderLabels = setting(
+        "split", "split: render the split's labeled units; all: every sample of --data (no split)."
+    )
+    style_layout: Layout = setting("auto", "Layout of --style-data (auto: detected).")
+    style_list: str = setting("train", "Scene list of --style-data ('all': every scene).")
+    device: str = setting(
+        "auto", "Torch device: auto (CUDA when available, else the CPU), cpu, cuda or cuda:N.", check=check_device_name
+    )
 
     def __post_init__(self) -> None:
-        check_size(self.size)
-        check_bounds(self)
-        check_choice("layout", self.layout, Layout)
-        check_choice("style_layout", self.style_layout, Layout)
-        check_choice("labels", self.labels, RenderLabels)
-        check_device_name(self.device)
+        check_settings(self)
         if self.levels is not None and (not self.levels or len(set(self.levels)) != len(self.levels)):
             raise ValueError(f"levels must be distinct, at least one, got {self.levels}")
-
-
-def options_from_text(profile: str | None, levels: str | None, size: str | None, **fields: Any) -> RenderOptions:
-    """RenderOptions from command-line text over profile ``profile``'s [render] table (None: no profile) over the
-    defaults: ``levels`` as :func:`stylegen.options.parse_levels` reads them (deepest first; None: not given),
-    ``size`` as "WxH" (None: not given), the other fields as they are (None: not given)."""
-    given = {
-        "levels": None if levels is None else parse_levels(levels),
-        "size": None if size is None else parse_size(size),
-    }
-    return settings_from_profile(RenderOptions, "render", profile, {**given, **fields})
 
 
 # ------------------------------------------------------------------------------------------------ jobs

@@ -48,6 +48,7 @@ from common.runtime.hashing import file_sha256
 from common.runtime.json_values import canonical_json
 from common.runtime.outputs import LOCK_NAME, lock_output_dir
 from common.runtime.threads import intra_op_threads
+from common.settings import SETTINGS_SUFFIX
 from stylegen.measure import MEASURE_SAMPLES, measure_all
 from stylegen.preview import write_previews
 from stylegen.render import (
@@ -70,7 +71,7 @@ PREVIEW_DIR = "preview"
 
 def _our_files(out: Path) -> list[Path]:
     """Files and folders in ``out`` that a render writes (and ``--force`` removes)."""
-    names = [MANIFEST_NAME, VERIFIED_NAME, CONFIG_NAME, PREVIEW_DIR]
+    names = [MANIFEST_NAME, VERIFIED_NAME, CONFIG_NAME, PREVIEW_DIR, "render" + SETTINGS_SUFFIX]
     found = [out / n for n in names if (out / n).exists()]
     return found + sorted(out.glob("shard-*.h5")) + sorted(out.glob(".shard-*.tmp*.h5"))
 

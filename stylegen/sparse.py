@@ -30,6 +30,7 @@ import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -37,7 +38,9 @@ from tqdm import tqdm
 
 from common.data.io import Camera, PairEntry, atomic_path
 from common.errors import DataError
+from common.options import Layout
 from common.runtime.hashing import file_sha256
+from common.settings import declared, setting
 from stylegen.options import open_dataset, scene_views
 
 _WORKER = Path(__file__).with_name("_colmap_worker.py")
@@ -60,14 +63,30 @@ class SparseOptions:
     busy cores one thread was also the faster). device: "cpu", "cuda" or "auto" for SIFT and matching.
     """
 
-    max_image_size: int = 1600
-    max_num_features: int = 8192
-    pair_guided: bool = False
-    min_angle_deg: float = 1.5
-    ignore_two_view_tracks: bool | None = None
-    seed: int = 0
-    num_threads: int = 1
-    device: str = "cpu"
+    max_image_size: int = setting(1600, "SIFT on images downscaled to this longest side (-1: full size).", min=-1)
+    max_num_features: int = setting(8192, "SIFT features per image.", min=1)
+    pair_guided: bool = setting(False, "Match each view with its pair.txt sources only (default: every view pair).")
+    min_angle_deg: float = setting(1.5, "Smallest triangulation angle, degrees.", min=0.0)
+    ignore_two_view_tracks: bool | None = setting(
+        None, "Drop points seen in only two views (default: for scenes of more than 5 views)."
+    )
+    seed: int = setting(0, "COLMAP's RANSAC and triangulation seed.", min=0)
+    num_threads: int = setting(1, "COLMAP threads (-1: all cores; 1 reproduces a rerun exactly).", min=-1)
+    device: Literal["cpu", "cuda", "auto"] = setting("cpu", "SIFT and matching on cpu, cuda or auto.")
+
+
+@dataclass(frozen=True)
+class SparseSettings(SparseOptions):
+    """`stylegen sparse`'s settings: the COLMAP settings of every scene, and which images it sees: the scene
+    list ``list_name`` and the light ``light`` (one image per view), read with ``layout``."""
+
+    list_name: str = setting("train", "Scene list of --data ('all': every scene).", flag="--list")
+    light: int = setting(0, "The light whose images COLMAP sees (one per view).", min=0)
+    layout: Layout = setting("auto", "Layout of --data (auto: detected).")
+
+    def colmap(self) -> SparseOptions:
+        """The COLMAP part (what each scene's cache is keyed by)."""
+        return SparseOptions(**{name: getattr(self, name) for name in declared(SparseOptions)})
 
 
 @dataclass(frozen=True)

@@ -39,10 +39,11 @@ import numpy as np
 
 from common.data.io import read_image, write_bytes_atomic
 from common.errors import DataError
-from common.options import bounded, check_bounds, require_positive, select_device
+from common.options import select_device
 from common.runtime.checkpoints import load_torch_safely, save_torch_atomic
 from common.runtime.hashing import file_sha256
 from common.runtime.seeding import derive_seed
+from common.settings import check_settings, setting
 from common.sources.synth.config import SynthConfig
 from common.sources.synth.domains import DOMAINS
 from common.sources.synth.generate import generate
@@ -52,11 +53,10 @@ from stylegen.decoder import (
     Decoder,
     DecoderKind,
     TrainingCheckpoint,
-    check_decoder_kind,
     reconstruction_psnr,
     train_decoders,
 )
-from stylegen.options import PURPOSE_CROPS, PURPOSE_EVAL, jsonl_log
+from stylegen.options import PURPOSE_CROPS, PURPOSE_EVAL, jsonl_log, parse_levels
 from stylegen.vgg import RGB_LEVEL, VGG_LEVELS, Encoder, encoder_from_file, weights_sha256
 
 UNIVERSAL_FORMAT = "sda-mvs/universal-decoders"
@@ -93,6 +93,11 @@ SET_SCENES, SET_VIEWS, SET_LIGHTS = 3, 6, 2
 EVAL_BATCHES = 2  # per held-out group
 
 
+def ascending_levels(text: str) -> tuple[int, ...]:
+    """:func:`stylegen.options.parse_levels`, shallowest first: the order the universal decoders train in."""
+    return tuple(sorted(parse_levels(text)))
+
+
 @dataclass(frozen=True)
 class UniversalSettings:
     """What the universal decoders depend on (besides the encoder and the corpus, which are fixed).
@@ -101,21 +106,19 @@ class UniversalSettings:
     each level >= 2; crop: square crop side (px); batch: crops per step; lr: Adam's peak rate; seed: every
     random choice; evaluate_every: steps between held-out PSNR measurements."""
 
-    kind: DecoderKind = "upsample"
-    levels: tuple[int, ...] = (1, 2, 3, 4, 5)
-    steps_per_level: int = bounded(1200, min=1)
-    crop: int = bounded(128, min=16)  # relu5_1 features are crop / 16
-    batch: int = bounded(6, min=1)
-    lr: float = 1e-3
-    seed: int = bounded(0, min=0)
-    evaluate_every: int = bounded(100, min=1)
+    kind: DecoderKind = setting("upsample", "Decoder kind: upsample, unpool or wavelet.")
+    levels: tuple[int, ...] = setting((1, 2, 3, 4, 5), "Levels to train (1..5).", parse=ascending_levels)
+    steps_per_level: int = setting(1200, "Adam steps of each level >= 2.", min=1)
+    crop: int = setting(128, "Square crop side in px.", min=16)  # relu5_1 features are crop / 16
+    batch: int = setting(6, "Crops per step.", min=1)
+    lr: float = setting(1e-3, "Adam's peak learning rate, > 0.", min=0.0, min_open=True)
+    seed: int = setting(0, "Seed of every random choice (same seed, same result on the CPU).", min=0)
+    evaluate_every: int = setting(100, "Steps between held-out PSNR measurements.", min=1)
 
     def __post_init__(self) -> None:
-        check_decoder_kind(self.kind)
         if not self.levels or any(k not in VGG_LEVELS for k in self.levels):
             raise ValueError(f"universal decoders exist for levels 1..5, got {self.levels}")
-        check_bounds(self)
-        require_positive(lr=self.lr)
+        check_settings(self)
 
 
 # ---------------------------------------------------------------------------------------------- corpus

@@ -1,14 +1,14 @@
-"""Settings of `trainer fit`: one frozen dataclass holding every option, TOML profiles, and their precedence.
+"""Settings of `trainer fit`: one frozen dataclass holding every option (:mod:`common.settings`).
 
 Precedence: :class:`FitConfig`'s defaults < a packaged profile's ``[fit]`` table (``--profile NAME``,
 :mod:`common.profiles`) < a config file (``--config FILE``) < options given explicitly on the command line. A config
 file holds top-level keys named like the fields (``lr = 1e-3``, ``size = [640, 512]``, ``milestones = [10, 12, 14]``) and an optional
 ``[augment]`` table of :class:`trainer.augment.AugmentConfig` fields; unknown keys and wrong types are refused.
 A field's range is declared once, in :func:`option` (``min``/``max``/``min_open``): the option's --help states
-it, the command line refuses values outside it, and :func:`check_value` checks every value where it comes from,
-so a refusal names its source (the flag, or the profile's or config file's path and key). Limits that would make
-a run learn nothing are among them: lr > 0 and finite, non-negative loss weights (every term weighted zero is
-refused once the terms are known, :func:`trainer.data.resolve_terms`).
+it, the command line refuses values outside it, and :func:`common.settings.check_value` checks every value
+where it comes from, so a refusal names its source (the flag, or the profile's or config file's path and key).
+Limits that would make a run learn nothing are among them: lr > 0 and finite, non-negative loss weights (every
+term weighted zero is refused once the terms are known, :func:`trainer.data.resolve_terms`).
 
 The defaults are the paper's and CasMVSNet's recipe: Adam lr 1e-3, 16 epochs, lr halved after epochs 10, 12
 and 14, a 500-step linear warm-up from lr/3 (stepped per iteration), 3 views at 640x512, batch 1, smooth-L1
@@ -17,15 +17,13 @@ stage weights 0.5 / 1 / 2, Eq. 13's weights 1 / 1 / 0.1 / 1; the Pi-model baseli
 
 from __future__ import annotations
 
-import types
-import typing
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Callable
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
-from common.errors import DataError
-from common.options import Layout, bound_problem, check_choice, check_device_name, parse_size, select_device
-from common.profiles import profile_path, profile_table, read_toml
+from common import settings
+from common.options import Layout, check_device_name, select_device
 from trainer.choices import AmpMode, CostVolume, LabelMode, PassBatching, StyleImages, SupKind
 
 if TYPE_CHECKING:
@@ -41,15 +39,34 @@ def option(
     min: float | None = None,
     max: float | None = None,
     min_open: bool = False,
+    check: Callable[[Any], Any] | None = None,
 ) -> Any:
-    """A FitConfig field: its default, the --help panel and text, the CLI flag (default ``--field-name``),
-    its range (``min``/``max``, None: unbounded; ``min_open``: ``min`` itself excluded, which the command line
-    cannot check, :func:`check_value` does; see :func:`common.options.bound_problem`); ``cli=False`` for
-    settings only a config file can hold."""
-    metadata = {"panel": panel, "help": text, "flag": flag, "cli": cli, "min": min, "max": max, "min_open": min_open}
-    if isinstance(default, dict):
-        return field(default_factory=lambda: dict(default), metadata=metadata)
-    return field(default=default, metadata=metadata)
+    """A FitConfig field (:func:`common.settings.setting`) in --help panel ``panel``: its default, help text,
+    CLI flag (default ``--field-name``), range (``min_open``: ``min`` itself excluded), ``cli=False`` for
+    settings only a config file can hold, and ``check`` for what the type and range do not say."""
+    return settings.setting(
+        default, text, panel=panel, flag=flag, cli=cli, min=min, max=max, min_open=min_open, check=check
+    )
+
+
+def check_stage_weights(weights: tuple[float, ...]) -> None:
+    """ValueError unless there are 3 non-negative stage weights (one per CasMVSNet stage)."""
+    if len(weights) != 3 or min(weights) < 0:
+        raise ValueError(f"needs 3 non-negative stage weights, got {weights}")
+
+
+def check_input_size(size: tuple[int, int]) -> None:
+    """:func:`common.data.scene_checks.check_size` (imported late: --help imports this module)."""
+    from common.data.scene_checks import check_size
+
+    check_size(size)
+
+
+def check_terms(text: str) -> None:
+    """:func:`trainer.losses.parse_terms` (imported late: torch is slow to import and --help is not)."""
+    from trainer.losses import parse_terms
+
+    parse_terms(text)
 
 
 DATA, OBJECTIVE, OPTIM, RUN = "Data", "Objective", "Optimisation", "Run"
@@ -85,7 +102,9 @@ class FitConfig:
         "Views per sample (reference + sources); fewer sources repeat the best one (CasMVSNet), with one warning.",
         min=2,
     )
-    size: tuple[int, int] = option((640, 512), DATA, "Input size WxH, multiples of 32 (DTU 640x512).")
+    size: tuple[int, int] = option(
+        (640, 512), DATA, "Input size WxH, multiples of 32 (DTU 640x512).", check=check_input_size
+    )
     num_depths: int = option(192, DATA, "Depth hypotheses of the dataset range (CasMVSNet: 192).", min=2)
     interval_scale: float | None = option(
         None, DATA, "Depth interval scale, > 0; default the layout's (DTU 1.06).", min=0.0, min_open=True
@@ -104,13 +123,17 @@ class FitConfig:
         "Loss terms, some of sup,photo,consis,style,pi; default every term of Eq. 13 the label mode allows "
         "(split: all four; none: photo,consis; all: sup, plus photo,consis with --unlabeled-data, plus style "
         "with --shards). pi (never a default): L_pi of paper Eq. 1, the Pi-model baseline (sup,pi).",
+        check=check_terms,
     )
     sup_kind: SupKind = option("smooth_l1", OBJECTIVE, "Supervised loss: smooth_l1 (CasMVSNet) or l2 (paper Eq. 2).")
-    stage_weights: tuple[float, ...] = option((0.5, 1.0, 2.0), OBJECTIVE, "Stage weights of sup and style.")
+    stage_weights: tuple[float, ...] = option(
+        (0.5, 1.0, 2.0), OBJECTIVE, "Stage weights of sup and style.", check=check_stage_weights
+    )
     photo_stage_weights: tuple[float, ...] = option(
         (0.5, 1.0, 2.0),
         OBJECTIVE,
         "Stage weights of the photometric loss (images resized to each stage); 0,0,1 = stage 3 only.",
+        check=check_stage_weights,
     )
     sup_weight: float = option(1.0, OBJECTIVE, "Weight of L_sup in Eq. 13.", min=0.0)
     photo_weight: float = option(1.0, OBJECTIVE, "Weight of L_photo in Eq. 13.", min=0.0)
@@ -136,7 +159,11 @@ class FitConfig:
         0.0, OBJECTIVE, "Weight of the optional smoothness part of L_photo (paper: 0).", min=0.0
     )
     augment: dict[str, Any] = option(
-        {}, OBJECTIVE, "AugmentConfig fields (config file [augment] table only).", cli=False
+        {},
+        OBJECTIVE,
+        "AugmentConfig fields (config file [augment] table only).",
+        cli=False,
+        check=lambda table: augment_config(table),  # defined below
     )
 
     epochs: int = option(
@@ -170,7 +197,9 @@ class FitConfig:
 
     max_steps: int | None = option(None, RUN, "Stop after this many optimizer steps in all (smoke runs).", min=1)
     checkpoint_every: int = option(1000, RUN, "Write last.ckpt every this many steps (0: epoch ends only).", min=0)
-    device: str = option("auto", RUN, "Torch device: auto (CUDA when available), cpu, cuda or cuda:N.")
+    device: str = option(
+        "auto", RUN, "Torch device: auto (CUDA when available), cpu, cuda or cuda:N.", check=check_device_name
+    )
     amp: AmpMode = option(
         "none",
         RUN,
@@ -221,161 +250,36 @@ def augment_config(table: dict[str, Any]) -> AugmentConfig:
     return AugmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in table.items()})
 
 
-def field_type(name: str) -> Any:
-    """The field's type without ``None`` (``int | None`` -> int)."""
-    hint = typing.get_type_hints(FitConfig)[name]
-    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
-        (hint,) = [arg for arg in typing.get_args(hint) if arg is not type(None)]
-    return hint
-
-
-def flag_of(name: str) -> str:
-    """The command-line flag of setting ``name`` (``--list`` for list_name, else ``--field-name``)."""
-    return CONFIG_FIELDS[name].metadata["flag"] or "--" + name.replace("_", "-")
-
-
-def coerce(name: str, value: Any, called: str | None = None) -> Any:
-    """A value from TOML or the command line as field ``name``'s type, checked by :func:`check_value`;
-    ValueError saying what was expected, naming ``called`` (default ``name``: a file's key; the command line
-    passes the flag). Sizes read ``"WxH"`` or [W, H]; number tuples ``"a,b,c"`` or a list; ints are accepted
-    for floats."""
-    return check_value(name, _typed(name, value, called or name), called)
-
-
-def _typed(name: str, value: Any, called: str) -> Any:
-    kind = field_type(name)
-    if value is None:
-        return None
-    if typing.get_origin(kind) is Literal:
-        if isinstance(value, str):
-            return value
-    elif kind is bool:
-        if isinstance(value, bool):
-            return value
-    elif kind is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif kind is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-    elif kind is str:
-        if isinstance(value, str):
-            return value
-    elif typing.get_origin(kind) is dict:
-        if isinstance(value, dict):
-            return dict(value)
-    elif name == "size":
-        items = parse_size(value) if isinstance(value, str) else value
-        if isinstance(items, (list, tuple)) and len(items) == 2 and all(type(v) is int for v in items):
-            return tuple(items)
-    else:  # tuple[float, ...]
-        items = [v.strip() for v in value.split(",")] if isinstance(value, str) else value
-        try:
-            if isinstance(items, (list, tuple)) and items and all(not isinstance(v, bool) for v in items):
-                return tuple(float(v) for v in items)
-        except ValueError:
-            pass
-    want = {bool: "true/false", int: "an integer", float: "a number", str: "a string"}.get(kind)
-    if typing.get_origin(kind) is Literal:
-        want = "one of " + ", ".join(typing.get_args(kind))
-    if want is None:
-        want = "a table" if typing.get_origin(kind) is dict else "WxH or [W, H]" if name == "size" else "numbers"
-    raise ValueError(f"{called} must be {want}, got {value!r}")
-
-
-def check_value(name: str, value: Any, called: str | None = None) -> Any:
-    """``value`` when setting ``name`` allows it on its own (None, "not set", passes): a listed choice, the
-    range its :func:`option` declares, a device name, a valid size, known loss terms, 3 non-negative stage
-    weights, an [augment] table AugmentConfig takes. ValueError naming ``called`` (default ``name``)."""
-    called = called or name
-    if value is None:
-        return None
-    kind = field_type(name)
-    problem = bound_problem(value, CONFIG_FIELDS[name].metadata)
-    if problem is None and name in ("stage_weights", "photo_stage_weights") and (len(value) != 3 or min(value) < 0):
-        problem = f"needs 3 non-negative stage weights, got {value}"
-    if problem is not None:
-        raise ValueError(f"{called} {problem}")
-    if typing.get_origin(kind) is Literal:
-        return check_choice(called, value, kind)
-    try:
-        if name == "device":
-            check_device_name(value)
-        elif name == "size":
-            from common.data.scene_checks import check_size
-
-            check_size(value)
-        elif name == "terms":
-            from trainer.losses import parse_terms
-
-            parse_terms(value)
-        elif name == "augment":
-            augment_config(value)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{called}: {error}") from None
-    return value
-
-
-def known_setting(name: str, value: Any) -> Any:
-    """``value`` as setting ``name``'s type; KeyError for a name that is not a setting."""
-    if name not in CONFIG_FIELDS:
-        raise KeyError(name)
-    return coerce(name, value)
-
-
-def read_config_file(path: str | Path) -> dict[str, Any]:
-    """The settings of a TOML file, typed and checked (:func:`coerce`); DataError naming the file (and the key)
-    for bad TOML, unknown keys, wrong types and values out of range."""
-    path = Path(path)
-    raw = read_toml(path, "config file")
-    unknown = sorted(set(raw) - set(CONFIG_FIELDS))
-    if unknown:
-        raise DataError(path, f"unknown setting(s) {unknown}; known: {sorted(CONFIG_FIELDS)}")
-    try:
-        return {name: coerce(name, value) for name, value in raw.items()}
-    except ValueError as error:
-        raise DataError(path, str(error)) from None
-
-
 def build_config(
     profile: str | None = None, config_file: str | Path | None = None, cli: dict[str, Any] | None = None
 ) -> FitConfig:
     """Defaults < profile's [fit] table < config file < ``cli`` (explicit options; None values count as not
-    given). Each value is checked where it comes from, so a refusal names its source: the profile's file and
-    key, the config file and key, or the option's flag; the result is then checked with :func:`validate`,
-    and its batch settings against the process count torchrun announces (WORLD_SIZE; 1 without torchrun:
+    given): :func:`common.settings.resolve`, so a refusal names its source (the profile's file and key, the
+    config file and key, or the option's flag); the result is then checked with :func:`validate`, and its
+    batch settings against the process count torchrun announces (WORLD_SIZE; 1 without torchrun:
     :meth:`trainer.schedule.BatchPlan.for_run`, which :func:`trainer.loop.fit` applies again), so a global
     batch the processes cannot split is refused before any work, naming where it was set."""
-    settings: dict[str, Any] = {}
-    called: dict[str, str] = {}  # how a refusal names a setting that did not come from the command line
-    if profile is not None:
-        table = profile_table(profile, "fit", known_setting)
-        settings.update(table)
-        called.update({name: f"{profile_path(profile)} [fit] {name}" for name in table})
-    if config_file is not None:
-        file_settings = read_config_file(config_file)
-        settings.update(file_settings)
-        called.update({name: f"{config_file} {name}" for name in file_settings})
-    given = {name: coerce(name, value, flag_of(name)) for name, value in (cli or {}).items() if value is not None}
-    settings.update(given)
-    for name in given:
-        called.pop(name, None)
-    config = replace(FitConfig(), **settings)
+    resolved = settings.resolve(FitConfig, "fit", profile, config_file, cli)
+    config = resolved.settings
     validate(config)
     from common.runtime.distributed import (
         launched_world_size,  # imported late: torch is slow to import and --help is not
     )
     from trainer.schedule import BatchPlan
 
-    BatchPlan.for_run(config, launched_world_size(), lambda name: called.get(name) or flag_of(name))
+    BatchPlan.for_run(config, launched_world_size(), lambda name: settings.source_of(resolved, FitConfig, name))
     return config
+
+
+def flag_of(name: str) -> str:
+    """The command-line flag of FitConfig setting ``name``."""
+    return settings.flag_of(FitConfig, name)
 
 
 def validate(config: FitConfig) -> None:
     """ValueError for a setting :func:`check_value` refuses or one inconsistent with the others (data-dependent
     checks are the loop's)."""
-    for name in CONFIG_FIELDS:
-        check_value(name, getattr(config, name))
+    settings.check_settings(config)
     for name in ("data", "out"):
         if not getattr(config, name):
             raise ValueError(f"--{name} is required (on the command line or in the config file)")

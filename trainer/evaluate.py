@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,6 @@ import numpy as np
 from common.data.datasets import MVSDataset
 from common.data.io import read_pfm_header, read_ply
 from common.errors import DataError
-from trainer.choices import EvalProtocol
 from trainer.fusion import prediction_paths
 from trainer.gt_cloud import gt_cloud_path
 from trainer.metrics import (
@@ -37,26 +36,9 @@ from trainer.metrics import (
     read_points,
 )
 from trainer.predict import chosen_scenes, prediction_scenes
+from trainer.settings import EvalSettings
 
 DEPTH_NOTE = "GT depth resized to the prediction's size by nearest neighbour (as CasMVSNet's per-stage GT)"
-
-
-@dataclass(frozen=True)
-class EvalSettings:
-    """What ``trainer evaluate`` runs with (see the module doc). ``tau`` and ``spacing``/``cap`` are in world
-    units (mm on DTU). ``protocol`` "auto": DTU where the GT has an observation mask, T&T where ``tau`` is
-    given (both may apply). ``clouds`` None: the prediction folder; a missing PLY there only skips the
-    scene's cloud metrics, a missing PLY in an explicit ``clouds`` folder is an error. ``gt_clouds``: the
-    ``trainer gt-cloud`` output, used for the scenes whose dataset ships no cloud (and no ``dtu_gt``)."""
-
-    clouds: Path | None = None
-    protocol: EvalProtocol = "auto"
-    tau: float | None = None
-    dtu_gt: Path | None = None
-    spacing: float = 0.2
-    cap: float = 20.0
-    scenes: tuple[str, ...] | None = None
-    gt_clouds: Path | None = None
 
 
 def evaluate_predictions(

@@ -44,18 +44,7 @@ from common.data.io import PointCloud, read_image, write_ply
 from common.errors import DataError
 from trainer.fusion import DepthView, FusionConfig, ViewFusion, fuse_views
 from trainer.predict import chosen_scenes
-
-
-@dataclass(frozen=True)
-class GtCloudSettings:
-    """Which dataset views ``build_gt_clouds`` fuses: the MVSDataset ``layout`` and scene list
-    (``list_name`` None: every scene), ``size`` (W, H) multiples of 32 or None (each scene's own image size),
-    ``scenes`` a subset of the list's scenes (None: all of them)."""
-
-    layout: str = "auto"
-    list_name: str | None = "test"
-    size: tuple[int, int] | None = None
-    scenes: tuple[str, ...] | None = None
+from trainer.settings import GtCloudSettings
 
 
 def gt_cloud_path(folder: str | Path, scene: str) -> Path:

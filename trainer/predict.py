@@ -59,7 +59,6 @@ from common.data.layouts import LAYOUTS, detect_layout
 from common.data.scene_checks import SIZE_MULTIPLE, skip_bad_from_env
 from common.errors import DataError
 from common.options import select_device
-from common.profiles import profile_table
 from common.runtime.hashing import file_sha256
 from common.runtime.outputs import lock_output_dir
 from common.runtime.precision import Amp, amp_dtype, check_amp_device
@@ -68,25 +67,10 @@ from trainer.cpu_kernels import backend_used
 from trainer.fusion import FusionConfig, ViewFusion, check_inputs, fuse_scene_to_ply, prediction_paths
 from trainer.model import CascadeMVSNet, load_checkpoint
 from trainer.pictures import CONFIDENCE_COLORMAP, DEPTH_COLORMAP, colorize
+from trainer.settings import PredictSettings
 
 NUM_HYPOTHESES = 192  # depth hypotheses over a view's range: min + interval * interval_scale * k, k < 192
-DEFAULT_VIEWS = 5
 SETTINGS_FILE = "predict.json"
-
-
-# The keys of a profile's [predict] table (common.profiles) and their types; list_name is the CLI's (default test).
-PREDICT_PROFILE_KEYS = {"views": int, "size": tuple[int, int], "list_name": str}
-
-
-def resolve_views_and_size(
-    profile: str | None, views: int | None, size: tuple[int, int] | None
-) -> tuple[int, tuple[int, int] | None]:
-    """(num_views, size) from a profile's [predict] table (or None) and explicit overrides; size None = native."""
-    base = {} if profile is None else profile_table(profile, "predict", PREDICT_PROFILE_KEYS)
-    num_views = views if views is not None else base.get("views", DEFAULT_VIEWS)
-    if num_views < 2:
-        raise ValueError(f"need at least 2 views (reference + 1 source), got {num_views}")
-    return num_views, size if size is not None else base.get("size")
 
 
 def _autocast(device: torch.device, amp: Amp) -> contextlib.AbstractContextManager:
@@ -195,22 +179,6 @@ def chosen_scenes(available: Sequence[str], wanted: Sequence[str] | None, where:
 
 
 # ------------------------------------------------------------------------------------------ predict
-
-
-@dataclass(frozen=True)
-class PredictSettings:
-    """What ``trainer predict`` runs with. size (W, H) None: each scene's own image size. list_name None: every
-    scene. light None: each scene's lowest light. scenes None: all of the list. cost_volume: the model's
-    (:class:`trainer.model.CascadeMVSNet`)."""
-
-    num_views: int = DEFAULT_VIEWS
-    size: tuple[int, int] | None = None
-    list_name: str | None = "test"
-    light: int | None = None
-    amp: Amp = "none"
-    device: str = "auto"
-    scenes: tuple[str, ...] | None = None
-    cost_volume: CostVolume = "auto"
 
 
 @dataclass(frozen=True)

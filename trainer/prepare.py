@@ -58,6 +58,7 @@ from common.data.io import (
 from common.data.scene_checks import SIZE_MULTIPLE
 from common.data.view_selection import angle_score, best_sources, range_camera
 from common.errors import DataError
+from trainer.settings import PrepareOptions
 
 _WORKER = Path(__file__).with_name("_sfm_worker.py")
 _VERSION = 1  # of the stamps: bump when a step's output changes for the same inputs
@@ -65,26 +66,6 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MIN_REGISTERED = 3  # a scene needs views with two sources each (CasMVSNet trains on 3 views)
 LISTS = ("train", "val", "test")
 MODEL_FILES = ("cameras", "images", "points3D")
-
-
-@dataclass(frozen=True)
-class PrepareOptions:
-    """matcher: "exhaustive" (every pair) or "sequential" (neighbours in name order, for video frames).
-    max_size: longest side of the undistorted images (px), None: the photos' own. max_num_features: SIFT
-    features per image. seed: COLMAP's random seed. num_threads: COLMAP threads; with 1 a rerun reproduces
-    the result exactly."""
-
-    matcher: str = "exhaustive"
-    max_size: int | None = None
-    max_num_features: int = 8192
-    seed: int = 0
-    num_threads: int = 1
-
-    def __post_init__(self) -> None:
-        if self.matcher not in ("exhaustive", "sequential"):
-            raise ValueError(f"matcher must be 'exhaustive' or 'sequential', got {self.matcher!r}")
-        if self.max_size is not None and self.max_size < SIZE_MULTIPLE:
-            raise ValueError(f"max_size must be at least {SIZE_MULTIPLE} px, got {self.max_size}")
 
 
 @dataclass(frozen=True)

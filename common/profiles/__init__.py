@@ -1,25 +1,24 @@
 """Profiles: one TOML file per dataset setting (``common/profiles/NAME.toml``: demo, dtu, blendedmvs, tnt) with one
 table per command that reads it: ``[fit]``, ``[fit-ae]``, ``[fit-spn]``, ``[render]``, ``[predict]``, ``[fuse]``.
 
-A table's keys are the command's setting names (underscores: ``steps_per_level = 40``); sizes are ``[W, H]`` (or
-``"WxH"``), lists of numbers TOML arrays. A command given ``--profile NAME`` takes its table's values as its
-defaults and the options given on the command line win. A profile holds only the tables that make sense for it
-(tnt: test time only); asking a command for a table the profile lacks is an error. Every check names the file
-and the key: unknown tables, unknown keys and values of the wrong type (:func:`profile_table`); the commands'
-own range checks then run on the values as on any option's.
+A table's keys are the command's setting names, the fields of its settings dataclass (underscores:
+``steps_per_level = 40``; :mod:`common.settings`); sizes are ``[W, H]`` (or ``"WxH"``), lists of numbers TOML
+arrays. A command given ``--profile NAME`` takes its table's values over its defaults; ``--config FILE`` and
+the command line win over them. A profile holds only the tables that make sense for it (tnt: test time only);
+asking a command for a table the profile lacks is an error. Every check names the file and the key: unknown
+tables (here), unknown keys and values of the wrong type or out of range (:func:`profile_table` with the
+command's reading of its fields).
 """
 
 from __future__ import annotations
 
 import tomllib
-import types
 import typing
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
 from common.errors import DataError
-from common.options import check_choice, parse_size
 
 PROFILE_DIR = Path(__file__).parent
 Command = Literal["fit", "fit-ae", "fit-spn", "render", "predict", "fuse"]
@@ -65,18 +64,15 @@ def read_profile(name: str, directory: Path = PROFILE_DIR) -> dict[str, dict[str
 Converter = Callable[[str, Any], Any]
 
 
-def profile_table(
-    name: str, command: Command, convert: Converter | Mapping[str, Any], directory: Path = PROFILE_DIR
-) -> dict[str, Any]:
-    """Table ``[command]`` of profile ``name``, each value converted: ``convert`` is a mapping key -> type hint
-    (see :func:`convert_value`) or a function ``(key, value) -> value`` raising KeyError for an unknown key,
-    ValueError or TypeError for a bad value. DataError naming the file, table and key for anything refused."""
+def profile_table(name: str, command: Command, convert: Converter, directory: Path = PROFILE_DIR) -> dict[str, Any]:
+    """Table ``[command]`` of profile ``name``, each value converted by ``convert(key, value)``, which raises
+    KeyError for an unknown key, ValueError or TypeError for a bad value (:func:`common.settings.profile_settings`
+    reads a table as a settings dataclass's fields). DataError naming the file, table and key for anything
+    refused."""
     path = profile_path(name, directory)
     tables = read_profile(name, directory)
     if command not in tables:
         raise DataError(path, f"has no [{command}] table (it has {', '.join(f'[{t}]' for t in tables) or 'none'})")
-    if isinstance(convert, Mapping):
-        convert = typed_by(convert)
     settings = {}
     for key, value in tables[command].items():
         try:
@@ -86,44 +82,6 @@ def profile_table(
         except (TypeError, ValueError) as error:
             raise DataError(path, f"[{command}] {key}: {error}") from None
     return settings
-
-
-def typed_by(hints: Mapping[str, Any]) -> Converter:
-    """A converter for :func:`profile_table` from key -> type hint; KeyError for a key not in ``hints``."""
-    return lambda key, value: convert_value(hints[key], value)
-
-
-def convert_value(hint: Any, value: Any) -> Any:
-    """``value`` from TOML as type ``hint``: bool, int, float (ints accepted), str, a Literal of strings (checked
-    by :func:`common.options.check_choice`), ``tuple[int, int]`` (a size: ``[W, H]`` or ``"WxH"``), ``tuple[X, ...]``
-    (an array), dict, or ``X | None``; ValueError saying what was expected."""
-    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
-        (hint,) = [arg for arg in typing.get_args(hint) if arg is not type(None)]
-    origin = typing.get_origin(hint)
-    if origin is Literal:
-        if not isinstance(value, str):
-            raise ValueError(f"expected one of {', '.join(typing.get_args(hint))}, got {value!r}")
-        return check_choice("value", value, hint)
-    if origin is tuple:
-        args = typing.get_args(hint)
-        if args == (int, int):
-            items = parse_size(value) if isinstance(value, str) else value
-            if isinstance(items, (list, tuple)) and len(items) == 2 and all(type(v) is int for v in items):
-                return tuple(items)
-            raise ValueError(f"expected a size [W, H] or 'WxH', got {value!r}")
-        if not isinstance(value, list):
-            raise ValueError(f"expected an array, got {value!r}")
-        return tuple(convert_value(args[0], v) for v in value)
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ValueError(f"expected a table, got {value!r}")
-        return dict(value)
-    if hint is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if hint in (bool, int, float, str) and type(value) is hint:
-        return value
-    want = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(hint, str(hint))
-    raise ValueError(f"expected {want}, got {value!r}")
 
 
 def profile_values(command: Command, key: str) -> str:
@@ -146,4 +104,4 @@ def shown_value(key: str, value: Any) -> str:
 def profiles_help(command: Command) -> str:
     """The --profile help text of ``command``: the profiles that have its table."""
     names = [n for n in profile_names() if command in read_profile(n)]
-    return f"Defaults from a packaged profile, common/profiles/NAME.toml [{command}]: {', '.join(names)}."
+    return f"Defaults from a packaged profile, common/profiles/NAME.toml \\[{command}]: {', '.join(names)}."

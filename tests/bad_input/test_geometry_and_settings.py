@@ -71,10 +71,12 @@ CAMS: dict[str, tuple[Callable[[Path], tuple[Path, str]], str]] = {
 @dataclass(frozen=True)
 class Case:
     """``make(probe, tmp)`` breaks something and returns (cli, args, the culprit the message must name, the
-    output that must not appear); the message must also say ``says``."""
+    output that must not appear); the message must also say ``says``; the exit status ``code`` (1: refused
+    by the command, 2: an option's value refused while the command line is read)."""
 
     make: Callable[[Probe, Path], tuple[str, list[object], str, Path]]
     says: str
+    code: int = 1
 
 
 def bad_cam(command: str, breakage: Callable[[Path], tuple[Path, str]]) -> Callable[[Probe, Path], tuple]:
@@ -148,14 +150,15 @@ CASES: dict[str, Case] = {
     },
     "split-unknown-scene": Case(edited_split(lambda u: "nosuchscene/00000000"), "(unknown scene)"),
     "split-unknown-view": Case(edited_split(lambda u: u.split("/")[0] + "/00000099"), "(unknown view)"),
-    "fit-lr-0": Case(fit_with("--lr", "0", culprit="--lr"), "must be > 0"),
-    "fit-lr-negative": Case(fit_with("--lr", "-0.001", culprit="--lr"), "must be > 0"),
-    "fit-lr-nan": Case(fit_with("--lr", "nan", culprit="--lr"), "must be a finite number"),
-    "fit-lr-inf": Case(fit_with("--lr", "inf", culprit="--lr"), "must be a finite number"),
+    # an option's value is refused while the command line is read (exit 2, typer's message naming the flag)
+    "fit-lr-0": Case(fit_with("--lr", "0", culprit="--lr"), "must be > 0", code=2),
+    "fit-lr-negative": Case(fit_with("--lr", "-0.001", culprit="--lr"), "must be > 0", code=2),
+    "fit-lr-nan": Case(fit_with("--lr", "nan", culprit="--lr"), "must be a finite number", code=2),
+    "fit-lr-inf": Case(fit_with("--lr", "inf", culprit="--lr"), "must be a finite number", code=2),
     **{
-        f"{command}-lr-{value}": Case(stylegen_lr(command, value), "must be a finite number > 0")
+        f"{command}-lr-{value}": Case(stylegen_lr(command, value), says, code=2)
         for command in ("fit-ae", "fit-spn")
-        for value in ("0", "-0.001", "nan")
+        for value, says in (("0", "must be > 0"), ("-0.001", "must be > 0"), ("nan", "must be a finite number"))
     },
     "fit-weights-all-zero": Case(fit_with("--sup-weight", "0", culprit="--sup-weight"), "weighted zero"),
     "fit-stage-weights-all-zero": Case(
@@ -179,8 +182,11 @@ def test_wrong_geometry_and_no_op_settings_are_refused_naming_the_culprit(
     case = CASES[name]
     cli, args, culprit, absent = case.make(probe, tmp_path)
     code, output = run(cli, *args)
-    assert code == 1, output
-    assert output.startswith("error: ") or "\nerror: " in output, output
+    assert code == case.code, output
+    if code == 1:
+        assert output.startswith("error: ") or "\nerror: " in output, output
+    else:
+        assert f"Invalid value for '{culprit}'" in output, output
     assert culprit in output and case.says in output, output
     assert "Traceback" not in output
     assert not absent.exists(), f"{absent} was written"
@@ -245,31 +251,30 @@ def test_a_principal_point_just_outside_the_image_is_read_with_a_named_warning(p
 def test_a_profile_value_out_of_range_names_the_profile_file_and_key(tmp_path: Path, table: str, says: str) -> None:
     """Profiles are packaged (common/profiles), so this one is read from a folder of its own."""
     from common.errors import DataError
-    from common.profiles import profile_table
-    from trainer.config import known_setting
+    from common.settings import profile_settings
+    from trainer.config import FitConfig
 
     (tmp_path / "mine.toml").write_text(f"[fit]\n{table}\n")
     with pytest.raises(DataError) as info:
-        profile_table("mine", "fit", known_setting, directory=tmp_path)
+        profile_settings(FitConfig, "fit", "mine", directory=tmp_path)
     assert str(info.value) == f"{tmp_path / 'mine.toml'}: {says}, got {table.split(' = ')[1]}"
 
 
 @pytest.mark.parametrize(
     "table, says",
     [
-        ("steps_per_level = 0", "[fit-ae] steps_per_level: must be >= 2, got 0"),
-        ("lr = 0.0", "[fit-ae] lr: must be a finite number > 0, got 0.0"),
+        ("steps_per_level = 0", "[fit-ae] steps_per_level: steps_per_level must be >= 2, got 0"),
+        ("lr = 0.0", "[fit-ae] lr: lr must be > 0, got 0.0"),
     ],
 )
 def test_a_stylegen_profile_value_out_of_range_names_the_profile_file_and_key(
     tmp_path: Path, table: str, says: str
 ) -> None:
     from common.errors import DataError
-    from common.profiles import profile_table
+    from common.settings import profile_settings
     from stylegen.fit_ae import AESettings
-    from stylegen.options import settings_converter
 
     (tmp_path / "mine.toml").write_text(f"[fit-ae]\n{table}\n")
     with pytest.raises(DataError) as info:
-        profile_table("mine", "fit-ae", settings_converter(AESettings), directory=tmp_path)
+        profile_settings(AESettings, "fit-ae", "mine", directory=tmp_path)
     assert str(info.value) == f"{tmp_path / 'mine.toml'}: {says}"

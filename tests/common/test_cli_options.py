@@ -51,6 +51,12 @@ BOUNDS = (
     Bound("stylegen", "fit-universal", "--seed", ("0",), ("-1",)),
     Bound("stylegen", "sparse", "--light", ("0",), ("-1",)),
     Bound("stylegen", "sparse", "--max-image-size", ("-1", "32"), ("-2",)),  # -1: full size
+    Bound("stylegen", "sparse", "--max-num-features", ("1",), ("0",)),
+    Bound("stylegen", "sparse", "--min-angle-deg", ("0",), ("-0.5",)),
+    Bound("stylegen", "sparse", "--seed", ("0",), ("-1",)),
+    Bound("stylegen", "sparse", "--num-threads", ("-1", "1"), ("-2",)),  # -1: every core
+    Bound("stylegen", "gap", "--light", ("0",), ("-1",)),
+    Bound("stylegen", "fit-universal", "--evaluate-every", ("1",), ("0",)),
     Bound("stylegen", "fit-spn", "--steps", ("1",), ("0",)),
     Bound("stylegen", "fit-spn", "--crop", ("0",), ("-1",)),  # 0: whole images
     Bound("stylegen", "fit-spn", "--views", ("2",), ("1",)),  # the sparse term needs a source view
@@ -71,6 +77,11 @@ BOUNDS = (
     Bound("stylegen", "preview", "--views", ("2",), ("1",)),
     Bound("stylegen", "preview", "--seed", ("0",), ("-1",)),
     Bound("trainer", "split", "--seed", ("0",), ("-1",)),
+    Bound("trainer", "split", "--ratio", ("0.01", "0.99"), ("0", "1", "-0.1")),  # some labeled, some not
+    Bound("trainer", "prepare", "--max-size", ("32",), ("31",)),  # one multiple of 32 at least
+    Bound("trainer", "prepare", "--max-num-features", ("1",), ("0",)),
+    Bound("trainer", "prepare", "--seed", ("0",), ("-1",)),
+    Bound("trainer", "prepare", "--num-threads", ("-1", "1"), ("-2",)),
     Bound("trainer", "fit", "--num-views", ("2",), ("1",)),  # a reference and one source
     Bound("trainer", "fit", "--num-depths", ("2",), ("1",)),
     Bound("trainer", "fit", "--lr", ("1e-06",), ("0", "-0.001")),

@@ -10,16 +10,19 @@ import pytest
 from common.data.layouts import LAYOUTS
 from common.errors import DataError
 from common.options import Layout, check_choice
-from common.profiles import COMMANDS, profile_names, profile_table, profile_values, read_profile
+from common.profiles import COMMANDS, profile_names, profile_values, read_profile
+from common.settings import profile_settings, resolve
 from stylegen.fit_ae import AESettings
 from stylegen.fit_spn import SPNSettings
-from stylegen.options import settings_converter
-from stylegen.render import RenderOptions, options_from_text
+from stylegen.render import RenderOptions
 from trainer.choices import FusePreset
-from trainer.cli import FUSE_PROFILE_KEYS
-from trainer.config import build_config, known_setting
+from trainer.config import FitConfig, build_config
 from trainer.fusion import PRESETS
-from trainer.predict import PREDICT_PROFILE_KEYS, resolve_views_and_size
+from trainer.settings import FuseSettings, PredictSettings
+
+# The settings dataclass of each profile table's command.
+TABLE_SETTINGS = {"fit": FitConfig, "fit-ae": AESettings, "fit-spn": SPNSettings, "render": RenderOptions,
+                  "predict": PredictSettings, "fuse": FuseSettings}  # fmt: skip
 
 
 def test_the_packaged_profiles_and_their_tables() -> None:
@@ -34,34 +37,26 @@ def test_every_table_is_valid_for_its_command() -> None:
         tables = read_profile(name)
         if "fit" in tables:
             build_config(name, cli={"data": "D", "out": "O"})
-        if "fit-ae" in tables:
-            AESettings.from_profile(name)
-        if "fit-spn" in tables:
-            SPNSettings.from_profile(name)
-        if "render" in tables:
-            options_from_text(name, None, None)
-        if "predict" in tables:
-            resolve_views_and_size(name, None, None)
-            profile_table(name, "predict", PREDICT_PROFILE_KEYS)
-        if "fuse" in tables:
-            profile_table(name, "fuse", FUSE_PROFILE_KEYS)
+        for command in set(tables) - {"fit"}:
+            resolve(TABLE_SETTINGS[command], command, name)
 
 
 def test_profile_values_override_the_defaults_and_options_override_them() -> None:
-    assert AESettings.from_profile("demo").levels == (2, 1)
-    assert AESettings.from_profile("demo", crop=64).crop == 64
-    assert AESettings.from_profile(None) == AESettings()
-    assert options_from_text("demo", None, None).size == (160, 128)
-    assert options_from_text("demo", None, "64x32").size == (64, 32)
-    assert resolve_views_and_size("demo", None, None) == (5, (160, 128))
+    assert resolve(AESettings, "fit-ae", "demo").settings.levels == (2, 1)
+    assert resolve(AESettings, "fit-ae", "demo", given={"crop": 64}).settings.crop == 64
+    assert resolve(AESettings, "fit-ae").settings == AESettings()
+    assert resolve(RenderOptions, "render", "demo").settings.size == (160, 128)
+    assert resolve(RenderOptions, "render", "demo", given={"size": "64x32"}).settings.size == (64, 32)
+    predict = resolve(PredictSettings, "predict", "demo").settings
+    assert (predict.num_views, predict.size) == (5, (160, 128))
 
 
 def test_the_gta_profile_is_native_640x480_with_3_training_and_5_test_views() -> None:
     config = build_config("gta", cli={"data": "D", "out": "O"})
     assert (config.layout, config.list_name, config.num_views, config.size) == ("generic", "train", 3, (640, 480))
-    assert resolve_views_and_size("gta", None, None) == (5, (640, 480))
-    assert profile_table("gta", "predict", PREDICT_PROFILE_KEYS)["list_name"] == "test"
-    assert options_from_text("gta", None, None).size == (640, 480)
+    predict = resolve(PredictSettings, "predict", "gta").settings
+    assert (predict.num_views, predict.size, predict.list_name) == (5, (640, 480), "test")
+    assert resolve(RenderOptions, "render", "gta").settings.size == (640, 480)
 
 
 def test_the_literals_match_what_they_name() -> None:
@@ -82,12 +77,12 @@ def test_help_values_come_from_the_files() -> None:
     ("text", "message"),
     [
         ("[fit-ae]\nsteps = 3\n", r"\[fit-ae\] has an unknown key 'steps'"),
-        ("[fit-ae]\ncrop = '96'\n", r"\[fit-ae\] crop: expected an integer"),
-        ("[fit-ae]\nlevels = [7]\n", r"\[fit-ae\] levels: levels are"),
+        ("[fit-ae]\ncrop = '96'\n", r"\[fit-ae\] crop: crop must be an integer, got '96'"),
+        ("[fit-ae]\nlevels = [7]\n", r"\[fit-ae\] levels: levels: levels are"),
         ("[train]\nx = 1\n", r"'train' is not a command table"),
         ("[fit-ae\n", "not valid TOML"),
-        ("[render]\nsize = [1, 2, 3]\n", r"\[render\] size: expected a size"),
-        ("[render]\nlayout = 'dtu'\n", r"\[render\] layout: value must be one of auto"),
+        ("[render]\nsize = [1, 2, 3]\n", r"\[render\] size: size must be a size WIDTHxHEIGHT"),
+        ("[render]\nlayout = 'dtu'\n", r"\[render\] layout: layout must be one of auto"),
         ("[fit]\nnum_views = 'x'\n", r"\[fit\] num_views: num_views must be an integer"),
         ("[fit]\nlerning_rate = 1\n", r"\[fit\] has an unknown key 'lerning_rate'"),
     ],
@@ -95,10 +90,9 @@ def test_help_values_come_from_the_files() -> None:
 def test_bad_profile_files_name_the_file_and_key(tmp_path: Path, text: str, message: str) -> None:
     (tmp_path / "bad.toml").write_text(text)
     command = text.strip("[\n").split("]")[0]
-    converters = {"fit-ae": settings_converter(AESettings), "render": settings_converter(RenderOptions)}
-    convert = known_setting if command == "fit" else converters.get(command, settings_converter(AESettings))
+    command = command if command in COMMANDS else "fit-ae"
     with pytest.raises(DataError, match=message) as error:
-        profile_table("bad", command if command in COMMANDS else "fit-ae", convert, tmp_path)
+        profile_settings(TABLE_SETTINGS[command], command, "bad", tmp_path)
     assert "bad.toml" in str(error.value)
 
 
@@ -106,4 +100,4 @@ def test_a_missing_table_or_profile_is_refused() -> None:
     with pytest.raises(DataError, match=r"tnt\.toml.*has no \[fit\] table"):
         build_config("tnt", cli={"data": "D", "out": "O"})
     with pytest.raises(ValueError, match="no profile 'fast'; packaged: blendedmvs, demo, dtu, gta, tnt"):
-        AESettings.from_profile("fast")
+        resolve(AESettings, "fit-ae", "fast")

@@ -160,7 +160,7 @@ def test_fit_ae_bad_input_is_one_clear_error(synth_root: Path, tmp_path: Path) -
     missing = run("fit-ae", "--data", tmp_path / "nowhere", "--out", tmp_path / "AE.pt", *COMMON)
     assert missing.exit_code == 1 and "error: " in missing.stderr and "nowhere" in missing.stderr
     levels = run("fit-ae", "--data", synth_root, "--out", tmp_path / "AE.pt", "--levels", "6,1", *COMMON)
-    assert levels.exit_code == 1 and "levels" in levels.stderr
+    assert levels.exit_code == 2 and "--levels" in levels.stderr  # refused while the command line is read
     crop = run("fit-ae", "--data", synth_root, "--out", tmp_path / "AE.pt", "--crop", "128", *RANDOM, *COMMON)
     assert crop.exit_code == 1 and "smaller than the crop" in crop.stderr
 

@@ -19,11 +19,12 @@ from common.data.shards import MANIFEST_NAME, shard_name
 from common.data.splits import Split, read_split, write_split
 from common.errors import DataError
 from common.runtime.seeding import seeded_generator
+from common.settings import read_config_file
 from tests.base import SIZE, read_log, settings, split_and_shards
 from trainer.augment import AugmentConfig, augment_views
 from trainer.checkpoint import CHECKPOINT_FORMAT, LAST_CHECKPOINT, epoch_checkpoint_name, newest_checkpoint
 from trainer.cli import app
-from trainer.config import build_config, read_config_file
+from trainer.config import FitConfig, build_config
 from trainer.data import LabeledSamples
 from trainer.loop import NonFiniteLoss, TrainingLoop, fit
 from trainer.losses import parse_terms
@@ -350,7 +351,7 @@ def test_config_precedence_defaults_profile_file_cli(tmp_path):
     for text, match in [("lr = 'fast'\n", "lr must be a number"), ("speed = 1\n", "unknown setting"), ("lr =", "TOML")]:
         file.write_text(text)
         with pytest.raises(DataError, match=match) as caught:
-            read_config_file(file)
+            read_config_file(FitConfig, file)
         assert caught.value.path == file
     with pytest.raises(ValueError, match="no profile 'fast'"):
         build_config(profile="fast", cli={"data": "D", "out": "O"})

@@ -28,6 +28,7 @@ from common.data.io import (
 from common.errors import DataError
 from common.profiles import profile_names, read_profile
 from common.runtime.outputs import LOCK_NAME
+from common.settings import resolve
 from tests.base import cam_by_hand, image_by_hand, pfm_by_hand
 from trainer.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from trainer.cli import app
@@ -36,7 +37,6 @@ from trainer.predict import (
     PredictSettings,
     predict_dataset,
     resolve_checkpoint,
-    resolve_views_and_size,
     view_outputs,
 )
 
@@ -119,7 +119,8 @@ def test_reference_images_and_pictures_are_written_at_the_input_size(predicted: 
 def test_prediction_folder_holds_the_test_list_samples_and_pair_file(predicted: Path, data: Path):
     assert not view_outputs(predicted, SCENE, 2).depth.exists()  # no sources left: not a sample
     assert (predicted / SCENE / "pair.txt").read_bytes() == (data / SCENE / "pair.txt").read_bytes()
-    assert sorted(p.name for p in predicted.iterdir()) == [LOCK_NAME, SCENE]  # the test list only
+    # the test list only, and the settings predict ran with
+    assert sorted(p.name for p in predicted.iterdir()) == [LOCK_NAME, "predict.settings.json", SCENE]
 
 
 def test_both_checkpoint_layouts_predict_the_same(predicted: Path, data: Path, checkpoints, tmp_path: Path):
@@ -211,17 +212,22 @@ def test_native_size_must_be_a_multiple_of_32(
     assert result.exit_code == 1 and "48x40" in result.stderr and "--size" in result.stderr
 
 
+def views_and_size(profile: str | None, **given: object) -> tuple[int, tuple[int, int] | None]:
+    chosen = resolve(PredictSettings, "predict", profile, given=given).settings
+    return chosen.num_views, chosen.size
+
+
 def test_profiles_and_their_overrides():
-    assert resolve_views_and_size("dtu", None, None) == (5, (1152, 864))
-    assert resolve_views_and_size("blendedmvs", None, None) == (5, (768, 576))
-    assert resolve_views_and_size("tnt", None, None) == (7, (1920, 1056))
-    assert resolve_views_and_size("tnt", 3, (64, 32)) == (3, (64, 32))  # explicit options override
-    assert resolve_views_and_size(None, None, None) == (5, None)  # native size
+    assert views_and_size("dtu") == (5, (1152, 864))
+    assert views_and_size("blendedmvs") == (5, (768, 576))
+    assert views_and_size("tnt") == (7, (1920, 1056))
+    assert views_and_size("tnt", num_views=3, size="64x32") == (3, (64, 32))  # explicit options override
+    assert views_and_size(None) == (5, None)  # native size
     assert {n for n in profile_names() if "predict" in read_profile(n)} == {"demo", "dtu", "blendedmvs", "gta", "tnt"}
     with pytest.raises(ValueError, match="no profile 'eth3d'; packaged: blendedmvs, demo, dtu, gta, tnt"):
-        resolve_views_and_size("eth3d", None, None)
-    with pytest.raises(ValueError, match=r"need at least 2 views \(reference \+ 1 source\), got 1"):
-        resolve_views_and_size(None, 1, None)
+        views_and_size("eth3d")
+    with pytest.raises(ValueError, match=r"--views must be >= 2, got 1"):
+        views_and_size(None, num_views=1)
 
 
 def test_a_run_directory_resolves_to_its_newest_checkpoint(tmp_path):
