@@ -30,6 +30,8 @@ from common.data.io import write_text_atomic
 from common.errors import DataError
 from common.runtime.environment import prefer_huge_pages
 from evidence.provenance import REPO, collect, commit_text, provenance_lines
+from evidence.results_page import README, update_readme
+from evidence.tables import markdown_table
 
 DEFAULT_OUT = Path("work/bench")
 DEFAULT_DOC = REPO / "docs" / "results" / "speed.md"
@@ -214,14 +216,6 @@ def precision_rows(record: Mapping[str, Any]) -> list[list[str]]:
     return [[work, by.get("bf16", "-"), by.get("float32", "-")] for work, by in cells.items()]
 
 
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    return [
-        "| " + " | ".join(header) + " |",
-        "|" + "|".join("---" for _ in header) + "|",
-        *("| " + " | ".join(row) + " |" for row in rows),
-    ]
-
-
 def measured_line(record: Mapping[str, Any]) -> str:
     """Which commands measured the record's figures, when and at which commit."""
     p = record["provenance"]
@@ -267,13 +261,7 @@ def speed_page(records: Mapping[str, Mapping[str, Any]], writer: Mapping[str, An
         "## Training and inference on the CPU",
         "",
     ]
-    header = ["work", "ours", "goal (issue 11)", ""]
-    main_rows = []
-    for name, rows_of in (("train", training_rows), ("predict", inference_rows)):
-        if name in records:
-            main_rows += rows_of(records[name])
-    if main_rows:
-        lines += markdown_table(header, main_rows) + [""]
+    lines += main_table(records)
     for name in ("train", "predict"):
         lines += [measured_line(records[name]), ""] if name in records else not_measured(name)
     lines += [f"## {BENCHES['bf16'].title}", ""]
@@ -294,10 +282,23 @@ def speed_page(records: Mapping[str, Mapping[str, Any]], writer: Mapping[str, An
     return "\n".join(lines)
 
 
+def main_table(records: Mapping[str, Any]) -> list[str]:
+    """The training and inference table (the page's first, the README's speed block); none without records."""
+    rows = []
+    for name, rows_of in (("train", training_rows), ("predict", inference_rows)):
+        if name in records:
+            rows += rows_of(records[name])
+    return markdown_table(["work", "ours", "goal (issue 11)", ""], rows) + [""] if rows else []
+
+
 def write_speed_page(out: Path, doc: Path, command: str) -> Path:
-    """Write the page from every record kept in ``out``; returns ``doc``."""
+    """Write the page from every record kept in ``out`` and, for the default page, the README's speed block
+    (its main table); returns ``doc``."""
     doc.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(doc, speed_page(read_records(out), collect(command), out))
+    records = read_records(out)
+    write_text_atomic(doc, speed_page(records, collect(command), out))
+    if doc.resolve() == DEFAULT_DOC.resolve() and main_table(records):
+        update_readme(README, "speed", main_table(records), "`make bench` (docs/results/speed.md)")
     return doc
 
 

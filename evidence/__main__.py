@@ -213,10 +213,10 @@ def run(args: argparse.Namespace, command: str) -> None:
             style_seed=args.style_seed,
         )
     )
-    jobs: list[Job] = []
-    for table in args.tables:
-        for row in TABLES[table]:
-            for seed in args.seeds:
+    jobs: list[Job] = []  # seed by seed (every row of a seed, then the next): a cut-short run has whole seeds
+    for seed in args.seeds:
+        for table in args.tables:
+            for row in TABLES[table]:
                 for split_seed in args.split_seeds if row.split is not None else [args.split_seeds[0]]:
                     if (row, seed, split_seed) not in jobs:
                         jobs.append((row, seed, split_seed))

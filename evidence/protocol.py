@@ -65,7 +65,8 @@ class Row:
     STM configuration must beat); split = the split's labeled units with
     its unlabeled units' styles; split_rgb = the same with ``--levels rgb``; all = every ssl sample with styles
     of the ssl dataset itself (the 100% point with L_style). ``style_images``: trainer fit's --style-images,
-    a control that gives L_style other images than shards (unstyled copies, photometric jitter)."""
+    a control that gives L_style other images than shards (unstyled copies, photometric jitter). ``fit_args``:
+    further trainer fit flags (a diagnostic row's loss weight)."""
 
     name: str
     label: str
@@ -77,6 +78,7 @@ class Row:
     split: SplitSpec | None = None
     shards: ShardKind | None = None
     style_images: Literal["unstyled", "jitter"] | None = None
+    fit_args: tuple[str, ...] = ()
 
     @property
     def has_style(self) -> bool:
@@ -134,6 +136,10 @@ _TABLE_ROWS = {
         Row("ctl_jitter_10v", "10%-V L_style on photometric jitter", "ssl", "ssl", "split", SEMI + ",style",
             split=V10, style_images="jitter"),
         Row("sup_photo_10v", "10%-V sup + photo, no consis", "ssl", "ssl", "split", "sup,photo", split=V10),
+        # A diagnostic of the loss balance: L_sup (scene units) starts ~500x L_photo; weighted 0.01 it is a few
+        # times L_photo. One value, to tell whether the balance is why the consis rows trail photo only.
+        Row("consis_10v_sup001", "10%-V consis, L_sup x 0.01", "ssl", "ssl", "split", SEMI, split=V10,
+            fit_args=("--sup-weight", "0.01")),
     ),
 }  # fmt: skip
 ROWS_BY_NAME = {row.name: row for rows in _TABLE_ROWS.values() for row in rows}
@@ -155,6 +161,7 @@ PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
         ("sda_10v", "ctl_rgb_10v"),
         ("sda_10v", "ctl_jitter_10v"),
         ("consis_10v", "sup_photo_10v"),
+        ("consis_10v_sup001", "consis_10v"),
     ),
     "sweep": (),
 }

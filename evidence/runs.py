@@ -217,7 +217,7 @@ class Evidence:
             flags += ["--shards", str(self.shards(row, seed, split_seed))]
         if row.style_images is not None:
             flags += ["--style-images", row.style_images]
-        return flags
+        return flags + list(row.fit_args)
 
     def prepare(self, row: Row, seed: int, split_seed: int) -> None:
         """Make the shared artefacts a run of ``row`` needs (datasets, split, STM/GPM, shards), skipped when

@@ -121,7 +121,7 @@ def column_title(metric: str) -> str:
     return {"mae": "MAE", "accuracy": "acc.", "completeness": "comp.", "overall": "overall"}.get(metric, metric)
 
 
-def _table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> list[str]:
+def markdown_table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> list[str]:
     return [
         "| " + " | ".join(header) + " |",
         "|" + "|".join("---" for _ in header) + "|",
@@ -150,7 +150,7 @@ def table_lines(table: str, runs: Sequence[dict]) -> list[str]:
         label = f"{sweep_percent(row)}%" if table == "sweep" else row.label
         spreads = row_spreads(runs, row.name, metrics)
         body.append([label, str(len(runs_of(runs, row.name))), *(format_spread(m, spreads[m]) for m in metrics)])
-    lines += _table(["row", "runs", *map(column_title, metrics)], body)
+    lines += markdown_table(["row", "runs", *map(column_title, metrics)], body)
     pairs = [(a, b) for a, b in PAIRS[table] if runs_of(runs, a) and runs_of(runs, b)]
     if pairs:
         lines += ["", f"Paired, {PAIRS_TEXT[table]} (same seed and split); better: seeds it wins.", ""]
@@ -170,7 +170,7 @@ def paired_table(runs: Sequence[dict], pairs: Sequence[tuple[str, str]]) -> list
             n = 0 if p.difference is None else p.difference.n
             cells.append(f"{format_spread(m, p.difference, signed=True)} ({p.better}/{n})")
         body.append([f"{row} - {other}", *cells])
-    return _table(["pair", *map(column_title, metrics)], body)
+    return markdown_table(["pair", *map(column_title, metrics)], body)
 
 
 def per_seed_table(runs: Sequence[dict], pairs: Sequence[tuple[str, str]]) -> list[str]:
@@ -187,7 +187,7 @@ def per_seed_table(runs: Sequence[dict], pairs: Sequence[tuple[str, str]]) -> li
                 for m in metrics
             ]
             body.append([f"{row} - {other}", seed, *cells])
-    return _table(["pair", "seed", *map(column_title, metrics)], body) if body else []
+    return markdown_table(["pair", "seed", *map(column_title, metrics)], body) if body else []
 
 
 def invocation_line(settings: dict) -> list[str]:
