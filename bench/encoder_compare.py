@@ -32,6 +32,7 @@ import torch
 from common.data.io import write_text_atomic
 from common.runtime.checkpoints import load_torch_safely
 from stylegen.onnx_weights import CONVERTED_IMAGENET_NAME, WHEEL_NAME, convert_onnx_vgg16
+from stylegen.spn import load_spn
 
 BIN = Path(sys.executable).parent
 ENCODERS = ("hed", "imagenet")
@@ -87,7 +88,7 @@ def chain(name: str, weights: Path, shared: Path, args: argparse.Namespace) -> d
 def figures(folder: Path) -> dict[str, object]:
     """What report.md shows of one encoder's chain, read from its AE.pt, SPN.pt and the shards' manifest."""
     ae = load_torch_safely(folder / "ae.pt", what="STM auto-encoder file")
-    spn = json.loads(load_torch_safely(folder / "spn.pt", what="SPN file")["metrics"])
+    spn = load_spn(folder / "spn.pt", "cpu").metrics
     manifest = json.loads((folder / "shards" / "manifest.json").read_text())["figures"]
     geometry, gap, style = manifest["geometry"], manifest["gap"], manifest["style"]
     return {
@@ -106,6 +107,12 @@ def figures(folder: Path) -> dict[str, object]:
         "texture_gram": {mode: style[mode]["texture_gram"] for mode in ("rgb", "stm", "stm+gpm")},
         "verdicts": manifest.get("verdicts", []),
     }
+
+
+def _who(info: dict) -> str:
+    """An encoder record, short: its family, weights file (when recorded), normalisation and sha256 prefix."""
+    parts = [info["family"], info.get("path"), info.get("normalisation"), f"sha256 {info['sha256'][:12]}"]
+    return " ".join(str(p) for p in parts if p)
 
 
 def _f(x: object, digits: int = 2) -> str:
@@ -141,8 +148,9 @@ def report(args: argparse.Namespace, check: dict[str, float], seconds: dict[str,
         order = ("original", "rgb", "stm", "stm+gpm")
         lines.append(f"- {name}: SIFT inliers {' / '.join(str(sift[m]) for m in order)}; COLMAP points "  # type: ignore[index]
                      f"{' / '.join(str(colmap[m]) for m in order)}; MMD {_f(g['mmd']['labeled'], 3)} labeled, "  # type: ignore[index]
-                     f"{_f(g['mmd']['stm+gpm'], 3)} STM+GPM, measured with {g['gap_encoder']}; "  # type: ignore[index]
-                     f"AE encoder {g['encoder']}")  # fmt: skip
+                     f"{_f(g['mmd']['stm+gpm'], 3)} STM+GPM, embedded by {_who(g['gap_encoder'])}; "  # type: ignore[arg-type]
+                     f"the AE's encoder {_who(g['encoder'])}; fit-ae {g['ae_seconds']} s, fit-spn "
+                     f"{g['spn']['seconds']} s")  # type: ignore[index]  # fmt: skip
     lines += ["", "render's verdicts:", ""]
     for name, g in got.items():
         lines += [f"- {name}: {v}" for v in g["verdicts"]]  # type: ignore[union-attr]
