@@ -10,6 +10,7 @@ file is checked against published VGG16 values and its relu1_1 against an edge.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import struct
 import zipfile
@@ -32,10 +33,11 @@ from stylegen.onnx_weights import (
     read_onnx_bytes,
     read_varint,
     read_vgg16_convs,
+    rescale_blocks,
     vgg16_conv_indices,
     vgg16_conv_shapes,
 )
-from stylegen.vgg import NORMALISATION_KEY, encoder_from_file
+from stylegen.vgg import NORMALISATION_KEY, VGG_LEVELS, encoder_from_file, random_encoder
 
 # ----------------------------------------------------------------------- an independent wire-format writer
 
@@ -271,6 +273,23 @@ def test_the_graph_checks_refuse_anything_but_the_vgg16_chain(tmp_path: Path) ->
     half = vgg16_model(tiny).replace(tensor("w0", tiny[0][0]), tensor("w0", tiny[0][0], data_type=10))
     assert "data type 10" in _refusal(half, tmp_path)
     assert "not an ONNX model" in _refusal(b"\x0b\x0c not protobuf", tmp_path)
+
+
+def test_rescaled_blocks_scale_every_tap_exactly_by_their_factor() -> None:
+    encoder = random_encoder(seed=3, family="vgg16")
+    factors = {1: 0.5, 2: 0.1, 3: 3.0, 4: 0.02, 5: 7.0}
+    scaled = copy.deepcopy(encoder)  # (a copy is faster than a freshly initialised Encoder)
+    scaled.load_state_dict(
+        {k: v for k, v in rescale_blocks(encoder.state_dict(), factors).items() if k != "activation_scale"}
+    )
+    image = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        before, after = encoder.taps(image, VGG_LEVELS), scaled.taps(image, VGG_LEVELS)
+    for k in VGG_LEVELS:
+        torch.testing.assert_close(after[k], factors[k] * before[k], rtol=1e-4, atol=1e-5 * factors[k])
+    assert rescale_blocks({}, factors)["activation_scale"] == {"1": 0.5, "2": 0.1, "3": 3.0, "4": 0.02, "5": 7.0}
+    with pytest.raises(ValueError, match="positive factor"):
+        rescale_blocks({}, {**factors, 3: 0.0})
 
 
 # ------------------------------------------------------------------------------ the real wheel, if here
