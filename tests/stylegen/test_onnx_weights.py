@@ -21,6 +21,7 @@ import pytest
 import torch
 
 from common.errors import DataError
+from common.runtime import environment
 from stylegen.onnx_weights import (
     ONNX_MEMBER,
     WHEEL_NAME,
@@ -294,7 +295,7 @@ def test_rescaled_blocks_scale_every_tap_exactly_by_their_factor() -> None:
 
 # ------------------------------------------------------------------------------ the real wheel, if here
 
-REAL_WHEEL = Path("work/weights") / WHEEL_NAME
+REAL_WHEEL = environment.weights_dir() / WHEEL_NAME  # where `make weights-imagenet` puts it
 # The first bias of conv1_1 .. conv5_3 and the first weight of conv1_2 .. conv5_3 of the published VGG16
 # (Simonyan & Zisserman's ILSVRC-2014 model as MatConvNet's imagenet-vgg-verydeep-16 holds it; Keras ships
 # the same values); conv1_1's first ten weights and biases as Keras' vgg16 h5 holds them (OIHW, BGR).
