@@ -27,13 +27,13 @@ from common.data.io import write_text_atomic
 from common.errors import DataError
 from common.options import parse_size
 from common.profiles import profile_names
-from evidence.ledger import Ledger, StepFailed
 from evidence.plots import draw_all
 from evidence.protocol import TABLES, Row, scale_for
 from evidence.provenance import collect
 from evidence.results_page import default_doc, write_evidence_page
 from evidence.runs import Evidence, Settings, size_text
 from evidence.tables import results_markdown
+from pipeline.ledger import Ledger, StepFailed
 
 
 def int_list(text: str) -> list[int]:

@@ -1,5 +1,6 @@
 """The artefacts a table needs and one run's chain, each step a `stylegen` / `trainer` / `common.sources.synth`
-subprocess recorded in a :class:`evidence.ledger.Ledger` (skipped when complete).
+subprocess recorded in a :class:`pipeline.ledger.Ledger` (skipped when complete), its command line the one
+:class:`pipeline.chain.Commands` declares for that stage (`make all`'s too).
 
 Layout under OUT (``work/evidence``)::
 
@@ -28,23 +29,14 @@ import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
 
 from common.data.io import read_ply, write_text_atomic
 from common.errors import DataError
-from evidence.ledger import Ledger
 from evidence.protocol import SYNTH_DATASETS, SYNTH_TEST_DATASETS, TEST_ALL_SCENES, DatasetRole, Row, Scale, SplitSpec
+from pipeline.chain import Commands
+from pipeline.ledger import Ledger, Step
 
 CLOUD_METRICS = ("accuracy", "completeness", "overall")
-STYLEGEN = "stylegen.cli"
-
-
-class Step(NamedTuple):
-    """One subprocess step: its ledger name, command line and the product whose existence marks it done."""
-
-    name: str
-    argv: list[str]
-    product: Path
 
 
 @dataclass(frozen=True)
@@ -91,9 +83,7 @@ class Evidence:
         self.ledger = Ledger(self.out / "prepared.json", "prepare")
         self.env = threads_env(settings.threads)
         self.prepare_env = threads_env(settings.prepare_threads)
-
-    def _cli(self, module: str, *args: str) -> list[str]:
-        return [self.settings.python, "-m", module, *args]
+        self.commands = Commands(settings.profile, (settings.python,))
 
     def _size_args(self) -> list[str]:
         size = self.settings.scale.size
@@ -103,7 +93,7 @@ class Evidence:
 
     def _prepare(self, step: Step) -> None:
         """One shared step, recorded in prepared.json."""
-        self.ledger.run(step.name, step.argv, step.product, env=self.prepare_env)
+        self.ledger.run(step, env=self.prepare_env)
 
     def dataset(self, role: DatasetRole) -> Path:
         """The dataset root of ``role``: the user's, or the synthetic one (generated once)."""
@@ -122,8 +112,8 @@ class Evidence:
     def _synth(self, name: str, domain: str, seed: int) -> Path:
         """``data/NAME``: ``python -m common.sources.synth --profile demo --domain DOMAIN --seed SEED``, made once."""
         root = self.out / "data" / name
-        argv = self._cli("common.sources.synth", "--profile", "demo", "--domain", domain, "--seed", str(seed))
-        self._prepare(Step(f"synth-{name}", [*argv, "--out", str(root), "--quiet"], root / "synth.json"))
+        step = self.commands.synth(root, ["--profile", "demo", "--domain", domain, "--seed", seed])
+        self._prepare(step._replace(name=f"synth-{name}"))
         return root
 
     def style_seed(self, seed: int) -> int:
@@ -141,17 +131,14 @@ class Evidence:
         (no seed: COLMAP's points are the data's, made once per dataset) and fit-spn on ``role``'s dataset.
         Folder ``stm/ROLE[+STYLE_ROLE]/styleS``."""
         name = role if style_role is None else f"{role}+{style_role}"
-        data, profile = str(self.dataset(role)), self.settings.profile
+        c, data = self.commands, self.dataset(role)
         folder, sparse = self.out / "stm" / name / f"style{style_seed}", self.out / "stm" / role / "sparse"
         ae, spn = folder / "ae.pt", folder / "spn.pt"
-        roots = ["--data", data] + ([] if style_role is None else ["--data", str(self.dataset(style_role))])
-        seeded = ["--profile", profile, "--seed", str(style_seed), "--no-progress"]
-        fit_spn = ["fit-spn", "--data", data, "--ae", str(ae), "--sparse", str(sparse), "--out", str(spn)]
-        fit_ae = self._cli(STYLEGEN, "fit-ae", *roots, "--out", str(ae), *seeded)
+        roots = [data] + ([] if style_role is None else [self.dataset(style_role)])
         steps = [
-            Step(f"fit-ae-{name}-style{style_seed}", fit_ae, ae),
-            Step(f"sparse-{role}", self._cli(STYLEGEN, "sparse", "--data", data, "--out", str(sparse)), sparse),
-            Step(f"fit-spn-{name}-style{style_seed}", self._cli(STYLEGEN, *fit_spn, *seeded), spn),
+            c.fit_ae(roots, ae, style_seed)._replace(name=f"fit-ae-{name}-style{style_seed}"),
+            c.sparse(data, sparse)._replace(name=f"sparse-{role}"),
+            c.fit_spn([data], ae, sparse, spn, style_seed)._replace(name=f"fit-spn-{name}-style{style_seed}"),
         ]
         return steps, ae, spn
 
@@ -159,14 +146,8 @@ class Evidence:
         """The ssl dataset's split file for ``spec`` drawn with ``split_seed``."""
         name = f"{spec.name}_seed{split_seed}"
         path = self.out / "splits" / f"{name}.json"
-        args = ["split", "--data", str(self.dataset("ssl")), "--out", str(path), "--ratio", str(spec.ratio)]
-        self._prepare(
-            Step(
-                f"split-{name}",
-                self._cli("trainer.cli", *args, "--mode", spec.mode, "--seed", str(split_seed)),
-                path,
-            )
-        )
+        step = self.commands.split(self.dataset("ssl"), path, spec.ratio, spec.mode, split_seed)
+        self._prepare(step._replace(name=f"split-{name}"))
         return path
 
     def shard_steps(self, row: Row, split_seed: int, style_seed: int) -> tuple[list[Step], Path]:
@@ -188,10 +169,8 @@ class Evidence:
             which = ["--split", str(self.split(row.split, split_seed))]
             which += ["--levels", "rgb"] if row.shards == "split_rgb" else []
         out = self.out / "shards" / name / f"style{style_seed}"
-        argv = self._cli(STYLEGEN, "render", "--data", str(data), *which, "--ae", str(ae), "--spn", str(spn))
-        argv += ["--out", str(out), "--profile", self.settings.profile, *self._size_args()]
-        argv += ["--seed", str(style_seed), "--no-progress"]
-        return [*steps, Step(f"render-{name}-style{style_seed}", argv, out / "manifest.json")], out
+        render = self.commands.render(data, which, (ae, spn), out, style_seed, self._size_args())
+        return [*steps, render._replace(name=f"render-{name}-style{style_seed}")], out
 
     def shards(self, row: Row, seed: int, split_seed: int) -> Path:
         """The style shards a run of ``row`` with training seed ``seed`` trains with, made when missing."""
@@ -226,47 +205,44 @@ class Evidence:
         self.test_set(row.test)
         self.fit_flags(row, seed, split_seed)
 
+    def run_steps(self, row: Row, seed: int, split_seed: int) -> list[Step]:
+        """The fit, predict, fuse and evaluate steps of one row for one seed, in its folder (:meth:`run_dir`)."""
+        c, settings, scale = self.commands, self.settings, self.settings.scale
+        folder, data = self.run_dir(row, seed, split_seed), self.dataset(row.data)
+        test, test_list = self.test_set(row.test)
+        run, pred = folder / "run", folder / "pred"
+        caps = [] if scale.steps is None else ["--max-steps", scale.steps]
+        caps += ["--accumulate", scale.accumulate] if scale.accumulate > 1 else []
+        fit_options = [*self.fit_flags(row, seed, split_seed), *self._size_args()]
+        dtu_gt = [] if settings.dtu_gt is None else ["--dtu-gt", settings.dtu_gt]
+        return [
+            # --layout auto: the UDA source and target may differ in layout (GTA generic, DTU dtu_train).
+            c.fit(data, run, seed, fit_options, ["--no-tensorboard", *caps], layout="auto"),
+            c.predict(test, run, pred, ["--list", test_list, *self._size_args()]),
+            c.fuse(test, pred),
+            c.evaluate(pred, test, folder / "metrics.json", dtu_gt),
+        ]
+
     def run(self, row: Row, seed: int, split_seed: int) -> dict:
-        """Train, predict, fuse and evaluate one row for one seed (each step skipped when complete); returns
-        the run's result (also written to its result.json)."""
+        """Train, predict, fuse and evaluate one row for one seed (:meth:`run_steps`, each skipped when complete);
+        returns the run's result (also written to its result.json)."""
         folder = self.run_dir(row, seed, split_seed)
         folder.mkdir(parents=True, exist_ok=True)
         ledger = Ledger(folder / "stages.json", f"{row.name} {folder.name}")
         settings, scale = self.settings, self.settings.scale
-        data = str(self.dataset(row.data))
-        test_root, test_list = self.test_set(row.test)
-        test = str(test_root)
-        flags = self.fit_flags(row, seed, split_seed)
-        run, pred, metrics = folder / "run", folder / "pred", folder / "metrics.json"
-        fit = self._cli("trainer.cli", "fit", "--data", data, "--out", str(run), "--profile", settings.profile)
-        # --layout auto: the UDA source and target may differ in layout (GTA generic, DTU dtu_train).
-        fit += ["--layout", "auto", "--seed", str(seed), *flags, *self._size_args(), "--resume", "--no-tensorboard"]
-        if scale.steps is not None:
-            fit += ["--max-steps", str(scale.steps)]
-        if scale.accumulate > 1:
-            fit += ["--accumulate", str(scale.accumulate)]
-        predict = self._cli("trainer.cli", "predict", "--data", test, "--checkpoint", str(run), "--out", str(pred))
-        predict += ["--profile", settings.profile, "--list", test_list, *self._size_args()]
-        fuse = self._cli("trainer.cli", "fuse", "--data", test, "--depths", str(pred), "--out", str(pred))
-        fuse += ["--profile", settings.profile]
-        evaluate = self._cli("trainer.cli", "evaluate", "--pred", str(pred), "--data", test, "--out", str(metrics))
-        if settings.dtu_gt is not None:
-            evaluate += ["--dtu-gt", str(settings.dtu_gt)]
-        walls = {
-            "fit": ledger.run("fit", fit, run / "last.ckpt", env=self.env),
-            "predict": ledger.run("predict", predict, pred, env=self.env),
-            "fuse": ledger.run("fuse", fuse, pred, env=self.env),
-        }
-        empty = set_aside_empty_clouds(pred)
-        walls["evaluate"] = ledger.run("evaluate", evaluate, metrics, env=self.env)
-        report = read_report(metrics)
+        fit, predict, fuse, evaluate = self.run_steps(row, seed, split_seed)
+        walls = {step.name: ledger.run(step, env=self.env) for step in (fit, predict, fuse)}
+        empty = set_aside_empty_clouds(fuse.product)
+        walls["evaluate"] = ledger.run(evaluate, env=self.env)
+        test, test_list = self.test_set(row.test)
+        report = read_report(evaluate.product)
         result = {
             "row": row.name,
             "label": row.label,
             "seed": seed,
             "split_seed": split_seed if row.split is not None else None,
-            "flags": flags,
-            "test": {"data": test, "list": test_list, "scenes": count_scenes(report)},
+            "flags": self.fit_flags(row, seed, split_seed),
+            "test": {"data": str(test), "list": test_list, "scenes": count_scenes(report)},
             "profile": settings.profile,
             "size": None if scale.size is None else size_text(scale.size),
             "steps": scale.steps,

@@ -52,7 +52,7 @@ from pathlib import Path
 from mutations import MUTATIONS, Mutation
 
 REPO = Path(__file__).resolve().parent.parent
-PACKAGES = ("common", "stylegen", "trainer", "evidence", "bench")
+PACKAGES = ("common", "stylegen", "trainer", "pipeline", "evidence", "bench")
 PYTEST_ARGS = ("-q", "-p", "no:cacheprovider")
 DEFAULT_TIMEOUT_S = 300.0
 

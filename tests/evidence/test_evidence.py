@@ -20,11 +20,11 @@ import pytest
 from common.data.io import write_ply
 from common.errors import DataError
 from evidence.__main__ import default_threads, main, run_jobs
-from evidence.ledger import Ledger, StepFailed
 from evidence.protocol import ROWS_BY_NAME, Scale
 from evidence.provenance import collect, commit_text, provenance_lines
 from evidence.runs import Evidence, Settings, read_metrics, read_report, set_aside_empty_clouds
 from evidence.tables import paired, results_markdown, spread, table_lines
+from pipeline.ledger import StepFailed
 
 
 def result(row: str, seed: int, mae: float | None, within: float, overall: float | None, split_seed=None) -> dict:
@@ -163,39 +163,63 @@ def test_style_artefacts_follow_the_training_seed_unless_one_is_fixed(row_name: 
     assert main(["run", "--style-seed", "-1", "--out", str(tmp_path / "x")]) == 1
 
 
-def counting_step(counter: Path) -> list[str]:
-    """A real command that appends one line to ``counter`` each time it runs."""
-    return [sys.executable, "-c", f"open({str(counter)!r}, 'a').write('ran\\n')"]
-
-
-def test_ledger_skips_finished_steps_and_refuses_other_settings(tmp_path: Path):
-    counter = tmp_path / "out.txt"
-    ledger = Ledger(tmp_path / "stages.json", "test")
-    ran = ledger.run("step", counter_argv := counting_step(counter), counter, echo=False)
-    skipped = ledger.run("step", counter_argv, counter, echo=False)
-    from_disk = Ledger(tmp_path / "stages.json", "test").run("step", counter_argv, counter, echo=False)
-    assert counter.read_text() == "ran\n"
-    # the figure a run reports is the recorded one, so a resumed invocation reports the same (no double rounding)
-    assert ran == skipped == from_disk == json.loads((tmp_path / "stages.json").read_text())["step"]["wall_s"]
-    with pytest.raises(DataError, match="another command line") as refused:
-        Ledger(tmp_path / "stages.json", "test").run("step", [*counter_argv, "x"], counter, echo=False)
-    assert str(tmp_path / "stages.json") in str(refused.value)
-    counter.unlink()  # the product is gone: the step runs again
-    ledger.run("step", counter_argv, counter, echo=False)
-    assert counter.read_text() == "ran\n"
-
-
-def test_ledger_records_nothing_for_a_failed_or_productless_step(tmp_path: Path):
-    ledger = Ledger(tmp_path / "stages.json", "test")
-    failing = [sys.executable, "-c", "import sys; print('bad input: x.pfm'); sys.exit(3)"]
-    with pytest.raises(StepFailed, match=r"exit 3(.|\n)*bad input: x.pfm"):
-        ledger.run("fail", failing, tmp_path / "never", echo=False)
-    with pytest.raises(StepFailed, match="did not write"):
-        ledger.run("quiet", [sys.executable, "-c", "pass"], tmp_path / "never", echo=False)
-    assert not (tmp_path / "stages.json").exists()
-    (tmp_path / "broken.json").write_text("{")
-    with pytest.raises(DataError, match="unreadable step ledger"):
-        Ledger(tmp_path / "broken.json", "test")
+def test_recorded_command_lines_are_those_earlier_evidence_folders_hold(tmp_path: Path):
+    """Every step's command line, written out here as the ledgers of existing work/evidence* folders record them
+    (a changed one would be refused there): the shared steps of a UDA and an SSL style row, and a run's fit,
+    predict, fuse and evaluate at the demo scale and at paper scale (no size, --accumulate 8)."""
+    e, m, s, t = tmp_path / "e", "/m", "/s", "/t"
+    sg, tr = ["py", "-m", "stylegen.cli"], ["py", "-m", "trainer.cli"]
+    data = {"source": Path(s), "target": Path(t), "ssl": Path(m)}
+    evidence = Evidence(Settings(e, "demo", Scale((96, 64), 150), data, python="py", dtu_gt=Path("/g")))
+    made = []
+    evidence._prepare = made.append  # record the shared steps instead of running them
+    run = f"{e}/runs/sda_10v/seed1_split0"
+    split, shards = f"{e}/splits/views10_seed0.json", f"{e}/shards/views10_seed0/style1"
+    ae, spn, sparse = f"{e}/stm/ssl/style1/ae.pt", f"{e}/stm/ssl/style1/spn.pt", f"{e}/stm/ssl/sparse"
+    assert [step.argv for step in evidence.run_steps(ROWS_BY_NAME["sda_10v"], 1, 0)] == [
+        [*tr, "fit", "--data", m, "--out", f"{run}/run", "--profile", "demo", "--layout", "auto", "--seed", "1",
+         "--labels", "split", "--terms", "sup,photo,consis,style", "--split", split, "--shards", shards, "--size",
+         "96x64", "--resume", "--no-tensorboard", "--max-steps", "150"],
+        [*tr, "predict", "--data", m, "--checkpoint", f"{run}/run", "--out", f"{run}/pred", "--profile", "demo",
+         "--list", "test", "--size", "96x64"],
+        [*tr, "fuse", "--data", m, "--depths", f"{run}/pred", "--out", f"{run}/pred", "--profile", "demo"],
+        [*tr, "evaluate", "--pred", f"{run}/pred", "--data", m, "--out", f"{run}/metrics.json", "--dtu-gt", "/g"],
+    ]  # fmt: skip
+    assert {step.name: (step.argv, str(step.product)) for step in made} == {  # the split is asked for twice
+        "split-views10_seed0": ([*tr, "split", "--data", m, "--out", split, "--ratio", "0.1", "--mode", "views",
+                                 "--seed", "0"], split),
+        "fit-ae-ssl-style1": ([*sg, "fit-ae", "--data", m, "--out", ae, "--profile", "demo", "--seed", "1",
+                               "--no-progress"], ae),
+        "sparse-ssl": ([*sg, "sparse", "--data", m, "--out", sparse], sparse),
+        "fit-spn-ssl-style1": ([*sg, "fit-spn", "--data", m, "--ae", ae, "--sparse", sparse, "--out", spn, "--profile",
+                                "demo", "--seed", "1", "--no-progress"], spn),
+        "render-views10_seed0-style1": ([*sg, "render", "--data", m, "--split", split, "--ae", ae, "--spn", spn,
+                                         "--out", shards, "--profile", "demo", "--size", "96x64", "--seed", "1",
+                                         "--no-progress"], f"{shards}/manifest.json"),
+    }  # fmt: skip
+    (fit_ae, _, _, render), _ = evidence.shard_steps(ROWS_BY_NAME["sda_uda_rgb"], 0, 2)
+    uda = f"{e}/stm/source+target/style2"
+    assert fit_ae.argv == [*sg, "fit-ae", "--data", s, "--data", t, "--out", f"{uda}/ae.pt", "--profile", "demo",
+                           "--seed", "2", "--no-progress"]  # fmt: skip
+    assert render.argv == [*sg, "render", "--data", s, "--labels", "all", "--style-data", t, "--levels", "rgb", "--ae",
+                           f"{uda}/ae.pt", "--spn", f"{uda}/spn.pt", "--out", f"{e}/shards/uda_rgb/style2", "--profile",
+                           "demo", "--size", "96x64", "--seed", "2", "--no-progress"]  # fmt: skip
+    generated = Evidence(Settings(e, "demo", Scale((96, 64), 150), {}, python="py"))
+    generated._prepare = made.append
+    generated.dataset("target")
+    assert made[-1] == (
+        "synth-target",
+        ["py", "-m", "common.sources.synth", "--profile", "demo", "--domain", "dusk", "--seed", "102", "--out",
+         f"{e}/data/target", "--quiet"],
+        e / "data" / "target" / "synth.json",
+        None,
+    )  # fmt: skip
+    paper = Evidence(Settings(e, "dtu", Scale(None, None, 8), data, python="py"))
+    fit, predict, _, _ = paper.run_steps(ROWS_BY_NAME["source_only"], 0, 0)
+    assert fit.argv == [*tr, "fit", "--data", s, "--out", f"{e}/runs/source_only/seed0/run", "--profile", "dtu",
+                        "--layout", "auto", "--seed", "0", "--labels", "all", "--terms", "sup", "--resume",
+                        "--no-tensorboard", "--accumulate", "8"]  # fmt: skip
+    assert predict.argv[-2:] == ["--list", "test"]
 
 
 def test_empty_clouds_are_set_aside_and_leave_the_cloud_metrics_out(tmp_path: Path):
