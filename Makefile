@@ -1,8 +1,10 @@
 # SDA-MVS. Quick start: `make all` (venv + demo dataset + every stage) and `make test`.
 # `make all DATA=<root> [PROFILE=demo|dtu|blendedmvs|gta]` runs the pipeline on your data; `make all
 # DATA=<photos root> LABELED=synthetic` on unlabeled photos (`trainer prepare`) with a synthetic labeled source.
-# Every stage skips what is already complete (its output exists), so a second `make all` takes seconds; a
-# failing stage stops the chain with its own message. Intermediate outputs go to $(WORK).
+# The chains are declared once, in pipeline/chain.py; these targets call `python -m pipeline`. Every stage skips
+# what is already complete (recorded in $(WORK)/steps.json with the same command line, its output there), so a
+# second `make all` takes seconds; a failing stage stops the chain with its own message. Outputs go to $(WORK),
+# each stage's log to $(WORK)/logs/.
 
 SHELL       := /bin/bash
 .SHELLFLAGS := -o pipefail -c
@@ -25,61 +27,24 @@ VARIANTS  ?= 1
 EVAL_ARGS ?=
 # SKIP_BAD=1: every stage drops bad scenes/views with a warning instead of refusing the data.
 SKIP_BAD  ?=
-# LABELED=synthetic: DATA is unlabeled (your photos); the labeled source is generated (see "Zero labels" below)
-# with SYNTH_ARGS. AE_ARGS, SPN_ARGS, FIT_ARGS go to fit-ae, fit-spn (e.g. --crop 64 for photos smaller than the
-# profile's crop) and trainer fit (e.g. --max-steps 100) in both chains; FUSE_ARGS to trainer fuse (LABELED=synthetic).
+# LABELED=synthetic: DATA is unlabeled (your photos); the labeled source is generated (pipeline.chain.zero_label)
+# with SYNTH_ARGS. AE_ARGS, SPN_ARGS, FIT_ARGS, FUSE_ARGS go to fit-ae, fit-spn (e.g. --crop 64 for photos smaller
+# than the profile's crop), trainer fit (e.g. --max-steps 100; the ablation rows' too) and trainer fuse in every chain.
 LABELED    ?=
 SYNTH_ARGS ?= --profile demo
 AE_ARGS    ?=
 SPN_ARGS   ?=
 FIT_ARGS   ?=
 FUSE_ARGS  ?=
-ifneq ($(filter-out synthetic,$(LABELED)),)
-$(error LABELED must be synthetic (or unset: DATA has its own labels), not '$(LABELED)')
-endif
 export SDA_MVS_SKIP_BAD := $(SKIP_BAD)
 
 # Every stage reads its settings from common/profiles/$(PROFILE).toml (one table per command: the render size,
-# the STM levels, predict's size and views, fuse's preset...); the rules below pass only --profile and paths.
-PROFILES := $(basename $(notdir $(wildcard common/profiles/*.toml)))
-ifeq ($(filter $(PROFILE),$(PROFILES)),)
-$(error PROFILE must be one of $(PROFILES), not '$(PROFILE)')
-endif
-
-SPLIT   := $(WORK)/split.json
-AE      := $(WORK)/ae.pt
-SPARSE  := $(WORK)/sparse
-SPN     := $(WORK)/spn.pt
-SHARDS  := $(WORK)/shards
-RUN     := $(WORK)/run
-PRED    := $(WORK)/pred
+# the STM levels, predict's size and views, fuse's preset...); the chains pass only --profile and paths.
 METRICS := $(WORK)/metrics.json
-SYN       := $(WORK)/synthetic
-SIZE_FILE := $(WORK)/size.txt
-# With LABELED=synthetic `all` ends at the drawn clouds, or at the metrics where the photos have GT depth.
-ZERO_LABEL_DONE := $(if $(wildcard $(DATA)/*/depths),$(METRICS),$(PRED)/.done)
 
 STYLEGEN := $(BIN)/stylegen
-TRAINER  := $(BIN)/trainer
 
-ABLATION := $(WORK)/ablation
-
-.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights check-data test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders alpha-sweep
-
-ifeq ($(LABELED),synthetic)
-all: $(ZERO_LABEL_DONE)
-	@if [ -f $(WORK)/metrics.md ]; then cat $(WORK)/metrics.md; else echo "(no GT depth in $(DATA): not evaluated)"; fi
-	@echo "== done: $(WORK) (clouds $(PRED)/*.ply, drawn as $(PRED)/*.png)"
-else
-# On the demo data (DATA and PROFILE unset) `all` also writes the demo page, docs/results/demo.md, from the metrics.
-DEMO_DOC := $(if $(and $(filter $(DEMO),$(DATA)),$(filter demo,$(PROFILE))),docs/results/demo.md)
-all: $(METRICS) $(DEMO_DOC)
-	@cat $(WORK)/metrics.md
-	@echo "== done: $(WORK) (metrics $(METRICS); clouds $(PRED)/*.ply)"
-
-docs/results/demo.md: $(METRICS)
-	$(PY) -m evidence.demo_page --metrics $< --table $(WORK)/metrics.md --doc $@ --command 'make all$(if $(MAKEOVERRIDES), $(MAKEOVERRIDES))'
-endif
+.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders alpha-sweep
 
 venv: $(STAMP)
 
@@ -150,125 +115,41 @@ decoders: $(VGG16_HED) $(PHOTOS_WHEEL)
 $(DEMO)/synth.json: | $(STAMP)
 	$(PY) -m common.sources.synth --profile demo --out $(DEMO)
 
-# The demo dataset is generated on demand; a user's DATA must exist.
-check-data:
-	@test -d $(DATA) || { echo "DATA=$(DATA) is not a folder" >&2; exit 1; }
-
-DATA_READY := $(if $(filter $(DEMO),$(DATA)),$(DEMO)/synth.json,check-data)
-
 # ------------------------------------------------------------------------------------------- pipeline
 
-ifeq ($(LABELED),synthetic)
-# Zero labels: DATA holds photos without depth (`trainer prepare`; GT depth, where it exists, is only
-# evaluated). The labeled source is synthetic, generated at the photos' size rounded to multiples of 32
-# (common.sources.fitting_size: $(SIZE_FILE)), the size every stage then runs at. fit-ae and fit-spn train on both
-# roots, with the sparse points of both; render styles the synthetic samples after the photos; fit trains
-# L_sup on the synthetic scenes and L_photo + L_consis (+ L_style) on the photos; predict, fuse and
-# render-cloud (PNG of each fused cloud) run on the photos, evaluate only where they have GT depth.
-SIZE_OF := --size $$(cat $(SIZE_FILE))
-override TEST_DATA := $(DATA)
-PHOTO_SCENES = $(notdir $(patsubst %/pair.txt,%,$(wildcard $(DATA)/*/pair.txt)))
+# `python -m pipeline TARGET` with every variable above (the options of pipeline/__main__.py); *_ARGS go through
+# as one quoted word each. The demo dataset is generated on demand; python -m pipeline refuses a DATA that is no
+# folder. Targets: all (the chain; with LABELED=synthetic the zero-label chain, pipeline.chain.zero_label),
+# ablation (all, then the paper's ablation rows ABLATION_ROWS, some of photo0, consis10 and sup100, under
+# $(WORK)/ablation/NAME/, same profile, seed, split and FIT_ARGS as the main run) and alpha-sweep (the chain's render again at each style
+# strength in ALPHAS, then the geometry kept against the MMD ratio per mode: docs/alpha-sweep.png,
+# docs/results/alpha-sweep.md).
+quote      = '$(subst ','\'',$(1))'
+CHAIN_ARGS  = --data $(DATA) --work $(WORK) --profile $(PROFILE) --test-data $(TEST_DATA) --ratio $(RATIO) \
+	--mode $(MODE) --seed $(SEED) --variants $(VARIANTS) $(if $(LABELED),--labeled $(LABELED)) \
+	--synth-args=$(call quote,$(SYNTH_ARGS)) --ae-args=$(call quote,$(AE_ARGS)) --spn-args=$(call quote,$(SPN_ARGS)) \
+	--fit-args=$(call quote,$(FIT_ARGS)) --fuse-args=$(call quote,$(FUSE_ARGS)) --eval-args=$(call quote,$(EVAL_ARGS))
+CHAIN_READY = $(STAMP) weights $(if $(filter $(DEMO),$(DATA)),$(DEMO)/synth.json)
+ABLATION_ROWS ?= photo0 consis10 sup100
+ALPHAS        ?= 0.2 0.4 0.6 0.8
+# On the demo data (DATA, PROFILE and LABELED unset) `all` also writes the demo page, docs/results/demo.md, from
+# the metrics whenever they are newer than it.
+DEMO_DOC := $(if $(and $(filter $(DEMO),$(DATA)),$(filter demo,$(PROFILE))),$(if $(LABELED),,docs/results/demo.md))
 
-$(SIZE_FILE): | $(STAMP) check-data
-	mkdir -p $(WORK)
-	$(PY) -m common.sources.fitting_size $(DATA) > $@.tmp
-	mv $@.tmp $@
-
-$(SYN)/synth.json: $(SIZE_FILE)
-	$(PY) -m common.sources.synth $(SYNTH_ARGS) $(SIZE_OF) --seed $(SEED) --out $(SYN) --quiet
-
-$(AE): | $(SYN)/synth.json $(VGG16_HED)
-	$(STYLEGEN) fit-ae --data $(SYN) --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED) $(AE_ARGS)
-
-$(SPARSE)/.done: | $(SYN)/synth.json
-	$(STYLEGEN) sparse --data $(DATA) --out $(SPARSE)
-	$(STYLEGEN) sparse --data $(SYN) --out $(SPARSE)
-	touch $@
-
-$(SPN): $(AE) $(SPARSE)/.done
-	$(STYLEGEN) fit-spn --data $(SYN) --data $(DATA) --ae $(AE) --sparse $(SPARSE) --out $@ \
-		--profile $(PROFILE) --seed $(SEED) $(SIZE_OF) $(SPN_ARGS)
-
-$(SHARDS)/manifest.json: $(AE) $(SPN)
-	$(STYLEGEN) render --data $(SYN) --labels all --style-data $(DATA) --ae $(AE) \
-		--spn $(SPN) --out $(SHARDS) --profile $(PROFILE) --variants $(VARIANTS) --seed $(SEED) $(SIZE_OF) --preview 2
-
-$(RUN)/.done: $(SHARDS)/manifest.json
-	$(TRAINER) fit --data $(SYN) --labels all --unlabeled-data $(DATA) \
-		--shards $(SHARDS) --out $(RUN) --profile $(PROFILE) --seed $(SEED) $(SIZE_OF) $(FIT_ARGS) --resume
-	touch $@
-
-$(PRED)/.done: $(RUN)/.done
-	$(TRAINER) predict --data $(DATA) --checkpoint $(RUN) --out $(PRED) --profile $(PROFILE) $(SIZE_OF)
-	$(TRAINER) fuse --data $(DATA) --depths $(PRED) --out $(PRED) --profile $(PROFILE) $(FUSE_ARGS)
-	for scene in $(PHOTO_SCENES); do \
-		$(TRAINER) render-cloud --ply $(PRED)/$$scene.ply --data $(DATA) --scene $$scene --out $(PRED)/$$scene.png \
-			|| exit 1; done
-	touch $@
-
-else
-$(SPLIT): | $(STAMP) $(DATA_READY)
-	$(TRAINER) split --data $(DATA) --out $@ --ratio $(RATIO) --mode $(MODE) --seed $(SEED)
-
-$(AE): | $(STAMP) $(DATA_READY) $(VGG16_HED)
-	$(STYLEGEN) fit-ae --data $(DATA) --out $@ --profile $(PROFILE) --seed $(SEED) $(AE_ARGS)
-
-$(SPARSE)/.done: | $(STAMP) $(DATA_READY)
-	$(STYLEGEN) sparse --data $(DATA) --out $(SPARSE)
-	touch $@
-
-$(SPN): $(AE) $(SPARSE)/.done
-	$(STYLEGEN) fit-spn --data $(DATA) --ae $(AE) --sparse $(SPARSE) --out $@ --profile $(PROFILE) --seed $(SEED) \
-		$(SPN_ARGS)
-
-$(SHARDS)/manifest.json: $(SPLIT) $(AE) $(SPN)
-	$(STYLEGEN) render --data $(DATA) --split $(SPLIT) --ae $(AE) --spn $(SPN) --out $(SHARDS) \
-		--profile $(PROFILE) --variants $(VARIANTS) --seed $(SEED) --preview 2
-
-$(RUN)/.done: $(SPLIT) $(SHARDS)/manifest.json
-	$(TRAINER) fit --data $(DATA) --split $(SPLIT) --shards $(SHARDS) --out $(RUN) --profile $(PROFILE) \
-		--seed $(SEED) --resume $(FIT_ARGS)
-	touch $@
-
-$(PRED)/.done: $(RUN)/.done
-	$(TRAINER) predict --data $(TEST_DATA) --checkpoint $(RUN) --out $(PRED) --profile $(PROFILE)
-	$(TRAINER) fuse --data $(TEST_DATA) --depths $(PRED) --out $(PRED) --profile $(PROFILE)
-	touch $@
-
+all: | $(CHAIN_READY)
+	$(PY) -m pipeline all $(CHAIN_ARGS)
+ifneq ($(DEMO_DOC),)
+	@if [ $(METRICS) -nt $(DEMO_DOC) ]; then \
+		$(PY) -m evidence.demo_page --metrics $(METRICS) --table $(WORK)/metrics.md --doc $(DEMO_DOC) \
+			--command 'make all$(if $(MAKEOVERRIDES), $(MAKEOVERRIDES))'; fi
 endif
 
-# `make alpha-sweep`: the chain's render again at each style strength in ALPHAS (same AE, SPN and seed), then the
-# geometry kept against the MMD ratio per mode (docs/alpha-sweep.png, docs/results/alpha-sweep.md).
-ALPHAS ?= 0.2 0.4 0.6 0.8
-alpha-sweep: $(SHARDS)/manifest.json
-	for a in $(ALPHAS); do \
-		$(STYLEGEN) render --data $(DATA) --split $(SPLIT) --ae $(AE) --spn $(SPN) --out $(WORK)/alpha-$$a \
-			--profile $(PROFILE) --variants $(VARIANTS) --seed $(SEED) --alpha $$a || exit 1; \
-	done
-	$(PY) -m bench.alpha_sweep $(SHARDS) $(foreach a,$(ALPHAS),$(WORK)/alpha-$(a))
+ablation: | $(CHAIN_READY)
+	$(PY) -m pipeline ablation $(CHAIN_ARGS) --rows $(call quote,$(ABLATION_ROWS))
 
-# Both chains (with LABELED=synthetic, TEST_DATA is the photos, DATA).
-$(METRICS): $(PRED)/.done
-	$(TRAINER) evaluate --pred $(PRED) --data $(TEST_DATA) --out $@ $(EVAL_ARGS) | tee $(WORK)/.metrics.md
-	mv $(WORK)/.metrics.md $(WORK)/metrics.md
-
-# The paper's ablation rows beside the main run ($(RUN): 10% with consis + style), same profile and steps:
-# photo0 (0% labels, photometric only), consis10 (10%, without the style term), sup100 (100% supervised).
-# Each is trained, predicted, fused and evaluated under $(ABLATION)/NAME/ (metrics.md there).
-ABLATION_ROWS := photo0 consis10 sup100
-ABLATION_ARGS_photo0   := --labels none --terms photo
-ABLATION_ARGS_consis10 := --split $(SPLIT) --terms sup,photo,consis
-ABLATION_ARGS_sup100   := --labels all
-
-ablation: $(METRICS) $(foreach r,$(ABLATION_ROWS),$(ABLATION)/$(r)/metrics.json)
-	@for r in $(ABLATION_ROWS); do echo "== $$r"; cat $(ABLATION)/$$r/metrics.md; done
-
-$(ABLATION)/%/metrics.json: | $(SPLIT)
-	$(TRAINER) fit --data $(DATA) $(ABLATION_ARGS_$*) --out $(ABLATION)/$*/run --profile $(PROFILE) --seed $(SEED) --resume
-	$(TRAINER) predict --data $(TEST_DATA) --checkpoint $(ABLATION)/$*/run --out $(ABLATION)/$*/pred --profile $(PROFILE)
-	$(TRAINER) fuse --data $(TEST_DATA) --depths $(ABLATION)/$*/pred --out $(ABLATION)/$*/pred --profile $(PROFILE)
-	$(TRAINER) evaluate --pred $(ABLATION)/$*/pred --data $(TEST_DATA) --out $@ $(EVAL_ARGS) | tee $(ABLATION)/$*/.metrics.md
-	mv $(ABLATION)/$*/.metrics.md $(ABLATION)/$*/metrics.md
+alpha-sweep: | $(CHAIN_READY)
+	$(PY) -m pipeline alpha-sweep $(CHAIN_ARGS) --alphas $(call quote,$(ALPHAS))
+	$(PY) -m bench.alpha_sweep $(WORK)/shards $(foreach a,$(ALPHAS),$(WORK)/alpha-$(a))
 
 # ---------------------------------------------------------------------------------------------- evidence
 

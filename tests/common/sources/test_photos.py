@@ -1,12 +1,10 @@
 """Zero-label training on photos: the Middlebury pair converter (common.sources.middlebury), the fitting size
-(common.sources.fitting_size), fit-ae and fit-spn on several roots (stylegen.options.DatasetUnion) and the
-`make all LABELED=synthetic` chain (`make -n`)."""
+(common.sources.fitting_size) and fit-ae and fit-spn on several roots (stylegen.options.DatasetUnion); the
+`make all LABELED=synthetic` chain itself: tests/pipeline/test_chain.py."""
 
 from __future__ import annotations
 
-import re
 import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +21,6 @@ from common.sources.middlebury import SCENE, convert_middlebury
 from stylegen.autoencoder import load_autoencoder
 from stylegen.cli import app
 from stylegen.options import open_datasets
-from tests.base import REPO
 
 # The pair's calibration as the skimage docstring states it, for the 741x500 images.
 F, CX, CY, DOFFS, B = 994.978, 311.193, 254.877, 31.086, 193.001
@@ -146,45 +143,3 @@ def test_fit_ae_and_fit_spn_train_on_two_roots(synth_root: Path, small_root: Pat
         assert missing.exit_code != 0 and SCENE in missing.stdout + missing.stderr
     finally:
         torch.hub.set_dir(before)
-
-
-def _make_n(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["make", "-n", "-C", str(REPO), *args], capture_output=True, text=True, timeout=60)
-
-
-def test_make_zero_label_chain_runs_every_stage_in_order(small_root: Path, tmp_path: Path) -> None:
-    work = tmp_path / "work"
-    result = _make_n("all", f"DATA={small_root}", "LABELED=synthetic", f"WORK={work}", f"VENV={tmp_path}/venv")
-    assert result.returncode == 0, result.stderr
-    lines = result.stdout
-    order = [
-        r"common\.sources\.fitting_size " + re.escape(str(small_root)),
-        rf"common\.sources\.synth .*--size \$\(cat {re.escape(str(work))}/size\.txt\)",
-        rf"stylegen fit-ae --data {work}/synthetic --data {small_root} ",
-        rf"stylegen sparse --data {small_root} ",
-        rf"stylegen sparse --data {work}/synthetic ",
-        rf"stylegen fit-spn --data {work}/synthetic --data {small_root} .*--sparse {work}/sparse",
-        rf"stylegen render --data {work}/synthetic --labels all --style-data {small_root} ",
-        rf"trainer fit --data {work}/synthetic --labels all --unlabeled-data {small_root} ",
-        rf"trainer predict --data {small_root} ",
-        rf"trainer fuse --data {small_root} ",
-        rf"trainer render-cloud --ply {work}/pred/\$scene\.ply --data {small_root} ",
-        rf"trainer evaluate --pred {work}/pred --data {small_root} ",  # the photos have GT depth
-    ]
-    at = 0
-    for pattern in order:
-        m = re.compile(pattern).search(lines, at)
-        assert m is not None, f"{pattern!r} not after position {at} in:\n{lines}"
-        at = m.end()
-    assert "for scene in motorcycle;" in lines
-
-
-def test_make_zero_label_chain_skips_evaluate_without_gt(small_root: Path, tmp_path: Path) -> None:
-    photos = tmp_path / "photos"
-    shutil.copytree(small_root, photos)
-    shutil.rmtree(photos / SCENE / "depths")
-    result = _make_n("all", f"DATA={photos}", "LABELED=synthetic", f"WORK={tmp_path}/w", f"VENV={tmp_path}/venv")
-    assert result.returncode == 0, result.stderr
-    assert "trainer render-cloud" in result.stdout and "trainer evaluate" not in result.stdout
-    bad = _make_n("all", f"DATA={photos}", "LABELED=real")
-    assert bad.returncode != 0 and "LABELED must be synthetic" in bad.stderr
