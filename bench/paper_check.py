@@ -1,5 +1,6 @@
-"""`make paper-check`: a paper-sized synthetic dataset through the real `make all PROFILE=<profile>` chain with
-step caps, measured stage by stage, and the cost extrapolated to the full training set.
+"""`make paper-check`: a paper-sized synthetic dataset through the real `make all PROFILE=<profile>` chain
+(pipeline.chain.ordinary) with step caps, measured stage by stage, and the cost extrapolated to the full
+training set.
 
 Data (generated once into ``--work``, :mod:`common.sources.synth`):
 
@@ -11,9 +12,10 @@ Data (generated once into ``--work``, :mod:`common.sources.synth`):
 - ``blendedmvs``: one root in the BlendedMVS low-res layout at 768x576 (``--views`` views per scene, one
   light), whose validation list is predicted and evaluated, as the profile does.
 
-The chain is the Makefile's (split 10%-V, fit-ae at the profile's levels, sparse, fit-spn, render of every
-labeled sample, fit with all four terms, predict, fuse, evaluate), run with ``STYLEGEN`` / ``TRAINER`` set to
-:mod:`bench.stage_meter`, which records each stage's wall time, CPU time and peak resident memory. The caps
+The chain is `make all`'s (split 10%-V, fit-ae at the profile's levels, sparse, fit-spn, render of every
+labeled sample, fit with all four terms, predict, fuse, evaluate), every command run under
+:mod:`bench.stage_meter` (the chain's launcher), which records each stage's wall time, CPU time and peak
+resident memory; each stage's output is in ``--work/<profile>/logs/``. The caps
 (``--ae-steps``, ``--spn-steps``, ``--fit-steps``) replace the profile's step counts only; every size, level
 and view count is the profile's. Outputs in ``--work/<profile>``: ``stages.jsonl`` (the meter's records),
 ``report.json`` and ``report.md`` (per stage: time, peak memory; shard bytes per sample; the extrapolation).
@@ -32,10 +34,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 import statistics
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -51,8 +51,8 @@ from common.runtime.environment import prefer_huge_pages
 from common.sources.synth.config import config_for
 from common.sources.synth.generate import generate
 from evidence.provenance import collect, commit_text
-
-REPO = Path(__file__).resolve().parents[1]
+from pipeline.chain import Inputs, ordinary
+from pipeline.ledger import Ledger, StepFailed
 
 
 @dataclass(frozen=True)
@@ -92,28 +92,24 @@ def generate_data(profile: str, work: Path, scenes: int, views: int, lights: int
 
 
 def run_chain(profile: str, train: Path, test: Path, out: Path, caps: dict[str, int]) -> float:
-    """`make all` of ``profile`` on ``train`` / ``test`` into ``out`` with every stage metered; its seconds."""
-    bin_dir = Path(sys.executable).parent
-    meter = f"{sys.executable} -m bench.stage_meter {out / 'stages.jsonl'}"
-    variables = {
-        "PROFILE": profile,
-        "DATA": str(train),
-        "TEST_DATA": str(test),
-        "WORK": str(out),
-        "MODE": "views",
-        "STYLEGEN": f"{meter} {bin_dir / 'stylegen'}",
-        "TRAINER": f"{meter} {bin_dir / 'trainer'}",
-        "AE_ARGS": f"--steps-per-level {caps['ae']}",
-        "SPN_ARGS": f"--steps {caps['spn']}",
-        "FIT_ARGS": f"--max-steps {caps['fit']}",
-    }
+    """`make all`'s chain of ``profile`` on ``train`` / ``test`` into ``out`` with every stage metered; its seconds."""
+    inputs = Inputs(
+        train,
+        out,
+        profile=profile,
+        mode="views",
+        test_data=test,
+        ae_args=("--steps-per-level", str(caps["ae"])),
+        spn_args=("--steps", str(caps["spn"])),
+        fit_args=("--max-steps", str(caps["fit"])),
+        launcher=(sys.executable, "-m", "bench.stage_meter", str(out / "stages.jsonl"), sys.executable),
+    )
     start = time.perf_counter()
-    command = ["make", "--no-print-directory", "all", *(f"{k}={v}" for k, v in variables.items())]
-    returncode = subprocess.run(command, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"}).returncode
-    if returncode:
-        typer.echo(f"error: make all stopped (exit {returncode}) at the stage whose error is above; the finished "
-                   f"stages are in {out / 'stages.jsonl'}", err=True)  # fmt: skip
-        raise typer.Exit(1)
+    try:
+        Ledger(out / "steps.json", str(out)).run_all(ordinary(inputs))
+    except StepFailed as e:
+        typer.echo(f"error: {e}\nthe finished stages are in {out / 'stages.jsonl'}", err=True)
+        raise typer.Exit(1) from None
     return time.perf_counter() - start
 
 

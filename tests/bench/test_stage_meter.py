@@ -23,3 +23,14 @@ def test_a_stage_is_recorded_with_its_exit_code_wall_time_and_peak_memory(tmp_pa
         assert record["program"] == Path(sys.executable).name and record["command"] == "-c"
         assert record["returncode"] == 3 and record["seconds"] >= 0.3
         assert 300 <= record["peak_rss_mb"] < 600  # the child's 300 MiB block, touched page by page
+
+
+def test_a_python_module_is_recorded_by_its_name_and_subcommand(tmp_path: Path) -> None:
+    """``PYTHON -m MODULE SUB ...`` (how pipeline.chain runs every stage): program MODULE, command SUB."""
+    log = tmp_path / "stages.jsonl"
+    done = subprocess.run(
+        [sys.executable, "-m", "bench.stage_meter", str(log), sys.executable, "-m", "json.tool", "-h"]
+    )
+    assert done.returncode == 0
+    record = json.loads(log.read_text())
+    assert (record["program"], record["command"], record["args"]) == ("json.tool", "-h", ["-h"])
