@@ -66,7 +66,7 @@ class Ledger:
             raise DataError(
                 self.path,
                 f"step {step.name!r} was made with another command line ({' '.join(entry.get('argv', []))}); "
-                "remove this folder (or the step's entry) to make it again, or choose another --out",
+                "remove this folder (or the step's entry) to make it again, or choose another output folder",
             )
         return step.product.exists()
 
