@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from typer.testing import CliRunner
 
 import pipeline.__main__ as cli
 from pipeline.chain import Inputs, ablation, ordinary
+from tests.base import REPO
 
 FAIL = "--fail-here"
 FAKE = '''#!{python}
@@ -134,3 +136,12 @@ def test_bad_options_are_refused_before_any_step(fake: Path, tmp_path: Path, arg
     refused = invoke(*args, "--data", tmp_path, "--work", tmp_path / "w")
     assert refused.exit_code == 2 and message in " ".join(refused.output.split()), refused.output
     assert calls(fake) == [] and not (tmp_path / "w").exists()
+
+
+def test_python_m_pipeline_is_the_cli(tmp_path: Path):
+    """The entry point the Makefile runs, as a real process from the repository root: a value the option does
+    not take is refused (exit 2) before any step, naming the option."""
+    argv = [sys.executable, "-m", "pipeline", "all", "--data", str(tmp_path), "--work", str(tmp_path / "w")]
+    done = subprocess.run([*argv, "--labeled", "real"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "Invalid value for '--labeled'" in done.stderr
+    assert not (tmp_path / "w").exists()
