@@ -316,7 +316,7 @@ def test_split_command_refuses_bad_input_with_one_line(synth_root: Path, tmp_pat
     missing = CliRunner().invoke(app, ["split", "--data", str(tmp_path / "nope"), "--out", str(out)])
     assert missing.exit_code == 1 and "dataset root is not a folder" in missing.output
     ratio = CliRunner().invoke(app, ["split", "--data", str(synth_root), "--out", str(out), "--ratio", "1.5"])
-    assert ratio.exit_code == 1 and ratio.output.startswith("error: ")
+    assert ratio.exit_code == 2 and "Invalid value for '--ratio'" in ratio.output  # refused as the line is read
     assert not out.exists()
     made = CliRunner().invoke(app, ["split", "--data", str(synth_root), "--out", str(out), "--ratio", "0.5"])
     assert made.exit_code == 0 and out.exists(), made.output
