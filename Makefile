@@ -44,7 +44,7 @@ METRICS := $(WORK)/metrics.json
 
 STYLEGEN := $(BIN)/stylegen
 
-.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights weights-imagenet encoder-compare zero-label-check test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders alpha-sweep
+.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights weights-imagenet encoder-compare zero-label-check test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders alpha-sweep gpm-forms level-sets
 
 venv: $(STAMP)
 
@@ -175,6 +175,24 @@ ablation: | $(CHAIN_READY)
 alpha-sweep: | $(CHAIN_READY)
 	$(PY) -m pipeline alpha-sweep $(CHAIN_ARGS) --alphas $(call quote,$(ALPHAS))
 	$(PY) -m bench.alpha_sweep $(WORK)/shards $(foreach a,$(ALPHAS),$(WORK)/alpha-$(a))
+
+# gpm-forms: the chain's style artefacts, then fit-spn and render again per GPM form (ours, detail; the paper's)
+# and fit-spn seed in SPN_SEEDS, the render seed fixed (pipeline.chain.gpm_forms); the figures side by side in
+# docs/results/gpm-forms.md and docs/gpm-forms.png (bench/render_compare.py).
+SPN_SEEDS ?= 0 1 2
+GPM_RENDERS = $(filter-out $(WORK)/gpm/detail-$(SEED)/shards,$(foreach f,detail paper,$(foreach s,$(SPN_SEEDS),$(WORK)/gpm/$(f)-$(s)/shards)))
+gpm-forms: | $(CHAIN_READY)
+	$(PY) -m pipeline gpm-forms $(CHAIN_ARGS) --spn-seeds $(call quote,$(SPN_SEEDS))
+	$(PY) -m bench.render_compare $(WORK)/shards $(GPM_RENDERS) --png docs/gpm-forms.png --table docs/results/gpm-forms.md
+
+# level-sets: the chain's style artefacts (split, fit-ae with the levels of AE_ARGS, e.g. --levels 4,3,2,1, sparse), then fit-spn and
+# render per STM level set of LEVEL_SETS (';'-separated), compared in LEVELS_DOC and its PNG (bench/render_compare.py).
+LEVEL_SETS ?= 2,1
+LEVELS_DOC ?= docs/results/level-sets.md
+level-sets: | $(CHAIN_READY)
+	$(PY) -m pipeline level-sets $(CHAIN_ARGS) --level-sets $(call quote,$(LEVEL_SETS))
+	$(PY) -m bench.render_compare $(foreach l,$(subst ;, ,$(LEVEL_SETS)),$(WORK)/levels/$(subst $(comma),-,$(l))/shards) \
+		--png $(LEVELS_DOC:.md=.png) --table $(LEVELS_DOC)
 
 # `make zero-label-check`: zero-label SDA-MVS (`make all LABELED=synthetic`) against photometric self-supervision
 # alone on the Middlebury Motorcycle pair, 100 steps each, over ZL_SEEDS (bench/zero_label.py): the page

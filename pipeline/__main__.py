@@ -6,6 +6,8 @@ step, each step's output in WORK/logs/NAME.log. The Makefile's targets call it:
     python -m pipeline all --data ROOT --work W --labeled synthetic              # make all DATA=ROOT LABELED=synthetic
     python -m pipeline ablation --data work/demo-data --work work/demo           # make ablation
     python -m pipeline alpha-sweep --data work/demo-data --work work/demo        # make alpha-sweep (its renders)
+    python -m pipeline gpm-forms --data work/demo-data --work work/demo          # make gpm-forms (its renders)
+    python -m pipeline level-sets --data ROOT --work W --ae-args "--levels 4,3,2,1"   # make level-sets
 
 A step recorded with other options is refused (naming the ledger): use the same options, or another --work.
 A failing step stops the chain with its exit status and its log's last lines; bad input is refused up front.
@@ -24,7 +26,17 @@ import typer
 
 from common.errors import refuse_bad_input
 from common.profiles import profile_names
-from pipeline.chain import ABLATION_ROWS, Inputs, ablation, alpha_sweep, ordinary, photo_size, zero_label
+from pipeline.chain import (
+    ABLATION_ROWS,
+    Inputs,
+    ablation,
+    alpha_sweep,
+    gpm_forms,
+    level_sets,
+    ordinary,
+    photo_size,
+    zero_label,
+)
 from pipeline.ledger import Ledger, StepFailed
 
 
@@ -32,6 +44,8 @@ class Target(StrEnum):
     all = "all"
     ablation = "ablation"
     alpha_sweep = "alpha-sweep"
+    gpm_forms = "gpm-forms"
+    level_sets = "level-sets"
 
 
 class SplitMode(StrEnum):
@@ -68,7 +82,8 @@ def main(
     target: Target = typer.Argument(
         ...,
         help="all: the whole chain; ablation: all, then the ablation rows; "
-        "alpha-sweep: the chain's style artefacts, then a render per --alphas.",
+        "alpha-sweep: the chain's style artefacts, then a render per --alphas; gpm-forms: then fit-spn and render "
+        "per GPM form and --spn-seeds; level-sets: then fit-spn and render per --level-sets.",
     ),
     data: Path = typer.Option(..., exists=True, file_okay=False, help="Dataset root (your photos with --labeled)."),
     work: Path = typer.Option(..., help="Output folder of every stage (the ledger steps.json, logs/)."),
@@ -94,6 +109,10 @@ def main(
     eval_args: str = _args("trainer evaluate", "--dtu-gt DIR"),
     rows: str = typer.Option(",".join(ABLATION_ROWS), help="ablation: the rows to run."),
     alphas: str = typer.Option("0.2 0.4 0.6 0.8", help="alpha-sweep: the style strengths (folders WORK/alpha-A)."),
+    spn_seeds: str = typer.Option("0 1 2", help="gpm-forms: the fit-spn seeds of each form (WORK/gpm/FORM-S)."),
+    level_sets_: str = typer.Option(
+        "2,1", "--level-sets", help="level-sets: STM level sets separated by ';' (WORK/levels/L), e.g. '3,2,1;2,1'."
+    ),
 ) -> None:
     """Run TARGET's chain (pipeline.chain) on --data into --work, each step a subprocess skipped when complete:
     recorded in WORK/steps.json with the same command line, its product there. Output of each step:
@@ -128,6 +147,12 @@ def main(
             float(alpha)
         except ValueError:
             raise typer.BadParameter(f"{alpha!r} is not a number", param_hint="--alphas") from None
+    chosen_seeds = words(spn_seeds, "--spn-seeds")
+    if not all(s.isdigit() for s in chosen_seeds):
+        raise typer.BadParameter(f"expected seeds (integers >= 0), got {spn_seeds!r}", param_hint="--spn-seeds")
+    chosen_sets = [",".join(words(group, "--level-sets")) for group in level_sets_.split(";") if group.strip()]
+    if not chosen_sets:
+        raise typer.BadParameter("expected one or more level sets", param_hint="--level-sets")
     work.mkdir(parents=True, exist_ok=True)
     ledger = Ledger(work / "steps.json", str(work))
     try:
@@ -140,6 +165,10 @@ def main(
                 ledger.run_all(ordinary(inputs))
             elif target is Target.ablation:
                 ledger.run_all([*ordinary(inputs), *ablation(inputs, chosen_rows)])
+            elif target is Target.gpm_forms:
+                ledger.run_all(gpm_forms(inputs, [int(s) for s in chosen_seeds]))
+            elif target is Target.level_sets:
+                ledger.run_all(level_sets(inputs, chosen_sets))
             else:
                 ledger.run_all(alpha_sweep(inputs, chosen_alphas))
     except StepFailed as e:
@@ -156,6 +185,10 @@ def report(inputs: Inputs, target: Target, rows: list[str]) -> None:
             typer.echo(f"== {row}\n" + (work / "ablation" / row / "metrics.md").read_text().rstrip())
     elif target is Target.alpha_sweep:
         typer.echo(f"== done: {work} (renders {work}/alpha-*)")
+    elif target is Target.gpm_forms:
+        typer.echo(f"== done: {work} (renders {work}/shards, {work}/gpm/*/shards)")
+    elif target is Target.level_sets:
+        typer.echo(f"== done: {work} (renders {work}/levels/*/shards)")
     elif inputs.labeled is not None:
         table = work / "metrics.md"
         typer.echo(table.read_text().rstrip() if table.is_file() else f"(no GT depth in {inputs.data}: not evaluated)")

@@ -1,6 +1,7 @@
 """The stage chains, declared once: each stage's command line (:class:`Commands`) and the chains of `make all`,
-`make all LABELED=synthetic`, `make ablation` and `make alpha-sweep` built from them (:func:`ordinary`,
-:func:`zero_label`, :func:`ablation`, :func:`alpha_sweep`), as ordered :class:`~pipeline.ledger.Step` lists.
+`make all LABELED=synthetic`, `make ablation`, `make alpha-sweep`, `make gpm-forms` and `make level-sets` built
+from them (:func:`ordinary`, :func:`zero_label`, :func:`ablation`, :func:`alpha_sweep`, :func:`gpm_forms`,
+:func:`level_sets`), as ordered :class:`~pipeline.ledger.Step` lists.
 `make evidence` (:mod:`evidence.runs`) builds its steps from the same :class:`Commands`.
 
 Every step is a ``python -m MODULE`` subprocess (stylegen.cli, trainer.cli, common.sources.*): the package
@@ -19,6 +20,8 @@ Layout under WORK::
     size.txt, synthetic/            zero labels: the photos' fitting size, the generated labeled source
     ablation/ROW/{run,pred,metrics.json,metrics.md}   make ablation's rows
     alpha-A/                        make alpha-sweep's render at style strength A
+    gpm/FORM-S/{spn.pt,shards/}     make gpm-forms: fit-spn --form FORM --seed S and its render
+    levels/L/{spn.pt,shards/}       make level-sets: fit-spn and render of the STM level set L (e.g. 3-2-1)
 """
 
 from __future__ import annotations
@@ -282,3 +285,49 @@ def alpha_sweep(inputs: Inputs, alphas: Sequence[str]) -> list[Step]:
         for alpha in alphas
     ]  # fmt: skip
     return [*styled(inputs), *renders]
+
+
+GPM_FORMS = ("detail", "paper")  # stylegen.spn.GPM_FORMS (this package imports neither stylegen nor trainer)
+
+
+def gpm_forms(inputs: Inputs, spn_seeds: Sequence[int]) -> list[Step]:
+    """:func:`styled`, then for each GPM form F (ours, "detail", and the paper's) and fit-spn seed S of
+    ``spn_seeds``: ``fit-spn --form F --seed S`` on the same AE and sparse points into WORK/gpm/F-S/spn.pt and
+    its render of the split's labeled samples into WORK/gpm/F-S/shards, with the render seed of ``inputs`` (the
+    same styles and STM output for every SPN: the figures differ by the GPM alone). Steps ``fit-spn-F-S``,
+    ``render-F-S``; F = detail at ``inputs.seed`` is :func:`styled`'s own SPN and render, not run twice."""
+    c, at, seed = inputs.commands, layout(inputs.work), inputs.seed
+    steps = styled(inputs)
+    for form in GPM_FORMS:
+        for spn_seed in spn_seeds:
+            if form == "detail" and spn_seed == seed:
+                continue
+            folder = inputs.work / "gpm" / f"{form}-{spn_seed}"
+            extra = [*inputs.spn_args, "--form", form]
+            steps += [
+                c.fit_spn([inputs.data], at.ae, at.sparse, folder / "spn.pt", spn_seed, extra)._replace(
+                    name=f"fit-spn-{form}-{spn_seed}"
+                ),
+                c.render(inputs.data, ["--split", at.split], (at.ae, folder / "spn.pt"), folder / "shards", seed,
+                         ["--variants", inputs.variants])._replace(name=f"render-{form}-{spn_seed}"),
+            ]  # fmt: skip
+    return steps
+
+
+def level_sets(inputs: Inputs, sets: Sequence[str]) -> list[Step]:
+    """:func:`styled`'s split, fit-ae and sparse (not its SPN and render), then for each STM level set L of
+    ``sets`` ("3,2,1"; each a subset of the AE's levels, which ``ae_args`` set): ``fit-spn --levels L`` into
+    WORK/levels/L/spn.pt (L with dashes) and ``render --levels L`` of the split's labeled samples into
+    WORK/levels/L/shards, the seeds of ``inputs``. Steps ``fit-spn-levels-L``, ``render-levels-L``."""
+    c, at, seed = inputs.commands, layout(inputs.work), inputs.seed
+    steps = styled(inputs)[:3]
+    for levels in sets:
+        name = levels.replace(",", "-")
+        folder = inputs.work / "levels" / name
+        steps += [
+            c.fit_spn([inputs.data], at.ae, at.sparse, folder / "spn.pt", seed,
+                      [*inputs.spn_args, "--levels", levels])._replace(name=f"fit-spn-levels-{name}"),
+            c.render(inputs.data, ["--split", at.split], (at.ae, folder / "spn.pt"), folder / "shards", seed,
+                     ["--variants", inputs.variants, "--levels", levels])._replace(name=f"render-levels-{name}"),
+        ]  # fmt: skip
+    return steps

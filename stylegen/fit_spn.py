@@ -59,7 +59,7 @@ from stylegen.options import (
     stm_levels,
 )
 from stylegen.sparse import SparseScene
-from stylegen.spn import SPN, SparseCorrespondences, load_spn, save_spn, spn_loss
+from stylegen.spn import SPN, GPMForm, SparseCorrespondences, load_spn, save_spn, spn_loss
 from stylegen.vgg import RGB_LEVEL, Encoder
 
 FINAL_LOSS_SHARE = 10  # final losses: mean over the last 1/10 of the steps
@@ -94,6 +94,11 @@ class SPNSettings:
     sparse_weight: float = setting(1.0, "Weight of Eq. 10's sparse cross-view term.", min=0.0)
     seed: int = setting(0, "Seed of every random choice (same seed, same result on the CPU).", min=0)
     held_out: int = setting(4, "Samples kept out of training (with all sharing an image): PSNR on them.", min=1)
+    form: GPMForm = setting(
+        "detail",
+        "What the SPN propagates: detail (ours: the content's grey level, its detail layer added to the stylised "
+        "image) or paper (the distorted image itself, as the paper's GPM section says).",
+    )
 
     def __post_init__(self) -> None:
         check_settings(self)
@@ -219,11 +224,12 @@ def _held_out_samples(dataset: DatasetUnion, count: int, seed: int) -> tuple[lis
     return held, train
 
 
-def new_spn(seed: int) -> SPN:
-    """An SPN with PyTorch's default initialisation drawn from ``seed`` (the global RNG is left untouched)."""
+def new_spn(seed: int, form: GPMForm = "detail") -> SPN:
+    """An SPN of ``form`` with PyTorch's default initialisation drawn from ``seed`` (the global RNG is left
+    untouched)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(derive_seed(seed, PURPOSE_INIT))
-        return SPN()
+        return SPN(form=form)
 
 
 def _views(dataset: DatasetUnion, index: int) -> tuple[str, tuple[int, ...], int]:
@@ -312,7 +318,7 @@ def fit_spn(
     config = {**asdict(settings), "levels": list(levels), "data": [str(root) for root in data], "ae": str(ae_path), "sparse": str(sparse_dir),
               "device": str(torch_device), "log": str(log_path), "cache_gb": cache_gb, "identity": identity}  # fmt: skip
     start = time.perf_counter()
-    spn = new_spn(settings.seed).to(torch_device)
+    spn = new_spn(settings.seed, settings.form).to(torch_device)
     cache = ReconstructionCache(
         ae.encoder, {k: ae.decoders[k] for k in levels if k != RGB_LEVEL}, int(cache_gb * 2**30)
     )

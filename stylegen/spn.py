@@ -36,7 +36,7 @@ import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -54,6 +54,9 @@ CHECKPOINT_VERSION = 4  # 4: directions merged by the mean, detail gain 2; 3: ma
 MIN_INPUT_WEIGHT = 0.1
 # Gain of the content's detail layer added to the stylised image, in training and in the render (SPN docstring).
 DETAIL_GAIN = 2.0
+# What the SPN propagates (:class:`SPN`): "detail" (ours, the default) or "paper" (the distorted image itself).
+GPMForm = Literal["detail", "paper"]
+GPM_FORMS: tuple[str, ...] = get_args(GPMForm)
 
 # ---------------------------------------------------------------------------------------------- scan
 
@@ -328,9 +331,13 @@ def grey_level(image: torch.Tensor) -> torch.Tensor:
 
 class SPN(nn.Module):
     """The GPM: ``forward(x (B, 3, H, W) stylised image, guide (B, 3, H, W) content image) -> (B, 3, H, W)``,
-    RGB in [0, 1], the output not clipped:
+    RGB in [0, 1], the output not clipped. ``form="detail"`` (the default, ours):
 
         g = grey_level(guide);   y = match_colour(x + k * (g - propagate(g, gates(guide))), x)
+
+    ``form="paper"``, the paper's GPM section ("the distorted image Dec(F(I)) is fed to the propagation
+    module"): ``y = propagate(x, gates(guide))``, the three colour channels each with their own gates; kept to
+    measure ours against (docs/method.md, "Geometry preserving module").
 
     The SPN propagates the content's grey level with gates from the content (a base layer that may follow the
     content's edges); ``g - propagate(g)`` is the content's structure (detail layer), added to every channel of
@@ -344,20 +351,27 @@ class SPN(nn.Module):
     our decisions where the paper is silent; the figures that chose them: docs/method.md, "The GPM's merge,
     gain and gate bound".
 
-    Untrained (zero gate head) the detail layer is 0 and the SPN is the identity on x up to float rounding.
-    ``width`` (the guidance network's base width), ``min_input_weight`` (:func:`bounded_gates`: about 1 / m
-    pixels of reach) and ``detail_gain`` are the constructor arguments a checkpoint stores (:attr:`hparams`).
+    Untrained (zero gate head) either form is the identity on x up to float rounding. ``width`` (the guidance
+    network's base width), ``min_input_weight`` (:func:`bounded_gates`: about 1 / m pixels of reach),
+    ``detail_gain`` (k; the detail form's only) and ``form`` are the constructor arguments a checkpoint stores
+    (:attr:`hparams`; a file without ``form`` is the detail form).
     """
 
     def __init__(
-        self, width: int = 16, min_input_weight: float = MIN_INPUT_WEIGHT, detail_gain: float = DETAIL_GAIN
+        self,
+        width: int = 16,
+        min_input_weight: float = MIN_INPUT_WEIGHT,
+        detail_gain: float = DETAIL_GAIN,
+        form: GPMForm = "detail",
     ) -> None:
         super().__init__()
         if detail_gain <= 0:
             raise ValueError(f"detail_gain must be > 0, got {detail_gain}")
-        self.hparams = {"width": width, "min_input_weight": min_input_weight, "detail_gain": detail_gain}
-        self.detail_gain = detail_gain
-        self.guidance = GuidanceNet(1, width, min_input_weight)
+        if form not in GPM_FORMS:
+            raise ValueError(f"form must be one of {', '.join(GPM_FORMS)}, got {form!r}")
+        self.hparams = {"width": width, "min_input_weight": min_input_weight, "detail_gain": detail_gain, "form": form}
+        self.detail_gain, self.form = detail_gain, form
+        self.guidance = GuidanceNet(1 if form == "detail" else 3, width, min_input_weight)
 
     def detail(self, guide: torch.Tensor) -> torch.Tensor:
         """The content's detail layer (B, 1, H, W): grey level minus its propagation."""
@@ -369,6 +383,8 @@ class SPN(nn.Module):
             raise ValueError(f"x must be (B, 3, H, W), got {tuple(x.shape)}")
         if guide.shape != x.shape:
             raise ValueError(f"guide must be (B, 3, H, W) = {tuple(x.shape)}, got {tuple(guide.shape)}")
+        if self.form == "paper":
+            return propagate(x, self.guidance(guide))
         return match_colour(x + self.detail_gain * self.detail(guide), x)
 
 

@@ -1,5 +1,5 @@
-"""pipeline.chain: the Step lists of `make all`, `make all LABELED=synthetic`, `make ablation` and `make
-alpha-sweep` against command lines written out here by hand (the stage order, every option, each product), and
+"""pipeline.chain: the Step lists of `make all`, `make all LABELED=synthetic`, `make ablation`, `make
+alpha-sweep`, `make gpm-forms` and `make level-sets` against command lines written out here by hand (the stage order, every option, each product), and
 the zero-label chain's reading of the photos root (its scenes, whether it has GT depth)."""
 
 from __future__ import annotations
@@ -10,8 +10,9 @@ from pathlib import Path
 import pytest
 
 from common.sources.middlebury import SCENE, convert_middlebury
-from pipeline.chain import Inputs, ablation, alpha_sweep, ordinary, zero_label
+from pipeline.chain import GPM_FORMS, Inputs, ablation, alpha_sweep, gpm_forms, level_sets, ordinary, zero_label
 from pipeline.ledger import Step
+from stylegen.spn import GPM_FORMS as SPN_FORMS
 
 PY = ["py", "-m"]
 STYLEGEN, TRAINER = [*PY, "stylegen.cli"], [*PY, "trainer.cli"]
@@ -151,6 +152,47 @@ def test_the_alpha_sweep_renders_the_chains_style_artefacts_again_at_each_streng
                                "--spn", "/w/spn.pt", "--out", f"/w/alpha-{a}", "--profile", "demo", "--variants", "1",
                                "--alpha", a, "--seed", "0", "--no-progress"], f"/w/alpha-{a}/manifest.json", None)
         for a in ("0.2", "0.50")
+    ]  # fmt: skip
+
+
+def test_gpm_forms_fit_and_render_each_form_and_seed_with_the_chains_render_seed():
+    chain = inputs(Path("/d"), Path("/w"), seed=1)
+    steps = gpm_forms(chain, [0, 1])
+    assert steps[:5] == ordinary(chain)[:5]
+    expected = []
+    for form, seed in (("detail", 0), ("paper", 0), ("paper", 1)):  # detail at the chain's seed 1 is its own
+        folder = f"/w/gpm/{form}-{seed}"
+        expected += [
+            (f"fit-spn-{form}-{seed}", [*STYLEGEN, "fit-spn", "--data", "/d", "--ae", "/w/ae.pt", "--sparse", "/w/sparse",
+                                        "--out", f"{folder}/spn.pt", "--profile", "demo", "--seed", str(seed),
+                                        "--no-progress", "--steps", "5", "--form", form], f"{folder}/spn.pt", None),
+            (f"render-{form}-{seed}", [*STYLEGEN, "render", "--data", "/d", "--split", "/w/split.json", "--ae", "/w/ae.pt",
+                                       "--spn", f"{folder}/spn.pt", "--out", f"{folder}/shards", "--profile", "demo",
+                                       "--variants", "1", "--seed", "1", "--no-progress"], f"{folder}/shards/manifest.json",
+             None),
+        ]  # fmt: skip
+    assert strings(steps[5:]) == expected
+    assert GPM_FORMS == SPN_FORMS  # the package's copy of stylegen's forms
+
+
+def test_level_sets_fit_and_render_each_set():
+    chain = inputs(Path("/d"), Path("/w"), ae_args=("--levels", "3,2,1"))
+    steps = level_sets(chain, ["3,2,1", "2"])
+    assert steps[:3] == ordinary(chain)[:3]  # split, fit-ae, sparse
+    assert strings(steps[3:]) == [
+        step
+        for levels, name in (("3,2,1", "3-2-1"), ("2", "2"))
+        for step in (
+            (f"fit-spn-levels-{name}", [*STYLEGEN, "fit-spn", "--data", "/d", "--ae", "/w/ae.pt", "--sparse", "/w/sparse",
+                                        "--out", f"/w/levels/{name}/spn.pt", "--profile", "demo", "--seed", "0",
+                                        "--no-progress", "--steps", "5", "--levels", levels],
+             f"/w/levels/{name}/spn.pt", None),
+            (f"render-levels-{name}", [*STYLEGEN, "render", "--data", "/d", "--split", "/w/split.json", "--ae",
+                                       "/w/ae.pt", "--spn", f"/w/levels/{name}/spn.pt", "--out",
+                                       f"/w/levels/{name}/shards", "--profile", "demo", "--variants", "1", "--levels",
+                                       levels, "--seed", "0", "--no-progress"], f"/w/levels/{name}/shards/manifest.json",
+             None),
+        )
     ]  # fmt: skip
 
 

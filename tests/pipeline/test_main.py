@@ -15,7 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 import pipeline.__main__ as cli
-from pipeline.chain import Inputs, ablation, ordinary
+from pipeline.chain import Inputs, ablation, gpm_forms, level_sets, ordinary
 from tests.base import REPO
 
 FAIL = "--fail-here"
@@ -122,6 +122,20 @@ def test_ablation_runs_the_chain_then_the_chosen_rows(fake: Path, tmp_path: Path
     assert done.output.splitlines()[-2:] == ["== photo0", "| scene | MAE |"]
 
 
+def test_gpm_forms_and_level_sets_run_their_chains(fake: Path, tmp_path: Path):
+    data = tmp_path / "data"
+    data.mkdir()
+    done = invoke("gpm-forms", "--data", data, "--work", tmp_path / "g", "--spn-seeds", "0,3")
+    assert done.exit_code == 0, done.output
+    made = calls(fake)
+    assert made == [step.argv[1:] for step in gpm_forms(Inputs(data, tmp_path / "g"), [0, 3])]
+    done = invoke("level-sets", "--data", data, "--work", tmp_path / "l", "--level-sets", "3,2,1; 2,1")
+    assert done.exit_code == 0, done.output
+    assert calls(fake)[len(made) :] == [
+        step.argv[1:] for step in level_sets(Inputs(data, tmp_path / "l"), ["3,2,1", "2,1"])
+    ]
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -129,6 +143,8 @@ def test_ablation_runs_the_chain_then_the_chosen_rows(fake: Path, tmp_path: Path
         (["ablation", "--labeled", "synthetic"], "ablation runs on labeled data"),
         (["ablation", "--rows", "photo0,sup50"], "some of photo0, consis10, sup100"),
         (["alpha-sweep", "--alphas", "0.2 strong"], "'strong' is not a number"),
+        (["gpm-forms", "--spn-seeds", "0 one"], "expected seeds (integers >= 0)"),
+        (["level-sets", "--level-sets", " ; "], "expected one or more level sets"),
         (["all", "--profile", "nope"], "Invalid value for --profile: must be one of"),
     ],
 )

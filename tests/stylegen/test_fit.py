@@ -263,6 +263,25 @@ def test_fit_spn_repeats_for_a_seed_and_is_refused_with_another_ae(
         load_spn(copy, "cpu", expected_ae_id="0" * 64)
 
 
+def test_fit_spn_paper_form_trains_that_form_from_the_same_draws(
+    synth_root: Path, runs: dict[str, Path], tmp_path: Path
+) -> None:
+    """--form paper: the checkpoint holds the paper's SPN (three gate sets per direction), trained on the same
+    samples as the default form's run, and a rerun with the other form is not taken for it."""
+    out = tmp_path / "SPN.pt"
+    ok(fit_spn(synth_root, runs["ae"], runs["sparse"], out, "--form", "paper"))
+    paper, detail = load_spn(out, "cpu"), load_spn(runs["spn"], "cpu")
+    assert paper.spn.form == "paper" and detail.spn.form == "detail"
+    assert paper.spn.guidance.head.out_channels == 36 and detail.spn.guidance.head.out_channels == 12
+    samples = [[e["sample"] for e in log_events(path) if e["event"] == "step"]
+               for path in (out.with_name("SPN.pt.log.jsonl"), runs["spn"].with_name("SPN.pt.log.jsonl"))]  # fmt: skip
+    assert samples[0] == samples[1]
+    assert paper.metrics["psnr_x_db"] == detail.metrics["psnr_x_db"]  # the same held-out reconstructions
+    again = fit_spn(synth_root, runs["ae"], runs["sparse"], out)
+    ok(again)
+    assert "skipped" not in again.stdout and load_spn(out, "cpu").spn.form == "detail"
+
+
 def test_fit_spn_scene_without_points_trains_on_the_dense_term(
     synth_root: Path, runs: dict[str, Path], tmp_path: Path
 ) -> None:

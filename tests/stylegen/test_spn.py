@@ -114,12 +114,15 @@ def test_bounded_gates_keep_the_input_weight_for_any_head_output():
     assert (bounded_gates(torch.zeros(1, 12, 2, 2), m) == 0).all()
 
 
-def test_untrained_spn_is_identity_for_any_size():
-    spn = SPN(width=4)
+@pytest.mark.parametrize("form", ["detail", "paper"])
+def test_untrained_spn_is_identity_for_any_size(form):
+    spn = SPN(width=4, form=form)
     gen = torch.Generator().manual_seed(3)
     for h, w in [(13, 7), (1, 9), (16, 16)]:
         x, guide = torch.rand(2, 3, h, w, generator=gen), torch.rand(2, 3, h, w, generator=gen)
         torch.testing.assert_close(spn(x, guide), x, rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="form"):
+        SPN(form="maximum")
     with pytest.raises(ValueError, match="guide"):
         spn(torch.rand(1, 3, 8, 8), torch.rand(1, 3, 8, 9))
     with pytest.raises(ValueError, match="x must be"):
@@ -175,6 +178,25 @@ def test_spn_adds_the_propagated_grey_detail_then_matches_colour():
 
 
 # ----------------------------------------------------------------------------------------------- loss
+
+
+def test_paper_form_propagates_the_distorted_image_per_channel():
+    """form="paper": y = mean over directions of each colour channel's own scan of x, gates from the guide."""
+    torch.manual_seed(6)
+    spn = SPN(width=4, form="paper")
+    torch.nn.init.normal_(spn.guidance.head.weight, std=0.1)
+    gen = torch.Generator().manual_seed(7)
+    x, guide = torch.rand(2, 3, 8, 10, generator=gen), torch.rand(2, 3, 8, 10, generator=gen)
+    with torch.inference_mode():
+        out = spn(x, guide)
+        gates = spn.guidance(guide)
+    assert gates.shape == (2, 36, 8, 10)
+    expected = torch.stack([_loop_propagation(x.double(), gates.double(), d) for d in DIRECTIONS]).mean(dim=0)
+    torch.testing.assert_close(out, expected.float(), rtol=0, atol=1e-5)
+    assert not torch.allclose(out, x, atol=1e-3)
+    # a propagation only mixes x's own values: a constant image stays constant, whatever the gates
+    flat = torch.full_like(x, 0.3)
+    torch.testing.assert_close(spn(flat, guide).detach(), flat, rtol=0, atol=1e-5)
 
 
 def _bilinear_by_hand(img: torch.Tensor, u: float, v: float) -> torch.Tensor:
@@ -302,22 +324,23 @@ def test_loss_decreases_on_blurred_views():
 # ----------------------------------------------------------------------------------------- checkpoint
 
 
-def _trained_like_spn() -> SPN:
+def _trained_like_spn(form: str = "detail") -> SPN:
     torch.manual_seed(8)
-    spn = SPN(width=4)
+    spn = SPN(width=4, form=form)
     torch.nn.init.normal_(spn.guidance.head.weight, std=0.2)
     return spn
 
 
-def test_checkpoint_round_trip(tmp_path):
-    spn = _trained_like_spn()
+@pytest.mark.parametrize("form", ["detail", "paper"])
+def test_checkpoint_round_trip(tmp_path, form):
+    spn = _trained_like_spn(form)
     path = tmp_path / "spn" / "spn.pt"
     config = {"crop": [64, 64], "lr": 1e-3, "note": None}
     save_spn(path, spn, "ae-1234", config, {"psnr_db": 31.5, "steps": 100})
     assert sorted(p.name for p in path.parent.iterdir()) == ["spn.pt"]
     ckpt = load_spn(path, "cpu", expected_ae_id="ae-1234")
     assert ckpt.ae_id == "ae-1234" and ckpt.config == config and ckpt.metrics == {"psnr_db": 31.5, "steps": 100}
-    assert not ckpt.spn.training
+    assert not ckpt.spn.training and ckpt.spn.form == form
     x, guide = torch.rand(1, 3, 9, 10), torch.rand(1, 3, 9, 10)
     with torch.no_grad():
         torch.testing.assert_close(ckpt.spn(x, guide), spn(x, guide), **EXACT)
