@@ -1,14 +1,16 @@
 """Renders compared by their own figures (`make gpm-forms`, `make level-sets`): the geometry each render's
 manifest reports (SIFT inliers and COLMAP points kept, over the original views, for RGB-WCT, the STM and
-STM+GPM), its MMD ratio to held-out style samples (lower = nearer the target styles) and its SPN's held-out
-PSNR (fit-spn: the AE's reconstruction x -> SPN(x)), one row per render folder, then the mean and spread per
-group of renders that share their STM levels and GPM form (for instance one group per form over fit-spn
-seeds). The plot draws each group's geometry kept, bars at the mean and a dot per render.
+STM+GPM), its MMD ratio to held-out style samples (lower = nearer the target styles), its AE's decoders (where
+they started: universal or scratch, the steps per level, fit-ae's held-out PSNR per level) and its SPN's
+held-out PSNR (fit-spn: the AE's reconstruction x -> SPN(x)), one row per render folder, then the mean and
+spread per group of renders that share their STM levels, decoders and GPM form (for instance one group per
+form over fit-spn seeds). The plot draws each group's geometry kept, bars at the mean and a dot per render.
 
     python -m bench.render_compare RENDER_DIR [RENDER_DIR ...] --png docs/gpm-forms.png --table docs/results/gpm-forms.md
 
-A render folder holds manifest.json (its ``figures``) and render-config.json (its settings and inputs); the SPN
-file it names is read for its form, seed and PSNR (:func:`stylegen.spn.load_spn`).
+A render folder holds manifest.json (its ``figures``, settings and inputs); the AE and SPN files it names are
+read for their settings and figures (:func:`common.runtime.checkpoints.load_torch_safely`,
+:func:`stylegen.spn.load_spn`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import matplotlib.pyplot as plt  # noqa: E402 (the backend is chosen first)
 
 from bench.figure_files import folders_report_main  # noqa: E402
 from common.data.io import write_text_atomic  # noqa: E402
+from common.runtime.checkpoints import load_torch_safely  # noqa: E402
 from evidence.plots import save_png  # noqa: E402
 from stylegen.spn import load_spn  # noqa: E402
 
@@ -38,9 +41,13 @@ def render_record(folder: Path) -> dict:
     manifest = json.loads((folder / "manifest.json").read_text())
     figures, config = manifest["figures"], manifest["config"]
     spn = load_spn(config["inputs"]["spn"], "cpu")
+    ae = load_torch_safely(config["inputs"]["ae"], what="STM auto-encoder file")
+    levels = [str(k) for k in figures["levels"]]
     return {
         "folder": str(folder),
-        "levels": ",".join(str(k) for k in figures["levels"]),
+        "levels": ",".join(levels),
+        "decoders": f"{ae['metrics']['init']}, {ae['config']['steps_per_level']} steps",
+        "ae_psnr": " / ".join(f"{ae['metrics']['psnr_db'][k]:.1f}" for k in levels if k in ae["metrics"]["psnr_db"]),
         "form": spn.spn.form,
         "spn_seed": spn.config.get("seed"),
         "psnr": (spn.metrics.get("psnr_x_db"), spn.metrics.get("psnr_spn_db")),
@@ -50,10 +57,10 @@ def render_record(folder: Path) -> dict:
     }
 
 
-def _group(records: list[dict]) -> dict[tuple[str, str], list[dict]]:
-    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
+def _group(records: list[dict]) -> dict[tuple[str, str, str], list[dict]]:
+    groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
     for r in records:
-        groups[(r["levels"], r["form"])].append(r)
+        groups[(r["levels"], r["decoders"], r["form"])].append(r)
     return dict(groups)
 
 
@@ -79,12 +86,12 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
                 x = g + (m - 1) * width
                 ax.bar(x, statistics.fmean(values), width, color=f"C{m}", label=name if g == 0 else None)
                 ax.plot([x] * len(values), values, "k.", markersize=4)
-        ax.set_xticks(range(len(groups)), [f"{lv}\n{form}" for lv, form in groups], fontsize=8)
+        ax.set_xticks(range(len(groups)), [f"{lv}\n{dec}\n{form}" for lv, dec, form in groups], fontsize=7)
         ax.set_ylabel(title)
         ax.set_ylim(0, 1.05)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(fontsize=8)
-    figure.suptitle("Geometry kept by the render (STM levels, GPM form; a dot per render)", fontsize=10)
+    figure.suptitle("Geometry kept by the render (STM levels, decoders, GPM form; a dot per render)", fontsize=10)
     figure.tight_layout()
     save_png(figure, png, dpi=100)
 
@@ -92,26 +99,28 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
         f"# Renders compared (generated: `python -m bench.render_compare`; plot [{png.name}](../{png.name}))",
         "",
         "Each render's own figures (manifest.json): geometry kept over the original views, MMD ratio to held-out",
-        "style samples (lower = nearer the target), and its SPN's held-out PSNR (fit-spn: x -> SPN(x)).",
+        "style samples (lower = nearer the target); its decoders (where they started, fit-ae's steps per level and",
+        "held-out PSNR at each level the render uses) and its SPN's held-out PSNR (fit-spn: x -> SPN(x)).",
         "",
-        "| group (levels, form) | renders | SIFT kept RGB-WCT / STM / STM+GPM | COLMAP kept RGB-WCT / STM / STM+GPM "
-        "| MMD ratio RGB-WCT / STM / STM+GPM |",
+        "| STM levels; decoders; GPM form | renders | SIFT kept RGB-WCT / STM / STM+GPM "
+        "| COLMAP kept RGB-WCT / STM / STM+GPM | MMD ratio RGB-WCT / STM / STM+GPM |",
         "|---|---|---|---|---|",
     ]
-    for (levels, form), members in groups.items():
+    for (levels, decoders, form), members in groups.items():
         cells = [" / ".join(_mean_sd([r[key][mode] for r in members]) for mode in MODES) for key in (*GEOMETRY, "gap")]
-        lines.append(f"| {levels}, {form} | {len(members)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {levels}; {decoders}; {form} | {len(members)} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "| render | levels | form | fit-spn seed | SPN PSNR x -> SPN(x) (dB) | samples measured "
-        "| SIFT kept STM / STM+GPM | COLMAP kept STM / STM+GPM | MMD ratio STM+GPM |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| render | levels | decoders | fit-ae PSNR per level (dB) | form | fit-spn seed | SPN PSNR x -> SPN(x) (dB) "
+        "| samples measured | SIFT kept STM / STM+GPM | COLMAP kept STM / STM+GPM | MMD ratio STM+GPM |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
         geometry = [f"{r[g]['stm']:.2f} / {r[g]['stm+gpm']:.2f}" for g in GEOMETRY]
         lines.append(
-            f"| `{r['folder']}` | {r['levels']} | {r['form']} | {r['spn_seed']} | {_f(r['psnr'][0])} -> "
-            f"{_f(r['psnr'][1])} | {r['measured']} | {geometry[0]} | {geometry[1]} | {r['gap']['stm+gpm']:.2f} |"
+            f"| `{r['folder']}` | {r['levels']} | {r['decoders']} | {r['ae_psnr']} | {r['form']} | {r['spn_seed']} "
+            f"| {_f(r['psnr'][0])} -> {_f(r['psnr'][1])} | {r['measured']} | {geometry[0]} | {geometry[1]} "
+            f"| {r['gap']['stm+gpm']:.2f} |"
         )
     lines.append("")
     write_text_atomic(table, "\n".join(lines))

@@ -310,10 +310,9 @@ def convert_weights(
             from stylegen.hed import convert_hed
 
             digest, what = convert_hed(hed, out), "VGG16-HED trunk"
-        else:
+        elif onnx is not None:
             from stylegen.onnx_weights import convert_onnx_vgg16
 
-            assert onnx is not None
             digest, what = convert_onnx_vgg16(onnx, out), "ImageNet VGG16 trunk (Oxford VGG, CC BY 4.0)"
     typer.echo(f"{out}: {what}, caffe input normalisation (sha256 {digest})")
 

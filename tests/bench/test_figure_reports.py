@@ -1,6 +1,7 @@
-"""bench.alpha_sweep and bench.decoder_curve on hand-made run folders (real files, run as `make` runs them: a
+"""bench.alpha_sweep, bench.decoder_curve and bench.render_compare on hand-made run folders (real files, run as `make` runs them: a
 child process from the repository root, since bench is not an installed package): the tables carry the
-folders' figures, the equal-gap interpolation and the last-fifth gain computed here by hand, and a PNG."""
+folders' figures, the equal-gap interpolation, the last-fifth gain and the group means computed here by hand,
+and a PNG."""
 
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import torch
+
+from stylegen.spn import SPN, save_spn
 from tests.base import REPO
 
 
@@ -65,3 +69,33 @@ def test_decoder_curve_table_has_the_last_eval_and_the_last_fifth_gain(tmp_path:
     # there, 15.2 at the end: gain +1.20 (photos) and +1.20 (synthetic).
     assert "| upsample | 2 | 15.20 | 14.20 | +1.20 / +1.20 |" in table.read_text()
     assert png.stat().st_size > 0
+
+
+def test_render_compare_groups_renders_by_levels_decoders_and_form(tmp_path: Path) -> None:
+    """Two renders with the detail GPM (fit-spn seeds 0, 1) and one with the paper's, on one AE file: a group per
+    form, its mean and sample std by hand, and a row per render with the AE's and the SPN's figures."""
+    ae = tmp_path / "ae.pt"
+    torch.save({"metrics": {"init": "universal", "psnr_db": {"1": 33.0, "2": 20.25}},
+                "config": {"steps_per_level": 40}}, ae)  # fmt: skip
+    folders = []
+    for name, form, seed, sift in (("d0", "detail", 0, 0.6), ("d1", "detail", 1, 0.7), ("p0", "paper", 0, 0.5)):
+        spn = tmp_path / f"{name}.pt"
+        save_spn(spn, SPN(width=4, form=form), "0" * 64, {"seed": seed}, {"psnr_x_db": 20.0, "psnr_spn_db": 21.0})
+        folder = _render(tmp_path / name, 1.0, {"rgb": 0.7, "stm": 0.4, "stm+gpm": 0.45},
+                         {"rgb": 0.75, "stm": 0.55, "stm+gpm": sift}, {"rgb": 0.8, "stm": 0.8, "stm+gpm": 0.9})  # fmt: skip
+        manifest = json.loads((folder / "manifest.json").read_text())
+        manifest["figures"] |= {"levels": [2, 1], "measured_samples": ["a", "b"]}
+        manifest["config"] = {"inputs": {"ae": str(ae), "spn": str(spn)}}
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+        folders.append(folder)
+    png, table = tmp_path / "forms.png", tmp_path / "forms.md"
+    _run("-m", "bench.render_compare", *folders, "--png", png, "--table", table)
+    text = table.read_text()
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # detail: SIFT kept STM+GPM 0.6 and 0.7 -> mean 0.65, sample std 0.0707
+    assert "| 2,1; universal, 40 steps; detail | 2 | 0.75 +- 0.00 / 0.55 +- 0.00 / 0.65 +- 0.07 |" in text
+    assert (
+        "| 2,1; universal, 40 steps; paper | 1 | 0.75 / 0.55 / 0.50 | 0.80 / 0.80 / 0.90 | 0.70 / 0.40 / 0.45 |" in text
+    )
+    row = f"| `{folders[2]}` | 2,1 | universal, 40 steps | 20.2 / 33.0 | paper | 0 | 20.00 -> 21.00 | 2 | 0.55 / 0.50 |"
+    assert row in text
