@@ -16,6 +16,7 @@ read for their settings and figures (:func:`common.runtime.checkpoints.load_torc
 from __future__ import annotations
 
 import json
+import os
 import statistics
 from collections import defaultdict
 from pathlib import Path
@@ -69,6 +70,11 @@ def _mean_sd(values: list[float]) -> str:
     return f"{statistics.fmean(values):.2f}{spread}"
 
 
+def _relative(path: Path, page: Path) -> str:
+    """``path`` as a link from the markdown file ``page``."""
+    return Path(os.path.relpath(path.resolve(), page.resolve().parent)).as_posix()
+
+
 def _f(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.2f}"
 
@@ -96,7 +102,7 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
     save_png(figure, png, dpi=100)
 
     lines = [
-        f"# Renders compared (generated: `python -m bench.render_compare`; plot [{png.name}](../{png.name}))",
+        f"# Renders compared (generated: `python -m bench.render_compare`; plot [{png.name}]({_relative(png, table)}))",
         "",
         "Each render's own figures (manifest.json): geometry kept over the original views, MMD ratio to held-out",
         "style samples (lower = nearer the target); its decoders (where they started, fit-ae's steps per level and",
