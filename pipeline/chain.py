@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
 
+from common.profiles import profile_path
 from pipeline.ledger import Step
 
 STYLEGEN, TRAINER = "stylegen.cli", "trainer.cli"
@@ -70,9 +71,8 @@ class Commands:
 
     def fit_ae(self, roots: Sequence[Path], out: Path, seed: int, extra: Args = ()) -> Step:
         """``stylegen fit-ae --data ROOT... --out OUT --profile P --seed S --no-progress EXTRA``: AE.pt."""
-        return Step(
-            "fit-ae", self._argv(STYLEGEN, "fit-ae", *_roots(roots), "--out", out, *self._seeded(seed), *extra), out
-        )
+        argv = self._argv(STYLEGEN, "fit-ae", *_roots(roots), "--out", out, *self._seeded(seed), *extra)
+        return self._profiled(Step("fit-ae", argv, out))
 
     def sparse(self, data: Path, out: Path) -> Step:
         """``stylegen sparse --data DATA --out OUT``: DATA's sparse points, a file per scene in the folder OUT."""
@@ -82,7 +82,7 @@ class Commands:
         """``stylegen fit-spn --data ROOT... --ae AE --sparse SPARSE --out OUT --profile P --seed S --no-progress
         EXTRA``: SPN.pt."""
         args = [*_roots(roots), "--ae", ae, "--sparse", sparse, "--out", out, *self._seeded(seed), *extra]
-        return Step("fit-spn", self._argv(STYLEGEN, "fit-spn", *args), out)
+        return self._profiled(Step("fit-spn", self._argv(STYLEGEN, "fit-spn", *args), out))
 
     def render(self, data: Path, which: Args, models: tuple[Path, Path], out: Path, seed: int, options: Args) -> Step:
         """``stylegen render --data DATA WHICH --ae AE --spn SPN --out OUT --profile P OPTIONS --seed S
@@ -90,26 +90,25 @@ class Commands:
         ``models``: AE, SPN): the shards folder OUT, done once OUT/manifest.json exists."""
         ae, spn = models
         args = ["--data", data, *which, "--ae", ae, "--spn", spn, "--out", out, "--profile", self.profile, *options]
-        return Step(
-            "render", self._argv(STYLEGEN, "render", *args, "--seed", seed, "--no-progress"), out / "manifest.json"
-        )
+        argv = self._argv(STYLEGEN, "render", *args, "--seed", seed, "--no-progress")
+        return self._profiled(Step("render", argv, out / "manifest.json"))
 
     def fit(self, data: Path, out: Path, seed: int, flags: Args, extra: Args = (), layout: str | None = None) -> Step:
         """``trainer fit --data DATA --out OUT --profile P [--layout L] --seed S FLAGS --resume EXTRA`` (FLAGS:
         what it trains on and with which terms): the run folder OUT, done once OUT/last.ckpt exists."""
         layouts = [] if layout is None else ["--layout", layout]
         args = ["--data", data, "--out", out, "--profile", self.profile, *layouts, "--seed", seed, *flags]
-        return Step("fit", self._argv(TRAINER, "fit", *args, "--resume", *extra), out / "last.ckpt")
+        return self._profiled(Step("fit", self._argv(TRAINER, "fit", *args, "--resume", *extra), out / "last.ckpt"))
 
     def predict(self, data: Path, run: Path, out: Path, extra: Args = ()) -> Step:
         """``trainer predict --data DATA --checkpoint RUN --out OUT --profile P EXTRA``: the depth maps in OUT."""
         args = ["--data", data, "--checkpoint", run, "--out", out, "--profile", self.profile, *extra]
-        return Step("predict", self._argv(TRAINER, "predict", *args), out)
+        return self._profiled(Step("predict", self._argv(TRAINER, "predict", *args), out))
 
     def fuse(self, data: Path, pred: Path, extra: Args = ()) -> Step:
         """``trainer fuse --data DATA --depths PRED --out PRED --profile P EXTRA``: PRED/SCENE.ply."""
         args = ["--data", data, "--depths", pred, "--out", pred, "--profile", self.profile, *extra]
-        return Step("fuse", self._argv(TRAINER, "fuse", *args), pred)
+        return self._profiled(Step("fuse", self._argv(TRAINER, "fuse", *args), pred))
 
     def evaluate(self, pred: Path, data: Path, out: Path, extra: Args = (), table: Path | None = None) -> Step:
         """``trainer evaluate --pred PRED --data DATA --out OUT EXTRA``: the metrics file OUT; with ``table``,
@@ -122,6 +121,11 @@ class Commands:
         from SCENE's first camera."""
         argv = self._argv(TRAINER, "render-cloud", "--ply", ply, "--data", data, "--scene", scene, "--out", out)
         return Step(f"render-cloud-{scene}", argv, out)
+
+    def _profiled(self, step: Step) -> Step:
+        """``step``, which reads the profile's table: the profile file is one of its :attr:`Step.depends`, so an
+        edited profile runs it again (pipeline.ledger)."""
+        return step._replace(depends=(profile_path(self.profile),))
 
     def _seeded(self, seed: int) -> list[Arg]:
         """The trained style models' (fit-ae, fit-spn) shared options."""

@@ -1,9 +1,12 @@
 """Skip-when-complete subprocess steps: a ledger file (JSON) records every step that finished, with its
 command line and wall time, so an interrupted chain (`make all`, `make evidence`) resumes where it stopped.
 
-A step is skipped when the ledger holds it with the same command line and its product exists. A step
-recorded with another command line is refused (the folder was made with other settings): the error names
-the ledger file. The ledger is rewritten atomically after each step; a step's output goes to
+A step is skipped when the ledger holds it with the same command line, its product exists and the files it
+depends on besides its command line (:attr:`Step.depends`: the profile it reads) have the sha256 recorded
+when it finished. A step recorded with another command line is refused (the folder was made with other
+settings): the error names the ledger file. A step whose files changed runs again, and its command decides:
+each skips its own output when its settings are unchanged and refuses or replaces it otherwise. Entries
+written before the files were recorded (no ``depends``) are taken as they are. The ledger is rewritten atomically after each step; a step's output goes to
 ``logs/NAME.log`` beside the ledger (its standard error only, when the step keeps its standard output in a
 file of its own: :attr:`Step.stdout`).
 """
@@ -19,17 +22,20 @@ from typing import NamedTuple
 
 from common.data.io import write_text_atomic
 from common.errors import DataError
+from common.runtime.hashing import file_sha256
 
 
 class Step(NamedTuple):
     """One subprocess step: its ledger name, command line and the product whose existence marks it done.
     ``stdout``: a file the command's standard output is written to (atomically, once it has succeeded), for a
-    command whose output is a result (`trainer evaluate`'s table, `fitting_size`'s size)."""
+    command whose output is a result (`trainer evaluate`'s table, `fitting_size`'s size). ``depends``: files
+    the result depends on that the command line only names (a profile), compared by sha256."""
 
     name: str
     argv: list[str]
     product: Path
     stdout: Path | None = None
+    depends: tuple[Path, ...] = ()
 
 
 class StepFailed(RuntimeError):
@@ -57,8 +63,8 @@ class Ledger:
         return self.path.parent / "logs" / f"{name}.log"
 
     def is_done(self, step: Step) -> bool:
-        """Whether ``step`` finished with this command line and its product exists. Raises DataError when it
-        finished with another command line."""
+        """Whether ``step`` finished with this command line, its product exists and its :attr:`Step.depends`
+        files are as they were then. Raises DataError when it finished with another command line."""
         entry = self.steps.get(step.name)
         if entry is None:
             return False
@@ -68,7 +74,8 @@ class Ledger:
                 f"step {step.name!r} was made with another command line ({' '.join(entry.get('argv', []))}); "
                 "remove this folder (or the step's entry) to make it again, or choose another output folder",
             )
-        return step.product.exists()
+        recorded = entry.get("depends")
+        return step.product.exists() and (recorded is None or recorded == _digests(step))
 
     def wall(self, name: str) -> float:
         """Seconds the recorded step took (in the attempt that finished it)."""
@@ -102,7 +109,8 @@ class Ledger:
             kept.replace(step.stdout)
         if not step.product.exists():
             raise StepFailed(f"{step.name} exited 0 but did not write {step.product}; log {log}")
-        self.steps[step.name] = {"argv": list(step.argv), "started": round(started, 3), "wall_s": round(wall, 3)}
+        self.steps[step.name] = {"argv": list(step.argv), "depends": _digests(step), "started": round(started, 3),
+                                 "wall_s": round(wall, 3)}  # fmt: skip
         write_text_atomic(self.path, json.dumps(self.steps, indent=1) + "\n")
         if echo:
             print(f"{self.label}: {step.name} done in {wall:.0f} s", flush=True)
@@ -119,3 +127,9 @@ class Ledger:
                 continue
             print(f"{head}: running (log {self.log(step.name)})", flush=True)
             print(f"{head}: done in {self.run(step, env, echo=False):.0f} s", flush=True)
+
+
+def _digests(step: Step) -> dict[str, str]:
+    """sha256 of each of ``step``'s :attr:`Step.depends` files, by file name (the same wherever the repository
+    lies)."""
+    return {path.name: file_sha256(path) for path in step.depends}

@@ -213,6 +213,7 @@ def test_recorded_command_lines_are_those_earlier_evidence_folders_hold(tmp_path
          f"{e}/data/target", "--quiet"],
         e / "data" / "target" / "synth.json",
         None,
+        (),
     )  # fmt: skip
     paper = Evidence(Settings(e, "dtu", Scale(None, None, 8), data, python="py"))
     fit, predict, _, _ = paper.run_steps(ROWS_BY_NAME["source_only"], 0, 0)

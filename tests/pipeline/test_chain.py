@@ -13,6 +13,7 @@ from common.sources.middlebury import SCENE, convert_middlebury
 from pipeline.chain import GPM_FORMS, Inputs, ablation, alpha_sweep, gpm_forms, level_sets, ordinary, zero_label
 from pipeline.ledger import Step
 from stylegen.spn import GPM_FORMS as SPN_FORMS
+from tests.base import REPO
 
 PY = ["py", "-m"]
 STYLEGEN, TRAINER = [*PY, "stylegen.cli"], [*PY, "trainer.cli"]
@@ -153,6 +154,15 @@ def test_the_alpha_sweep_renders_the_chains_style_artefacts_again_at_each_streng
                                "--alpha", a, "--seed", "0", "--no-progress"], f"/w/alpha-{a}/manifest.json", None)
         for a in ("0.2", "0.50")
     ]  # fmt: skip
+
+
+def test_the_steps_that_read_the_profile_depend_on_its_file():
+    """fit-ae, fit-spn, render, fit, predict and fuse read --profile's table: its file is what they depend on
+    besides their command line (pipeline.ledger runs them again when it changes); the others read no profile."""
+    steps = ordinary(inputs(Path("/d"), Path("/w"), profile="dtu"))
+    profiled = {s.name for s in steps if s.depends == (REPO / "common" / "profiles" / "dtu.toml",)}
+    assert profiled == {"fit-ae", "fit-spn", "render", "fit", "predict", "fuse"}
+    assert all(s.depends == () for s in steps if s.name not in profiled)
 
 
 def test_gpm_forms_fit_and_render_each_form_and_seed_with_the_chains_render_seed():

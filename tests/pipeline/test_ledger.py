@@ -1,9 +1,11 @@
 """pipeline.ledger: the skip-when-complete steps with real subprocesses and files: skipped when recorded with the
-same command line and the product exists, refused with another command line, nothing recorded for a failed
+same command line, the product exists and the files it depends on are unchanged, refused with another
+command line, run again when a file it depends on changed, nothing recorded for a failed
 or productless step, a standard output kept in its own file, and a chain that stops at its failing step."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -34,6 +36,30 @@ def test_ledger_skips_finished_steps_and_refuses_other_settings(tmp_path: Path):
     counter.unlink()  # the product is gone: the step runs again
     ledger.run(step, echo=False)
     assert counter.read_text() == "ran\n"
+
+
+def test_a_step_runs_again_when_a_file_it_depends_on_changed(tmp_path: Path):
+    """An edited profile (a file the command line only names) makes a finished step run again; the file as it
+    was skips it; an entry recorded before files were (no "depends") is taken as it is."""
+    counter, profile = tmp_path / "out.txt", tmp_path / "demo.toml"
+    profile.write_text("[fit-ae]\nlevels = [2, 1]\n")
+    ledger_path = tmp_path / "stages.json"
+    step = counting_step(counter)._replace(depends=(profile,))
+    Ledger(ledger_path, "test").run(step, echo=False)
+    Ledger(ledger_path, "test").run(step, echo=False)
+    assert counter.read_text() == "ran\n"
+    recorded = json.loads(ledger_path.read_text())["step"]["depends"]
+    assert recorded == {"demo.toml": hashlib.sha256(profile.read_bytes()).hexdigest()}
+    profile.write_text("[fit-ae]\nlevels = [3, 2, 1]\n")
+    Ledger(ledger_path, "test").run(step, echo=False)
+    assert counter.read_text() == "ran\nran\n"
+    Ledger(ledger_path, "test").run(step, echo=False)  # recorded anew: skipped
+    entries = json.loads(ledger_path.read_text())
+    del entries["step"]["depends"]
+    ledger_path.write_text(json.dumps(entries))
+    profile.write_text("[fit-ae]\nlevels = [5, 4, 3, 2, 1]\n")
+    Ledger(ledger_path, "test").run(step, echo=False)
+    assert counter.read_text() == "ran\nran\n"
 
 
 def test_ledger_records_nothing_for_a_failed_or_productless_step(tmp_path: Path):
