@@ -52,6 +52,7 @@ from stylegen.options import (
     DatasetUnion,
     FitOutcome,
     LogWriter,
+    check_levels,
     default_log,
     jsonl_log,
     open_datasets,
@@ -87,6 +88,7 @@ class SPNSettings:
         None,
         "STM levels whose distortion the SPN learns to undo, e.g. 2,1 (default: the AE's; render uses these).",
         parse=parse_levels,
+        check=check_levels,
     )
     views: int = setting(3, "Views per sample: reference + sources of its pair.txt entry.", min=2)
     size: tuple[int, int] | None = setting(None, "Image size WxH (default: the images' own).")
@@ -102,8 +104,6 @@ class SPNSettings:
 
     def __post_init__(self) -> None:
         check_settings(self)
-        if self.levels is not None and (not self.levels or len(set(self.levels)) != len(self.levels)):
-            raise ValueError(f"levels must be distinct, at least one, got {self.levels}")
 
 
 @torch.no_grad()

@@ -48,6 +48,13 @@ def parse_levels(text: str) -> tuple[int, ...]:
     return tuple(sorted(levels, reverse=True))
 
 
+def check_levels(levels: tuple[int, ...]) -> None:
+    """ValueError unless ``levels`` (as :func:`parse_levels` returns them) holds at least one level and none
+    twice: the ``check`` of the settings that take an STM level set."""
+    if not levels or len(set(levels)) != len(levels):
+        raise ValueError(f"must be distinct, at least one, got {levels}")
+
+
 def stm_levels(
     ae_path: Path, ae_levels: Sequence[int], asked: Sequence[int] | None, user: str = "fit-spn"
 ) -> tuple[int, ...]:

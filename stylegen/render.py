@@ -48,7 +48,7 @@ from common.runtime.json_values import canonical_json
 from common.runtime.seeding import seeded_rng
 from common.settings import check_settings, setting
 from stylegen.autoencoder import AutoEncoder, load_autoencoder
-from stylegen.options import parse_levels, stm_levels
+from stylegen.options import check_levels, parse_levels, stm_levels
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
 from stylegen.wct import DEFAULT_CONTENT_REG, DEFAULT_EPS, style_taps, stylize
@@ -97,7 +97,10 @@ class RenderOptions:
 
     variants: int = setting(1, "Style-augmented copies K of every labeled sample.", min=1)
     levels: tuple[int, ...] | None = setting(
-        None, "STM levels, coarse to fine, e.g. 5,4,3,2,1 or rgb (RGB WCT) (default: the SPN's).", parse=parse_levels
+        None,
+        "STM levels, coarse to fine, e.g. 5,4,3,2,1 or rgb (RGB WCT) (default: the SPN's).",
+        parse=parse_levels,
+        check=check_levels,
     )
     alpha: float = setting(1.0, "WCT blend alpha (1: full style).", min=0.0, max=1.0)
     size: tuple[int, int] = setting((640, 512), "Image size WxH, multiples of 32: the training size.", check=check_size)
@@ -120,8 +123,6 @@ class RenderOptions:
 
     def __post_init__(self) -> None:
         check_settings(self)
-        if self.levels is not None and (not self.levels or len(set(self.levels)) != len(self.levels)):
-            raise ValueError(f"levels must be distinct, at least one, got {self.levels}")
 
 
 # ------------------------------------------------------------------------------------------------ jobs
