@@ -185,8 +185,9 @@ gpm-forms: | $(CHAIN_READY)
 	$(PY) -m pipeline gpm-forms $(CHAIN_ARGS) --spn-seeds $(call quote,$(SPN_SEEDS))
 	$(PY) -m bench.render_compare $(WORK)/shards $(GPM_RENDERS) --png docs/gpm-forms.png --table docs/results/gpm-forms.md
 
-# level-sets: the chain's style artefacts (split, fit-ae with the levels of AE_ARGS, e.g. --levels 4,3,2,1, sparse), then fit-spn and
-# render per STM level set of LEVEL_SETS (';'-separated), compared in LEVELS_DOC and its PNG (bench/render_compare.py).
+# level-sets: the chain's split, fit-ae (its levels from AE_ARGS, e.g. --levels 4,3,2,1) and sparse, then fit-spn
+# and render per STM level set of LEVEL_SETS (';'-separated), compared in LEVELS_DOC and its PNG
+# (bench/render_compare.py).
 LEVEL_SETS ?= 2,1
 LEVELS_DOC ?= docs/results/level-sets.md
 level-sets: | $(CHAIN_READY)

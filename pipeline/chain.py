@@ -300,21 +300,12 @@ def gpm_forms(inputs: Inputs, spn_seeds: Sequence[int]) -> list[Step]:
     its render of the split's labeled samples into WORK/gpm/F-S/shards, with the render seed of ``inputs`` (the
     same styles and STM output for every SPN: the figures differ by the GPM alone). Steps ``fit-spn-F-S``,
     ``render-F-S``; F = detail at ``inputs.seed`` is :func:`styled`'s own SPN and render, not run twice."""
-    c, at, seed = inputs.commands, layout(inputs.work), inputs.seed
     steps = styled(inputs)
     for form in GPM_FORMS:
         for spn_seed in spn_seeds:
-            if form == "detail" and spn_seed == seed:
-                continue
-            folder = inputs.work / "gpm" / f"{form}-{spn_seed}"
-            extra = [*inputs.spn_args, "--form", form]
-            steps += [
-                c.fit_spn([inputs.data], at.ae, at.sparse, folder / "spn.pt", spn_seed, extra)._replace(
-                    name=f"fit-spn-{form}-{spn_seed}"
-                ),
-                c.render(inputs.data, ["--split", at.split], (at.ae, folder / "spn.pt"), folder / "shards", seed,
-                         ["--variants", inputs.variants])._replace(name=f"render-{form}-{spn_seed}"),
-            ]  # fmt: skip
+            if form != "detail" or spn_seed != inputs.seed:
+                name = f"{form}-{spn_seed}"
+                steps += _spn_and_render(inputs, inputs.work / "gpm" / name, name, spn_seed, ["--form", form], [])
     return steps
 
 
@@ -323,15 +314,23 @@ def level_sets(inputs: Inputs, sets: Sequence[str]) -> list[Step]:
     ``sets`` ("3,2,1"; each a subset of the AE's levels, which ``ae_args`` set): ``fit-spn --levels L`` into
     WORK/levels/L/spn.pt (L with dashes) and ``render --levels L`` of the split's labeled samples into
     WORK/levels/L/shards, the seeds of ``inputs``. Steps ``fit-spn-levels-L``, ``render-levels-L``."""
-    c, at, seed = inputs.commands, layout(inputs.work), inputs.seed
     steps = styled(inputs)[:3]
     for levels in sets:
         name = levels.replace(",", "-")
-        folder = inputs.work / "levels" / name
-        steps += [
-            c.fit_spn([inputs.data], at.ae, at.sparse, folder / "spn.pt", seed,
-                      [*inputs.spn_args, "--levels", levels])._replace(name=f"fit-spn-levels-{name}"),
-            c.render(inputs.data, ["--split", at.split], (at.ae, folder / "spn.pt"), folder / "shards", seed,
-                     ["--variants", inputs.variants, "--levels", levels])._replace(name=f"render-levels-{name}"),
-        ]  # fmt: skip
+        option = ["--levels", levels]
+        steps += _spn_and_render(inputs, inputs.work / "levels" / name, f"levels-{name}", inputs.seed, option, option)
     return steps
+
+
+def _spn_and_render(
+    inputs: Inputs, folder: Path, name: str, spn_seed: int, spn_options: Args, render_options: Args
+) -> list[Step]:
+    """``fit-spn`` of :func:`styled`'s AE and sparse points (seed ``spn_seed``, ``inputs.spn_args`` then
+    ``spn_options``) into FOLDER/spn.pt, and its render of the split's labeled samples (the render seed of
+    ``inputs``, ``render_options``) into FOLDER/shards: steps ``fit-spn-NAME`` and ``render-NAME``."""
+    c, at = inputs.commands, layout(inputs.work)
+    spn = folder / "spn.pt"
+    fit = c.fit_spn([inputs.data], at.ae, at.sparse, spn, spn_seed, [*inputs.spn_args, *spn_options])
+    render = c.render(inputs.data, ["--split", at.split], (at.ae, spn), folder / "shards", inputs.seed,
+                      ["--variants", inputs.variants, *render_options])  # fmt: skip
+    return [fit._replace(name=f"fit-spn-{name}"), render._replace(name=f"render-{name}")]

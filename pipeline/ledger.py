@@ -6,9 +6,9 @@ depends on besides its command line (:attr:`Step.depends`: the profile it reads)
 when it finished. A step recorded with another command line is refused (the folder was made with other
 settings): the error names the ledger file. A step whose files changed runs again, and its command decides:
 each skips its own output when its settings are unchanged and refuses or replaces it otherwise. Entries
-written before the files were recorded (no ``depends``) are taken as they are. The ledger is rewritten atomically after each step; a step's output goes to
-``logs/NAME.log`` beside the ledger (its standard error only, when the step keeps its standard output in a
-file of its own: :attr:`Step.stdout`).
+written before the files were recorded (no ``depends``) are taken as they are. The ledger is rewritten
+atomically after each step; a step's output goes to ``logs/NAME.log`` beside the ledger (its standard error
+only, when the step keeps its standard output in a file of its own: :attr:`Step.stdout`).
 """
 
 from __future__ import annotations
