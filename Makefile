@@ -44,7 +44,7 @@ METRICS := $(WORK)/metrics.json
 
 STYLEGEN := $(BIN)/stylegen
 
-.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights weights-imagenet encoder-compare zero-label-check test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders alpha-sweep gpm-forms level-sets
+.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights weights-imagenet encoder-compare zero-label-check test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders alpha-sweep gpm-forms level-sets stm-shapes
 
 venv: $(STAMP)
 
@@ -184,6 +184,16 @@ GPM_RENDERS = $(filter-out $(WORK)/gpm/detail-$(SEED)/shards,$(foreach f,detail 
 gpm-forms: | $(CHAIN_READY)
 	$(PY) -m pipeline gpm-forms $(CHAIN_ARGS) --spn-seeds $(call quote,$(SPN_SEEDS))
 	$(PY) -m bench.render_compare $(WORK)/shards $(GPM_RENDERS) --png docs/gpm-forms.png --table docs/results/gpm-forms.md
+
+# stm-shapes: the chain's split and sparse points, then fit-ae per decoder kind of SHAPE_KINDS and fit-spn and render
+# per STM shape (cascade, progressive) and seed of SHAPE_SEEDS (pipeline.chain.stm_shapes), compared in
+# docs/results/stm-shapes.md and docs/stm-shapes.png (bench/render_compare.py).
+SHAPE_KINDS ?= upsample wavelet
+SHAPE_SEEDS ?= 0 1 2
+SHAPE_RENDERS = $(foreach k,$(SHAPE_KINDS),$(foreach s,cascade progressive,$(foreach r,$(SHAPE_SEEDS),$(WORK)/shapes/$(k)-$(s)-$(r)/shards)))
+stm-shapes: | $(CHAIN_READY)
+	$(PY) -m pipeline stm-shapes $(CHAIN_ARGS) --kinds $(call quote,$(SHAPE_KINDS)) --spn-seeds $(call quote,$(SHAPE_SEEDS))
+	$(PY) -m bench.render_compare $(SHAPE_RENDERS) --png docs/stm-shapes.png --table docs/results/stm-shapes.md
 
 # level-sets: the chain's split, fit-ae (its levels from AE_ARGS, e.g. --levels 4,3,2,1) and sparse, then fit-spn
 # and render per STM level set of LEVEL_SETS (';'-separated), compared in LEVELS_DOC and its PNG

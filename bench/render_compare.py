@@ -1,10 +1,10 @@
 """Renders compared by their own figures (`make gpm-forms`, `make level-sets`): the geometry each render's
 manifest reports (SIFT inliers and COLMAP points kept, over the original views, for RGB-WCT, the STM and
-STM+GPM), its MMD ratio to held-out style samples (lower = nearer the target styles), its AE's decoders (where
-they started: universal or scratch, the steps per level, fit-ae's held-out PSNR per level) and its SPN's
-held-out PSNR (fit-spn: the AE's reconstruction x -> SPN(x)), one row per render folder, then the mean and
-spread per group of renders that share their STM levels, decoders and GPM form (for instance one group per
-form over fit-spn seeds). The plot draws each group's geometry kept, bars at the mean and a dot per render.
+STM+GPM), its MMD ratio to held-out style samples (lower = nearer the target styles), its AE's decoders (their
+kind, where they started: universal or scratch, the steps per level, fit-ae's held-out PSNR per level), the STM's
+shape and its SPN's held-out PSNR (fit-spn: the AE's reconstruction x -> SPN(x)), one row per render folder,
+then the mean and spread per group of renders that share their STM levels, decoders, shape and GPM form (for
+instance one group per form over fit-spn seeds). The plot draws each group's geometry kept, bars at the mean and a dot per render.
 
     python -m bench.render_compare RENDER_DIR [RENDER_DIR ...] --png docs/gpm-forms.png --table docs/results/gpm-forms.md
 
@@ -37,8 +37,8 @@ GEOMETRY = {"sift_inliers": "SIFT inliers kept", "colmap_points": "COLMAP points
 
 
 def render_record(folder: Path) -> dict:
-    """One render's figures: its folder, levels, GPM form, fit-spn seed and PSNR, geometry kept and MMD ratio
-    per mode, and the sample count measured."""
+    """One render's figures: its folder, levels, decoders, STM shape, GPM form, fit-spn seed and PSNR, geometry
+    kept and MMD ratio per mode, and the sample count measured. Renders that record no shape ran the cascade."""
     manifest = json.loads((folder / "manifest.json").read_text())
     figures, config = manifest["figures"], manifest["config"]
     spn = load_spn(config["inputs"]["spn"], "cpu")
@@ -47,7 +47,8 @@ def render_record(folder: Path) -> dict:
     return {
         "folder": str(folder),
         "levels": ",".join(levels),
-        "decoders": f"{ae['metrics']['init']}, {ae['config']['steps_per_level']} steps",
+        "decoders": f"{ae.get('decoder_kind', 'upsample')} {ae['metrics']['init']}, {ae['config']['steps_per_level']} steps",
+        "shape": config["identity"].get("shape", "cascade"),
         "ae_psnr": " / ".join(f"{ae['metrics']['psnr_db'][k]:.1f}" for k in levels if k in ae["metrics"]["psnr_db"]),
         "form": spn.spn.form,
         "spn_seed": spn.config.get("seed"),
@@ -58,10 +59,10 @@ def render_record(folder: Path) -> dict:
     }
 
 
-def _group(records: list[dict]) -> dict[tuple[str, str, str], list[dict]]:
-    groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
+def _group(records: list[dict]) -> dict[tuple[str, str, str, str], list[dict]]:
+    groups: dict[tuple[str, str, str, str], list[dict]] = defaultdict(list)
     for r in records:
-        groups[(r["levels"], r["decoders"], r["form"])].append(r)
+        groups[(r["levels"], r["decoders"], r["shape"], r["form"])].append(r)
     return dict(groups)
 
 
@@ -92,12 +93,14 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
                 x = g + (m - 1) * width
                 ax.bar(x, statistics.fmean(values), width, color=f"C{m}", label=name if g == 0 else None)
                 ax.plot([x] * len(values), values, "k.", markersize=4)
-        ax.set_xticks(range(len(groups)), [f"{lv}\n{dec}\n{form}" for lv, dec, form in groups], fontsize=7)
+        ax.set_xticks(range(len(groups)), ["\n".join(key) for key in groups], fontsize=7)
         ax.set_ylabel(title)
         ax.set_ylim(0, 1.05)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(fontsize=8)
-    figure.suptitle("Geometry kept by the render (STM levels, decoders, GPM form; a dot per render)", fontsize=10)
+    figure.suptitle(
+        "Geometry kept by the render (STM levels, decoders, shape, GPM form; a dot per render)", fontsize=10
+    )
     figure.tight_layout()
     save_png(figure, png, dpi=100)
 
@@ -108,23 +111,23 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
         "style samples (lower = nearer the target); its decoders (where they started, fit-ae's steps per level and",
         "held-out PSNR at each level the render uses) and its SPN's held-out PSNR (fit-spn: x -> SPN(x)).",
         "",
-        "| STM levels; decoders; GPM form | renders | SIFT kept RGB-WCT / STM / STM+GPM "
+        "| STM levels; decoders; shape; GPM form | renders | SIFT kept RGB-WCT / STM / STM+GPM "
         "| COLMAP kept RGB-WCT / STM / STM+GPM | MMD ratio RGB-WCT / STM / STM+GPM |",
         "|---|---|---|---|---|",
     ]
-    for (levels, decoders, form), members in groups.items():
-        cells = [" / ".join(_mean_sd([r[key][mode] for r in members]) for mode in MODES) for key in (*GEOMETRY, "gap")]
-        lines.append(f"| {levels}; {decoders}; {form} | {len(members)} | " + " | ".join(cells) + " |")
+    for key, members in groups.items():
+        cells = [" / ".join(_mean_sd([r[k][mode] for r in members]) for mode in MODES) for k in (*GEOMETRY, "gap")]
+        lines.append(f"| {'; '.join(key)} | {len(members)} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "| render | levels | decoders | fit-ae PSNR per level (dB) | form | fit-spn seed | SPN PSNR x -> SPN(x) (dB) "
+        "| render | levels | decoders | fit-ae PSNR per level (dB) | shape | form | fit-spn seed | SPN PSNR x -> SPN(x) (dB) "
         "| samples measured | SIFT kept STM / STM+GPM | COLMAP kept STM / STM+GPM | MMD ratio STM+GPM |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
         geometry = [f"{r[g]['stm']:.2f} / {r[g]['stm+gpm']:.2f}" for g in GEOMETRY]
         lines.append(
-            f"| `{r['folder']}` | {r['levels']} | {r['decoders']} | {r['ae_psnr']} | {r['form']} | {r['spn_seed']} "
+            f"| `{r['folder']}` | {r['levels']} | {r['decoders']} | {r['ae_psnr']} | {r['shape']} | {r['form']} | {r['spn_seed']} "
             f"| {_f(r['psnr'][0])} -> {_f(r['psnr'][1])} | {r['measured']} | {geometry[0]} | {geometry[1]} "
             f"| {r['gap']['stm+gpm']:.2f} |"
         )

@@ -8,6 +8,7 @@ step, each step's output in WORK/logs/NAME.log. The Makefile's targets call it:
     python -m pipeline alpha-sweep --data work/demo-data --work work/demo        # make alpha-sweep (its renders)
     python -m pipeline gpm-forms --data work/demo-data --work work/demo          # make gpm-forms (its renders)
     python -m pipeline level-sets --data ROOT --work W --ae-args "--levels 4,3,2,1"   # make level-sets
+    python -m pipeline stm-shapes --data work/demo-data --work work/demo --kinds "upsample wavelet"  # make stm-shapes
 
 A step recorded with other options is refused (naming the ledger): use the same options, or another --work.
 A failing step stops the chain with its exit status and its log's last lines; bad input is refused up front.
@@ -28,6 +29,7 @@ from common.errors import refuse_bad_input
 from common.profiles import profile_names
 from pipeline.chain import (
     ABLATION_ROWS,
+    DECODER_KINDS,
     Inputs,
     ablation,
     alpha_sweep,
@@ -35,6 +37,7 @@ from pipeline.chain import (
     level_sets,
     ordinary,
     photo_size,
+    stm_shapes,
     zero_label,
 )
 from pipeline.ledger import Ledger, StepFailed
@@ -46,6 +49,7 @@ class Target(StrEnum):
     alpha_sweep = "alpha-sweep"
     gpm_forms = "gpm-forms"
     level_sets = "level-sets"
+    stm_shapes = "stm-shapes"
 
 
 class SplitMode(StrEnum):
@@ -83,7 +87,8 @@ def main(
         ...,
         help="all: the whole chain; ablation: all, then the ablation rows; "
         "alpha-sweep: the chain's style artefacts, then a render per --alphas; gpm-forms: then fit-spn and render "
-        "per GPM form and --spn-seeds; level-sets: then fit-spn and render per --level-sets.",
+        "per GPM form and --spn-seeds; level-sets: then fit-spn and render per --level-sets; stm-shapes: fit-ae per "
+        "--kinds, then fit-spn and render per STM shape and --spn-seeds.",
     ),
     data: Path = typer.Option(..., exists=True, file_okay=False, help="Dataset root (your photos with --labeled)."),
     work: Path = typer.Option(..., help="Output folder of every stage (the ledger steps.json, logs/)."),
@@ -109,7 +114,11 @@ def main(
     eval_args: str = _args("trainer evaluate", "--dtu-gt DIR"),
     rows: str = typer.Option(",".join(ABLATION_ROWS), help="ablation: the rows to run."),
     alphas: str = typer.Option("0.2 0.4 0.6 0.8", help="alpha-sweep: the style strengths (folders WORK/alpha-A)."),
-    spn_seeds: str = typer.Option("0 1 2", help="gpm-forms: the fit-spn seeds of each form (WORK/gpm/FORM-S)."),
+    spn_seeds: str = typer.Option(
+        "0 1 2",
+        help="gpm-forms: the fit-spn seeds of each form (WORK/gpm/FORM-S); stm-shapes: the fit-spn and render seeds.",
+    ),
+    kinds: str = typer.Option("upsample wavelet", help="stm-shapes: the decoder kinds (WORK/shapes/KIND-SHAPE-SEED)."),
     level_sets_: str = typer.Option(
         "2,1", "--level-sets", help="level-sets: STM level sets separated by ';' (WORK/levels/L), e.g. '3,2,1;2,1'."
     ),
@@ -150,6 +159,7 @@ def main(
     chosen_seeds = words(spn_seeds, "--spn-seeds")
     if not all(s.isdigit() for s in chosen_seeds):
         raise typer.BadParameter(f"expected seeds (integers >= 0), got {spn_seeds!r}", param_hint="--spn-seeds")
+    chosen_kinds = words(kinds, "--kinds", DECODER_KINDS)
     chosen_sets = [",".join(words(group, "--level-sets")) for group in level_sets_.split(";") if group.strip()]
     if not chosen_sets:
         raise typer.BadParameter("expected one or more level sets", param_hint="--level-sets")
@@ -169,6 +179,8 @@ def main(
                 ledger.run_all(gpm_forms(inputs, [int(s) for s in chosen_seeds]))
             elif target is Target.level_sets:
                 ledger.run_all(level_sets(inputs, chosen_sets))
+            elif target is Target.stm_shapes:
+                ledger.run_all(stm_shapes(inputs, chosen_kinds, [int(s) for s in chosen_seeds]))
             else:
                 ledger.run_all(alpha_sweep(inputs, chosen_alphas))
     except StepFailed as e:
@@ -189,6 +201,8 @@ def report(inputs: Inputs, target: Target, rows: list[str]) -> None:
         typer.echo(f"== done: {work} (renders {work}/shards, {work}/gpm/*/shards)")
     elif target is Target.level_sets:
         typer.echo(f"== done: {work} (renders {work}/levels/*/shards)")
+    elif target is Target.stm_shapes:
+        typer.echo(f"== done: {work} (renders {work}/shapes/*/shards)")
     elif inputs.labeled is not None:
         table = work / "metrics.md"
         typer.echo(table.read_text().rstrip() if table.is_file() else f"(no GT depth in {inputs.data}: not evaluated)")

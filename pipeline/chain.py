@@ -1,7 +1,7 @@
 """The stage chains, declared once: each stage's command line (:class:`Commands`) and the chains of `make all`,
-`make all LABELED=synthetic`, `make ablation`, `make alpha-sweep`, `make gpm-forms` and `make level-sets` built
-from them (:func:`ordinary`, :func:`zero_label`, :func:`ablation`, :func:`alpha_sweep`, :func:`gpm_forms`,
-:func:`level_sets`), as ordered :class:`~pipeline.ledger.Step` lists.
+`make all LABELED=synthetic`, `make ablation`, `make alpha-sweep`, `make gpm-forms`, `make level-sets` and
+`make stm-shapes` built from them (:func:`ordinary`, :func:`zero_label`, :func:`ablation`, :func:`alpha_sweep`,
+:func:`gpm_forms`, :func:`level_sets`, :func:`stm_shapes`), as ordered :class:`~pipeline.ledger.Step` lists.
 `make evidence` (:mod:`evidence.runs`) builds its steps from the same :class:`Commands`.
 
 Every step is a ``python -m MODULE`` subprocess (stylegen.cli, trainer.cli, common.sources.*): the package
@@ -22,6 +22,8 @@ Layout under WORK::
     alpha-A/                        make alpha-sweep's render at style strength A
     gpm/FORM-S/{spn.pt,shards/}     make gpm-forms: fit-spn --form FORM --seed S and its render
     levels/L/{spn.pt,shards/}       make level-sets: fit-spn and render of the STM level set L (e.g. 3-2-1)
+    shapes/K/ae.pt, shapes/K-S-R/{spn.pt,shards/}   make stm-shapes: fit-ae --kind K; fit-spn --shape S and
+                                    render, both seeded R
 """
 
 from __future__ import annotations
@@ -322,15 +324,51 @@ def level_sets(inputs: Inputs, sets: Sequence[str]) -> list[Step]:
     return steps
 
 
+STM_SHAPES = ("cascade", "progressive")  # stylegen.wct.STM_SHAPES
+DECODER_KINDS = ("upsample", "unpool", "wavelet")  # stylegen.decoder.DECODER_KINDS
+
+
+def stm_shapes(inputs: Inputs, kinds: Sequence[str], seeds: Sequence[int]) -> list[Step]:
+    """:func:`styled`'s split and sparse points, then for each decoder kind K of ``kinds``: ``fit-ae --kind K``
+    (``ae_args`` first, the seed of ``inputs``) into WORK/shapes/K/ae.pt, and for each STM shape S (cascade,
+    progressive) and seed R of ``seeds``: ``fit-spn --shape S --seed R`` on that AE into
+    WORK/shapes/K-S-R/spn.pt and its render with ``--seed R`` (the same styles for every K and S at one R) into
+    WORK/shapes/K-S-R/shards. Steps ``fit-ae-K``, ``fit-spn-K-S-R``, ``render-K-S-R``."""
+    c = inputs.commands
+    split, _, sparse, *_ = styled(inputs)
+    steps = [split, sparse]
+    for kind in kinds:
+        ae = inputs.work / "shapes" / kind / "ae.pt"
+        steps.append(
+            c.fit_ae([inputs.data], ae, inputs.seed, [*inputs.ae_args, "--kind", kind])._replace(name=f"fit-ae-{kind}")
+        )
+        for shape in STM_SHAPES:
+            for seed in seeds:
+                name = f"{kind}-{shape}-{seed}"
+                folder = inputs.work / "shapes" / name
+                steps += _spn_and_render(inputs, folder, name, seed, ["--shape", shape], [], ae=ae, render_seed=seed)
+    return steps
+
+
 def _spn_and_render(
-    inputs: Inputs, folder: Path, name: str, spn_seed: int, spn_options: Args, render_options: Args
+    inputs: Inputs,
+    folder: Path,
+    name: str,
+    spn_seed: int,
+    spn_options: Args,
+    render_options: Args,
+    ae: Path | None = None,
+    render_seed: int | None = None,
 ) -> list[Step]:
-    """``fit-spn`` of :func:`styled`'s AE and sparse points (seed ``spn_seed``, ``inputs.spn_args`` then
-    ``spn_options``) into FOLDER/spn.pt, and its render of the split's labeled samples (the render seed of
-    ``inputs``, ``render_options``) into FOLDER/shards: steps ``fit-spn-NAME`` and ``render-NAME``."""
+    """``fit-spn`` of ``ae`` (default :func:`styled`'s AE) and :func:`styled`'s sparse points (seed ``spn_seed``,
+    ``inputs.spn_args`` then ``spn_options``) into FOLDER/spn.pt, and its render of the split's labeled samples
+    (seed ``render_seed``, default the seed of ``inputs``; ``render_options``) into FOLDER/shards: steps
+    ``fit-spn-NAME`` and ``render-NAME``."""
     c, at = inputs.commands, layout(inputs.work)
+    ae = at.ae if ae is None else ae
     spn = folder / "spn.pt"
-    fit = c.fit_spn([inputs.data], at.ae, at.sparse, spn, spn_seed, [*inputs.spn_args, *spn_options])
-    render = c.render(inputs.data, ["--split", at.split], (at.ae, spn), folder / "shards", inputs.seed,
+    fit = c.fit_spn([inputs.data], ae, at.sparse, spn, spn_seed, [*inputs.spn_args, *spn_options])
+    render = c.render(inputs.data, ["--split", at.split], (ae, spn), folder / "shards",
+                      inputs.seed if render_seed is None else render_seed,
                       ["--variants", inputs.variants, *render_options])  # fmt: skip
     return [fit._replace(name=f"fit-spn-{name}"), render._replace(name=f"render-{name}")]

@@ -182,8 +182,13 @@ class Decoder(nn.Module):
                              f"blocks 2..{self.level} (got {have})")  # fmt: skip
         x = features.contiguous(memory_format=torch.channels_last)
         for j in range(self.level, 1, -1):
-            x = self.stages[str(j)](x, feature_size(size, j - 1), None if skips is None else skips.get(j))
+            x = self.stage(x, j, size, skips)
         return x
+
+    def stage(self, x: torch.Tensor, level: int, size: tuple[int, int], skips: PoolSkips | None = None) -> torch.Tensor:
+        """Stage ``level`` (2..this decoder's level) alone: relu{level}_1-like features -> relu{level-1}_1-like
+        ones, for an image of ``size`` (H, W); ``skips`` as :meth:`forward`'s."""
+        return self.stages[str(level)](x, feature_size(size, level - 1), None if skips is None else skips.get(level))
 
 
 def check_pairing(encoder: Encoder, kind: DecoderKind) -> None:

@@ -1,8 +1,9 @@
 """`stylegen fit-spn`: the GPM on Eq. 10 (:func:`stylegen.spn.spn_loss`).
 
-Its input is the auto-encoder's own distortion, :func:`reconstruct`: the image through the AE's decoders coarse
-to fine (deepest level first), each level encoding the previous level's output and decoding it again, WITHOUT
-the WCT; i.e. what ``wct.stylize`` does with alpha = 0, so the SPN learns to undo what the decoders do to an
+Its input is the auto-encoder's own distortion, :func:`reconstruct`: the image through the AE's decoders in the
+STM's shape (``--shape``; cascade: coarse to fine, deepest level first, each level encoding the previous level's
+output and decoding it again; progressive: one pass through the deepest level's decoder), WITHOUT the WCT; i.e.
+what ``wct.stylize`` does with alpha = 0, so the SPN learns to undo what the decoders do to an
 image (docs/method.md#random-encoder-experiment: most of the geometry loss comes from the decoders). Guide and
 target are the original images. The SPN (:class:`stylegen.spn.SPN`) adds the content's propagated detail layer
 and keeps x's colour statistics, so it can only learn which structure to bring back, never the content's colours
@@ -62,6 +63,7 @@ from stylegen.options import (
 from stylegen.sparse import SparseScene
 from stylegen.spn import SPN, GPMForm, SparseCorrespondences, load_spn, save_spn, spn_loss
 from stylegen.vgg import RGB_LEVEL, Encoder
+from stylegen.wct import STMShape, check_shape, check_shape_levels
 
 FINAL_LOSS_SHARE = 10  # final losses: mean over the last 1/10 of the steps
 
@@ -77,7 +79,8 @@ class SPNSettings:
     render's level set; None: the AE's levels); views: reference + sources per sample; size: input (W, H)
     or None for the images' own size; steps: optimiser steps, one sample each; crop: square crop side (px;
     0: whole images); lr: Adam's initial rate (cosine decay to lr / 100); sparse_weight: weight of Eq. 10's
-    sparse term; seed: every random choice (SPN init, held-out samples, draws, crops); held_out: samples
+    sparse term; seed: every random choice (SPN init, held-out samples, draws, crops); shape: the STM's
+    (:data:`stylegen.wct.STM_SHAPES`), whose distortion x is; form: what the SPN propagates; held_out: samples
     kept out of training (with every sample sharing an image with them) for the PSNR. The defaults are the
     paper-scale ones (for a GPU); the profiles' [fit-spn] tables (:mod:`common.profiles`) size them per dataset."""
 
@@ -96,6 +99,11 @@ class SPNSettings:
     sparse_weight: float = setting(1.0, "Weight of Eq. 10's sparse cross-view term.", min=0.0)
     seed: int = setting(0, "Seed of every random choice (same seed, same result on the CPU).", min=0)
     held_out: int = setting(4, "Samples kept out of training (with all sharing an image): PSNR on them.", min=1)
+    shape: STMShape = setting(
+        "cascade",
+        "The STM's shape whose distortion the SPN learns (render uses it): cascade (one auto-encoder per level, "
+        "Li et al.) or progressive (WCT at every level within one pass of the deepest decoder, WCT2).",
+    )
     form: GPMForm = setting(
         "detail",
         "What the SPN propagates: detail (ours: the content's grey level, its detail layer added to the stylised "
@@ -107,15 +115,18 @@ class SPNSettings:
 
 
 @torch.no_grad()
-def reconstruct(encoder: Encoder, decoders: Mapping[int, Decoder], image: torch.Tensor) -> torch.Tensor:
-    """The SPN's training input x = Dec(F(I)): ``image`` (B, 3, H, W) in [0, 1] through every decoder's level,
-    deepest first, each level encoding the previous level's output (as ``wct.stylize`` with alpha = 0: the
-    same chain without the transform, the image's own pooling skips); intermediate
-    results unclamped, the result clamped to [0, 1]."""
+def reconstruct(
+    encoder: Encoder, decoders: Mapping[int, Decoder], image: torch.Tensor, shape: STMShape = "cascade"
+) -> torch.Tensor:
+    """The SPN's training input x = Dec(F(I)) of ``image`` (B, 3, H, W) in [0, 1], as ``wct.stylize`` in
+    ``shape`` with alpha = 0 (the same passes without the transform, the image's own pooling skips).
+    Cascade: through every decoder's level, deepest first, each level encoding the previous level's output
+    (intermediate results unclamped); progressive: one pass through the deepest decoder. Clamped to [0, 1]."""
     size = (image.shape[-2], image.shape[-1])
-    skips = content_skips(encoder, decoders, image)
+    chain = sorted(decoders, reverse=True) if check_shape(shape) == "cascade" else [max(decoders)]
+    skips = content_skips(encoder, {k: decoders[k] for k in chain}, image)
     x = image
-    for level in sorted(decoders, reverse=True):
+    for level in chain:
         x = decoders[level](encoder.encode(x, level), size, skips)
     return x.clamp(0.0, 1.0)
 
@@ -129,8 +140,10 @@ class ReconstructionCache:
     the CPU than one at a time); results then differ from one-at-a-time ones by float rounding only, so a run
     is repeated exactly for the same draws and limit, and another limit changes nothing more than rounding."""
 
-    def __init__(self, encoder: Encoder, decoders: Mapping[int, Decoder], limit_bytes: int) -> None:
-        self._encoder, self._decoders, self._limit = encoder, decoders, limit_bytes
+    def __init__(
+        self, encoder: Encoder, decoders: Mapping[int, Decoder], limit_bytes: int, shape: STMShape = "cascade"
+    ) -> None:
+        self._encoder, self._decoders, self._limit, self._shape = encoder, decoders, limit_bytes, shape
         self._store: dict[ImageKey, torch.Tensor] = {}
         self._bytes = 0
 
@@ -139,7 +152,7 @@ class ReconstructionCache:
         missing = {key: i for i, key in enumerate(keys) if key not in self._store}
         fresh: dict[ImageKey, torch.Tensor] = {}
         if missing:
-            computed = reconstruct(self._encoder, self._decoders, images[list(missing.values())])
+            computed = reconstruct(self._encoder, self._decoders, images[list(missing.values())], self._shape)
             for key, x in zip(missing, computed, strict=True):
                 fresh[key] = x
                 if self._bytes + x.numel() * x.element_size() <= self._limit:
@@ -303,6 +316,7 @@ def fit_spn(
     dataset = open_datasets(data, settings.list_name, layout, num_views=settings.views, size=settings.size)
     ae = load_autoencoder(ae_path, torch_device)
     levels = stm_levels(ae_path, ae.levels, settings.levels)
+    check_shape_levels(settings.shape, levels)
     sparse, sparse_sha = load_sparse_dir(sparse_dir, dataset.scenes)
     identity = {"settings": asdict(settings), "levels": list(levels), "dataset_fingerprint": dataset.fingerprint(),
                 "sparse_sha256": sparse_sha, "ae_id": ae.ae_id}  # fmt: skip
@@ -320,7 +334,7 @@ def fit_spn(
     start = time.perf_counter()
     spn = new_spn(settings.seed, settings.form).to(torch_device)
     cache = ReconstructionCache(
-        ae.encoder, {k: ae.decoders[k] for k in levels if k != RGB_LEVEL}, int(cache_gb * 2**30)
+        ae.encoder, {k: ae.decoders[k] for k in levels if k != RGB_LEVEL}, int(cache_gb * 2**30), settings.shape
     )
     with jsonl_log(log_path) as write:
         write({"event": "config", **config})

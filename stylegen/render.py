@@ -51,7 +51,16 @@ from stylegen.autoencoder import AutoEncoder, load_autoencoder
 from stylegen.options import check_levels, parse_levels, stm_levels
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
-from stylegen.wct import DEFAULT_CONTENT_REG, DEFAULT_EPS, style_taps, stylize
+from stylegen.wct import (
+    DEFAULT_CONTENT_REG,
+    DEFAULT_EPS,
+    STMShape,
+    check_shape,
+    check_shape_levels,
+    progressive_style,
+    style_taps,
+    stylize,
+)
 
 RENDER_VERSION = 1
 MODES = ("rgb", "stm", "stm+gpm")  # what the self-measurement compares with the original images
@@ -87,7 +96,8 @@ class RenderOptions:
     """What the shards' contents depend on (besides the inputs' contents).
 
     variants: style copies K per labeled sample; levels: STM levels in the order run (coarse to fine, 0 = RGB
-    WCT), None = the levels the SPN was trained for (SPN.pt's config; older files: the AE's decoder levels); alpha: WCT blend; size: (W, H) of the images, multiples
+    WCT), None = the levels the SPN was trained for (SPN.pt's config; older files: the AE's decoder levels); shape:
+    the STM's (:data:`stylegen.wct.STM_SHAPES`), None = the SPN's (older files: cascade); alpha: WCT blend; size: (W, H) of the images, multiples
     of 32 (the training size); views: reference + sources per sample (the training ``num_views`` or more);
     seed: of the style draws; samples_per_shard: samples per shard file; gpm: filter the STM output with the
     SPN (False: the STM-only ablation); layout, list_name: how to read ``data`` (as ``trainer split`` did);
@@ -101,6 +111,9 @@ class RenderOptions:
         "STM levels, coarse to fine, e.g. 5,4,3,2,1 or rgb (RGB WCT) (default: the SPN's).",
         parse=parse_levels,
         check=check_levels,
+    )
+    shape: STMShape | None = setting(
+        None, "STM shape: cascade or progressive (WCT2: one pass of the deepest decoder) (default: the SPN's)."
     )
     alpha: float = setting(1.0, "WCT blend alpha (1: full style).", min=0.0, max=1.0)
     size: tuple[int, int] = setting((640, 512), "Image size WxH, multiples of 32: the training size.", check=check_size)
@@ -212,10 +225,11 @@ class Renderer:
         spn: SPN,
         spn_id: str,
         levels: tuple[int, ...],
+        shape: STMShape,
         split_id: str | None,
         device: torch.device,
     ) -> None:
-        self.inputs, self.options = inputs, options
+        self.inputs, self.options, self.shape = inputs, options, shape
         self.samples, self.style_samples = samples, style_samples
         self.ae, self.spn, self.levels, self.device = ae, spn, levels, device
         self._index = _key_index(samples)
@@ -248,6 +262,8 @@ class Renderer:
                 "samples_per_shard": options.samples_per_shard,
                 "device": device.type,
                 "num_samples": len(self.jobs),
+                # Recorded only when not the cascade, so that renders made before shapes existed stay complete.
+                **({"shape": shape} if shape != "cascade" else {}),
             }
         )
 
@@ -263,8 +279,12 @@ class Renderer:
     def stylize(self, content: torch.Tensor, style: torch.Tensor, levels: Sequence[int], gpm: bool) -> torch.Tensor:
         """STM (+ GPM) of ``content`` (V, 3, H, W) towards ``style`` (1, 3, H, W), both in [0, 1] on the
         device; style taps computed once for the V views; returns (V, 3, H, W) in [0, 1]."""
-        taps = style_taps(self.ae.encoder, style, levels)
-        out = stylize(self.ae.encoder, self.ae.decoders, content, taps, levels, self.options.alpha)
+        shape: STMShape = "cascade" if tuple(levels) == (RGB_LEVEL,) else self.shape
+        if shape == "progressive":
+            taps: Any = progressive_style(self.ae.encoder, self.ae.decoders, style, levels)
+        else:
+            taps = style_taps(self.ae.encoder, style, levels)
+        out = stylize(self.ae.encoder, self.ae.decoders, content, taps, levels, self.options.alpha, shape=shape)
         return self.spn(out, content).clamp(0.0, 1.0) if gpm else out
 
     def render(self, job: StyleJob) -> StyleSample:
@@ -361,14 +381,30 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
     trained = checkpoint.config.get("levels")
     trained = tuple(trained) if isinstance(trained, list) else tuple(sorted(ae.levels, reverse=True))
     levels = stm_levels(inputs.ae, ae.levels, options.levels if options.levels is not None else trained, "the render")
-    if options.gpm and levels != trained:
+    trained_shape = check_shape(checkpoint.config.get("shape", "cascade"))
+    shape = options.shape if options.shape is not None else trained_shape
+    check_shape_levels(shape, levels)
+    if options.gpm and (levels, shape) != (trained, trained_shape):
         warnings.warn(
-            f"{inputs.spn}: the SPN was trained on the distortion of STM levels {list(trained)}, the render uses "
-            f"{list(levels)}; train it for these levels (fit-spn --levels) for the GPM to fit",
+            f"{inputs.spn}: the SPN was trained on the distortion of the {trained_shape} STM of levels {list(trained)}, "
+            f"the render uses the {shape} one of {list(levels)}; train it for these (fit-spn --levels, --shape) for "
+            "the GPM to fit",
             stacklevel=2,
         )
     spn_id = weights_sha256(checkpoint.spn.state_dict())
     split_id = None if split is None else split_fingerprint(split)
     return Renderer(
-        inputs, options, samples, style_samples, labeled, styles, ae, checkpoint.spn, spn_id, levels, split_id, device
+        inputs,
+        options,
+        samples,
+        style_samples,
+        labeled,
+        styles,
+        ae,
+        checkpoint.spn,
+        spn_id,
+        levels,
+        shape,
+        split_id,
+        device,
     )

@@ -189,24 +189,36 @@ class Encoder(nn.Module):
         deep = [k for k in wanted if k != RGB_LEVEL]
         if not deep:
             return out
-        stops = {self.tap_index[k]: k for k in deep}
-        x = self.normalisation.apply(image).contiguous(memory_format=torch.channels_last)
-        block = 1
-        for i, layer in enumerate(self.features[: max(stops) + 1]):
+        x = image
+        for level in range(1, max(deep) + 1):
+            x = self.block(x, level, skips)
+            if level in deep:
+                out[level] = x
+        return out
+
+    def block(self, x: torch.Tensor, level: int, skips: PoolSkips | None = None) -> torch.Tensor:
+        """One step of the pass: relu{level-1}_1 features (B, CHANNELS[level-1], h, w) -> relu{level}_1
+        (level 1: the image (B, 3, H, W) RGB in [0, 1], normalised here). The pool entering block ``level``
+        (levels 2..5) puts its skip into ``skips[level]`` when ``skips`` is a dict (:meth:`taps_and_skips`).
+        Progressive stylisation (:func:`stylegen.wct.stylize`) transforms the features between blocks."""
+        if level not in VGG_LEVELS:
+            raise ValueError(f"encoder blocks are 1..5, got {level}")
+        if level == 1:
+            x = self.normalisation.apply(x)
+        x = x.contiguous(memory_format=torch.channels_last)
+        first = 0 if level == 1 else self.tap_index[level - 1] + 1
+        for layer in self.features[first : self.tap_index[level] + 1]:
             if isinstance(layer, nn.MaxPool2d):
-                block += 1
                 if self.pooling == "haar":
                     x, bands = haar_pool(x)
                     if skips is not None:
-                        skips[block] = bands
+                        skips[level] = bands
                     continue
                 if skips is not None:
-                    x, skips[block] = F.max_pool2d(x, 2, 2, return_indices=True)
+                    x, skips[level] = F.max_pool2d(x, 2, 2, return_indices=True)
                     continue
             x = layer(x)
-            if i in stops:
-                out[stops[i]] = x
-        return out
+        return x
 
     def encode(self, image: torch.Tensor, level: int) -> torch.Tensor:
         """Features of ``image`` (B, 3, H, W) in [0, 1] at ``level``: (B, CHANNELS[level], h, w)."""

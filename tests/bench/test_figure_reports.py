@@ -71,11 +71,12 @@ def test_decoder_curve_table_has_the_last_eval_and_the_last_fifth_gain(tmp_path:
     assert png.stat().st_size > 0
 
 
-def test_render_compare_groups_renders_by_levels_decoders_and_form(tmp_path: Path) -> None:
-    """Two renders with the detail GPM (fit-spn seeds 0, 1) and one with the paper's, on one AE file: a group per
-    form, its mean and sample std by hand, and a row per render with the AE's and the SPN's figures."""
+def test_render_compare_groups_renders_by_levels_decoders_shape_and_form(tmp_path: Path) -> None:
+    """Two cascade renders with the detail GPM (fit-spn seeds 0, 1) and one progressive with the paper's, on one
+    wavelet AE file: a group per shape and form, its mean and sample std by hand, and a row per render with the
+    AE's and the SPN's figures."""
     ae = tmp_path / "ae.pt"
-    torch.save({"metrics": {"init": "universal", "psnr_db": {"1": 33.0, "2": 20.25}},
+    torch.save({"metrics": {"init": "universal", "psnr_db": {"1": 33.0, "2": 20.25}}, "decoder_kind": "wavelet",
                 "config": {"steps_per_level": 40}}, ae)  # fmt: skip
     folders = []
     for name, form, seed, sift in (("d0", "detail", 0, 0.6), ("d1", "detail", 1, 0.7), ("p0", "paper", 0, 0.5)):
@@ -85,7 +86,8 @@ def test_render_compare_groups_renders_by_levels_decoders_and_form(tmp_path: Pat
                          {"rgb": 0.75, "stm": 0.55, "stm+gpm": sift}, {"rgb": 0.8, "stm": 0.8, "stm+gpm": 0.9})  # fmt: skip
         manifest = json.loads((folder / "manifest.json").read_text())
         manifest["figures"] |= {"levels": [2, 1], "measured_samples": ["a", "b"]}
-        manifest["config"] = {"inputs": {"ae": str(ae), "spn": str(spn)}}
+        identity = {"shape": "progressive"} if form == "paper" else {}  # a cascade render records no shape
+        manifest["config"] = {"identity": identity, "inputs": {"ae": str(ae), "spn": str(spn)}}
         (folder / "manifest.json").write_text(json.dumps(manifest))
         folders.append(folder)
     png, table = tmp_path / "forms.png", tmp_path / "forms.md"
@@ -93,9 +95,12 @@ def test_render_compare_groups_renders_by_levels_decoders_and_form(tmp_path: Pat
     text = table.read_text()
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # detail: SIFT kept STM+GPM 0.6 and 0.7 -> mean 0.65, sample std 0.0707
-    assert "| 2,1; universal, 40 steps; detail | 2 | 0.75 +- 0.00 / 0.55 +- 0.00 / 0.65 +- 0.07 |" in text
-    assert (
-        "| 2,1; universal, 40 steps; paper | 1 | 0.75 / 0.55 / 0.50 | 0.80 / 0.80 / 0.90 | 0.70 / 0.40 / 0.45 |" in text
+    group = "| 2,1; wavelet universal, 40 steps; cascade; detail | 2 |"
+    assert f"{group} 0.75 +- 0.00 / 0.55 +- 0.00 / 0.65 +- 0.07 |" in text
+    group = "| 2,1; wavelet universal, 40 steps; progressive; paper | 1 |"
+    assert f"{group} 0.75 / 0.55 / 0.50 | 0.80 / 0.80 / 0.90 | 0.70 / 0.40 / 0.45 |" in text
+    row = (
+        f"| `{folders[2]}` | 2,1 | wavelet universal, 40 steps | 20.2 / 33.0 | progressive | paper | 0 "
+        "| 20.00 -> 21.00 | 2 | 0.55 / 0.50 |"
     )
-    row = f"| `{folders[2]}` | 2,1 | universal, 40 steps | 20.2 / 33.0 | paper | 0 | 20.00 -> 21.00 | 2 | 0.55 / 0.50 |"
     assert row in text
