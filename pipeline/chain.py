@@ -22,7 +22,7 @@ Layout under WORK::
     alpha-A/                        make alpha-sweep's render at style strength A
     gpm/FORM-S/{spn.pt,shards/}     make gpm-forms: fit-spn --form FORM --seed S and its render
     levels/L/{spn.pt,shards/}       make level-sets: fit-spn and render of the STM level set L (e.g. 3-2-1)
-    shapes/K/ae.pt, shapes/K-S-R/{spn.pt,shards/}   make stm-shapes: fit-ae --kind K; fit-spn --shape S and
+    shapes/K/ae.pt, shapes/K-S-R/{spn.pt,shards/}   make stm-shapes: fit-ae --decoder K; fit-spn --shape S and
                                     render, both seeded R
 """
 
@@ -329,7 +329,7 @@ DECODER_KINDS = ("upsample", "unpool", "wavelet")  # stylegen.decoder.DECODER_KI
 
 
 def stm_shapes(inputs: Inputs, kinds: Sequence[str], seeds: Sequence[int]) -> list[Step]:
-    """:func:`styled`'s split and sparse points, then for each decoder kind K of ``kinds``: ``fit-ae --kind K``
+    """:func:`styled`'s split and sparse points, then for each decoder kind K of ``kinds``: ``fit-ae --decoder K``
     (``ae_args`` first, the seed of ``inputs``) into WORK/shapes/K/ae.pt, and for each STM shape S (cascade,
     progressive) and seed R of ``seeds``: ``fit-spn --shape S --seed R`` on that AE into
     WORK/shapes/K-S-R/spn.pt and its render with ``--seed R`` (the same styles for every K and S at one R) into
@@ -340,7 +340,9 @@ def stm_shapes(inputs: Inputs, kinds: Sequence[str], seeds: Sequence[int]) -> li
     for kind in kinds:
         ae = inputs.work / "shapes" / kind / "ae.pt"
         steps.append(
-            c.fit_ae([inputs.data], ae, inputs.seed, [*inputs.ae_args, "--kind", kind])._replace(name=f"fit-ae-{kind}")
+            c.fit_ae([inputs.data], ae, inputs.seed, [*inputs.ae_args, "--decoder", kind])._replace(
+                name=f"fit-ae-{kind}"
+            )
         )
         for shape in STM_SHAPES:
             for seed in seeds:
