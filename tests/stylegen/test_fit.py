@@ -325,6 +325,8 @@ def test_reconstruction_is_the_stylize_chain_without_the_transform() -> None:
     expected = stylize(encoder, decoders, image, image, levels=(3, 2, 1, 0), alpha=0.0)
     x = reconstruct(encoder, decoders, image)
     assert torch.allclose(x, expected, atol=1e-5)
+    one_pass = stylize(encoder, decoders, image, image, levels=(3, 2, 1), alpha=0.0, shape="progressive")
+    torch.testing.assert_close(reconstruct(encoder, decoders, image, "progressive"), one_pass, atol=1e-5, rtol=0)
     other = torch.rand(1, 3, 40, 36, generator=torch.Generator().manual_seed(2))
     cache = ReconstructionCache(encoder, decoders, limit_bytes=x.numel() * 4)  # room for one image
     keys = [("s", 0, 0), ("s", 1, 0), ("s", 0, 0)]

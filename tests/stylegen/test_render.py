@@ -47,6 +47,7 @@ from stylegen.render import (
     StyleJob,
     chunk_jobs,
     evenly_spaced,
+    open_renderer,
     plan_jobs,
     style_choice,
 )
@@ -226,6 +227,31 @@ def test_rerun_does_nothing_other_configs_are_refused_and_force_renders_stm_only
     style = everything[index[(stored.style_scene, stored.style_view, stored.style_light)]]["imgs"][:1]
     expected = stylize(ae.encoder, ae.decoders, sample["imgs"], style, (2, 1))
     np.testing.assert_array_equal(stored.images, to_uint8(expected.permute(0, 2, 3, 1).numpy()))
+
+
+def test_the_stm_shape_is_the_spns_and_only_the_progressive_one_is_recorded(
+    inputs: RenderInputs, tmp_path: Path
+) -> None:
+    """An SPN trained for the progressive STM (SPN.pt's config) makes the render run it: the stored sample is the
+    SPN of the progressive stylize(); the render's configuration records the shape, the cascade's records none
+    (renders made before shapes existed stay complete); a progressive render with RGB levels is refused."""
+    ae = load_autoencoder(inputs.ae)
+    spn = load_spn(inputs.spn, "cpu", expected_ae_id=ae.ae_id).spn
+    progressive_spn = tmp_path / "progressive.pt"
+    save_spn(progressive_spn, spn, ae.ae_id, {"shape": "progressive", "levels": [2, 1]}, {})
+    renderer = open_renderer(RenderInputs(inputs.data, inputs.split, inputs.ae, progressive_spn), options())
+    assert renderer.config["shape"] == "progressive"
+    assert "shape" not in open_renderer(inputs, options()).config
+    job = renderer.jobs[0]
+    stored = renderer.render(job)
+    sample, style = renderer.sample(job.key), renderer.style_image(job.style)
+    with torch.inference_mode():
+        expected = spn(
+            stylize(ae.encoder, ae.decoders, sample["imgs"], style, (2, 1), shape="progressive"), sample["imgs"]
+        )
+    np.testing.assert_array_equal(stored.images, to_uint8(expected.clamp(0, 1).permute(0, 2, 3, 1).numpy()))
+    with pytest.raises(ValueError, match="progressive STM runs on VGG levels"):
+        open_renderer(inputs, options(shape="progressive", levels=(2, 1, 0)))
 
 
 def test_bad_inputs_are_refused_before_any_work(inputs: RenderInputs, tmp_path: Path) -> None:

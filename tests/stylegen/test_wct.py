@@ -1,4 +1,5 @@
-"""WCT (stylegen.wct): statistics matching, regulariser relation, blending, cut-off, shapes, multi-level STM."""
+"""WCT (stylegen.wct): statistics matching, regulariser relation, blending, cut-off, shapes, multi-level STM in
+both shapes (cascade, progressive)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from stylegen.decoder import new_decoder
-from stylegen.vgg import random_encoder
-from stylegen.wct import StyleStatistics, style_statistics, style_taps, stylize, transfer, wct
-from tests.base import FLOAT32
+from stylegen.decoder import Decoder, new_decoder
+from stylegen.vgg import Encoder, random_encoder
+from stylegen.wavelet import haar_pool
+from stylegen.wct import StyleStatistics, progressive_style, style_statistics, style_taps, stylize, transfer, wct
+from tests.base import EXACT, FLOAT32
 
 
 def _features(rng: np.random.Generator, c: int, n: int, rank: int | None = None, scale: float = 1.0) -> np.ndarray:
@@ -156,3 +158,93 @@ def test_stylize_composes_encode_transfer_decode_coarse_to_fine() -> None:
     with pytest.raises(ValueError, match="no decoder"):
         stylize(encoder, decoders, content, taps, levels=(4, 1))
     assert isinstance(taps[1], StyleStatistics)
+
+
+# ------------------------------------------------------------------------------------ progressive shape
+
+
+def _wavelet_stm() -> tuple[Encoder, dict[int, Decoder]]:
+    """A random VGG16 with Haar pooling and random wavelet decoders of levels 1, 2."""
+    encoder = random_encoder(3, "vgg16")
+    encoder.pooling = "haar"
+    decoders = {k: new_decoder(k, 3, "vgg16", "wavelet").eval().requires_grad_(False) for k in (1, 2)}
+    return encoder, decoders
+
+
+def test_the_encoder_run_block_by_block_is_its_whole_pass() -> None:
+    encoder, _ = _wavelet_stm()
+    image = torch.rand(2, 3, 30, 34, generator=torch.Generator().manual_seed(1))
+    taps, skips = encoder.taps_and_skips(image, (1, 2, 3))
+    x, mine = image, {}
+    for k in (1, 2, 3):
+        x = encoder.block(x, k, mine)
+        torch.testing.assert_close(x, taps[k], **EXACT)
+    assert sorted(mine) == sorted(skips) == [2, 3]
+    for j in skips:
+        torch.testing.assert_close(mine[j], skips[j], **EXACT)
+    with pytest.raises(ValueError, match="blocks are 1..5"):
+        encoder.block(x, 6)
+
+
+def test_progressive_transfers_in_the_encoder_on_the_bands_and_in_the_decoder() -> None:
+    """Levels 2,1 with wavelet decoders, against the pass written out layer by layer (VGG16: conv1_2 = features[2],
+    conv2_1 = features[5]) with :func:`wct` computing every statistic itself: WCT at relu1_1, then conv1_2, the
+    Haar pool, conv2_1, WCT at relu2_1, WCT of each band against the style's, decoder stage 2, WCT of its
+    output against the style's own decoded relu1_1-like features, the output conv."""
+    encoder, decoders = _wavelet_stm()
+    gen = torch.Generator().manual_seed(2)
+    content, style = torch.rand(2, 3, 24, 28, generator=gen), torch.rand(1, 3, 20, 24, generator=gen)
+    out = stylize(encoder, decoders, content, style, (2, 1), alpha=0.7, shape="progressive")
+    relu = torch.nn.functional.relu
+    conv12, conv21, decoder = encoder.features[2], encoder.features[5], decoders[2]
+
+    def second_block(relu11: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ll, bands = haar_pool(relu(conv12(relu11)))
+        return relu(conv21(ll)), bands
+
+    with torch.no_grad():
+        s1 = encoder.encode(style, 1)
+        s2, s_bands = second_block(s1)
+        s_decoded = decoder.stages["2"](s2, (20, 24), s_bands)
+        c1 = wct(encoder.encode(content, 1), s1, alpha=0.7)
+        c2, c_bands = second_block(c1)
+        c2 = wct(c2, s2, alpha=0.7)
+        c_bands = torch.stack([wct(c_bands[i], s_bands[i], alpha=0.7) for i in range(3)])
+        y = wct(decoder.stages["2"](c2, (24, 28), c_bands), s_decoded, alpha=0.7)
+        expected = decoder.output_conv(y).clamp(0, 1)
+    torch.testing.assert_close(out, expected, atol=1e-4, rtol=1e-4)
+    assert (out - stylize(encoder, decoders, content, style, (2, 1), alpha=0.7)).abs().mean() > 1e-3  # not the cascade
+
+
+def test_progressive_at_alpha_0_is_one_pass_of_the_deepest_decoder_and_level_1_alone_is_the_cascade() -> None:
+    encoder, decoders = _wavelet_stm()
+    gen = torch.Generator().manual_seed(4)
+    content, style = torch.rand(2, 3, 22, 26, generator=gen), torch.rand(1, 3, 16, 16, generator=gen)
+    with torch.no_grad():
+        taps, skips = encoder.taps_and_skips(content, (2,))
+        one_pass = decoders[2](taps[2], (22, 26), skips).clamp(0, 1)
+    torch.testing.assert_close(stylize(encoder, decoders, content, style, (2, 1), 0.0, shape="progressive"), one_pass)
+    torch.testing.assert_close(
+        stylize(encoder, decoders, content, style, (1,), shape="progressive"),
+        stylize(encoder, decoders, content, style, (1,)),
+    )
+    with pytest.raises(ValueError, match="VGG levels 1..5"):
+        stylize(encoder, decoders, content, style, (2, 1, 0), shape="progressive")
+    with pytest.raises(ValueError, match="STM shape must be one of"):
+        stylize(encoder, decoders, content, style, (2, 1), shape="spiral")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="needs a style image or style_taps"):
+        stylize(encoder, decoders, content, progressive_style(encoder, decoders, style, (2, 1)), (2, 1))
+
+
+def test_progressive_style_statistics_per_place() -> None:
+    """Upsample decoders have no bands to transfer (max-pool indices are positions); wavelet ones have one set per
+    pooled level of the set; the decoder's statistics exist below the deepest level only."""
+    encoder = random_encoder(5, "vgg16")
+    upsample = {k: new_decoder(k, 5, "vgg16").eval() for k in (1, 2, 3)}
+    style = torch.rand(1, 3, 24, 24, generator=torch.Generator().manual_seed(5))
+    stats = progressive_style(encoder, upsample, style, (3, 2, 1))
+    assert (sorted(stats.encoder), sorted(stats.decoder), stats.bands) == ([1, 2, 3], [1, 2], {})
+    stats = progressive_style(encoder, upsample, style, (3, 1))
+    assert (sorted(stats.encoder), sorted(stats.decoder)) == ([1, 3], [1])
+    wavelet_encoder, wavelet = _wavelet_stm()
+    assert sorted(progressive_style(wavelet_encoder, wavelet, style, (2, 1)).bands) == [2]
