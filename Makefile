@@ -196,13 +196,14 @@ stm-shapes: | $(CHAIN_READY)
 	$(PY) -m bench.render_compare $(SHAPE_RENDERS) --png docs/stm-shapes.png --table docs/results/stm-shapes.md
 
 # level-sets: the chain's split, fit-ae (its levels from AE_ARGS, e.g. --levels 4,3,2,1) and sparse, then fit-spn
-# and render per STM level set of LEVEL_SETS (';'-separated), compared in LEVELS_DOC and its PNG
-# (bench/render_compare.py).
+# and render per STM level set of LEVEL_SETS (';'-separated) and seed of LEVEL_SEEDS (fit-spn's and render's), compared
+# in LEVELS_DOC and its PNG (bench/render_compare.py).
 LEVEL_SETS ?= 2,1
+LEVEL_SEEDS ?= $(SEED)
 LEVELS_DOC ?= docs/results/level-sets.md
 level-sets: | $(CHAIN_READY)
-	$(PY) -m pipeline level-sets $(CHAIN_ARGS) --level-sets $(call quote,$(LEVEL_SETS))
-	$(PY) -m bench.render_compare $(foreach l,$(subst ;, ,$(LEVEL_SETS)),$(WORK)/levels/$(subst $(comma),-,$(l))/shards) \
+	$(PY) -m pipeline level-sets $(CHAIN_ARGS) --level-sets $(call quote,$(LEVEL_SETS)) --spn-seeds $(call quote,$(LEVEL_SEEDS))
+	$(PY) -m bench.render_compare $(foreach l,$(subst ;, ,$(LEVEL_SETS)),$(foreach r,$(LEVEL_SEEDS),$(WORK)/levels/$(subst $(comma),-,$(l))$(if $(filter $(SEED),$(r)),,-seed$(r))/shards)) \
 		--png $(LEVELS_DOC:.md=.png) --table $(LEVELS_DOC)
 
 # `make zero-label-check`: zero-label SDA-MVS (`make all LABELED=synthetic`) against photometric self-supervision

@@ -114,9 +114,10 @@ def main(
     eval_args: str = _args("trainer evaluate", "--dtu-gt DIR"),
     rows: str = typer.Option(",".join(ABLATION_ROWS), help="ablation: the rows to run."),
     alphas: str = typer.Option("0.2 0.4 0.6 0.8", help="alpha-sweep: the style strengths (folders WORK/alpha-A)."),
-    spn_seeds: str = typer.Option(
-        "0 1 2",
-        help="gpm-forms: the fit-spn seeds of each form (WORK/gpm/FORM-S); stm-shapes: the fit-spn and render seeds.",
+    spn_seeds: str | None = typer.Option(
+        None,
+        help="gpm-forms: the fit-spn seeds of each form (WORK/gpm/FORM-S; default 0 1 2); stm-shapes (default 0 1 2) "
+        "and level-sets (default --seed): the fit-spn and render seeds.",
     ),
     kinds: str = typer.Option("upsample wavelet", help="stm-shapes: the decoder kinds (WORK/shapes/KIND-SHAPE-SEED)."),
     level_sets_: str = typer.Option(
@@ -156,7 +157,7 @@ def main(
             float(alpha)
         except ValueError:
             raise typer.BadParameter(f"{alpha!r} is not a number", param_hint="--alphas") from None
-    chosen_seeds = words(spn_seeds, "--spn-seeds")
+    chosen_seeds = words(spn_seeds or ("0 1 2" if target is not Target.level_sets else str(seed)), "--spn-seeds")
     if not all(s.isdigit() for s in chosen_seeds):
         raise typer.BadParameter(f"expected seeds (integers >= 0), got {spn_seeds!r}", param_hint="--spn-seeds")
     chosen_kinds = words(kinds, "--kinds", DECODER_KINDS)
@@ -178,7 +179,7 @@ def main(
             elif target is Target.gpm_forms:
                 ledger.run_all(gpm_forms(inputs, [int(s) for s in chosen_seeds]))
             elif target is Target.level_sets:
-                ledger.run_all(level_sets(inputs, chosen_sets))
+                ledger.run_all(level_sets(inputs, chosen_sets, [int(s) for s in chosen_seeds]))
             elif target is Target.stm_shapes:
                 ledger.run_all(stm_shapes(inputs, chosen_kinds, [int(s) for s in chosen_seeds]))
             else:

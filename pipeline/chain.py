@@ -311,16 +311,19 @@ def gpm_forms(inputs: Inputs, spn_seeds: Sequence[int]) -> list[Step]:
     return steps
 
 
-def level_sets(inputs: Inputs, sets: Sequence[str]) -> list[Step]:
+def level_sets(inputs: Inputs, sets: Sequence[str], seeds: Sequence[int] | None = None) -> list[Step]:
     """:func:`styled`'s split, fit-ae and sparse (not its SPN and render), then for each STM level set L of
-    ``sets`` ("3,2,1"; each a subset of the AE's levels, which ``ae_args`` set): ``fit-spn --levels L`` into
-    WORK/levels/L/spn.pt (L with dashes) and ``render --levels L`` of the split's labeled samples into
-    WORK/levels/L/shards, the seeds of ``inputs``. Steps ``fit-spn-levels-L``, ``render-levels-L``."""
+    ``sets`` ("3,2,1"; each a subset of the AE's levels, which ``ae_args`` set) and seed R of ``seeds`` (default
+    the seed of ``inputs``): ``fit-spn --levels L --seed R`` into WORK/levels/NAME/spn.pt and ``render --levels L
+    --seed R`` of the split's labeled samples into WORK/levels/NAME/shards, NAME being L with dashes, followed
+    by ``-seedR`` unless R is the seed of ``inputs``. Steps ``fit-spn-levels-NAME``, ``render-levels-NAME``."""
     steps = styled(inputs)[:3]
     for levels in sets:
-        name = levels.replace(",", "-")
-        option = ["--levels", levels]
-        steps += _spn_and_render(inputs, inputs.work / "levels" / name, f"levels-{name}", inputs.seed, option, option)
+        for seed in (inputs.seed,) if seeds is None else seeds:
+            name = levels.replace(",", "-") + ("" if seed == inputs.seed else f"-seed{seed}")
+            option = ["--levels", levels]
+            folder = inputs.work / "levels" / name
+            steps += _spn_and_render(inputs, folder, f"levels-{name}", seed, option, option, render_seed=seed)
     return steps
 
 

@@ -1,6 +1,7 @@
 """pipeline.chain: the Step lists of `make all`, `make all LABELED=synthetic`, `make ablation`, `make
-alpha-sweep`, `make gpm-forms` and `make level-sets` against command lines written out here by hand (the stage order, every option, each product), and
-the zero-label chain's reading of the photos root (its scenes, whether it has GT depth)."""
+alpha-sweep`, `make gpm-forms`, `make level-sets` and `make stm-shapes` against command lines written out here
+by hand (the stage order, every option, each product), and the zero-label chain's reading of the photos root
+(its scenes, whether it has GT depth)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,23 @@ from pathlib import Path
 import pytest
 
 from common.sources.middlebury import SCENE, convert_middlebury
-from pipeline.chain import GPM_FORMS, Inputs, ablation, alpha_sweep, gpm_forms, level_sets, ordinary, zero_label
+from pipeline.chain import (
+    DECODER_KINDS,
+    GPM_FORMS,
+    STM_SHAPES,
+    Inputs,
+    ablation,
+    alpha_sweep,
+    gpm_forms,
+    level_sets,
+    ordinary,
+    stm_shapes,
+    zero_label,
+)
 from pipeline.ledger import Step
+from stylegen.decoder import DECODER_KINDS as KINDS
 from stylegen.spn import GPM_FORMS as SPN_FORMS
+from stylegen.wct import STM_SHAPES as WCT_SHAPES
 from tests.base import REPO
 
 PY = ["py", "-m"]
@@ -204,6 +219,43 @@ def test_level_sets_fit_and_render_each_set():
              None),
         )
     ]  # fmt: skip
+
+
+def test_level_sets_of_other_seeds_go_to_their_own_folders():
+    steps = level_sets(inputs(Path("/d"), Path("/w")), ["2,1"], [0, 4])
+    assert [s.name for s in steps[3:]] == ["fit-spn-levels-2-1", "render-levels-2-1", "fit-spn-levels-2-1-seed4",
+                                           "render-levels-2-1-seed4"]  # fmt: skip
+    fit, render = steps[5:]
+    assert fit.argv[fit.argv.index("--seed") + 1] == "4" and render.argv[render.argv.index("--seed") + 1] == "4"
+    assert str(render.product) == "/w/levels/2-1-seed4/shards/manifest.json"
+
+
+def test_stm_shapes_fit_an_ae_per_kind_then_an_spn_and_a_render_per_shape_and_seed():
+    chain = inputs(Path("/d"), Path("/w"))
+    steps = stm_shapes(chain, ["wavelet"], [0, 2])
+    first = ordinary(chain)
+    assert steps[:2] == [first[0], first[2]]  # split, sparse
+    assert strings(steps[2:3]) == [
+        ("fit-ae-wavelet", [*STYLEGEN, "fit-ae", "--data", "/d", "--out", "/w/shapes/wavelet/ae.pt", "--profile", "demo",
+                            "--seed", "0", "--no-progress", "--steps-per-level", "5", "--decoder", "wavelet"],
+         "/w/shapes/wavelet/ae.pt", None),
+    ]  # fmt: skip
+    expected = []
+    for shape in STM_SHAPES:
+        for seed in ("0", "2"):
+            folder = f"/w/shapes/wavelet-{shape}-{seed}"
+            expected += [
+                (f"fit-spn-wavelet-{shape}-{seed}", [*STYLEGEN, "fit-spn", "--data", "/d", "--ae", "/w/shapes/wavelet/ae.pt",
+                                                     "--sparse", "/w/sparse", "--out", f"{folder}/spn.pt", "--profile",
+                                                     "demo", "--seed", seed, "--no-progress", "--steps", "5", "--shape",
+                                                     shape], f"{folder}/spn.pt", None),
+                (f"render-wavelet-{shape}-{seed}", [*STYLEGEN, "render", "--data", "/d", "--split", "/w/split.json", "--ae",
+                                                    "/w/shapes/wavelet/ae.pt", "--spn", f"{folder}/spn.pt", "--out",
+                                                    f"{folder}/shards", "--profile", "demo", "--variants", "1", "--seed",
+                                                    seed, "--no-progress"], f"{folder}/shards/manifest.json", None),
+            ]  # fmt: skip
+    assert strings(steps[3:]) == expected
+    assert (STM_SHAPES, DECODER_KINDS) == (WCT_SHAPES, KINDS)  # the package's copies of stylegen's
 
 
 def test_the_zero_label_chain_on_a_real_photos_root_draws_and_evaluates_its_scene(tmp_path: Path):

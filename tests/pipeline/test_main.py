@@ -15,7 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 import pipeline.__main__ as cli
-from pipeline.chain import Inputs, ablation, gpm_forms, level_sets, ordinary
+from pipeline.chain import Inputs, ablation, gpm_forms, level_sets, ordinary, stm_shapes
 from tests.base import REPO
 
 FAIL = "--fail-here"
@@ -122,7 +122,7 @@ def test_ablation_runs_the_chain_then_the_chosen_rows(fake: Path, tmp_path: Path
     assert done.output.splitlines()[-2:] == ["== photo0", "| scene | MAE |"]
 
 
-def test_gpm_forms_and_level_sets_run_their_chains(fake: Path, tmp_path: Path):
+def test_gpm_forms_level_sets_and_stm_shapes_run_their_chains(fake: Path, tmp_path: Path):
     data = tmp_path / "data"
     data.mkdir()
     done = invoke("gpm-forms", "--data", data, "--work", tmp_path / "g", "--spn-seeds", "0,3")
@@ -132,7 +132,13 @@ def test_gpm_forms_and_level_sets_run_their_chains(fake: Path, tmp_path: Path):
     done = invoke("level-sets", "--data", data, "--work", tmp_path / "l", "--level-sets", "3,2,1; 2,1")
     assert done.exit_code == 0, done.output
     assert calls(fake)[len(made) :] == [
-        step.argv[1:] for step in level_sets(Inputs(data, tmp_path / "l"), ["3,2,1", "2,1"])
+        step.argv[1:] for step in level_sets(Inputs(data, tmp_path / "l"), ["3,2,1", "2,1"], [0])
+    ]
+    made = calls(fake)
+    done = invoke("stm-shapes", "--data", data, "--work", tmp_path / "s", "--kinds", "wavelet", "--spn-seeds", "1")
+    assert done.exit_code == 0, done.output
+    assert calls(fake)[len(made) :] == [
+        step.argv[1:] for step in stm_shapes(Inputs(data, tmp_path / "s"), ["wavelet"], [1])
     ]
 
 
@@ -145,6 +151,7 @@ def test_gpm_forms_and_level_sets_run_their_chains(fake: Path, tmp_path: Path):
         (["alpha-sweep", "--alphas", "0.2 strong"], "'strong' is not a number"),
         (["gpm-forms", "--spn-seeds", "0 one"], "expected seeds (integers >= 0)"),
         (["level-sets", "--level-sets", " ; "], "expected one or more level sets"),
+        (["stm-shapes", "--kinds", "upsample,bicubic"], "some of upsample, unpool, wavelet"),
         (["all", "--profile", "nope"], "Invalid value for --profile: must be one of"),
     ],
 )
