@@ -44,7 +44,7 @@ METRICS := $(WORK)/metrics.json
 
 STYLEGEN := $(BIN)/stylegen
 
-.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights weights-imagenet encoder-compare zero-label-check test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders alpha-sweep gpm-forms level-sets stm-shapes
+.PHONY: all ablation evidence evidence-quick evidence-sweep paper-check venv demo-data weights weights-imagenet encoder-compare zero-label-check test test-all mutation-check lint format clean bench bench-synth bench-train bench-profile bench-stylegen bench-eval bench-predict gpu-check decoders alpha-sweep gpm-forms level-sets stm-shapes decoder-capacity
 
 venv: $(STAMP)
 
@@ -136,6 +136,14 @@ decoders: $(VGG16_HED) $(PHOTOS_WHEEL)
 		$(STYLEGEN) fit-universal --out $(DECODERS_WORK) --photos $(PHOTOS_WHEEL) --kind $$kind $(DECODER_ARGS) --ship || exit 1; \
 	done
 	$(PY) -m bench.decoder_curve $(sort $(dir $(wildcard $(DECODERS_WORK)/*/log.jsonl)) $(foreach k,$(DECODER_KINDS),$(DECODERS_WORK)/$(k)/))
+
+# `make decoder-capacity`: what a level-2 decoder can reconstruct at best, in closed form (least-squares read-outs
+# of relu1_1 and of the exact relu1_2, the linear inverse of relu2_1, the closed-form wavelet decoder), for
+# VGG16-HED and, when `make weights-imagenet` made it, the ImageNet VGG16: docs/results/decoder-capacity.md. About
+# 3 minutes (the corpus is generated into DECODERS_WORK/corpus when missing).
+decoder-capacity: $(VGG16_HED) $(PHOTOS_WHEEL)
+	$(PY) -m bench.decoder_capacity --photos $(PHOTOS_WHEEL) --corpus $(DECODERS_WORK)/corpus \
+		--vgg-weights $(VGG16_HED) $(if $(wildcard $(VGG16_IMAGENET)),--vgg-weights $(VGG16_IMAGENET))
 
 $(DEMO)/synth.json: | $(STAMP)
 	$(PY) -m common.sources.synth --profile demo --out $(DEMO)

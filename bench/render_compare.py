@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import statistics
+import textwrap
 from collections import defaultdict
 from pathlib import Path
 
@@ -84,7 +85,8 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
     """Write the table (markdown) and the plot (PNG) of ``render_dirs``."""
     records = [render_record(folder) for folder in render_dirs]
     groups = _group(records)
-    figure, axes = plt.subplots(1, len(GEOMETRY), figsize=(5 * len(GEOMETRY), 3.8), squeeze=False)
+    width_each = max(5.0, 1.4 * len(groups))
+    figure, axes = plt.subplots(1, len(GEOMETRY), figsize=(width_each * len(GEOMETRY), 4.2), squeeze=False)
     width = 0.8 / len(MODES)
     for ax, (geometry, title) in zip(axes[0], GEOMETRY.items(), strict=True):
         for m, (mode, name) in enumerate(MODES.items()):
@@ -93,7 +95,9 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
                 x = g + (m - 1) * width
                 ax.bar(x, statistics.fmean(values), width, color=f"C{m}", label=name if g == 0 else None)
                 ax.plot([x] * len(values), values, "k.", markersize=4)
-        ax.set_xticks(range(len(groups)), ["\n".join(key) for key in groups], fontsize=7)
+        ax.set_xticks(
+            range(len(groups)), ["\n".join(textwrap.fill(part, 16) for part in key) for key in groups], fontsize=7
+        )
         ax.set_ylabel(title)
         ax.set_ylim(0, 1.05)
         ax.grid(axis="y", alpha=0.3)

@@ -487,27 +487,21 @@ def _evaluate(decoder: Decoder, cfg: _Settings, phase: str, step: int) -> None:
 
 
 @torch.no_grad()
-def fit_output_conv(
-    encoder: Encoder, decoder: Decoder, stream: Iterator[torch.Tensor], batches: int, device: torch.device
-) -> float:
-    """Set the output conv (64 -> 3, 3x3, zero padding) to the least-squares fit of the images from its
-    input activations over ``batches`` batches; returns the fit's MSE. The exact optimum of the pixel term
-    given the rest of the decoder. Normal equations: per-image products in float32 (fast), accumulated and
-    solved in float64 with a tiny ridge (``LSQ_RIDGE`` times their mean diagonal)."""
-    conv = decoder.output_conv
+def least_squares_conv(conv: nn.Conv2d, pairs: Iterable[tuple[torch.Tensor, torch.Tensor]]) -> float:
+    """Set the 3x3 zero-padded ``conv`` (weights and bias) to the least-squares map from each pair's input
+    activations (B, C_in, H, W) to its target (B, C_out, H, W); returns the fit's mean square residual.
+    Normal equations: per-image products in float32 (fast), accumulated and solved in float64 with a tiny ridge
+    (``LSQ_RIDGE`` times their mean diagonal)."""
     dim = conv.in_channels * 9 + 1
+    device = conv.weight.device
     gram = torch.zeros(dim, dim, dtype=torch.float64, device=device)
-    rhs = torch.zeros(dim, 3, dtype=torch.float64, device=device)
+    rhs = torch.zeros(dim, conv.out_channels, dtype=torch.float64, device=device)
     count, sq = 0, 0.0
-    for _ in range(batches):
-        image = next(stream).to(device)
-        size = (image.shape[-2], image.shape[-1])
-        taps, skips = encode_for(encoder, decoder, image)
-        acts = decoder.penultimate(taps[decoder.level], size, skips)
-        for a, y in zip(acts, image, strict=True):  # one image at a time keeps the patch matrix small
-            patches = F.unfold(a.unsqueeze(0), 3, padding=1)[0]  # (64*9, HW), ordered (c, ky, kx) like weights
+    for acts, targets in pairs:
+        for a, y in zip(acts, targets, strict=True):  # one image at a time keeps the patch matrix small
+            patches = F.unfold(a.unsqueeze(0), 3, padding=1)[0]  # (C_in*9, HW), ordered (c, ky, kx) like weights
             xt = torch.cat([patches, torch.ones_like(patches[:1])], dim=0)
-            t = y.reshape(3, -1)
+            t = y.reshape(conv.out_channels, -1)
             gram += (xt @ xt.mT).double()
             rhs += (xt @ t.mT).double()
             sq += float(t.double().square().sum())
@@ -516,9 +510,26 @@ def fit_output_conv(
     solution = torch.linalg.solve(gram + ridge * torch.eye(dim, dtype=gram.dtype, device=device), rhs)
     conv.weight.copy_(solution[:-1].mT.reshape(conv.weight.shape).float())
     conv.bias.copy_(solution[-1].float())
-    # Residual from the normal equations: (|t|^2 - 2 s^T r + s^T G s) / (3 N).
+    # Residual from the normal equations: (|t|^2 - 2 s^T r + s^T G s) / (C_out N).
     sse = sq - 2 * float((solution * rhs).sum()) + float((solution * (gram @ solution)).sum())
-    return max(sse, 0.0) / (3 * count)
+    return max(sse, 0.0) / (conv.out_channels * count)
+
+
+@torch.no_grad()
+def fit_output_conv(
+    encoder: Encoder, decoder: Decoder, stream: Iterator[torch.Tensor], batches: int, device: torch.device
+) -> float:
+    """Set the output conv (64 -> 3) to the least-squares fit (:func:`least_squares_conv`) of the images from its
+    input activations over ``batches`` batches; returns the fit's MSE. The exact optimum of the pixel term
+    given the rest of the decoder."""
+
+    def pairs() -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        for _ in range(batches):
+            image = next(stream).to(device)
+            taps, skips = encode_for(encoder, decoder, image)
+            yield decoder.penultimate(taps[decoder.level], (image.shape[-2], image.shape[-1]), skips), image
+
+    return least_squares_conv(decoder.output_conv, pairs())
 
 
 def train_decoders(

@@ -17,6 +17,7 @@ from stylegen.decoder import (
     Decoder,
     check_pairing,
     content_skips,
+    least_squares_conv,
     max_unpool,
     new_decoder,
     reconstruction_psnr,
@@ -264,3 +265,20 @@ def test_a_level_trained_without_the_one_below_starts_from_the_closed_form_outpu
     with torch.no_grad():
         taps = hed.taps(batch, {2: fresh})
         assert (fresh(taps[2], (32, 32)) - batch).square().mean() > 100  # what the fit saves it from
+
+
+def test_least_squares_conv_recovers_a_convolution_from_its_outputs() -> None:
+    """A 3x3 zero-padded convolution (8 -> 3 channels) is found again from its inputs and outputs, its residual 0."""
+    gen = torch.Generator().manual_seed(8)
+    truth = torch.nn.Conv2d(8, 3, 3, padding=1)
+    inputs = [torch.rand(2, 8, 12, 10, generator=gen) for _ in range(3)]
+    with torch.no_grad():
+        truth.weight.copy_(torch.randn(truth.weight.shape, generator=gen))
+        truth.bias.copy_(torch.randn(3, generator=gen))
+        pairs = [(x, truth(x)) for x in inputs]
+    fitted = torch.nn.Conv2d(8, 3, 3, padding=1)
+    residual = least_squares_conv(fitted, pairs)
+    mean_square = float(torch.cat([y.flatten() for _, y in pairs]).square().mean())
+    assert residual < 1e-6 * mean_square  # float32 products, float64 solve
+    torch.testing.assert_close(fitted.weight, truth.weight, atol=1e-4, rtol=1e-3)
+    torch.testing.assert_close(fitted.bias, truth.bias, atol=1e-4, rtol=1e-3)
