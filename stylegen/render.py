@@ -28,7 +28,7 @@ and workers: :mod:`stylegen.render_run`; the figures: :mod:`stylegen.measure`; c
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -54,7 +54,9 @@ from stylegen.vgg import RGB_LEVEL, weights_sha256
 from stylegen.wct import (
     DEFAULT_CONTENT_REG,
     DEFAULT_EPS,
+    ProgressiveStyle,
     STMShape,
+    StyleStatistics,
     check_shape,
     check_shape_levels,
     progressive_style,
@@ -281,7 +283,9 @@ class Renderer:
         device; style taps computed once for the V views; returns (V, 3, H, W) in [0, 1]."""
         shape: STMShape = "cascade" if tuple(levels) == (RGB_LEVEL,) else self.shape
         if shape == "progressive":
-            taps: Any = progressive_style(self.ae.encoder, self.ae.decoders, style, levels)
+            taps: Mapping[int, StyleStatistics] | ProgressiveStyle = progressive_style(
+                self.ae.encoder, self.ae.decoders, style, levels
+            )
         else:
             taps = style_taps(self.ae.encoder, style, levels)
         out = stylize(self.ae.encoder, self.ae.decoders, content, taps, levels, self.options.alpha, shape=shape)
@@ -381,7 +385,10 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
     trained = checkpoint.config.get("levels")
     trained = tuple(trained) if isinstance(trained, list) else tuple(sorted(ae.levels, reverse=True))
     levels = stm_levels(inputs.ae, ae.levels, options.levels if options.levels is not None else trained, "the render")
-    trained_shape = check_shape(checkpoint.config.get("shape", "cascade"))
+    try:
+        trained_shape = check_shape(checkpoint.config.get("shape", "cascade"))
+    except ValueError as e:
+        raise DataError(inputs.spn, str(e)) from None
     shape = options.shape if options.shape is not None else trained_shape
     check_shape_levels(shape, levels)
     if options.gpm and (levels, shape) != (trained, trained_shape):

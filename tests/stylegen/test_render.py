@@ -25,6 +25,7 @@ from common.data.io import to_uint8
 from common.data.shards import MANIFEST_NAME, VERIFIED_NAME, ShardReader, read_manifest, shard_name
 from common.data.splits import Split, make_split, read_split, split_fingerprint, write_split
 from common.data.units import unit_id
+from common.errors import DataError
 from common.runtime.hashing import file_sha256
 from common.runtime.outputs import LOCK_NAME
 from common.runtime.threads import intra_op_threads
@@ -252,6 +253,9 @@ def test_the_stm_shape_is_the_spns_and_only_the_progressive_one_is_recorded(
     np.testing.assert_array_equal(stored.images, to_uint8(expected.clamp(0, 1).permute(0, 2, 3, 1).numpy()))
     with pytest.raises(ValueError, match="progressive STM runs on VGG levels"):
         open_renderer(inputs, options(shape="progressive", levels=(2, 1, 0)))
+    save_spn(tmp_path / "odd.pt", spn, ae.ae_id, {"shape": "spiral"}, {})
+    with pytest.raises(DataError, match="odd.pt.*STM shape must be one of"):
+        open_renderer(RenderInputs(inputs.data, inputs.split, inputs.ae, tmp_path / "odd.pt"), options())
 
 
 def test_bad_inputs_are_refused_before_any_work(inputs: RenderInputs, tmp_path: Path) -> None:
