@@ -314,6 +314,11 @@ def test_fit_spn_refuses_an_unreadable_ae_and_missing_sparse_scenes(
     assert "scene001" not in result.stderr.replace(str(partial), "")
     assert not (tmp_path / "SPN.pt").exists()
 
+    result = fit_spn(synth_root, runs["ae"], runs["sparse"], tmp_path / "SPN.pt", "--shape", "progressive", "--levels",
+                     "2,1,rgb")  # fmt: skip
+    assert result.exit_code == 1 and "progressive STM runs on VGG levels" in result.stderr, result.stderr
+    assert not (tmp_path / "SPN.pt").exists()
+
 
 # ------------------------------------------------------------------------------------- pieces of fit-spn
 
