@@ -28,7 +28,7 @@ and workers: :mod:`stylegen.render_run`; the figures: :mod:`stylegen.measure`; c
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -51,18 +51,7 @@ from stylegen.autoencoder import AutoEncoder, load_autoencoder
 from stylegen.options import check_levels, parse_levels, stm_levels
 from stylegen.spn import SPN, load_spn
 from stylegen.vgg import RGB_LEVEL, weights_sha256
-from stylegen.wct import (
-    DEFAULT_CONTENT_REG,
-    DEFAULT_EPS,
-    ProgressiveStyle,
-    STMShape,
-    StyleStatistics,
-    check_shape,
-    check_shape_levels,
-    progressive_style,
-    style_taps,
-    stylize,
-)
+from stylegen.wct import DEFAULT_CONTENT_REG, DEFAULT_EPS, STMShape, check_shape, check_shape_levels, stylize
 
 RENDER_VERSION = 1
 MODES = ("rgb", "stm", "stm+gpm")  # what the self-measurement compares with the original images
@@ -278,17 +267,13 @@ class Renderer:
         return self.style_samples[self._style_index[key]]["imgs"][:1]
 
     @torch.inference_mode()
-    def stylize(self, content: torch.Tensor, style: torch.Tensor, levels: Sequence[int], gpm: bool) -> torch.Tensor:
+    def stylize(
+        self, content: torch.Tensor, style: torch.Tensor, levels: Sequence[int], shape: STMShape, gpm: bool
+    ) -> torch.Tensor:
         """STM (+ GPM) of ``content`` (V, 3, H, W) towards ``style`` (1, 3, H, W), both in [0, 1] on the
-        device; style taps computed once for the V views; returns (V, 3, H, W) in [0, 1]."""
-        shape: STMShape = "cascade" if tuple(levels) == (RGB_LEVEL,) else self.shape
-        if shape == "progressive":
-            taps: Mapping[int, StyleStatistics] | ProgressiveStyle = progressive_style(
-                self.ae.encoder, self.ae.decoders, style, levels
-            )
-        else:
-            taps = style_taps(self.ae.encoder, style, levels)
-        out = stylize(self.ae.encoder, self.ae.decoders, content, taps, levels, self.options.alpha, shape=shape)
+        device, in ``shape``; the style's statistics computed once for the V views (:func:`stylegen.wct.stylize`);
+        returns (V, 3, H, W) in [0, 1]."""
+        out = stylize(self.ae.encoder, self.ae.decoders, content, style, levels, self.options.alpha, shape=shape)
         return self.spn(out, content).clamp(0.0, 1.0) if gpm else out
 
     def render(self, job: StyleJob) -> StyleSample:
@@ -296,7 +281,7 @@ class Renderer:
         sample = self.sample(job.key)
         content = sample["imgs"].to(self.device)
         style = self.style_image(job.style).to(self.device)
-        images = self.stylize(content, style, self.levels, self.options.gpm)
+        images = self.stylize(content, style, self.levels, self.shape, self.options.gpm)
         views = (sample["ref_view"], *sample["src_views"].tolist())
         (scene, ref, light), (style_scene, style_view, style_light) = job.key, job.style
         return StyleSample(
@@ -316,8 +301,12 @@ class Renderer:
         sample = self.sample(job.key)
         content = sample["imgs"].to(self.device)
         style = self.style_image(job.style).to(self.device)
-        runs = {"rgb": ((RGB_LEVEL,), False), "stm": (self.levels, False), "stm+gpm": (self.levels, True)}
-        outputs = {mode: _quantised(self.stylize(content, style, lv, gpm)) for mode, (lv, gpm) in runs.items()}
+        runs = {  # RGB-WCT has no network to shape: it is the cascade's level 0 alone
+            "rgb": ((RGB_LEVEL,), "cascade", False),
+            "stm": (self.levels, self.shape, False),
+            "stm+gpm": (self.levels, self.shape, True),
+        }
+        outputs = {mode: _quantised(self.stylize(content, style, *run)) for mode, run in runs.items()}
         views = (sample["ref_view"], *sample["src_views"].tolist())
         cameras = tuple(self.samples.camera(job.key[0], v) for v in views)
         return Comparison(job, views, cameras, sample["imgs"], style[0].cpu(), outputs)
