@@ -35,7 +35,14 @@ from torch import nn
 from common.data.io import write_text_atomic
 from common.errors import DataError
 from common.runtime.seeding import derive_seed
-from stylegen.decoder import CropSampler, Decoder, DecoderKind, least_squares_conv
+from stylegen.decoder import (
+    ENCODER_POOLING,
+    CropSampler,
+    Decoder,
+    DecoderKind,
+    least_squares_conv,
+    reconstruction_psnr,
+)
 from stylegen.universal import PHOTOS_WHEEL, PURPOSE_CROPS, PURPOSE_EVAL, build_corpus, load_universal
 from stylegen.vgg import Encoder, converted_vgg16_path, encoder_from_file
 from stylegen.wavelet import haar_pool, haar_unpool
@@ -76,14 +83,13 @@ def measure(weights: Path, photos: Path, corpus_cache: Path, batches: int) -> di
     to_rgb_2 = _fit(64, 3, [(t["relu1_2"], t["image"]) for t in train])
     to_ll = _fit(128, 64, [(t["relu2_1"], t["ll"]) for t in train])
     shipped = {kind: _shipped(encoder, kind) for kind in ("upsample", "wavelet")}
-    results = {}
+    results: dict[str, dict[str, float | None]] = {}
     for group, images in corpus.held_out.items():
         held = CropSampler(images, (CROP, CROP), BATCH, derive_seed(0, PURPOSE_EVAL, "capacity", group))
-        sums = dict.fromkeys(("relu1_1", "relu1_2", "ll", "closed", "upsample", "wavelet"), 0.0)
-        for _ in range(HELD_BATCHES):
-            image = held()
+        batches_held = [held() for _ in range(HELD_BATCHES)]
+        sums = dict.fromkeys(("relu1_1", "relu1_2", "ll", "closed"), 0.0)
+        for image in batches_held:
             f = first_block(encoder, image)
-            size = (image.shape[-2], image.shape[-1])
             estimate = F.relu(to_ll(f["relu2_1"]))
 
             def mse(x: torch.Tensor, image: torch.Tensor = image) -> float:
@@ -92,18 +98,14 @@ def measure(weights: Path, photos: Path, corpus_cache: Path, batches: int) -> di
             sums["relu1_1"] += mse(to_rgb_1(f["relu1_1"]))
             sums["relu1_2"] += mse(to_rgb_2(f["relu1_2"]))
             sums["ll"] += float((estimate - f["ll"]).square().mean() / f["ll"].square().mean())
-            sums["closed"] += mse(to_rgb_2(haar_unpool(estimate, f["bands"], size)))
-            if shipped["upsample"] is not None and shipped["wavelet"] is not None:
-                encoder.pooling = "max"
-                sums["upsample"] += mse(shipped["upsample"](encoder.encode(image, 2), size))
-                encoder.pooling = "haar"
-                taps, skips = encoder.taps_and_skips(image, (2,))
-                sums["wavelet"] += mse(shipped["wavelet"](taps[2], size, skips))
-        means = {k: v / HELD_BATCHES for k, v in sums.items()}
-        results[group] = {k: (v if k == "ll" else _psnr(v)) for k, v in means.items()}
+            sums["closed"] += mse(to_rgb_2(haar_unpool(estimate, f["bands"], (image.shape[-2], image.shape[-1]))))
+        results[group] = {k: v / HELD_BATCHES if k == "ll" else _psnr(v / HELD_BATCHES) for k, v in sums.items()}
         for kind, decoder in shipped.items():
-            if decoder is None:
-                results[group][kind] = None
+            encoder.pooling = ENCODER_POOLING[kind]
+            results[group][kind] = (
+                None if decoder is None else reconstruction_psnr(encoder, {2: decoder}, batches_held, "cpu")[2]
+            )
+        encoder.pooling = "haar"
     return results
 
 
