@@ -137,10 +137,11 @@ decoders: $(VGG16_HED) $(PHOTOS_WHEEL)
 	done
 	$(PY) -m bench.decoder_curve $(sort $(dir $(wildcard $(DECODERS_WORK)/*/log.jsonl)) $(foreach k,$(DECODER_KINDS),$(DECODERS_WORK)/$(k)/))
 
-# `make decoder-capacity`: what a level-2 decoder can reconstruct at best, in closed form (least-squares read-outs
-# of relu1_1 and of the exact relu1_2, the linear inverse of relu2_1, the closed-form wavelet decoder), for
-# VGG16-HED and, when `make weights-imagenet` made it, the ImageNet VGG16: docs/results/decoder-capacity.md. About
-# 3 minutes (the corpus is generated into DECODERS_WORK/corpus when missing).
+# `make decoder-capacity`: what a level-2 decoder can reconstruct at best (least-squares read-outs of relu1_1 and
+# of the exact relu1_2, the linear inverse of relu2_1, the closed-form wavelet decoder, the mirror tail trained by
+# Adam alone and after the LL estimate), for VGG16-HED and, when `make weights-imagenet` made it, the ImageNet
+# VGG16: docs/results/decoder-capacity.md. About 15 minutes on 2 cores (the corpus is generated into
+# DECODERS_WORK/corpus when missing).
 decoder-capacity: $(VGG16_HED) $(PHOTOS_WHEEL)
 	$(PY) -m bench.decoder_capacity --photos $(PHOTOS_WHEEL) --corpus $(DECODERS_WORK)/corpus \
 		--vgg-weights $(VGG16_HED) $(if $(wildcard $(VGG16_IMAGENET)),--vgg-weights $(VGG16_IMAGENET))

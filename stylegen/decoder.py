@@ -308,7 +308,7 @@ def _relative_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return F.mse_loss(pred, target) / target.detach().square().mean().clamp_min(1e-12)
 
 
-def _schedule(steps: int) -> Callable[[int], float]:
+def warmup_cosine(steps: int) -> Callable[[int], float]:
     """lr factor at step i: linear warm-up over 5% of the steps (>= 1), then cosine from 1 to 0.01."""
     warm = max(1, steps // 20)
 
@@ -454,7 +454,7 @@ def _run_phase(
     if start == phase.steps:
         return
     optimiser = torch.optim.Adam(phase.params, lr=phase.lr)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, _schedule(phase.steps))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, warmup_cosine(phase.steps))
     if (state := progress.saved_state("optimiser", level, phase.op)) is not None:
         optimiser.load_state_dict(state)
         scheduler.load_state_dict(progress.saved_state("scheduler", level, phase.op))
