@@ -1,7 +1,7 @@
 """Renders compared by their own figures (`make gpm-forms`, `make level-sets`): the geometry each render's
 manifest reports (SIFT inliers and COLMAP points kept, over the original views, for RGB-WCT, the STM and
 STM+GPM), its MMD ratio to held-out style samples (lower = nearer the target styles), its AE's decoders (their
-kind, where they started: universal or scratch, the steps per level, fit-ae's held-out PSNR per level), the STM's
+encoder, kind, where they started: universal or scratch, the steps per level, fit-ae's held-out PSNR per level), the STM's
 shape and its SPN's held-out PSNR (fit-spn: the AE's reconstruction x -> SPN(x)), one row per render folder,
 then the mean and spread per group of renders that share their STM levels, decoders, shape and GPM form (for
 instance one group per form over fit-spn seeds). The plot draws each group's geometry kept, bars at the mean and a dot per render.
@@ -39,7 +39,9 @@ GEOMETRY = {"sift_inliers": "SIFT inliers kept", "colmap_points": "COLMAP points
 
 def render_record(folder: Path) -> dict:
     """One render's figures: its folder, levels, decoders, STM shape, GPM form, fit-spn seed and PSNR, geometry
-    kept and MMD ratio per mode, and the sample count measured. Renders that record no shape ran the cascade."""
+    kept and MMD ratio per mode, and the sample count measured. Renders that record no shape ran the cascade.
+    The decoders are named with their encoder (:func:`encoder_name`), so renders of two encoders never share a
+    group."""
     manifest = json.loads((folder / "manifest.json").read_text())
     figures, config = manifest["figures"], manifest["config"]
     spn = load_spn(config["inputs"]["spn"], "cpu")
@@ -48,7 +50,8 @@ def render_record(folder: Path) -> dict:
     return {
         "folder": str(folder),
         "levels": ",".join(levels),
-        "decoders": f"{ae.get('decoder_kind', 'upsample')} {ae['metrics']['init']}, {ae['config']['steps_per_level']} steps",
+        "decoders": f"{encoder_name(ae['encoder_info'])}: {ae.get('decoder_kind', 'upsample')} {ae['metrics']['init']}, "
+        f"{ae['config']['steps_per_level']} steps",
         "shape": config["identity"].get("shape", "cascade"),
         "ae_psnr": " / ".join(f"{ae['metrics']['psnr_db'][k]:.1f}" for k in levels if k in ae["metrics"]["psnr_db"]),
         "form": spn.spn.form,
@@ -58,6 +61,13 @@ def render_record(folder: Path) -> dict:
         "measured": len(figures.get("measured_samples", [])),
         **{g: figures["geometry"][g]["kept"] for g in GEOMETRY},
     }
+
+
+def encoder_name(info: dict) -> str:
+    """An AE's encoder (its ``encoder_info``), short: the weights file's stem, else its source ("random seed N")."""
+    if info.get("path"):
+        return Path(info["path"]).stem
+    return f"random seed {info['seed']}" if info["source"] == "random" else str(info["source"])
 
 
 def _group(records: list[dict]) -> dict[tuple[str, str, str, str], list[dict]]:

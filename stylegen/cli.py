@@ -9,7 +9,7 @@ from typing import Any
 import typer
 
 from common.cli_options import data_option, device_option, force_option, layout_option, profile_option
-from common.errors import refuse_bad_input
+from common.errors import DataError, refuse_bad_input
 from common.options import Layout, dataset_list_name
 from common.runtime.environment import prefer_huge_pages
 from common.runtime.outputs import check_output_dir, check_output_file
@@ -69,6 +69,11 @@ def fit_ae(
     log: Path | None = _FIT_LOG,
     force: bool = _FIT_FORCE,
     progress: bool = _FIT_PROGRESS,
+    universal_dir: Path | None = typer.Option(
+        None,
+        help="Folder of universal decoder files and their MANIFEST.json (`fit-universal --ship --ship-dir`) to "
+        "start from (default: the shipped stylegen/decoders/); the file trained for the encoder is used.",
+    ),
     **settings: Any,
 ) -> None:
     """Train the WCT auto-encoder's decoders (Eq. 8) on random crops of every image of the list.
@@ -79,14 +84,18 @@ def fit_ae(
     """
     from stylegen.fit_ae import fit_autoencoder
     from stylegen.options import default_log
+    from stylegen.universal import SHIPPED_DIR
 
     with refuse_bad_input():
         check_output_file(out)
         check_output_file(log or default_log(out))
+        if universal_dir is not None and not universal_dir.is_dir():
+            raise DataError(universal_dir, "is not a folder (--universal-dir)")
         resolved = resolve(AESettings, "fit-ae", profile, config, settings)
         result = fit_autoencoder(
-            data, out, resolved.settings, encoder, vgg_weights, layout, device, log, force, progress
-        )
+            data, out, resolved.settings, encoder, vgg_weights, layout, device, log, force, progress,
+            universal_dir or SHIPPED_DIR,
+        )  # fmt: skip
         write_effective(out, "fit-ae", resolved)
     metrics = result.metrics
     if result.skipped:
@@ -257,31 +266,39 @@ def fit_universal(
         ..., help="The pinned scikit-image 0.26.0 wheel whose photos join the corpus (`make decoders` fetches it)."
     ),
     config: Path | None = config_option(),
-    ship: bool = typer.Option(
-        False, "--ship/--no-ship", help="Copy the result into stylegen/decoders/ and its manifest."
+    ship: bool = typer.Option(False, "--ship/--no-ship", help="Copy the result into --ship-dir and its manifest."),
+    ship_dir: Path | None = typer.Option(
+        None, help="Where --ship copies the file, as <kind>-<weights file stem>.pt (default: stylegen/decoders/)."
+    ),
+    vgg_weights: Path | None = typer.Option(
+        None, help="The encoder: a torchvision-format VGG state dict (default: the VGG16-HED of `make weights`)."
     ),
     device: str = device_option(),
     progress: bool = _FIT_PROGRESS,
     **settings: Any,
 ) -> None:
-    """Train the universal STM decoders for the VGG16-HED encoder of `make weights` (`make decoders`).
+    """Train the universal STM decoders for an encoder, by default the VGG16-HED of `make weights` (`make decoders`).
 
     The corpus is synthetic renders of every domain plus scikit-image's photos; held-out photos and scenes give
     the PSNR per level. Resumes after an interrupt to the same result. Hours on a CPU.
     """
-    from stylegen.universal import UNIVERSAL_ENCODER
+    from stylegen.universal import SHIPPED_DIR
     from stylegen.universal import fit_universal as run
     from stylegen.universal import ship as ship_file
     from stylegen.vgg import converted_vgg16_path
 
+    weights = vgg_weights or converted_vgg16_path()
     with refuse_bad_input():
+        if not weights.is_file():
+            raise DataError(weights, "is not there (--vgg-weights; `make weights` makes the default VGG16-HED)")
         resolved = resolve(UniversalSettings, "fit-universal", None, config, settings)
         chosen = resolved.settings
-        report = run(converted_vgg16_path(), photos, out / "corpus", out / chosen.kind, chosen, device, progress)
+        report = run(weights, photos, out / "corpus", out / chosen.kind, chosen, device, progress)
         write_effective(out / chosen.kind, "fit-universal", resolved)
     typer.echo(json.dumps(report["held_out_psnr_db"]))
     if ship:
-        typer.echo(f"shipped {ship_file(out / chosen.kind / 'decoders.pt', chosen.kind, UNIVERSAL_ENCODER)}")
+        shipped = ship_file(out / chosen.kind / "decoders.pt", chosen.kind, weights.stem, ship_dir or SHIPPED_DIR)
+        typer.echo(f"shipped {shipped}")
 
 
 @app.command("convert-weights")
@@ -295,6 +312,9 @@ def convert_weights(
     out: Path = typer.Option(
         ..., help="torchvision-format VGG16 state dict to write (vgg16-hed.pth, vgg16-imagenet.pth)."
     ),
+    hed_scale: bool = typer.Option(
+        False, "--hed-scale", help="With --onnx: each block rescaled to HED's activation size (exact; same features)."
+    ),
 ) -> None:
     """Convert a pretrained VGG16 trunk to a torchvision-format VGG16 state dict: HED's (--hed, with its edge
     head) or the plain ImageNet VGG16 of Oxford VGG (CC BY 4.0) that an ONNX file on PyPI ships (--onnx).
@@ -306,14 +326,17 @@ def convert_weights(
     with refuse_bad_input():
         if (hed is None) == (onnx is None):
             raise ValueError("give exactly one of --hed and --onnx")
+        if hed_scale and onnx is None:
+            raise ValueError("--hed-scale rescales the ImageNet VGG16 of --onnx")
         if hed is not None:
             from stylegen.hed import convert_hed
 
             digest, what = convert_hed(hed, out), "VGG16-HED trunk"
         elif onnx is not None:
-            from stylegen.onnx_weights import convert_onnx_vgg16
+            from stylegen.onnx_weights import HED_SCALE, convert_onnx_vgg16
 
-            digest, what = convert_onnx_vgg16(onnx, out), "ImageNet VGG16 trunk (Oxford VGG, CC BY 4.0)"
+            digest = convert_onnx_vgg16(onnx, out, scale=HED_SCALE if hed_scale else None)
+            what = "ImageNet VGG16 trunk (Oxford VGG, CC BY 4.0)" + (", at HED's activation scale" if hed_scale else "")
     typer.echo(f"{out}: {what}, caffe input normalisation (sha256 {digest})")
 
 

@@ -34,6 +34,8 @@ classifier head is dropped. Same wheel, same output bytes.
 
 :func:`rescale_blocks` multiplies each block's activations by a positive factor (an exact reparametrisation):
 the published values give relu2_1 .. relu4_1 activations 5 to 30 times larger than HED's trunk does.
+``convert-weights --onnx --hed-scale`` writes the published VGG16 at HED's scale (:data:`HED_SCALE`): the same
+features up to a factor per block, at the size the decoders' training recipe works with.
 
 The reader is a minimal protobuf wire-format parser (:func:`fields`): varints and length-delimited fields,
 enough to walk ModelProto.graph (field 7) -> GraphProto.node (1), .initializer (5), .input (11); NodeProto
@@ -379,6 +381,18 @@ def read_onnx_bytes(source: Path, *, wheel_sha256: str = WHEEL_SHA256, onnx_sha2
     return data
 
 
+# HED's activation standard deviation over the published VGG16's at relu1_1 .. relu5_1, on 8 images of the demo
+# dataset (`make demo-data`), as bench.encoder_compare.activation_scales measures them; fixed here so that the
+# rescaled file, and the decoders trained for it, do not depend on anyone's data.
+HED_SCALE: dict[int, float] = {
+    1: 0.7545724252832862,
+    2: 0.19901098493579894,
+    3: 0.04919793399372944,
+    4: 0.03592066834613279,
+    5: 0.11705442198473129,
+}
+
+
 def rescale_blocks(state: Mapping[str, object], factors: Mapping[int, float]) -> dict[str, object]:
     """A copy of a torchvision-format VGG16 state dict whose activations in block k (conv{k}_1 .. the
     block's last ReLU and its pool) are ``factors[k]`` (> 0, one per block 1..5) times the original's, and
@@ -404,12 +418,18 @@ def rescale_blocks(state: Mapping[str, object], factors: Mapping[int, float]) ->
 
 
 def convert_onnx_vgg16(
-    source: Path, out: Path, *, wheel_sha256: str = WHEEL_SHA256, onnx_sha256: str = ONNX_SHA256
+    source: Path,
+    out: Path,
+    *,
+    scale: Mapping[int, float] | None = None,
+    wheel_sha256: str = WHEEL_SHA256,
+    onnx_sha256: str = ONNX_SHA256,
 ) -> str:
-    """Check and read ``source`` (:func:`read_onnx_bytes`), convert its 13 convs (:func:`read_vgg16_convs`)
-    and write ``out`` atomically: a plain dict, torch.save'd from memory (the same bytes for the same
-    input), with ``input_normalisation`` "caffe" and ``converted_from`` the ONNX file's sha256. Returns the
-    sha256 of ``out``. Every DataError comes before any writing. The hash arguments exist for tests."""
+    """Check and read ``source`` (:func:`read_onnx_bytes`), convert its 13 convs (:func:`read_vgg16_convs`),
+    rescaled by :func:`rescale_blocks` when ``scale`` is given (e.g. :data:`HED_SCALE`), and write ``out``
+    atomically: a plain dict, torch.save'd from memory (the same bytes for the same input), with
+    ``input_normalisation`` "caffe" and ``converted_from`` the ONNX file's sha256. Returns the sha256 of
+    ``out``. Every DataError comes before any writing. The hash arguments exist for tests."""
     source = Path(source)
     data = read_onnx_bytes(source, wheel_sha256=wheel_sha256, onnx_sha256=onnx_sha256)
     record: dict[str, object] = {
@@ -417,6 +437,8 @@ def convert_onnx_vgg16(
         NORMALISATION_KEY: "caffe",
         "converted_from": hashlib.sha256(data).hexdigest(),
     }
+    if scale is not None:
+        record = rescale_blocks(record, scale)
     buffer = io.BytesIO()  # saved from memory: torch names the archive's folder after a file's (temporary) name
     torch.save(record, buffer)
     with atomic_path(out) as tmp:

@@ -284,24 +284,40 @@ class UniversalStart:
     sha256: str
 
 
-def load_universal(encoder: Encoder, kind: DecoderKind, levels: Sequence[int], folder: Path = SHIPPED_DIR,
-                   encoder_name: str = UNIVERSAL_ENCODER) -> UniversalStart:  # fmt: skip
-    """The shipped decoders of ``kind`` at ``levels`` (level 0, RGB, needs none) for ``encoder``, in float32,
-    with the file's sha256 (checked against the manifest).
-    DataError naming the file when it is missing, its sha256 differs from the manifest's, it was trained for
-    another encoder (sha256) or lacks a level."""
-    path = folder / shipped_name(kind, encoder_name)
+def load_universal(encoder: Encoder, kind: DecoderKind, levels: Sequence[int], folder: Path = SHIPPED_DIR
+                   ) -> UniversalStart:  # fmt: skip
+    """The decoders of ``kind`` at ``levels`` (level 0, RGB, needs none) trained for ``encoder``, in float32, with
+    their file's sha256: the file ``<kind>-*.pt`` of ``folder`` (default the shipped ones) whose recorded encoder
+    sha256 is ``encoder``'s, each file checked against ``folder/MANIFEST.json`` before it is read.
+    DataError naming the file (or the folder) when there is none for this kind or none for this encoder, a sha256
+    differs from the manifest's, a file is no universal decoder file or it lacks a level."""
     manifest_path = folder / MANIFEST_NAME
-    if not path.is_file() or not manifest_path.is_file():
-        raise DataError(path, f"no shipped universal {kind} decoders for {encoder_name}; use --init scratch")
-    expected = json.loads(manifest_path.read_text()).get(path.name)
-    if (digest := file_sha256(path)) != expected:
-        raise DataError(path, f"sha256 is {digest}, {manifest_path} records {expected}")
-    record = load_torch_safely(path, what="universal decoder file")
-    if not isinstance(record, dict) or record.get("format") != UNIVERSAL_FORMAT:
-        raise DataError(path, f"not a universal decoder file (expected format {UNIVERSAL_FORMAT!r})")
-    if record["encoder_sha256"] != weights_sha256(encoder.state_dict()):
-        raise DataError(path, "was trained for another encoder (sha256 differs); use --init scratch")
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    names = sorted(name for name in manifest if name.startswith(f"{kind}-") and name.endswith(".pt"))
+    if not names:
+        raise DataError(folder / shipped_name(kind, UNIVERSAL_ENCODER),
+                        f"no shipped universal {kind} decoders in {folder}; use --init scratch")  # fmt: skip
+    wanted = weights_sha256(encoder.state_dict())
+    for name in names:
+        path = folder / name
+        if not path.is_file():
+            raise DataError(path, f"is listed in {manifest_path} but missing")
+        if (digest := file_sha256(path)) != manifest[name]:
+            raise DataError(path, f"sha256 is {digest}, {manifest_path} records {manifest[name]}")
+        record = load_torch_safely(path, what="universal decoder file")
+        if not isinstance(record, dict) or record.get("format") != UNIVERSAL_FORMAT or record.get("kind") != kind:
+            raise DataError(path, f"not a universal {kind} decoder file (expected format {UNIVERSAL_FORMAT!r})")
+        if record["encoder_sha256"] == wanted:
+            return _decoders_of(path, record, kind, levels, digest)
+    shown = names[0] if len(names) == 1 else f"{kind}-*.pt"
+    raise DataError(folder / shown, f"was trained for another encoder (sha256 differs from {wanted[:12]}...); "
+                    "use --init scratch")  # fmt: skip
+
+
+def _decoders_of(path: Path, record: Mapping[str, Any], kind: DecoderKind, levels: Sequence[int], digest: str
+                 ) -> UniversalStart:  # fmt: skip
+    """The float32 decoders at ``levels`` of a universal file's ``record`` (DataError naming ``path`` when it
+    lacks one)."""
     missing = [k for k in levels if k != RGB_LEVEL and k not in record["decoders"]]
     if missing:
         raise DataError(path, f"has levels {sorted(record['decoders'])}, not {missing}; use --init scratch")

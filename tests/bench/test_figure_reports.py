@@ -71,15 +71,20 @@ def test_decoder_curve_table_has_the_last_eval_and_the_last_fifth_gain(tmp_path:
     assert png.stat().st_size > 0
 
 
-def test_render_compare_groups_renders_by_levels_decoders_shape_and_form(tmp_path: Path) -> None:
+def test_render_compare_groups_renders_by_levels_encoder_decoders_shape_and_form(tmp_path: Path) -> None:
     """Two cascade renders with the detail GPM (fit-spn seeds 0, 1) and one progressive with the paper's, on one
-    wavelet AE file: a group per shape and form, its mean and sample std by hand, and a row per render with the
-    AE's and the SPN's figures."""
-    ae = tmp_path / "ae.pt"
-    torch.save({"metrics": {"init": "universal", "psnr_db": {"1": 33.0, "2": 20.25}}, "decoder_kind": "wavelet",
-                "config": {"steps_per_level": 40}}, ae)  # fmt: skip
+    wavelet AE file, and one cascade render of an AE with another encoder: a group per encoder, shape and form, its
+    mean and sample std by hand, and a row per render with the AE's and the SPN's figures."""
+    ae, other = tmp_path / "ae.pt", tmp_path / "other.pt"
+    for path, info in (
+        (ae, {"source": "file", "path": "w/vgg16-a.pth", "seed": 0}),
+        (other, {"source": "random", "seed": 3}),
+    ):
+        torch.save({"metrics": {"init": "universal", "psnr_db": {"1": 33.0, "2": 20.25}}, "decoder_kind": "wavelet",
+                    "config": {"steps_per_level": 40}, "encoder_info": info}, path)  # fmt: skip
     folders = []
-    for name, form, seed, sift in (("d0", "detail", 0, 0.6), ("d1", "detail", 1, 0.7), ("p0", "paper", 0, 0.5)):
+    for name, form, seed, sift in (("d0", "detail", 0, 0.6), ("d1", "detail", 1, 0.7), ("p0", "paper", 0, 0.5),
+                                   ("r0", "detail", 0, 0.3)):  # fmt: skip
         spn = tmp_path / f"{name}.pt"
         save_spn(spn, SPN(width=4, form=form), "0" * 64, {"seed": seed}, {"psnr_x_db": 20.0, "psnr_spn_db": 21.0})
         folder = _render(tmp_path / name, 1.0, {"rgb": 0.7, "stm": 0.4, "stm+gpm": 0.45},
@@ -87,7 +92,10 @@ def test_render_compare_groups_renders_by_levels_decoders_shape_and_form(tmp_pat
         manifest = json.loads((folder / "manifest.json").read_text())
         manifest["figures"] |= {"levels": [2, 1], "measured_samples": ["a", "b"]}
         identity = {"shape": "progressive"} if form == "paper" else {}  # a cascade render records no shape
-        manifest["config"] = {"identity": identity, "inputs": {"ae": str(ae), "spn": str(spn)}}
+        manifest["config"] = {
+            "identity": identity,
+            "inputs": {"ae": str(other if name == "r0" else ae), "spn": str(spn)},
+        }
         (folder / "manifest.json").write_text(json.dumps(manifest))
         folders.append(folder)
     png, table = tmp_path / "forms.png", tmp_path / "forms.md"
@@ -95,12 +103,14 @@ def test_render_compare_groups_renders_by_levels_decoders_shape_and_form(tmp_pat
     text = table.read_text()
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # detail: SIFT kept STM+GPM 0.6 and 0.7 -> mean 0.65, sample std 0.0707
-    group = "| 2,1; wavelet universal, 40 steps; cascade; detail | 2 |"
+    group = "| 2,1; vgg16-a: wavelet universal, 40 steps; cascade; detail | 2 |"
     assert f"{group} 0.75 +- 0.00 / 0.55 +- 0.00 / 0.65 +- 0.07 |" in text
-    group = "| 2,1; wavelet universal, 40 steps; progressive; paper | 1 |"
+    group = "| 2,1; vgg16-a: wavelet universal, 40 steps; progressive; paper | 1 |"
     assert f"{group} 0.75 / 0.55 / 0.50 | 0.80 / 0.80 / 0.90 | 0.70 / 0.40 / 0.45 |" in text
+    group = "| 2,1; random seed 3: wavelet universal, 40 steps; cascade; detail | 1 |"  # another encoder: its own
+    assert f"{group} 0.75 / 0.55 / 0.30 |" in text
     row = (
-        f"| `{folders[2]}` | 2,1 | wavelet universal, 40 steps | 20.2 / 33.0 | progressive | paper | 0 "
+        f"| `{folders[2]}` | 2,1 | vgg16-a: wavelet universal, 40 steps | 20.2 / 33.0 | progressive | paper | 0 "
         "| 20.00 -> 21.00 | 2 | 0.55 / 0.50 |"
     )
     assert row in text

@@ -23,6 +23,7 @@ import torch
 from common.errors import DataError
 from common.runtime import environment
 from stylegen.onnx_weights import (
+    HED_SCALE,
     ONNX_MEMBER,
     WHEEL_NAME,
     WireError,
@@ -218,6 +219,27 @@ def test_conversion_maps_the_graph_order_to_torchvision_names_end_to_end(tmp_pat
     encoder = encoder_from_file(tmp_path / "b.pth")  # the encoder's own layout takes the names
     assert (encoder.family, encoder.normalisation.name) == ("vgg16", "caffe")
     assert torch.equal(encoder.features[24].weight, torch.from_numpy(arrays[10][0]))  # conv5_1, its last
+
+
+def test_the_hed_scale_conversion_is_the_conversion_rescaled_and_a_byte_reproducible_file(tmp_path: Path) -> None:
+    """--hed-scale: every conv of the plain conversion, rescaled by HED_SCALE's block factors (checked here
+    against the factors applied by hand: conv j's weight times C_j / C_(j-1), its bias times C_j), recorded."""
+    arrays = random_vgg16(seed=1)
+    onnx = vgg16_model(arrays)
+    source = wheel(tmp_path / WHEEL_NAME, onnx)
+    hashes = {"wheel_sha256": sha(source.read_bytes()), "onnx_sha256": sha(onnx)}
+    digest = convert_onnx_vgg16(source, tmp_path / "s.pth", scale=HED_SCALE, **hashes)
+    assert convert_onnx_vgg16(source, tmp_path / "t.pth", scale=HED_SCALE, **hashes) == digest
+    state = torch.load(tmp_path / "s.pth", weights_only=True)
+    blocks = [1, 1, 2, 2, 3, 3, 3, 4, 4, 4, 5, 5, 5]
+    previous = 1.0
+    for index, block, (w, b) in zip(vgg16_conv_indices(), blocks, arrays, strict=True):
+        factor = HED_SCALE[block]
+        assert torch.equal(state[f"features.{index}.weight"], torch.from_numpy(w) * (factor / previous))
+        assert torch.equal(state[f"features.{index}.bias"], torch.from_numpy(b) * factor)
+        previous = factor
+    assert state["activation_scale"] == {str(k): v for k, v in HED_SCALE.items()}
+    assert state[NORMALISATION_KEY] == "caffe"
 
 
 def test_the_bare_onnx_file_is_read_by_its_sha256(tmp_path: Path) -> None:

@@ -157,3 +157,53 @@ def test_the_shipped_decoders_load_for_make_weights_encoder_and_reconstruct_a_sc
     assert psnr[1] > mean_colour + 10 and psnr[2] > mean_colour + 3, (psnr, mean_colour)
     recorded = record["report"]["held_out_psnr_db"]["photos"]
     assert float(recorded["2"]) > 20.0 and float(recorded["1"]) > 30.0
+
+
+def test_the_file_trained_for_the_encoder_is_found_among_several(encoder, trained, tmp_path: Path) -> None:
+    """A folder may hold one file per encoder for a kind: load_universal takes the one whose recorded encoder
+    sha256 is the encoder's, whatever its name, and refuses an encoder none was trained for."""
+    folder = tmp_path / "shipped"
+    first = ship(trained, "upsample", "vgg16-hed", folder)
+    other_encoder = random_encoder(1)
+    record = torch.load(trained, weights_only=True)
+    decoders = load_universal(encoder, "upsample", [1, 2], folder).decoders
+    save_universal(tmp_path / "other.pt", "upsample", other_encoder, decoders, record["report"])
+    second = ship(tmp_path / "other.pt", "upsample", "another-vgg", folder)
+    digest = json.loads((folder / MANIFEST_NAME).read_text())
+    assert load_universal(encoder, "upsample", [2], folder).sha256 == digest[first.name]
+    assert load_universal(other_encoder, "upsample", [2], folder).sha256 == digest[second.name]
+    with pytest.raises(DataError, match=r"upsample-\*\.pt: was trained for another encoder"):
+        load_universal(random_encoder(2), "upsample", [2], folder)
+
+
+def test_fit_ae_universal_dir_starts_from_that_folder_and_a_missing_one_is_refused(
+    trained, synth_root: Path, tmp_path: Path
+) -> None:
+    from typer.testing import CliRunner
+
+    from stylegen.cli import app
+
+    folder = tmp_path / "mine"
+    ship(trained, "upsample", "vgg16-hed", folder)
+    args = ["fit-ae", "--data", str(synth_root), "--levels", "2,1", "--steps-per-level", "2", "--crop", "32",
+            "--batch", "1", "--held-out", "1", "--max-images", "3", "--encoder", "random", "--device", "cpu",
+            "--no-progress", "--init", "universal"]  # fmt: skip
+    result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "a.pt"), "--universal-dir", str(folder)])
+    assert result.exit_code == 0, result.output
+    start = load_autoencoder(tmp_path / "a.pt").config["identity"]["start"]
+    assert start == {"init": "universal", "file_sha256": json.loads((folder / MANIFEST_NAME).read_text())[
+        "upsample-vgg16-hed.pt"]}  # fmt: skip
+    result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "b.pt"), "--universal-dir", str(tmp_path / "no")])
+    assert result.exit_code == 1 and "no: is not a folder (--universal-dir)" in result.output
+    assert not (tmp_path / "b.pt").exists()
+
+
+def test_fit_universal_refuses_a_missing_encoder_file_before_any_work(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from stylegen.cli import app
+
+    result = CliRunner().invoke(app, ["fit-universal", "--out", str(tmp_path / "w"), "--photos", str(tmp_path / "p.whl"),
+                                      "--vgg-weights", str(tmp_path / "none.pth")])  # fmt: skip
+    assert result.exit_code == 1 and "none.pth: is not there (--vgg-weights" in result.output
+    assert not (tmp_path / "w").exists()

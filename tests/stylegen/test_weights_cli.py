@@ -44,3 +44,11 @@ def test_convert_weights_refuses_a_wrong_file_naming_it(tmp_path: Path) -> None:
     assert result.exit_code == 1 and "other.weights.h5" in result.stderr and "sha256" in result.stderr
     assert "Traceback" not in result.stdout + result.stderr
     assert not (tmp_path / "vgg16-hed.pth").exists()
+
+
+def test_convert_weights_refuses_hed_scale_without_the_imagenet_vgg16(tmp_path: Path) -> None:
+    hed = tmp_path / "hed.weights.h5"
+    hed.write_bytes(b"anything")
+    result = _run("convert-weights", "--hed", hed, "--hed-scale", "--out", tmp_path / "x.pth")
+    assert result.exit_code == 1 and "--hed-scale rescales the ImageNet VGG16 of --onnx" in result.stderr
+    assert not (tmp_path / "x.pth").exists()
