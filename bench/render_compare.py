@@ -109,11 +109,12 @@ def report(render_dirs: list[Path], png: Path, table: Path) -> None:
             range(len(groups)), ["\n".join(textwrap.fill(part, 16) for part in key) for key in groups], fontsize=7
         )
         ax.set_ylabel(title)
-        ax.set_ylim(0, 1.05)
+        top = max(r[geometry][mode] for r in records for mode in MODES)  # a styled view may match more than 1.0
+        ax.set_ylim(0, max(1.05, 1.05 * top))
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(fontsize=8)
     figure.suptitle(
-        "Geometry kept by the render (STM levels, decoders, shape, GPM form; a dot per render)", fontsize=10
+        "Geometry kept by the render (STM levels, encoder and decoders, shape, GPM form; a dot per render)", fontsize=10
     )
     figure.tight_layout()
     save_png(figure, png, dpi=100)
