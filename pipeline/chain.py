@@ -35,9 +35,12 @@ from pathlib import Path
 from typing import Literal, NamedTuple
 
 from common.profiles import profile_path
+from common.runtime.environment import weights_dir
 from pipeline.ledger import Step
 
 STYLEGEN, TRAINER = "stylegen.cli", "trainer.cli"
+# The shipped universal decoders' manifest, by path (the package does not import stylegen): fit-ae starts from them.
+SHIPPED_DECODERS = Path(__file__).resolve().parents[1] / "stylegen" / "decoders" / "MANIFEST.json"
 Arg = str | Path | int | float
 Args = Sequence[Arg]
 ABLATION_ROWS = ("photo0", "consis10", "sup100")
@@ -74,7 +77,7 @@ class Commands:
     def fit_ae(self, roots: Sequence[Path], out: Path, seed: int, extra: Args = ()) -> Step:
         """``stylegen fit-ae --data ROOT... --out OUT --profile P --seed S --no-progress EXTRA``: AE.pt."""
         argv = self._argv(STYLEGEN, "fit-ae", *_roots(roots), "--out", out, *self._seeded(seed), *extra)
-        return self._profiled(Step("fit-ae", argv, out))
+        return self._profiled(Step("fit-ae", argv, out), *pretrained_files())
 
     def sparse(self, data: Path, out: Path) -> Step:
         """``stylegen sparse --data DATA --out OUT``: DATA's sparse points, a file per scene in the folder OUT."""
@@ -84,7 +87,7 @@ class Commands:
         """``stylegen fit-spn --data ROOT... --ae AE --sparse SPARSE --out OUT --profile P --seed S --no-progress
         EXTRA``: SPN.pt."""
         args = [*_roots(roots), "--ae", ae, "--sparse", sparse, "--out", out, *self._seeded(seed), *extra]
-        return self._profiled(Step("fit-spn", self._argv(STYLEGEN, "fit-spn", *args), out))
+        return self._profiled(Step("fit-spn", self._argv(STYLEGEN, "fit-spn", *args), out), ae)
 
     def render(self, data: Path, which: Args, models: tuple[Path, Path], out: Path, seed: int, options: Args) -> Step:
         """``stylegen render --data DATA WHICH --ae AE --spn SPN --out OUT --profile P OPTIONS --seed S
@@ -93,14 +96,16 @@ class Commands:
         ae, spn = models
         args = ["--data", data, *which, "--ae", ae, "--spn", spn, "--out", out, "--profile", self.profile, *options]
         argv = self._argv(STYLEGEN, "render", *args, "--seed", seed, "--no-progress")
-        return self._profiled(Step("render", argv, out / "manifest.json"))
+        return self._profiled(Step("render", argv, out / "manifest.json"), ae, spn)
 
     def fit(self, data: Path, out: Path, seed: int, flags: Args, extra: Args = (), layout: str | None = None) -> Step:
         """``trainer fit --data DATA --out OUT --profile P [--layout L] --seed S FLAGS --resume EXTRA`` (FLAGS:
         what it trains on and with which terms): the run folder OUT, done once OUT/last.ckpt exists."""
         layouts = [] if layout is None else ["--layout", layout]
         args = ["--data", data, "--out", out, "--profile", self.profile, *layouts, "--seed", seed, *flags]
-        return self._profiled(Step("fit", self._argv(TRAINER, "fit", *args, "--resume", *extra), out / "last.ckpt"))
+        shards = [Path(flags[i + 1]) / "manifest.json" for i, flag in enumerate(flags[:-1]) if flag == "--shards"]
+        step = Step("fit", self._argv(TRAINER, "fit", *args, "--resume", *extra), out / "last.ckpt")
+        return self._profiled(step, *shards)
 
     def predict(self, data: Path, run: Path, out: Path, extra: Args = ()) -> Step:
         """``trainer predict --data DATA --checkpoint RUN --out OUT --profile P EXTRA``: the depth maps in OUT."""
@@ -124,14 +129,22 @@ class Commands:
         argv = self._argv(TRAINER, "render-cloud", "--ply", ply, "--data", data, "--scene", scene, "--out", out)
         return Step(f"render-cloud-{scene}", argv, out)
 
-    def _profiled(self, step: Step) -> Step:
-        """``step``, which reads the profile's table: the profile file is one of its :attr:`Step.depends`, so an
-        edited profile runs it again (pipeline.ledger)."""
-        return step._replace(depends=(profile_path(self.profile),))
+    def _profiled(self, step: Step, *reads: Path) -> Step:
+        """``step``, which reads the profile's table and the files ``reads`` (the products of earlier steps it
+        takes, the pretrained files it may start from): they are its :attr:`Step.depends`, so an edited profile
+        or a remade input runs it again (pipeline.ledger), and the command decides whether its output stands."""
+        return step._replace(depends=(profile_path(self.profile), *map(Path, reads)))
 
     def _seeded(self, seed: int) -> list[Arg]:
         """The trained style models' (fit-ae, fit-spn) shared options."""
         return ["--profile", self.profile, "--seed", seed, "--no-progress"]
+
+
+def pretrained_files() -> list[Path]:
+    """What fit-ae may start from besides its command line, where present: the converted weights of ``make
+    weights`` (``*.pth`` of :func:`common.runtime.environment.weights_dir`; ``--encoder auto`` takes one) and the
+    shipped universal decoders' manifest. A new default encoder or new shipped decoders thus train the AE again."""
+    return [*sorted(weights_dir().glob("*.pth")), *([SHIPPED_DECODERS] if SHIPPED_DECODERS.is_file() else [])]
 
 
 def _roots(roots: Sequence[Path]) -> list[Arg]:

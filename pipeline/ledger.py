@@ -2,8 +2,8 @@
 command line and wall time, so an interrupted chain (`make all`, `make evidence`) resumes where it stopped.
 
 A step is skipped when the ledger holds it with the same command line, its product exists and the files it
-depends on besides its command line (:attr:`Step.depends`: the profile it reads) have the sha256 recorded
-when it finished. A step recorded with another command line is refused (the folder was made with other
+depends on besides its command line (:attr:`Step.depends`: the profile it reads, the earlier products and
+pretrained files it takes) have the sha256 recorded when it finished. A step recorded with another command line is refused (the folder was made with other
 settings): the error names the ledger file. A step whose files changed runs again, and its command decides:
 each skips its own output when its settings are unchanged and refuses or replaces it otherwise. Entries
 written before the files were recorded (no ``depends``) are taken as they are. The ledger is rewritten
@@ -29,7 +29,8 @@ class Step(NamedTuple):
     """One subprocess step: its ledger name, command line and the product whose existence marks it done.
     ``stdout``: a file the command's standard output is written to (atomically, once it has succeeded), for a
     command whose output is a result (`trainer evaluate`'s table, `fitting_size`'s size). ``depends``: files
-    the result depends on that the command line only names (a profile), compared by sha256."""
+    the result depends on that the command line only names or does not name (a profile, an earlier step's
+    product, the default weights), compared by sha256; their names must differ (the ledger keys them by name)."""
 
     name: str
     argv: list[str]

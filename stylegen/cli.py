@@ -45,8 +45,8 @@ _FIT_FORCE = force_option("Train again even when --out is complete for this requ
 _FIT_PROGRESS = typer.Option(True, "--progress/--no-progress", help="Progress bars.")
 _ENCODER = typer.Option(
     "auto",
-    help="STM encoder: auto (--vgg-weights, else torchvision's VGG19 in the torch hub cache, else the VGG16-HED "
-    "of `make weights`, else an error), vgg19 / vgg16 (that family only), random (a seeded random VGG19: the "
+    help="STM encoder: auto (--vgg-weights, else the ImageNet VGG16 of `make weights`, else torchvision's VGG19 "
+    "in the torch hub cache, else an error), vgg19 / vgg16 (that family only), random (a seeded random VGG19: the "
     "ablation without pretrained weights).",
 )
 _VGG_WEIGHTS = typer.Option(None, help="A torchvision-format VGG16 or VGG19 state dict (family told from its keys).")
@@ -271,13 +271,13 @@ def fit_universal(
         None, help="Where --ship copies the file, as <kind>-<weights file stem>.pt (default: stylegen/decoders/)."
     ),
     vgg_weights: Path | None = typer.Option(
-        None, help="The encoder: a torchvision-format VGG state dict (default: the VGG16-HED of `make weights`)."
+        None, help="The encoder: a torchvision-format VGG state dict (default: the VGG16 of `make weights`)."
     ),
     device: str = device_option(),
     progress: bool = _FIT_PROGRESS,
     **settings: Any,
 ) -> None:
-    """Train the universal STM decoders for an encoder, by default the VGG16-HED of `make weights` (`make decoders`).
+    """Train the universal STM decoders for an encoder, by default the VGG16 of `make weights` (`make decoders`).
 
     The corpus is synthetic renders of every domain plus scikit-image's photos; held-out photos and scenes give
     the PSNR per level. Resumes after an interrupt to the same result. Hours on a CPU.
@@ -290,7 +290,7 @@ def fit_universal(
     weights = vgg_weights or converted_vgg16_path()
     with refuse_bad_input():
         if not weights.is_file():
-            raise DataError(weights, "is not there (--vgg-weights; `make weights` makes the default VGG16-HED)")
+            raise DataError(weights, "is not there (--vgg-weights; `make weights` makes the default VGG16)")
         resolved = resolve(UniversalSettings, "fit-universal", None, config, settings)
         chosen = resolved.settings
         report = run(weights, photos, out / "corpus", out / chosen.kind, chosen, device, progress)

@@ -83,7 +83,7 @@ ENCODER_POOLING: dict[DecoderKind, Pooling] = {"upsample": "max", "unpool": "max
 STAGE_FRACTION = 0.8
 FEATURE_WEIGHT = 0.1
 JOINT_LR_FACTOR = 0.1
-LSQ_BATCHES = 2
+LSQ_BATCHES = 8  # 2 left the fit noisy (0.6 dB below 8 or 32 batches on held-out photos)
 LSQ_RIDGE = 1e-6  # relative to the mean diagonal of the normal equations
 
 ImageBatches = Callable[[], torch.Tensor] | Iterable[torch.Tensor]

@@ -164,7 +164,7 @@ def fit_autoencoder(
     docstring).
 
     The encoder: :func:`stylegen.vgg.choose_encoder` of ``encoder_choice`` and ``vgg_weights`` (auto: the file,
-    else the torch hub cache's VGG19, else the converted VGG16-HED, else a DataError naming ``make weights``;
+    else the default VGG16 of ``make weights``, else the torch hub cache's VGG19, else a DataError naming ``make weights``;
     random only when asked for). The decoders start as ``settings.init`` says, from the universal decoders
     shipped in ``universal_folder`` (:func:`stylegen.universal.universal_start`). Skipped when ``out`` is complete for the same settings,
     dataset and encoder, unless ``force``. DataError / ValueError for bad input before training starts;

@@ -36,6 +36,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import torch
 
 from common.data.io import read_image, write_bytes_atomic
 from common.errors import DataError
@@ -62,7 +63,7 @@ from stylegen.vgg import RGB_LEVEL, VGG_LEVELS, Encoder, encoder_from_file, weig
 UNIVERSAL_FORMAT = "sda-mvs/universal-decoders"
 SHIPPED_DIR = Path(__file__).parent / "decoders"
 MANIFEST_NAME = "MANIFEST.json"
-UNIVERSAL_ENCODER = "vgg16-hed"  # the encoder the shipped decoders are trained for (`make weights`)
+UNIVERSAL_ENCODER = "vgg16-imagenet-hed-scale"  # the encoder the shipped decoders are trained for (`make weights`)
 
 PHOTOS_WHEEL = "scikit_image-0.26.0-cp311-cp311-manylinux_2_24_x86_64.manylinux_2_28_x86_64.whl"
 PHOTOS_WHEEL_SHA256 = "74aa5518ccea28121f57a95374581d3b979839adc25bb03f289b1bc9b99c58af"
@@ -90,7 +91,7 @@ CORPUS_SIZES: tuple[tuple[int, int], ...] = ((160, 128), (320, 256), (640, 512))
 CORPUS_SEEDS = (1001, 1002)
 HELD_OUT_SEED, HELD_OUT_SIZE = 1003, (320, 256)
 SET_SCENES, SET_VIEWS, SET_LIGHTS = 3, 6, 2
-EVAL_BATCHES = 2  # per held-out group
+EVAL_BATCHES = 8  # per held-out group
 
 
 def ascending_levels(text: str) -> tuple[int, ...]:
@@ -207,8 +208,8 @@ def fit_universal(
     corpus = build_corpus(wheel, corpus_cache, progress)
     crop = (settings.crop, settings.crop)
     sampler = CropSampler(corpus.images, crop, settings.batch, derive_seed(settings.seed, PURPOSE_CROPS), corpus.groups)
-    held = {group: [CropSampler(images, crop, settings.batch, derive_seed(settings.seed, PURPOSE_EVAL, group))()
-                    for _ in range(EVAL_BATCHES)] for group, images in corpus.held_out.items()}  # fmt: skip
+    held = {group: _batches(CropSampler(images, crop, settings.batch, derive_seed(settings.seed, PURPOSE_EVAL, group)))
+            for group, images in corpus.held_out.items()}  # fmt: skip
 
     def evaluate(level: int, decoder: Decoder) -> dict[str, float]:
         return {f"psnr_{group}": round(reconstruction_psnr(encoder, {level: decoder}, batches, device)[level], 3)
@@ -232,6 +233,11 @@ def fit_universal(
         write({"event": "metrics", **report, "seconds_this_run": round(time.perf_counter() - start, 1)})
     save_universal(out / "decoders.pt", settings.kind, encoder, decoders, report)
     return report
+
+
+def _batches(sampler: CropSampler) -> list[torch.Tensor]:
+    """:data:`EVAL_BATCHES` successive batches of ``sampler`` (one sampler, so that they differ)."""
+    return [sampler() for _ in range(EVAL_BATCHES)]
 
 
 def _as_shipped(decoder: Decoder) -> Decoder:

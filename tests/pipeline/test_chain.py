@@ -171,13 +171,29 @@ def test_the_alpha_sweep_renders_the_chains_style_artefacts_again_at_each_streng
     ]  # fmt: skip
 
 
-def test_the_steps_that_read_the_profile_depend_on_its_file():
+def test_the_steps_depend_on_the_profile_and_the_files_they_read(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     """fit-ae, fit-spn, render, fit, predict and fuse read --profile's table: its file is what they depend on
-    besides their command line (pipeline.ledger runs them again when it changes); the others read no profile."""
-    steps = ordinary(inputs(Path("/d"), Path("/w"), profile="dtu"))
-    profiled = {s.name for s in steps if s.depends == (REPO / "common" / "profiles" / "dtu.toml",)}
-    assert profiled == {"fit-ae", "fit-spn", "render", "fit", "predict", "fuse"}
-    assert all(s.depends == () for s in steps if s.name not in profiled)
+    besides their command line (pipeline.ledger runs them again when it changes); the others read no profile.
+    Each style step also depends on the earlier products it reads (fit-spn the AE, render the AE and the SPN,
+    fit the shards' manifest) and fit-ae on the weights of `make weights` and the shipped decoders' manifest."""
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    (weights / "b.pth").write_bytes(b"b")
+    (weights / "a.pth").write_bytes(b"a")
+    (weights / "notes.txt").write_text("not weights")
+    monkeypatch.setenv("SDA_MVS_WEIGHTS", str(weights))
+    steps = {s.name: s for s in ordinary(inputs(Path("/d"), Path("/w"), profile="dtu"))}
+    profile = REPO / "common" / "profiles" / "dtu.toml"
+    manifest = REPO / "stylegen" / "decoders" / "MANIFEST.json"
+    assert manifest.is_file()
+    assert {name: s.depends for name, s in steps.items() if s.depends} == {
+        "fit-ae": (profile, weights / "a.pth", weights / "b.pth", manifest),
+        "fit-spn": (profile, Path("/w/ae.pt")),
+        "render": (profile, Path("/w/ae.pt"), Path("/w/spn.pt")),
+        "fit": (profile, Path("/w/shards/manifest.json")),
+        "predict": (profile,),
+        "fuse": (profile,),
+    }
 
 
 def test_gpm_forms_fit_and_render_each_form_and_seed_with_the_chains_render_seed():

@@ -24,7 +24,7 @@ from stylegen.decoder import (
     train_decoders,
 )
 from stylegen.fit_spn import reconstruct
-from stylegen.vgg import Encoder, EncoderInfo, choose_encoder, converted_vgg16_path, random_encoder, weights_sha256
+from stylegen.vgg import Encoder, EncoderInfo, choose_encoder, hed_vgg16_path, random_encoder, weights_sha256
 from stylegen.wavelet import haar_pool, haar_unpool
 from stylegen.wct import style_taps, stylize, transfer
 from tests.base import EXACT
@@ -251,9 +251,9 @@ def test_a_level_trained_without_the_one_below_starts_from_the_closed_form_outpu
     from: the output conv is fit in closed form before the first step, so the first joint step's pixel MSE
     is that of the fit (images in [0, 1]: below their variance, < 0.1), not the thousands of a fresh
     decoder's outputs ~65x too large, which Adam at lr 1e-3 never brought back (13 dB after 480 steps)."""
-    if not converted_vgg16_path().is_file():
-        pytest.skip(f"converted HED weights absent ({converted_vgg16_path()}): run `make weights`")
-    hed, _ = choose_encoder("vgg16", None, 0)
+    if not hed_vgg16_path().is_file():
+        pytest.skip(f"converted HED weights absent ({hed_vgg16_path()}): run `make weights`")
+    hed, _ = choose_encoder("vgg16", hed_vgg16_path(), 0)
     images = [read_image(p) for p in sorted(synth_root.glob("scene000/images/*.png"))]
     records: list[dict] = []
     train_decoders(hed, CropSampler(images, (32, 32), 2, seed=0), [2], 2, log=records.append)

@@ -34,7 +34,7 @@ from scipy.stats import rankdata
 
 from common.errors import DataError
 from stylegen.hed import HED_BLOCK_CONVS, HEDNet, convert_hed, read_hed_h5
-from stylegen.vgg import CHANNELS, NORMALISATIONS, VGG_LEVELS, converted_vgg16_path, encoder_from_file
+from stylegen.vgg import CHANNELS, NORMALISATIONS, VGG_LEVELS, encoder_from_file, hed_vgg16_path
 from tests.base import TEST_DATA
 
 FIXTURE = TEST_DATA / "hed-astronaut-256.png"
@@ -118,7 +118,7 @@ def test_wrong_h5_files_are_refused_naming_the_file(tmp_path: Path) -> None:
 
 @pytest.fixture(scope="module")
 def converted() -> dict:
-    path = converted_vgg16_path()
+    path = hed_vgg16_path()
     if not path.is_file():
         pytest.skip(f"converted HED weights absent ({path}): run `make weights`")
     return torch.load(path, map_location="cpu", weights_only=True)
@@ -167,7 +167,7 @@ def test_converted_hed_reproduces_the_reference_and_finds_the_photos_edges(conve
 
 
 def test_converted_file_is_a_vgg16_encoder_with_caffe_input(converted: dict) -> None:
-    encoder = encoder_from_file(converted_vgg16_path())
+    encoder = encoder_from_file(hed_vgg16_path())
     assert (encoder.family, encoder.normalisation.name) == ("vgg16", "caffe")
     torch.testing.assert_close(encoder.features[24].weight, converted["features.24.weight"])
     # caffe-scaled activations: far larger than ImageNet-normalised ones

@@ -16,7 +16,7 @@ import torch
 from common.data.io import read_image
 from common.errors import DataError
 from stylegen.autoencoder import load_autoencoder
-from stylegen.decoder import CropSampler, reconstruction_psnr, train_decoders
+from stylegen.decoder import ENCODER_POOLING, CropSampler, reconstruction_psnr, train_decoders
 from stylegen.fit_ae import AESettings, fit_autoencoder
 from stylegen.universal import (
     MANIFEST_NAME,
@@ -136,27 +136,29 @@ def test_fit_ae_fine_tunes_the_shipped_decoders(encoder, trained, synth_root: Pa
     assert reconstruction_psnr(encoder, {2: runs["universal"].decoders[2]}, batch, "cpu")[2] > 0
 
 
+@pytest.mark.parametrize("kind", ["upsample", "wavelet"])
 def test_the_shipped_decoders_load_for_make_weights_encoder_and_reconstruct_a_scene_they_never_saw(
-    synth_root: Path,
+    kind: str, synth_root: Path
 ) -> None:
-    """The committed stylegen/decoders/ file: the manifest's sha256, the VGG16-HED of `make weights`, every level
-    it records; levels 1 and 2 reconstruct a view of the test scenes (seed 0: not in the corpus) far better than
-    its mean colour does, and the file's report holds the held-out photo PSNR (docs/results/decoders.md)."""
+    """The committed stylegen/decoders/ files: the manifest's sha256, the default VGG16 of `make weights` (the
+    ImageNet trunk at HED's scale), levels 1 and 2, which reconstruct a view of the test scenes (seed 0: not in
+    the corpus) far better than its mean colour does; each file's report holds the held-out photo PSNR
+    (docs/results/decoders.md), at least the 26 dB at relu2_1 that the upsample kind is held to."""
     from stylegen.universal import SHIPPED_DIR, UNIVERSAL_ENCODER, shipped_name
     from stylegen.vgg import converted_vgg16_path, encoder_from_file
 
     encoder = encoder_from_file(converted_vgg16_path())
-    record = torch.load(SHIPPED_DIR / shipped_name("upsample", UNIVERSAL_ENCODER), weights_only=True)
-    levels = sorted(record["decoders"])
-    decoders = load_universal(encoder, "upsample", levels).decoders
-    assert levels == [1, 2, 3, 4] and sorted(decoders) == levels
+    encoder.pooling = ENCODER_POOLING[kind]
+    record = torch.load(SHIPPED_DIR / shipped_name(kind, UNIVERSAL_ENCODER), weights_only=True)
+    decoders = load_universal(encoder, kind, [1, 2]).decoders
+    assert sorted(record["decoders"]) == [1, 2] and sorted(decoders) == [1, 2]
     image = read_image(sorted(synth_root.glob("scene000/images/*.png"))[0])
     batch = torch.from_numpy(image).permute(2, 0, 1)[None]
-    psnr = reconstruction_psnr(encoder, {1: decoders[1], 2: decoders[2]}, [batch], "cpu")
+    psnr = reconstruction_psnr(encoder, decoders, [batch], "cpu")
     mean_colour = -10 * np.log10(float(np.mean((image - image.mean(axis=(0, 1))) ** 2)))
-    assert psnr[1] > mean_colour + 10 and psnr[2] > mean_colour + 3, (psnr, mean_colour)
+    assert psnr[1] > mean_colour + 10 and psnr[2] > mean_colour + 5, (psnr, mean_colour)
     recorded = record["report"]["held_out_psnr_db"]["photos"]
-    assert float(recorded["2"]) > 20.0 and float(recorded["1"]) > 30.0
+    assert float(recorded["2"]) > 26.0 and float(recorded["1"]) > 30.0
 
 
 def test_the_file_trained_for_the_encoder_is_found_among_several(encoder, trained, tmp_path: Path) -> None:

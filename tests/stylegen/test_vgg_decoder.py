@@ -353,12 +353,15 @@ def test_explicit_encoder_choices(tmp_path: Path, hub_dir: Path, monkeypatch: py
         with pytest.raises(DataError, match="make weights"):
             choose_encoder(choice, None, 0)  # type: ignore[arg-type]
     (tmp_path / "weights").mkdir()
-    torch.save(_vgg16_state(4, "caffe"), tmp_path / "weights" / "vgg16-hed.pth")
-    _, info = choose_encoder("auto", None, 0)
-    assert (info.family, info.path) == ("vgg16", str(tmp_path / "weights" / "vgg16-hed.pth"))
     (hub_dir / "checkpoints").mkdir(parents=True)
     torch.save(_torchvision_like_state(5), hub_dir / "checkpoints" / "vgg19-dcbb9e9d.pth")
-    assert choose_encoder("auto", None, 0)[1].family == "vgg19"  # the hub's VGG19 first
+    assert choose_encoder("auto", None, 0)[1].family == "vgg19"  # the hub's VGG19 when no VGG16 was made
+    default = tmp_path / "weights" / "vgg16-imagenet-hed-scale.pth"
+    torch.save(_vgg16_state(4, "caffe"), tmp_path / "weights" / "vgg16-hed.pth")  # not the default VGG16
+    assert choose_encoder("auto", None, 0)[1].family == "vgg19"
+    torch.save(_vgg16_state(4, "caffe"), default)
+    _, info = choose_encoder("auto", None, 0)
+    assert (info.family, info.path) == ("vgg16", str(default))  # make weights' VGG16 first: the shipped decoders' one
     assert choose_encoder("vgg16", None, 0)[1].family == "vgg16"
     with pytest.raises(DataError, match="holds vgg19 weights"):
         choose_encoder("vgg16", hub_dir / "checkpoints" / "vgg19-dcbb9e9d.pth", 0)
