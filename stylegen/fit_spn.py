@@ -100,7 +100,7 @@ class SPNSettings:
     seed: int = setting(0, "Seed of every random choice (same seed, same result on the CPU).", min=0)
     held_out: int = setting(4, "Samples kept out of training (with all sharing an image): PSNR on them.", min=1)
     shape: STMShape = setting(
-        "cascade",
+        "progressive",
         "The STM's shape whose distortion the SPN learns (render uses it): cascade (one auto-encoder per level, "
         "Li et al.) or progressive (WCT at every level within one pass of the deepest decoder, WCT2).",
     )

@@ -22,10 +22,10 @@ matrix ``alpha Ks Wc + (1 - alpha) I``) are float32, which is what makes the tra
 
 :func:`stylize` runs the STM in one of two shapes (:data:`STM_SHAPES`):
 
-- "cascade" (Li et al. 2017, the default): coarse to fine over the levels (5, 4, 3, 2, 1 by default), each level
+- "cascade" (Li et al. 2017, this function's default): coarse to fine over the levels (5, 4, 3, 2, 1 by default), each level
   encoding the previous level's output, WCT against the style's statistics at that level, decoding with that
   level's decoder. The style's statistics come from one encoder pass (:func:`style_taps`);
-- "progressive" (WCT2, Yoo et al. 2019): ONE encoder-decoder pass with the deepest level's decoder, WCT at every
+- "progressive" (WCT2, Yoo et al. 2019; fit-spn's default, so render's): ONE encoder-decoder pass with the deepest level's decoder, WCT at every
   level of the set at the three places WCT2 transfers by default: in the encoder (relu{k}_1, before the next
   block runs on it), on the pooling skips (each Haar band of the pool entering block k, wavelet decoders only:
   max-pool indices are positions, not features) and in the decoder (the relu{k}_1-like output of stage k+1,

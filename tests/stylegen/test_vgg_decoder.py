@@ -132,7 +132,8 @@ def test_random_encoder_when_asked_for_never_downloads(hub_dir: Path) -> None:
     assert 0.1 < float(taps[5].std()) / float(taps[1].std()) < 10
 
 
-def test_hub_cache_weights_are_found(hub_dir: Path) -> None:
+def test_hub_cache_weights_are_found(hub_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SDA_MVS_WEIGHTS", str(tmp_path / "no-weights"))  # no default VGG16 to prefer
     (hub_dir / "checkpoints").mkdir(parents=True)
     path = hub_dir / "checkpoints" / "vgg19-dcbb9e9d.pth"
     torch.save(_torchvision_like_state(2), path)
