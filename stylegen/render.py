@@ -378,7 +378,12 @@ def open_renderer(inputs: RenderInputs, options: RenderOptions) -> Renderer:
         trained_shape = check_shape(checkpoint.config.get("shape", "cascade"))
     except ValueError as e:
         raise DataError(inputs.spn, str(e)) from None
-    shape = options.shape if options.shape is not None else trained_shape
+    if options.shape is not None:
+        shape = options.shape
+    elif tuple(levels) == (RGB_LEVEL,):
+        shape = "cascade"  # RGB WCT has no network to shape: the cascade's level 0 is its one form
+    else:
+        shape = trained_shape
     check_shape_levels(shape, levels)
     if options.gpm and (levels, shape) != (trained, trained_shape):
         warnings.warn(

@@ -235,7 +235,8 @@ def test_the_stm_shape_is_the_spns_and_only_the_progressive_one_is_recorded(
 ) -> None:
     """An SPN trained for the progressive STM (SPN.pt's config) makes the render run it: the stored sample is the
     SPN of the progressive stylize(); the render's configuration records the shape, the cascade's records none
-    (renders made before shapes existed stay complete); a progressive render with RGB levels is refused."""
+    (renders made before shapes existed stay complete); a progressive render with RGB levels is refused, and RGB
+    levels alone are rendered in the cascade whatever the SPN's shape."""
     ae = load_autoencoder(inputs.ae)
     spn = load_spn(inputs.spn, "cpu", expected_ae_id=ae.ae_id).spn
     progressive_spn = tmp_path / "progressive.pt"
@@ -253,6 +254,11 @@ def test_the_stm_shape_is_the_spns_and_only_the_progressive_one_is_recorded(
     np.testing.assert_array_equal(stored.images, to_uint8(expected.clamp(0, 1).permute(0, 2, 3, 1).numpy()))
     with pytest.raises(ValueError, match="progressive STM runs on VGG levels"):
         open_renderer(inputs, options(shape="progressive", levels=(2, 1, 0)))
+    # RGB WCT alone (the RGB-WCT rows' shards) has one form: a progressive SPN's render of it is the cascade's
+    rgb = RenderInputs(inputs.data, inputs.split, inputs.ae, progressive_spn)
+    assert "shape" not in open_renderer(rgb, options(levels=(0,))).config
+    with pytest.raises(ValueError, match="progressive STM runs on VGG levels"):
+        open_renderer(rgb, options(shape="progressive", levels=(0,)))
     save_spn(tmp_path / "odd.pt", spn, ae.ae_id, {"shape": "spiral"}, {})
     with pytest.raises(DataError, match="odd.pt.*STM shape must be one of"):
         open_renderer(RenderInputs(inputs.data, inputs.split, inputs.ae, tmp_path / "odd.pt"), options())
