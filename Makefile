@@ -125,9 +125,11 @@ encoder-compare: $(VGG16_HED) $(VGG16_IMAGENET) $(DEMO)/synth.json
 # `make decoders`: train the universal decoders for the default VGG16 once (stylegen fit-universal: synthetic renders of
 # every domain + scikit-image's photos, read from its wheel, pinned by sha256 and never installed), resuming
 # where an interrupted run stopped; copy them into stylegen/decoders/ (sha256 in MANIFEST.json) and draw the
-# convergence curves of every kind trained there (DECODERS_PNG, DECODERS_DOC). About 50 minutes on 2 CPU cores
-# (the two kinds one after the other; run them side by side with DECODER_KINDS=upsample and =wavelet). For another
-# encoder, add --vgg-weights FILE and --ship-dir DIR to DECODER_ARGS (docs/usage.md, "The style module's comparisons").
+# convergence curves of every kind trained there (DECODERS_PNG, DECODERS_DOC). One thread per run: the thread count
+# is part of the arithmetic, and the shipped files were trained so. Measured: 38 minutes on 2 CPU cores with the two
+# kinds side by side (`make decoders DECODER_KINDS=upsample` and, once its corpus is generated, the same with
+# wavelet in a second shell); one after the other, twice that. For another encoder, add --vgg-weights FILE and
+# --ship-dir DIR to DECODER_ARGS (docs/usage.md, "The style module's comparisons").
 PHOTOS_WHEEL        := $(WEIGHTS_DIR)/scikit_image-0.26.0-cp311-cp311-manylinux_2_24_x86_64.manylinux_2_28_x86_64.whl
 PHOTOS_WHEEL_SHA256 := 74aa5518ccea28121f57a95374581d3b979839adc25bb03f289b1bc9b99c58af
 DECODERS_WORK       ?= work/universal
@@ -143,7 +145,8 @@ $(PHOTOS_WHEEL): | $(STAMP)
 
 decoders: $(VGG16_IMAGENET_HED_SCALE) $(PHOTOS_WHEEL)
 	for kind in $(DECODER_KINDS); do \
-		$(STYLEGEN) fit-universal --out $(DECODERS_WORK) --photos $(PHOTOS_WHEEL) --kind $$kind $(DECODER_ARGS) --ship || exit 1; \
+		OMP_NUM_THREADS=1 $(STYLEGEN) fit-universal --out $(DECODERS_WORK) --photos $(PHOTOS_WHEEL) --kind $$kind \
+			$(DECODER_ARGS) --ship || exit 1; \
 	done
 	$(PY) -m bench.decoder_curve $(sort $(dir $(wildcard $(DECODERS_WORK)/*/log.jsonl)) $(foreach k,$(DECODER_KINDS),$(DECODERS_WORK)/$(k)/)) \
 		--table $(DECODERS_DOC) --png $(DECODERS_PNG)
