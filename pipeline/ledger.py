@@ -3,8 +3,8 @@ command line and wall time, so an interrupted chain (`make all`, `make evidence`
 
 A step is skipped when the ledger holds it with the same command line, its product exists and the files it
 depends on besides its command line (:attr:`Step.depends`: the profile it reads, the earlier products and
-pretrained files it takes) have the sha256 recorded when it finished. A step recorded with another command line is refused (the folder was made with other
-settings): the error names the ledger file. A step whose files changed runs again, and its command decides:
+pretrained files it takes) have the sha256 recorded when it finished. A step recorded with another command
+line is refused (the folder was made with other settings): the error names the ledger file. A step whose files changed runs again, and its command decides:
 each skips its own output when its settings are unchanged and refuses or replaces it otherwise. Entries
 written before the files were recorded (no ``depends``) are taken as they are. The ledger is rewritten
 atomically after each step; a step's output goes to ``logs/NAME.log`` beside the ledger (its standard error
@@ -90,6 +90,10 @@ class Ledger:
         records it)."""
         if self.is_done(step):
             return self.wall(step.name)
+        return self._execute(step, env, echo)
+
+    def _execute(self, step: Step, env: Mapping[str, str] | None, echo: bool) -> float:
+        """:meth:`run` past its completeness check (which hashes the step's :attr:`Step.depends`)."""
         log = self.log(step.name)
         log.parent.mkdir(parents=True, exist_ok=True)
         if echo:
@@ -127,7 +131,7 @@ class Ledger:
                 print(f"{head}: complete, skipped", flush=True)
                 continue
             print(f"{head}: running (log {self.log(step.name)})", flush=True)
-            print(f"{head}: done in {self.run(step, env, echo=False):.0f} s", flush=True)
+            print(f"{head}: done in {self._execute(step, env, echo=False):.0f} s", flush=True)
 
 
 def _digests(step: Step) -> dict[str, str]:

@@ -58,12 +58,12 @@ from stylegen.decoder import (
     train_decoders,
 )
 from stylegen.options import PURPOSE_CROPS, PURPOSE_EVAL, jsonl_log, parse_levels
-from stylegen.vgg import RGB_LEVEL, VGG_LEVELS, Encoder, encoder_from_file, weights_sha256
+from stylegen.vgg import CONVERTED_VGG16_NAME, RGB_LEVEL, VGG_LEVELS, Encoder, encoder_from_file, weights_sha256
 
 UNIVERSAL_FORMAT = "sda-mvs/universal-decoders"
 SHIPPED_DIR = Path(__file__).parent / "decoders"
 MANIFEST_NAME = "MANIFEST.json"
-UNIVERSAL_ENCODER = "vgg16-imagenet-hed-scale"  # the encoder the shipped decoders are trained for (`make weights`)
+UNIVERSAL_ENCODER = Path(CONVERTED_VGG16_NAME).stem  # the encoder the shipped decoders are trained for (`make weights`)
 
 PHOTOS_WHEEL = "scikit_image-0.26.0-cp311-cp311-manylinux_2_24_x86_64.manylinux_2_28_x86_64.whl"
 PHOTOS_WHEEL_SHA256 = "74aa5518ccea28121f57a95374581d3b979839adc25bb03f289b1bc9b99c58af"
